@@ -8,7 +8,7 @@ import sys
 import threading
 from pathlib import Path
 
-from liphys.errors import LiphysError
+from liphys.errors import ConfigError, LiphysError
 
 
 def _add_common(p: argparse.ArgumentParser) -> None:
@@ -145,6 +145,51 @@ def _demo(args) -> int:
     return 0
 
 
+def _train(args) -> int:
+    from liphys.stages import make_config, resume, train_simulator
+
+    if args.resume is not None:
+        last = resume(args.resume, iterations=args.iterations, progress=not args.quiet)
+    else:
+        if args.data is None or args.out is None:
+            raise ConfigError("give --data DATASET and --out RUN (or --resume RUN)")
+        config = make_config(
+            args.data,
+            kind=args.model,
+            preset=args.preset,
+            window=tuple(args.window),
+            seed=args.seed,
+            device=args.device,
+            iterations=args.iterations,
+            batch_size=args.batch_size,
+            lr=args.lr,
+        )
+        last = train_simulator(args.out, config, progress=not args.quiet)
+    print(f"wrote {last}")
+    return 0
+
+
+def _evaluate(args) -> int:
+    from liphys.eval import evaluate_runs
+
+    _, md = evaluate_runs(
+        args.runs,
+        data=args.data,
+        preset=args.preset,
+        out=args.out,
+        constant_velocity=not args.no_constant_velocity,
+        device=args.device,
+        keep_rollouts=args.rollouts,
+        progress=not args.quiet,
+        scenes=args.scenes,
+        samples=args.samples,
+        rollout_steps=args.steps,
+    )
+    print(md, end="")
+    print(f"wrote {args.out / 'table2.md'}, table2.csv, table2.json and rollouts/")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="liphys", description=__doc__)
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -188,6 +233,52 @@ def build_parser() -> argparse.ArgumentParser:
     gs = gsub.add_parser("sensitivity", help="how much each hidden property moves trajectories")
     _add_common(gs)
     gs.set_defaults(func=_sensitivity)
+
+    tr = sub.add_parser("train", help="train a model (Stage A: the particle simulator)")
+    tsub = tr.add_subparsers(dest="what", required=True)
+    ts = tsub.add_parser("simulator", help="Stage A on a particle dataset; resumable")
+    ts.add_argument("--data", type=Path, default=None, help="particle dataset folder (train.h5)")
+    ts.add_argument("--out", type=Path, default=None, help="new run folder")
+    ts.add_argument("--resume", type=Path, default=None, help="go on with this run folder")
+    ts.add_argument(
+        "--model",
+        default="probabilistic",
+        help="probabilistic | global_latent | cconv | sysid (default probabilistic)",
+    )
+    ts.add_argument("--preset", default="small", help="tiny | small | paper (default: small)")
+    ts.add_argument("--iterations", type=int, default=None, help="override the iterations")
+    ts.add_argument("--batch-size", type=int, default=None, help="override windows per batch")
+    ts.add_argument("--lr", type=float, default=None, help="override the learning rate")
+    ts.add_argument(
+        "--window",
+        type=int,
+        nargs=2,
+        default=(2, 2),
+        metavar=("GIVEN", "PREDICTED"),
+        help="frames given and predicted per window (default 2 2; 5 5 for visual stages)",
+    )
+    ts.add_argument("--seed", type=int, default=0)
+    ts.add_argument("--device", default=None, help="cpu or cuda (default: cuda when present)")
+    ts.add_argument("--quiet", action="store_true", help="no progress bar")
+    ts.set_defaults(func=_train)
+
+    ev = sub.add_parser("evaluate", help="evaluate trained models (Table 2)")
+    esub = ev.add_subparsers(dest="what", required=True)
+    ep = esub.add_parser("particles", help="particle-space errors on the held-out test scenes")
+    ep.add_argument("runs", type=Path, nargs="*", help="run folders of liphys train simulator")
+    ep.add_argument("--data", type=Path, default=None, help="dataset (default: the first run's)")
+    ep.add_argument("--out", type=Path, required=True, help="folder for the table and rollouts")
+    ep.add_argument("--preset", default=None, help="evaluation sizes (default: the run's)")
+    ep.add_argument("--scenes", type=int, default=None, help="override test scenes evaluated")
+    ep.add_argument("--samples", type=int, default=None, help="override latent samples")
+    ep.add_argument("--steps", type=int, default=None, help="override predicted frames (190)")
+    ep.add_argument("--rollouts", type=int, default=2, help="scenes whose rollouts are saved")
+    ep.add_argument(
+        "--no-constant-velocity", action="store_true", help="leave out the no-learning baseline"
+    )
+    ep.add_argument("--device", default="cpu")
+    ep.add_argument("--quiet", action="store_true")
+    ep.set_defaults(func=_evaluate)
 
     sh = sub.add_parser("show", help="write a picture (.png) or animation (.gif) of scenes")
     sh.add_argument("path", type=Path, help="dataset folder or split file")

@@ -63,17 +63,22 @@ PRESETS = {
 }
 
 
-def get_preset(name: str, **overrides) -> GeneratePreset:
-    """A preset by name, with fields overridden (``None`` values are ignored)."""
+def _resolve(registry: dict, name: str, overrides: dict):
+    """``registry[name]`` with ``overrides`` applied; unknown names and fields fail loudly."""
     try:
-        p = PRESETS[name]
+        p = registry[name]
     except KeyError:
-        raise ConfigError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}") from None
-    known = {f.name for f in fields(GeneratePreset)}
+        raise ConfigError(f"unknown preset {name!r}; choose one of {', '.join(registry)}") from None
+    known = {f.name for f in fields(p)}
     bad = set(overrides) - known
     if bad:
         raise ConfigError(f"unknown preset fields {sorted(bad)}; known: {sorted(known)}")
-    p = replace(p, **{k: v for k, v in overrides.items() if v is not None})
+    return replace(p, **{k: v for k, v in overrides.items() if v is not None})
+
+
+def get_preset(name: str, **overrides) -> GeneratePreset:
+    """A preset by name, with fields overridden (``None`` values are ignored)."""
+    p = _resolve(PRESETS, name, overrides)
     if not p.particle_radius > 0:
         raise ConfigError(f"particle radius must be positive, got {p.particle_radius}")
     for k in ("n_train", "n_test", "eval_per_set"):
@@ -94,4 +99,76 @@ def get_preset(name: str, **overrides) -> GeneratePreset:
     for k in ("n_frames", "eval_frames"):
         if getattr(p, k) < 1:
             raise ConfigError(f"{k} must be >= 1, got {getattr(p, k)}")
+    return p
+
+
+@dataclass(frozen=True)
+class SimulatorPreset:
+    """Sizes of Stage A: the simulator's widths, its training and its evaluation."""
+
+    channels: tuple[int, ...]
+    """Transition network blocks (the paper, after Ummenhofer et al.: 32, 64, 64, 3)."""
+    encoder_channels: tuple[int, ...]
+    """Shared feature encoder blocks (3 in the paper)."""
+    gru_hidden: int
+    """Prior and posterior GRU width."""
+    iterations: int
+    """Training iterations (the paper: 50k)."""
+    batch_size: int
+    """Windows per iteration (the paper: 16)."""
+    lr: float = 1e-3
+    """Adam's initial learning rate (the paper: 1e-3)."""
+    decay_start: float = 0.5
+    """Fraction of the iterations after which the rate halves (the paper: 25k of 50k)..."""
+    decay_every: float = 0.1
+    """...and then every this fraction (the paper: 5k of 50k)."""
+    checkpoint_every: int = 500
+    """Iterations between checkpoints (the last one is always written)."""
+    eval_scenes: int = 60
+    """Test scenes evaluated (the paper: all 60)."""
+    eval_samples: int = 10
+    """Latent samples per scene for probabilistic models (the paper: 10)."""
+    n_given: int = 10
+    """Given frames of a long rollout (the paper: 10)..."""
+    rollout_steps: int = 190
+    """...and the frames predicted after them (the paper: 190)."""
+    short_stride: int = 10
+    """Start frames of the short-term (d_{t+1}, d_{t+2}) windows are this far apart."""
+
+
+SIMULATOR_PRESETS = {
+    "tiny": SimulatorPreset(
+        (8, 16, 16, 3),
+        (8, 16, 16),
+        16,
+        iterations=20,
+        batch_size=2,
+        checkpoint_every=10,
+        eval_scenes=1,
+        eval_samples=2,
+        n_given=3,
+        rollout_steps=10,
+        short_stride=5,
+    ),
+    "small": SimulatorPreset(
+        (16, 32, 32, 3),
+        (16, 32, 32),
+        32,
+        iterations=2000,
+        batch_size=4,
+        checkpoint_every=250,
+        eval_scenes=12,
+    ),
+    "paper": SimulatorPreset((32, 64, 64, 3), (32, 64, 64), 64, iterations=50_000, batch_size=16),
+}
+
+
+def get_simulator_preset(name: str, **overrides) -> SimulatorPreset:
+    """A Stage A preset by name, with fields overridden (``None`` values are ignored)."""
+    p = _resolve(SIMULATOR_PRESETS, name, overrides)
+    for k in ("iterations", "batch_size", "checkpoint_every", "eval_scenes", "eval_samples"):
+        if getattr(p, k) < 1:
+            raise ConfigError(f"{k} must be >= 1, got {getattr(p, k)}")
+    if not p.lr > 0:
+        raise ConfigError(f"the learning rate must be positive, got {p.lr}")
     return p

@@ -1,0 +1,351 @@
+"""Table 2: particle-space evaluation of the Stage A simulators on held-out scenes.
+
+For each test scene:
+
+* short term: windows of 2 given frames, starting every ``short_stride`` frames; the
+  model predicts 2 frames; d_{t+1}, d_{t+2} are the one-to-one distances;
+* long term: the first ``n_given`` frames given, ``rollout_steps`` predicted; d̄ is the
+  mean over the predicted frames of the distance from each true particle to the
+  nearest predicted one.
+
+A probabilistic model draws ``samples`` latent sequences (prior latents); each sample
+gives one value per metric (averaged over scenes) and the table shows the mean ± std
+over samples, as the paper does. All figures are millimetres.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from liphys.data import ParticleFile, ParticleSequences, assemble_split, write_scene_file
+from liphys.errors import ConfigError, DatasetError
+from liphys.eval.metrics import mean_nearest_distance, one_to_one_distance
+from liphys.models import Simulator
+
+METHOD_NAMES = {
+    "constant_velocity": "Constant velocity + gravity",
+    "cconv": "CConv (Ummenhofer et al.)",
+    "sysid": "Sys-ID CConv (sees true ν, ρ)",
+    "global_latent": "Global latent",
+    "probabilistic": "Ours (probabilistic)",
+}
+MAX_BATCH_PARTICLES = 120_000
+
+
+@dataclass
+class EvalSettings:
+    """How much of the test split to evaluate, and how (see the module docstring)."""
+
+    scenes: int = 60
+    samples: int = 10
+    n_given: int = 10
+    rollout_steps: int = 190
+    short_stride: int = 10
+    seed: int = 0
+
+
+@dataclass
+class MethodResult:
+    """One row of the table: per-sample values (mm) and per-scene details."""
+
+    name: str
+    kind: str
+    source: str
+    d1: list[float] = field(default_factory=list)
+    d2: list[float] = field(default_factory=list)
+    dbar: list[float] = field(default_factory=list)
+    per_scene: list[dict] = field(default_factory=list)
+    ms_per_frame: float = float("nan")
+
+    def summary(self) -> dict:
+        def ms(v):
+            a = np.asarray(v, dtype=np.float64)
+            return float(a.mean()), float(a.std()) if len(a) > 1 else 0.0
+
+        out = {"method": self.name, "kind": self.kind, "source": self.source}
+        for key in ("d1", "d2", "dbar"):
+            out[f"{key}_mm"], out[f"{key}_std_mm"] = ms(getattr(self, key))
+        out["samples"] = len(self.dbar)
+        out["rollout_ms_per_frame"] = self.ms_per_frame
+        return out
+
+
+def _scene_item(seq: dict, start: int, length: int) -> dict:
+    return {
+        **seq,
+        "pos": seq["pos"][start : start + length],
+        "vel": seq["vel"][start : start + length],
+    }
+
+
+def _batched_rollout(model, items, n_given, n_steps, sample, generator):
+    """``model.rollout`` over ``items`` in chunks of at most MAX_BATCH_PARTICLES."""
+    out, chunk, size = [], [], 0
+    for it in items:
+        n = int(it["pos"].shape[1])
+        if chunk and size + n > MAX_BATCH_PARTICLES:
+            out += model.rollout(chunk, n_given, n_steps, sample, generator=generator)
+            chunk, size = [], 0
+        chunk.append(it)
+        size += n
+    if chunk:
+        out += model.rollout(chunk, n_given, n_steps, sample, generator=generator)
+    return out
+
+
+def check_compatible(model: Simulator, seq: dict, source: str) -> None:
+    r, mr = float(seq["particle_radius"]), model.config.particle_radius
+    if abs(r - mr) > 1e-6 * mr:
+        raise DatasetError(
+            f"{source} was trained for particle radius {mr:g} m, but scene {seq['scene']} has "
+            f"{r:g} m; evaluate on data of the model's radius"
+        )
+
+
+def evaluate_method(
+    model: Simulator,
+    data: ParticleSequences,
+    settings: EvalSettings,
+    name: str,
+    source: str,
+    keep_rollouts: int = 0,
+    progress: bool = True,
+) -> tuple[MethodResult, dict[str, np.ndarray]]:
+    """Evaluate one model; returns its row and the first sample's rollouts of the first
+    ``keep_rollouts`` scenes (name -> positions [T, N, 3])."""
+    s = settings
+    n_samples = s.samples if model.probabilistic else 1
+    res = MethodResult(name, model.config.kind, source)
+    kept: dict[str, np.ndarray] = {}
+    d1 = np.zeros((n_samples, 0))
+    d2 = np.zeros((n_samples, 0))
+    db = np.zeros((n_samples, 0))
+    n_scenes = min(s.scenes, len(data))
+    rollout_time = rollout_frames = 0
+    bar = tqdm(total=n_scenes, desc=f"evaluate {name}", unit="scene", disable=not progress)
+    for si in range(n_scenes):
+        seq = data[si]
+        check_compatible(model, seq, source)
+        T = int(seq["pos"].shape[0])
+        if T < s.n_given + 1 or T < 4:
+            raise DatasetError(f"scene {seq['scene']} has {T} frames, too few to evaluate")
+        steps = min(s.rollout_steps, T - s.n_given)
+        gen = torch.Generator(model.device).manual_seed(s.seed * 100_003 + si)
+        starts = list(range(0, T - 3, s.short_stride))
+        wins = [_scene_item(seq, a, 4) for a in starts for _ in range(n_samples)]
+        preds = _batched_rollout(model, wins, 2, 2, True, gen)
+        e1 = np.zeros((n_samples, len(starts)))
+        e2 = np.zeros_like(e1)
+        for w, (a, pred) in enumerate(
+            zip([a for a in starts for _ in range(n_samples)], preds, strict=True)
+        ):
+            i, k = w % n_samples, w // n_samples
+            e1[i, k] = one_to_one_distance(pred[2], seq["pos"][a + 2])
+            e2[i, k] = one_to_one_distance(pred[3], seq["pos"][a + 3])
+        t0 = time.perf_counter()
+        longs = _batched_rollout(model, [seq] * n_samples, s.n_given, steps, True, gen)
+        rollout_time += time.perf_counter() - t0
+        rollout_frames += steps * n_samples
+        true = seq["pos"][s.n_given : s.n_given + steps]
+        dbs = np.array([mean_nearest_distance(p[s.n_given :], true) for p in longs])
+        d1 = np.concatenate([d1, e1.mean(1, keepdims=True)], 1)
+        d2 = np.concatenate([d2, e2.mean(1, keepdims=True)], 1)
+        db = np.concatenate([db, dbs[:, None]], 1)
+        res.per_scene.append(
+            {
+                "scene": seq["scene"],
+                "particles": int(seq["pos"].shape[1]),
+                "d1_mm": 1000 * float(e1.mean()),
+                "d2_mm": 1000 * float(e2.mean()),
+                "dbar_mm": 1000 * float(dbs.mean()),
+                "dbar_std_mm": 1000 * float(dbs.std()),
+            }
+        )
+        if si < keep_rollouts:
+            kept[seq["scene"]] = longs[0].numpy()
+        bar.update(1)
+        bar.set_postfix(dbar_mm=f"{1000 * db.mean():.1f}")
+    bar.close()
+    res.d1 = (1000 * d1.mean(1)).tolist()
+    res.d2 = (1000 * d2.mean(1)).tolist()
+    res.dbar = (1000 * db.mean(1)).tolist()
+    res.ms_per_frame = 1000 * rollout_time / max(rollout_frames, 1)
+    return res, kept
+
+
+def _pm(mean: float, std: float, samples: int) -> str:
+    return f"{mean:.2f} ± {std:.2f}" if samples > 1 else f"{mean:.2f}"
+
+
+def table_markdown(rows: list[dict]) -> str:
+    lines = [
+        "| Method | d_{t+1} (mm) | d_{t+2} (mm) | d̄ (mm) | samples | rollout ms/frame |",
+        "|---|---:|---:|---:|---:|---:|",
+    ]
+    for r in rows:
+        n = r["samples"]
+        lines.append(
+            f"| {r['method']} | {_pm(r['d1_mm'], r['d1_std_mm'], n)} | "
+            f"{_pm(r['d2_mm'], r['d2_std_mm'], n)} | {_pm(r['dbar_mm'], r['dbar_std_mm'], n)} "
+            f"| {n} | {r['rollout_ms_per_frame']:.1f} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def write_rollouts(path: Path, truth_file: Path, rollouts: dict[str, np.ndarray], method: str):
+    """Rollouts as a particle split file (split ``rollout``) that ``liphys show`` reads:
+    each scene's record from the test split with the predicted positions."""
+    path = Path(path)
+    parts = path.parent / f".{path.stem}.parts"
+    parts.mkdir(parents=True, exist_ok=True)
+    files = []
+    with ParticleFile(truth_file) as pf:
+        for i, (name, pos) in enumerate(rollouts.items()):
+            rec = pf.read(name)
+            rec.positions = pos.astype(np.float32)
+            vel = np.zeros_like(rec.positions)
+            dt = float(rec.attrs["dt"])
+            vel[1:] = (rec.positions[1:] - rec.positions[:-1]) / dt
+            vel[0] = rec.velocities[0]
+            rec.velocities = vel
+            rec.frame_times = rec.frame_times[: len(pos)]
+            rec.attrs = {
+                **{
+                    k: json.dumps(v) if isinstance(v, (dict, list)) else v
+                    for k, v in rec.attrs.items()
+                },
+                "method": method,
+                "n_frames": len(pos),
+            }
+            f = parts / f"{i:05d}.h5"
+            write_scene_file(f, "rollout", rec)
+            files.append(f)
+    assemble_split(files, path, "rollout")
+    for f in files:
+        f.unlink()
+    parts.rmdir()
+    return path
+
+
+def write_table(out: Path, rows: list[dict], results: list[MethodResult], settings: EvalSettings):
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    md = table_markdown(rows)
+    (out / "table2.md").write_text(md)
+    with open(out / "table2.csv", "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    detail = {
+        "settings": settings.__dict__,
+        "methods": [
+            {
+                **r.summary(),
+                "per_sample": {"d1_mm": r.d1, "d2_mm": r.d2, "dbar_mm": r.dbar},
+                "per_scene": r.per_scene,
+            }
+            for r in results
+        ],
+    }
+    (out / "table2.json").write_text(json.dumps(detail, indent=2) + "\n")
+    return md
+
+
+def find_test_split(data: Path) -> Path:
+    """The test split of a dataset folder, or the split file given."""
+    p = Path(data)
+    if p.is_dir():
+        p = p / "test.h5"
+    if not p.is_file():
+        raise DatasetError(f"{p}: no such split file; give a particle dataset folder with test.h5")
+    return p
+
+
+def evaluate_particles(
+    methods: list[tuple[str, str, Simulator]],
+    data: Path,
+    settings: EvalSettings,
+    out: Path | None = None,
+    keep_rollouts: int = 2,
+    progress: bool = True,
+) -> tuple[list[dict], str]:
+    """Evaluate ``(name, source, model)`` triples on the test split of ``data``; writes
+    ``table2.md``, ``table2.csv``, ``table2.json`` and ``rollouts/*.h5`` under ``out``.
+    Returns the rows and the Markdown table."""
+    if not methods:
+        raise ConfigError("nothing to evaluate: give at least one run")
+    split = find_test_split(data)
+    seqs = ParticleSequences(split)
+    results, rows = [], []
+    for name, source, model in methods:
+        res, kept = evaluate_method(model, seqs, settings, name, source, keep_rollouts, progress)
+        results.append(res)
+        rows.append(res.summary())
+        if out is not None and kept:
+            stem = "".join(c if c.isalnum() or c in "-_" else "_" for c in name)
+            write_rollouts(Path(out) / "rollouts" / f"{stem}.h5", split, kept, name)
+    md = table_markdown(rows) if out is None else write_table(out, rows, results, settings)
+    return rows, md
+
+
+def evaluate_runs(
+    runs: list[Path],
+    data: Path | None = None,
+    preset: str | None = None,
+    out: Path | None = None,
+    constant_velocity: bool = True,
+    device: str = "cpu",
+    keep_rollouts: int = 2,
+    progress: bool = True,
+    **overrides,
+) -> tuple[list[dict], str]:
+    """Table 2 for trained runs (their newest checkpoints) plus, by default, the
+    constant-velocity baseline. ``data`` defaults to the first run's dataset folder and
+    the sizes to its preset; ``overrides`` (``scenes``, ``samples``, ...) change them."""
+    from liphys.models import SimulatorConfig, build_simulator
+    from liphys.presets import get_simulator_preset
+    from liphys.stages import load_simulator
+
+    methods = []
+    first_cfg = None
+    for run in runs:
+        model, meta = load_simulator(run, device)
+        tc = meta.get("train_config", {})
+        first_cfg = first_cfg or tc
+        kind = meta["model_kind"]
+        methods.append((METHOD_NAMES.get(kind, kind), f"{run} (step {meta['step']})", model))
+    if data is None:
+        if not first_cfg:
+            raise ConfigError("give --data: there is no run to take the dataset from")
+        data = Path(first_cfg["data"][0]).parent
+    name = preset or (first_cfg or {}).get("preset", "small")
+    sizes = get_simulator_preset(name)
+    settings = EvalSettings(
+        scenes=sizes.eval_scenes,
+        samples=sizes.eval_samples,
+        n_given=sizes.n_given,
+        rollout_steps=sizes.rollout_steps,
+        short_stride=sizes.short_stride,
+    )
+    for k, v in overrides.items():
+        if v is not None:
+            if not hasattr(settings, k):
+                raise ConfigError(f"unknown evaluation setting {k!r}")
+            setattr(settings, k, v)
+    if constant_velocity:
+        seq = ParticleSequences(find_test_split(data))[0]
+        cfg = SimulatorConfig(
+            kind="constant_velocity", particle_radius=seq["particle_radius"], dt=seq["dt"]
+        )
+        methods.insert(
+            0, (METHOD_NAMES["constant_velocity"], "no training", build_simulator(cfg).to(device))
+        )
+    return evaluate_particles(methods, data, settings, out, keep_rollouts, progress)

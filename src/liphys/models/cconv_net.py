@@ -1,0 +1,188 @@
+"""The continuous-convolution network of Ummenhofer et al. (2020) and the batch it runs on.
+
+``CConvNet`` is DeepLagrangianFluids' architecture: the first block sees the fluid
+particles through a CConv and a dense layer and the container's boundary particles
+(their normals as features) through a second CConv; the three results are
+concatenated. Every later block adds a CConv and a dense layer of its input, plus the
+input itself when the widths match. The simulator uses it twice: as the transition
+network (ReLU, three output channels, a position correction) and as the feature
+encoder of the prior and posterior (tanh, Appendix A.2).
+
+``SceneBatch`` puts several scenes side by side: scene b is shifted by b times a
+spacing wider than any container plus the neighbourhood, so one neighbour search and
+one call of every layer cover the whole batch and no neighbourhood spans two scenes.
+The shift is used only for neighbourhoods; positions given and returned are the
+scenes' own.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from liphys.errors import ConfigError
+from liphys.ops import ContinuousConv, Neighbors, radius_search
+
+
+@dataclass
+class SceneBatch:
+    """Scenes concatenated along the particle axis.
+
+    ``counts``: fluid particles per scene; ``scene_index [N]`` the scene of each
+    particle; ``offset [N, 3]`` its scene's shift; ``box, box_normals [M, 3]`` all
+    scenes' boundary particles, already shifted; ``lo, hi [B, 3]`` each container's
+    inner bounds (from its boundary particles); ``extra [N, C]`` per-particle inputs a
+    model may use (viscosity and density for the Sys-ID baseline).
+    """
+
+    counts: list[int]
+    scene_index: torch.Tensor
+    offset: torch.Tensor
+    box: torch.Tensor
+    box_normals: torch.Tensor
+    lo: torch.Tensor
+    hi: torch.Tensor
+    viscosity: torch.Tensor
+    density: torch.Tensor
+
+    @property
+    def n_scenes(self) -> int:
+        return len(self.counts)
+
+    @classmethod
+    def from_samples(
+        cls, samples: list[dict], radius: float, device="cpu", crop: torch.Tensor | None = None
+    ) -> SceneBatch:
+        """From dataset items (``box``, ``box_normals``, ``viscosity``, ``density``) and
+        their particle counts. ``crop`` (a list of ``[T, N, 3]`` position tensors, one per
+        sample) keeps only boundary particles within reach of those positions, which is
+        most of the work saved in training windows."""
+        if not samples:
+            raise ConfigError("a batch needs at least one scene")
+        spans = [s["box"].max(0).values - s["box"].min(0).values for s in samples]
+        spacing = float(max(float(sp[0]) for sp in spans)) + 4 * radius + 1.0
+        counts, sidx, offs, boxes, normals, lo, hi = [], [], [], [], [], [], []
+        for b, s in enumerate(samples):
+            n = int(s["viscosity"].shape[0])
+            box, nrm = s["box"], s["box_normals"]
+            lo.append(box.min(0).values)
+            hi.append(box.max(0).values)
+            if crop is not None:
+                p = crop[b].reshape(-1, 3)
+                reach = 2 * radius
+                keep = ((box >= p.min(0).values - reach) & (box <= p.max(0).values + reach)).all(1)
+                box, nrm = box[keep], nrm[keep]
+            off = torch.tensor([b * spacing, 0.0, 0.0])
+            counts.append(n)
+            sidx.append(torch.full((n,), b, dtype=torch.long))
+            offs.append(off.expand(n, 3))
+            boxes.append(box + off)
+            normals.append(nrm)
+        return cls(
+            counts=counts,
+            scene_index=torch.cat(sidx).to(device),
+            offset=torch.cat(offs).to(device),
+            box=torch.cat(boxes).to(device),
+            box_normals=torch.cat(normals).to(device),
+            lo=torch.stack(lo).to(device),
+            hi=torch.stack(hi).to(device),
+            viscosity=torch.cat([s["viscosity"] for s in samples]).float().to(device),
+            density=torch.cat([s["density"] for s in samples]).float().to(device),
+        )
+
+    def split(self, x: torch.Tensor) -> list[torch.Tensor]:
+        """Per-scene pieces of a per-particle tensor ``[N, ...]``."""
+        return list(torch.split(x, self.counts))
+
+    def scene_mean(self, x: torch.Tensor) -> torch.Tensor:
+        """Mean over each scene's particles of ``x [N, C]``, giving ``[B, C]``."""
+        out = x.new_zeros(self.n_scenes, x.shape[1]).index_add(0, self.scene_index, x)
+        n = torch.tensor(self.counts, dtype=x.dtype, device=x.device).clamp_min(1)
+        return out / n[:, None]
+
+
+@dataclass
+class Neighbourhoods:
+    """The two searches one network call needs: fluid-fluid (self excluded, as
+    DeepLagrangianFluids ignores query points) and fluid-boundary."""
+
+    fluid: Neighbors
+    boundary: Neighbors
+
+    @classmethod
+    def search(cls, positions: torch.Tensor, batch: SceneBatch, radius: float) -> Neighbourhoods:
+        q = positions + batch.offset
+        return cls(
+            radius_search(q, q, radius, exclude_self=True),
+            radius_search(q, batch.box, radius),
+        )
+
+
+class CConvNet(nn.Module):
+    """Fluid features ``[N, C_in]`` at positions ``[N, 3]`` to ``[N, channels[-1]]``.
+
+    ``channels``: output width of each block (DeepLagrangianFluids: 32, 64, 64, 3).
+    ``radius``: the neighbourhood, m (4.5 particle radii). ``activation``: applied to
+    the input of every block after the first (``relu`` or ``tanh``).
+    """
+
+    def __init__(
+        self,
+        in_channels: int,
+        channels: tuple[int, ...],
+        radius: float,
+        kernel_size: int = 4,
+        activation: str = "relu",
+        backend: str = "auto",
+    ):
+        super().__init__()
+        if len(channels) < 2:
+            raise ConfigError(f"a CConv network needs at least 2 blocks, got {channels}")
+        if activation not in ("relu", "tanh"):
+            raise ConfigError(f"activation must be relu or tanh, got {activation!r}")
+        self.radius = float(radius)
+        self.activation = activation
+
+        def conv(cin, cout):
+            return ContinuousConv(cin, cout, radius, kernel_size, backend=backend)
+
+        c0 = channels[0]
+        self.conv0_fluid = conv(in_channels, c0)
+        self.conv0_box = conv(3, c0)
+        self.dense0 = nn.Linear(in_channels, c0)
+        self.convs = nn.ModuleList()
+        self.denses = nn.ModuleList()
+        prev = 3 * c0
+        for c in channels[1:]:
+            self.convs.append(conv(prev, c))
+            self.denses.append(nn.Linear(prev, c))
+            prev = c
+        for d in [self.dense0, *self.denses]:
+            nn.init.xavier_uniform_(d.weight)
+            nn.init.zeros_(d.bias)
+
+    def forward(
+        self,
+        features: torch.Tensor,
+        positions: torch.Tensor,
+        batch: SceneBatch,
+        nbh: Neighbourhoods,
+    ) -> torch.Tensor:
+        act = torch.tanh if self.activation == "tanh" else F.relu
+        q = positions + batch.offset
+        x = torch.cat(
+            [
+                self.conv0_box(batch.box_normals, batch.box, q, nbh.boundary),
+                self.conv0_fluid(features, q, q, nbh.fluid),
+                self.dense0(features),
+            ],
+            1,
+        )
+        for conv, dense in zip(self.convs, self.denses, strict=True):
+            h = act(x)
+            y = conv(h, q, q, nbh.fluid) + dense(h)
+            x = y + x if y.shape == x.shape else y
+        return x

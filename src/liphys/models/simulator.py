@@ -1,0 +1,468 @@
+"""Particle simulators of Stage A behind one interface (Section 4.1, Appendix A.2).
+
+Every model is a ``Simulator``: ``loss(samples)`` gives the training terms on a batch of
+windows (``ParticleWindows`` items), and ``rollout(samples, n_given, n_steps)``
+continues scenes from their first ``n_given`` frames. Internally a rollout is
+``begin`` (read the given frames) followed by ``advance`` (one step), so the
+deterministic and the probabilistic models share the loop.
+
+* ``ProbabilisticSimulator``: per-particle, per-step Gaussian latents. A shared CConv
+  encoder (tanh) reads a state and the previous latent mean; the prior GRU ψ reads the
+  encoding of x_{t-1}, the posterior GRU ξ the encoding of the target x_t, each giving
+  an 8-dimensional diagonal Gaussian. The transition T_θ (the CConv network with the
+  latent as extra input) predicts x_t. Posterior latents in training, prior latents at
+  test time; the loss is Eq. 2, position error plus β KL(q || p).
+* ``GlobalLatentSimulator``: the ablation of Table 5 (``Global Latent``): one latent
+  per scene, from the encodings averaged over the scene's particles, held for the
+  whole prediction.
+* ``CConvSimulator``: Ummenhofer et al. (2020), no physical parameters;
+  ``sysid=True`` adds each particle's viscosity and density as inputs (Sys-ID CConv).
+* ``ConstantVelocity``: no learning: constant velocity plus gravity, kept inside the
+  container's bounds. The floor of what a learned model must beat.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+import torch
+from torch import nn
+
+from liphys.errors import ConfigError
+from liphys.models.cconv_net import CConvNet, Neighbourhoods, SceneBatch
+
+KINDS = ("probabilistic", "global_latent", "cconv", "sysid", "constant_velocity")
+
+
+@dataclass(frozen=True)
+class SimulatorConfig:
+    """Everything that fixes a simulator's architecture; saved in every checkpoint."""
+
+    kind: str = "probabilistic"
+    """One of ``KINDS``."""
+    particle_radius: float = 0.025
+    """Fluid particle radius the model is built for, m; data must match."""
+    radius_scale: float = 4.5
+    """Neighbourhood radius in particle radii (Table 7: 4.5)."""
+    dt: float = 0.02
+    """Time between frames, s."""
+    gravity: tuple[float, float, float] = (0.0, -9.81, 0.0)
+    """m/s^2, y up as in the datasets."""
+    channels: tuple[int, ...] = (32, 64, 64, 3)
+    """Transition network block widths (4 CConv blocks; last is the correction)."""
+    encoder_channels: tuple[int, ...] = (32, 64, 64)
+    """Shared feature encoder block widths (3 CConv blocks)."""
+    latent_dim: int = 8
+    """Gaussian latent dimension (Table 7: 8)."""
+    gru_hidden: int = 64
+    """Hidden size of the prior and posterior GRUs (one layer each)."""
+    kernel_size: int = 4
+    """CConv kernel resolution per axis."""
+    correction_scale: float = 1.0 / 128
+    """Scale of the transition's output (DeepLagrangianFluids)."""
+    gamma: float = 0.5
+    """Exponent of the position error (Eq. 2)."""
+    beta: float = 0.1
+    """Weight of the KL term (Eq. 2)."""
+    neighbor_scale: float = 40.0
+    """c of w_i = exp(-n_i / c): about the mean neighbour count at 4.5 radii."""
+    viscosity_range: tuple[float, float] = (0.01, 0.4)
+    """Sys-ID: viscosity is mapped from this range to [-1, 1]."""
+    density_range: tuple[float, float] = (500.0, 2000.0)
+    """Sys-ID: density is mapped from this range to [-1, 1]."""
+    backend: str = "auto"
+    """CConv backend (see ``liphys.ops.ContinuousConv``)."""
+
+    def __post_init__(self):
+        if self.kind not in KINDS:
+            raise ConfigError(f"unknown simulator kind {self.kind!r}; choose one of {KINDS}")
+        if not self.particle_radius > 0:
+            raise ConfigError(f"particle radius must be positive, got {self.particle_radius}")
+        if self.channels[-1] != 3:
+            raise ConfigError(f"the transition's last block must have 3 channels: {self.channels}")
+
+    @property
+    def radius(self) -> float:
+        return self.radius_scale * self.particle_radius
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> SimulatorConfig:
+        d = dict(d)
+        for k in ("gravity", "channels", "encoder_channels", "viscosity_range", "density_range"):
+            if k in d:
+                d[k] = tuple(d[k])
+        return cls(**d)
+
+
+@dataclass
+class RolloutState:
+    """What a model carries from step to step: the batch, its recurrent parts and the
+    generator its latent samples come from (``None``: torch's default)."""
+
+    batch: SceneBatch
+    memory: dict = field(default_factory=dict)
+    generator: torch.Generator | None = None
+
+
+def _stack_frames(samples: list[dict], key: str, device) -> torch.Tensor:
+    """``[T, N_total, 3]`` from each sample's ``[T, N_b, 3]``."""
+    return torch.cat([s[key] for s in samples], 1).float().to(device)
+
+
+class Simulator(nn.Module):
+    """The interface of every particle simulator; see the module docstring."""
+
+    def __init__(self, config: SimulatorConfig):
+        super().__init__()
+        self.config = config
+        self.register_buffer("gravity", torch.tensor(config.gravity, dtype=torch.float32))
+
+    @property
+    def device(self) -> torch.device:
+        return self.gravity.device
+
+    @property
+    def probabilistic(self) -> bool:
+        return False
+
+    # -- one step ---------------------------------------------------------------
+    def begin(self, batch: SceneBatch, pos: torch.Tensor, vel: torch.Tensor) -> RolloutState:
+        """Read the given frames ``pos, vel [k, N, 3]``; nothing to read by default."""
+        return RolloutState(batch)
+
+    def advance(
+        self, state: RolloutState, pos: torch.Tensor, vel: torch.Tensor, sample: bool = True
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The next ``pos, vel [N, 3]`` from the current ones."""
+        raise NotImplementedError
+
+    # -- rollouts ---------------------------------------------------------------
+    @torch.no_grad()
+    def rollout(
+        self,
+        samples: list[dict],
+        n_given: int,
+        n_steps: int,
+        sample: bool = True,
+        progress=None,
+        generator: torch.Generator | None = None,
+    ) -> list[torch.Tensor]:
+        """Continue each scene (items with ``pos, vel [T, N, 3]``) from its first
+        ``n_given`` frames for ``n_steps``; per scene ``[n_given + n_steps, N, 3]``
+        positions, the given frames copied. ``sample=False`` uses latent means."""
+        if n_given < 1:
+            raise ConfigError("a rollout needs at least one given frame")
+        batch = SceneBatch.from_samples(samples, self.config.radius, self.device)
+        pos = _stack_frames(samples, "pos", self.device)[:n_given]
+        vel = _stack_frames(samples, "vel", self.device)[:n_given]
+        state = self.begin(batch, pos, vel)
+        state.generator = generator
+        out = [p for p in pos]
+        p, v = pos[-1], vel[-1]
+        for _ in range(n_steps):
+            p, v = self.advance(state, p, v, sample=sample)
+            out.append(p)
+            if progress is not None:
+                progress.update(1)
+        traj = torch.stack(out)
+        return [t.cpu() for t in torch.split(traj, batch.counts, dim=1)]
+
+    # -- training -----------------------------------------------------------------
+    def forward(self, samples: list[dict], generator=None) -> dict[str, torch.Tensor]:
+        return self.loss(samples, generator)
+
+    def loss(self, samples: list[dict], generator=None) -> dict[str, torch.Tensor]:
+        """Loss terms on windows (``pos_in, vel_in [k, N, 3]``, ``pos_out [m, N, 3]``):
+        ``total``, ``position`` and, for latent models, ``kl``. Latent samples come
+        from ``generator`` (a ``torch.Generator``; default: torch's own)."""
+        raise NotImplementedError
+
+    def _window(self, samples: list[dict]):
+        cfg = self.config
+        for s in samples:
+            r = float(s["particle_radius"])
+            if abs(r - cfg.particle_radius) > 1e-6 * cfg.particle_radius:
+                raise ConfigError(
+                    f"scene {s.get('scene', '?')} has particle radius {r:g} m but the model "
+                    f"was built for {cfg.particle_radius:g} m; train a model for this radius "
+                    "or use data generated with --radius "
+                    f"{cfg.particle_radius:g}"
+                )
+        crop = [torch.cat([s["pos_in"], s["pos_out"]]) for s in samples]
+        batch = SceneBatch.from_samples(samples, cfg.radius, self.device, crop=crop)
+        d = self.device
+        return (
+            batch,
+            _stack_frames(samples, "pos_in", d),
+            _stack_frames(samples, "vel_in", d),
+            _stack_frames(samples, "pos_out", d),
+        )
+
+    def position_error(
+        self, pred: torch.Tensor, true: torch.Tensor, n_neighbors: torch.Tensor
+    ) -> torch.Tensor:
+        """Eq. 2's first term: mean of exp(-n_i / c) |p̂_i - p_i|^γ."""
+        cfg = self.config
+        dist = torch.sqrt(((pred - true) ** 2).sum(1) + 1e-9)
+        w = torch.exp(-n_neighbors.to(pred.dtype) / cfg.neighbor_scale)
+        return (w * dist**cfg.gamma).mean()
+
+
+class _Transition(nn.Module):
+    """T_θ: gravity and the old velocity move the particles, then the CConv network
+    corrects the positions; the velocity is the finite difference (Ummenhofer et al.)."""
+
+    def __init__(self, config: SimulatorConfig, extra_channels: int):
+        super().__init__()
+        self.config = config
+        self.net = CConvNet(
+            4 + extra_channels,
+            config.channels,
+            config.radius,
+            config.kernel_size,
+            "relu",
+            config.backend,
+        )
+
+    def forward(self, pos, vel, extra, batch: SceneBatch, gravity):
+        dt = self.config.dt
+        vel1 = vel + dt * gravity
+        pos1 = pos + dt * (vel + vel1) / 2
+        nbh = Neighbourhoods.search(pos1, batch, self.config.radius)
+        feats = [torch.ones_like(pos1[:, :1]), vel1]
+        if extra is not None:
+            feats.append(extra)
+        corr = self.net(torch.cat(feats, 1), pos1, batch, nbh) * self.config.correction_scale
+        pos2 = pos1 + corr
+        return pos2, (pos2 - pos) / dt, nbh.fluid.counts()
+
+
+class CConvSimulator(Simulator):
+    """Deterministic CConv (Ummenhofer et al. 2020); with ``kind="sysid"`` each
+    particle's viscosity and density are extra inputs."""
+
+    def __init__(self, config: SimulatorConfig):
+        super().__init__(config)
+        self.sysid = config.kind == "sysid"
+        self.transition = _Transition(config, 2 if self.sysid else 0)
+
+    def physical_inputs(self, batch: SceneBatch) -> torch.Tensor | None:
+        if not self.sysid:
+            return None
+        cfg = self.config
+
+        def unit(x, lo_hi):
+            lo, hi = lo_hi
+            return (2 * (x - lo) / (hi - lo) - 1)[:, None]
+
+        return torch.cat(
+            [unit(batch.viscosity, cfg.viscosity_range), unit(batch.density, cfg.density_range)],
+            1,
+        )
+
+    def advance(self, state, pos, vel, sample=True):
+        p, v, _ = self.transition(
+            pos, vel, self.physical_inputs(state.batch), state.batch, self.gravity
+        )
+        return p, v
+
+    def loss(self, samples, generator=None):
+        batch, pos_in, vel_in, pos_out = self._window(samples)
+        extra = self.physical_inputs(batch)
+        p, v = pos_in[-1], vel_in[-1]
+        terms = []
+        for t in range(pos_out.shape[0]):
+            p, v, n = self.transition(p, v, extra, batch, self.gravity)
+            terms.append(self.position_error(p, pos_out[t], n))
+        pos_loss = torch.stack(terms).mean()
+        return {"total": pos_loss, "position": pos_loss}
+
+
+class ConstantVelocity(Simulator):
+    """p_{t+1} = p_t + dt v_t + dt^2 g / 2, clamped into the container's inner bounds
+    (one particle radius inside the boundary particles); nothing to learn."""
+
+    def advance(self, state, pos, vel, sample=True):
+        cfg, b = self.config, state.batch
+        vel1 = vel + cfg.dt * self.gravity
+        p = pos + cfg.dt * (vel + vel1) / 2
+        lo = b.lo[b.scene_index] + cfg.particle_radius
+        hi = b.hi[b.scene_index] - cfg.particle_radius
+        q = torch.maximum(torch.minimum(p, hi), lo)
+        # Free flight keeps its exact velocity; a clamped component stops.
+        return q, torch.where(q == p, vel1, torch.zeros_like(vel1))
+
+    def loss(self, samples, generator=None):
+        raise ConfigError("the constant-velocity baseline has nothing to train")
+
+
+def _gaussian(raw: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    mu, s = raw.chunk(2, -1)
+    return mu, nn.functional.softplus(s) + 1e-3
+
+
+def kl_diag_gaussians(mu_q, std_q, mu_p, std_p) -> torch.Tensor:
+    """KL(N(mu_q, std_q^2) || N(mu_p, std_p^2)) summed over the last axis."""
+    var_q, var_p = std_q**2, std_p**2
+    kl = torch.log(std_p / std_q) + (var_q + (mu_q - mu_p) ** 2) / (2 * var_p) - 0.5
+    return kl.sum(-1)
+
+
+class _LatentGRU(nn.Module):
+    """One GRU layer and a head giving a diagonal Gaussian (mean, std)."""
+
+    def __init__(self, in_dim: int, hidden: int, latent: int):
+        super().__init__()
+        self.hidden = hidden
+        self.gru = nn.GRUCell(in_dim, hidden)
+        self.head = nn.Linear(hidden, 2 * latent)
+
+    def forward(self, x, h):
+        h = self.gru(x, h)
+        mu, std = _gaussian(self.head(h))
+        return mu, std, h
+
+
+class ProbabilisticSimulator(Simulator):
+    """The probabilistic fluid simulator of Section 4.1 (per-particle latents)."""
+
+    global_latent = False
+
+    def __init__(self, config: SimulatorConfig):
+        super().__init__(config)
+        ld = config.latent_dim
+        self.encoder = CConvNet(
+            4 + ld,
+            config.encoder_channels,
+            config.radius,
+            config.kernel_size,
+            "tanh",
+            config.backend,
+        )
+        enc = config.encoder_channels[-1]
+        self.prior = _LatentGRU(enc, config.gru_hidden, ld)
+        self.posterior = _LatentGRU(enc, config.gru_hidden, ld)
+        self.transition = _Transition(config, ld)
+
+    @property
+    def probabilistic(self) -> bool:
+        return True
+
+    def encode(self, pos, vel, mu_prev, batch: SceneBatch, nbh=None) -> torch.Tensor:
+        """Encoder features of a state and the previous latent mean, ``[N or B, C]``.
+        ``nbh``: the state's neighbourhoods, when already searched."""
+        if self.global_latent:
+            mu_prev = mu_prev[batch.scene_index]
+        if nbh is None:
+            nbh = Neighbourhoods.search(pos, batch, self.config.radius)
+        x = torch.cat([torch.ones_like(pos[:, :1]), vel, mu_prev], 1)
+        e = torch.tanh(self.encoder(x, pos, batch, nbh))
+        return batch.scene_mean(e) if self.global_latent else e
+
+    def _zeros(self, batch: SceneBatch, n: int) -> torch.Tensor:
+        rows = batch.n_scenes if self.global_latent else sum(batch.counts)
+        return torch.zeros(rows, n, device=self.device)
+
+    def _latent_per_particle(self, z, batch):
+        return z[batch.scene_index] if self.global_latent else z
+
+    # Recurrence (both chains): GRU step on Enc(x, mean of the chain's last latent).
+    def _chain_step(self, chain: _LatentGRU, mem: dict, key: str, pos, vel, batch, nbh=None):
+        h, mu_prev = mem[key]
+        mu, std, h = chain(self.encode(pos, vel, mu_prev, batch, nbh), h)
+        mem[key] = (h, mu)
+        return mu, std
+
+    def begin(self, batch, pos, vel):
+        cfg = self.config
+        mem = {"prior": (self._zeros(batch, cfg.gru_hidden), self._zeros(batch, cfg.latent_dim))}
+        for t in range(pos.shape[0]):
+            mem["next"] = self._chain_step(self.prior, mem, "prior", pos[t], vel[t], batch)
+        return RolloutState(batch, mem)
+
+    @staticmethod
+    def _draw(mu, std, sample: bool, generator=None) -> torch.Tensor:
+        if not sample:
+            return mu
+        eps = torch.randn(std.shape, generator=generator, dtype=std.dtype, device=std.device)
+        return mu + std * eps
+
+    def advance(self, state, pos, vel, sample=True):
+        mem, b = state.memory, state.batch
+        if self.global_latent:
+            if "z" not in mem:
+                mem["z"] = self._draw(*mem["next"], sample, state.generator)
+            z = mem["z"]
+        else:
+            z = self._draw(*mem["next"], sample, state.generator)
+        p, v, _ = self.transition(pos, vel, self._latent_per_particle(z, b), b, self.gravity)
+        if not self.global_latent:
+            mem["next"] = self._chain_step(self.prior, mem, "prior", p, v, b)
+        return p, v
+
+    def loss(self, samples, generator=None):
+        cfg = self.config
+        batch, pos_in, vel_in, pos_out = self._window(samples)
+        vel_out = _stack_frames(samples, "vel_out", self.device)
+        k, m = pos_in.shape[0], pos_out.shape[0]
+        pos_all, vel_all = torch.cat([pos_in, pos_out]), torch.cat([vel_in, vel_out])
+        zero_h, zero_z = self._zeros(batch, cfg.gru_hidden), self._zeros(batch, cfg.latent_dim)
+        mem = {"prior": (zero_h, zero_z), "post": (zero_h, zero_z)}
+        # The posterior reads the true frames; the prior reads the given frames and then
+        # the model's own predictions, as it will in a rollout.
+        q_seq = [
+            self._chain_step(self.posterior, mem, "post", pos_all[t], vel_all[t], batch)
+            for t in range(k + m)
+        ]
+        p_seq = [
+            self._chain_step(self.prior, mem, "prior", pos_in[t], vel_in[t], batch)
+            for t in range(k)
+        ]
+        p, v = pos_in[-1], vel_in[-1]
+        pos_terms = []
+        if self.global_latent:
+            # One latent per scene: the posterior after the whole window against the
+            # prior after the given frames.
+            z = self._latent_per_particle(self._draw(*q_seq[-1], True, generator), batch)
+            kl = kl_diag_gaussians(*q_seq[-1], *p_seq[-1]).mean()
+            for t in range(m):
+                p, v, n = self.transition(p, v, z, batch, self.gravity)
+                pos_terms.append(self.position_error(p, pos_out[t], n))
+        else:
+            kls = [kl_diag_gaussians(*q_seq[t], *p_seq[t - 1]) for t in range(1, k)]
+            for t in range(m):
+                qm, qs = q_seq[k + t]
+                pm, ps = p_seq[-1]
+                kls.append(kl_diag_gaussians(qm, qs, pm, ps))
+                p, v, n = self.transition(
+                    p, v, self._draw(qm, qs, True, generator), batch, self.gravity
+                )
+                pos_terms.append(self.position_error(p, pos_out[t], n))
+                if t + 1 < m:
+                    p_seq.append(self._chain_step(self.prior, mem, "prior", p, v, batch))
+            kl = torch.stack([x.mean() for x in kls]).mean()
+        pos_loss = torch.stack(pos_terms).mean()
+        return {"total": pos_loss + cfg.beta * kl, "position": pos_loss, "kl": kl}
+
+
+class GlobalLatentSimulator(ProbabilisticSimulator):
+    """Table 5's ``Global Latent``: one latent per scene, held over the prediction."""
+
+    global_latent = True
+
+
+_CLASSES = {
+    "probabilistic": ProbabilisticSimulator,
+    "global_latent": GlobalLatentSimulator,
+    "cconv": CConvSimulator,
+    "sysid": CConvSimulator,
+    "constant_velocity": ConstantVelocity,
+}
+
+
+def build_simulator(config: SimulatorConfig) -> Simulator:
+    """The model a config describes, freshly initialised."""
+    return _CLASSES[config.kind](config)

@@ -1,0 +1,25 @@
+"""Training stages. Stage A trains the particle simulators (``stage_a``)."""
+
+from liphys.stages.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
+from liphys.stages.stage_a import (
+    StageATrainer,
+    TrainConfig,
+    TrainingError,
+    load_simulator,
+    make_config,
+    resume,
+    train_simulator,
+)
+
+__all__ = [
+    "StageATrainer",
+    "TrainConfig",
+    "TrainingError",
+    "latest_checkpoint",
+    "load_checkpoint",
+    "load_simulator",
+    "make_config",
+    "resume",
+    "save_checkpoint",
+    "train_simulator",
+]

@@ -1,0 +1,79 @@
+"""Checkpoints and run folders.
+
+A run folder holds ``config.json`` (everything the run was started with, resolved),
+``log.csv`` (every loss term of every iteration) and ``checkpoints/step_NNNNNNN.pt``.
+A checkpoint is written to a temporary name and renamed, so a crash never leaves a
+torn file; the newest checkpoint is the one with the highest step.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import torch
+
+from liphys.errors import ConfigError, DatasetError
+
+CHECKPOINT_FORMAT = "liphys.checkpoint"
+CHECKPOINT_VERSION = 1
+
+
+def save_checkpoint(path: Path, payload: dict) -> Path:
+    """Write ``payload`` (tensors and plain data) atomically to ``path``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    torch.save({"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, **payload}, tmp)
+    os.replace(tmp, path)
+    return path
+
+
+def load_checkpoint(path: Path, kind: str | None = None) -> dict:
+    """Read a liphys checkpoint; ``kind`` (e.g. ``"simulator"``) must match what it holds."""
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError(f"{path}: no such checkpoint")
+    try:
+        ck = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as e:  # noqa: BLE001 - torn or foreign file: say which
+        raise DatasetError(f"{path}: not a readable checkpoint ({type(e).__name__}: {e})") from e
+    if not isinstance(ck, dict) or ck.get("format") != CHECKPOINT_FORMAT:
+        raise DatasetError(f"{path}: not a liphys checkpoint")
+    if ck.get("version", 0) > CHECKPOINT_VERSION:
+        raise DatasetError(
+            f"{path}: checkpoint version {ck['version']} is newer than this liphys "
+            f"({CHECKPOINT_VERSION}); update liphys"
+        )
+    if kind is not None and ck.get("kind") != kind:
+        raise ConfigError(
+            f"{path}: holds a {ck.get('kind')!r} checkpoint ({ck.get('model_kind', '?')}), "
+            f"but a {kind!r} one is needed here"
+        )
+    return ck
+
+
+def checkpoints(run: Path) -> list[Path]:
+    """A run's checkpoints, oldest first."""
+    return sorted((Path(run) / "checkpoints").glob("step_*.pt"))
+
+
+def latest_checkpoint(run: Path) -> Path | None:
+    found = checkpoints(run)
+    return found[-1] if found else None
+
+
+def read_run_config(run: Path) -> dict:
+    """A run folder's ``config.json``, with a clear error when it is not a run folder."""
+    p = Path(run) / "config.json"
+    if not p.is_file():
+        raise DatasetError(f"{run}: not a run folder (no config.json)")
+    return json.loads(p.read_text())
+
+
+def write_json_atomic(path: Path, obj) -> None:
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(obj, indent=2, sort_keys=True) + "\n")
+    os.replace(tmp, path)

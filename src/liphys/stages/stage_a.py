@@ -1,0 +1,385 @@
+"""Stage A: train a particle simulator on the particle dataset (Section 4.1, Eq. 2).
+
+``train_simulator(run, data, kind, preset)`` starts a run folder; ``resume(run)`` goes
+on from its newest checkpoint with nothing but that folder. Every iteration draws
+``batch_size`` windows (``window_in`` given frames, ``window_out`` predicted ones) with a
+generator whose state is checkpointed, so a resumed run is the run that was never
+stopped, bit for bit.
+
+Adam at ``lr``, halved every ``decay_every`` of the run from ``decay_start`` (the paper:
+1e-3, every 5k iterations from 25k of 50k). A loss or gradient that is not finite
+stops the run with a message; the last checkpoint stays the last good one.
+
+Several processes (``torchrun --nproc-per-node N liphys train simulator ...``) train
+one model with DistributedDataParallel: each takes its share of every batch and rank 0
+writes the run folder.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import platform
+import time
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+import torch
+from tqdm.auto import tqdm
+
+import liphys
+from liphys.data import ParticleWindows
+from liphys.errors import ConfigError, DatasetError, LiphysError
+from liphys.models import Simulator, SimulatorConfig, build_simulator
+from liphys.presets import SimulatorPreset, get_simulator_preset
+from liphys.stages.checkpoint import (
+    checkpoints,
+    latest_checkpoint,
+    load_checkpoint,
+    read_run_config,
+    save_checkpoint,
+    write_json_atomic,
+)
+
+LOG_FIELDS = ("step", "total", "position", "kl", "lr", "windows", "particles", "seconds")
+KEEP_CHECKPOINTS = 3
+
+
+class TrainingError(LiphysError):
+    """Training cannot go on (a non-finite loss); the run folder says where it stopped."""
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """One Stage A run, as saved in its ``config.json``."""
+
+    data: tuple[str, ...]
+    """Training split files."""
+    preset: str
+    sizes: SimulatorPreset
+    model: SimulatorConfig
+    window_in: int = 2
+    """Given frames per window (the paper: 2; 5 for the visual stages)."""
+    window_out: int = 2
+    """Predicted frames per window (the paper: 2; 5 for the visual stages)."""
+    seed: int = 0
+    device: str = "cpu"
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["model"] = self.model.to_dict()
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> TrainConfig:
+        d = dict(d)
+        sizes = dict(d["sizes"])
+        for k in ("channels", "encoder_channels"):
+            sizes[k] = tuple(sizes[k])
+        d["sizes"] = SimulatorPreset(**sizes)
+        d["model"] = SimulatorConfig.from_dict(d["model"])
+        d["data"] = tuple(d["data"])
+        return cls(**d)
+
+
+def _split_paths(data) -> tuple[str, ...]:
+    """The training split files of a dataset folder (``train.h5``) or files given."""
+    items = [data] if isinstance(data, (str, os.PathLike)) else list(data)
+    out = []
+    for item in items:
+        p = Path(item)
+        if p.is_dir():
+            p = p / "train.h5"
+        if not p.is_file():
+            raise DatasetError(f"{p}: no such split file; give a dataset folder with train.h5")
+        out.append(str(p.resolve()))
+    return tuple(out)
+
+
+def _dataset_radius(ds: ParticleWindows) -> float:
+    fi, scene, _ = ds.files.index[0]
+    return float(ds.files.file(fi).group(scene).attrs["particle_radius"])
+
+
+def _dist():
+    """(rank, world size), initialising torch.distributed under torchrun."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return 0, 1
+    import torch.distributed as dist
+
+    if not dist.is_initialized():
+        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+    return dist.get_rank(), world
+
+
+def make_config(
+    data,
+    kind: str = "probabilistic",
+    preset: str = "small",
+    window: tuple[int, int] = (2, 2),
+    seed: int = 0,
+    device: str | None = None,
+    **overrides,
+) -> TrainConfig:
+    """A run's config from a dataset and a preset; ``overrides`` change preset fields."""
+    paths = _split_paths(data)
+    sizes = get_simulator_preset(preset, **overrides)
+    ds = ParticleWindows(paths, k=window[0], m=window[1])
+    g = ds.files.file(ds.files.index[0][0]).group(ds.files.index[0][1])
+    model = SimulatorConfig(
+        kind=kind,
+        particle_radius=_dataset_radius(ds),
+        dt=float(g.attrs["dt"]),
+        channels=sizes.channels,
+        encoder_channels=sizes.encoder_channels,
+        gru_hidden=sizes.gru_hidden,
+    )
+    if device is None:
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    return TrainConfig(paths, preset, sizes, model, window[0], window[1], seed, device)
+
+
+class StageATrainer:
+    """Setup, step and state of one run (see the module docstring)."""
+
+    def __init__(self, run: Path, config: TrainConfig):
+        self.run = Path(run)
+        self.config = config
+        self.rank, self.world = _dist()
+        if config.device.startswith("cuda") and self.world > 1:
+            self.device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
+        else:
+            self.device = torch.device(config.device)
+        if config.model.kind == "constant_velocity":
+            raise ConfigError("the constant-velocity baseline has nothing to train")
+        self.data = ParticleWindows(config.data, k=config.window_in, m=config.window_out)
+        r = _dataset_radius(self.data)
+        if abs(r - config.model.particle_radius) > 1e-6 * r:
+            raise DatasetError(
+                f"{config.data[0]}: particle radius {r:g} m, but the model was built for "
+                f"{config.model.particle_radius:g} m; train on data of that radius or start "
+                "a new run on this dataset"
+            )
+        torch.manual_seed(config.seed)  # initial weights; the run's own RNGs follow
+        self.model: Simulator = build_simulator(config.model).to(self.device)
+        self.net = self.model
+        if self.world > 1:
+            from torch.nn.parallel import DistributedDataParallel
+
+            self.net = DistributedDataParallel(self.model)
+        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=config.sizes.lr)
+        self.step = 0
+        self.batch_rng = torch.Generator().manual_seed(config.seed)
+        self.latent_rng = torch.Generator(self.device).manual_seed(config.seed + 1 + self.rank)
+
+    # -- learning-rate schedule -----------------------------------------------------
+    def lr_at(self, step: int) -> float:
+        s = self.config.sizes
+        start = int(round(s.decay_start * s.iterations))
+        every = max(1, int(round(s.decay_every * s.iterations)))
+        halvings = 0 if step < start else 1 + (step - start) // every
+        return s.lr * 0.5**halvings
+
+    # -- state ------------------------------------------------------------------
+    def state(self) -> dict:
+        return {
+            "kind": "simulator",
+            "model_kind": self.config.model.kind,
+            "model_config": self.config.model.to_dict(),
+            "train_config": self.config.to_dict(),
+            "step": self.step,
+            "model": self.model.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "batch_rng": self.batch_rng.get_state(),
+            "latent_rng": self.latent_rng.get_state(),
+            "versions": {"liphys": liphys.__version__, "torch": torch.__version__},
+        }
+
+    def load_state(self, ck: dict) -> None:
+        if ck["model_kind"] != self.config.model.kind:
+            raise ConfigError(
+                f"the checkpoint holds a {ck['model_kind']} model, the run a "
+                f"{self.config.model.kind} one"
+            )
+        self.model.load_state_dict(ck["model"])
+        self.optimizer.load_state_dict(ck["optimizer"])
+        self.step = int(ck["step"])
+        self.batch_rng.set_state(ck["batch_rng"])
+        self.latent_rng.set_state(ck["latent_rng"])
+
+    def save(self) -> Path | None:
+        if self.rank != 0:
+            return None
+        path = save_checkpoint(self.run / "checkpoints" / f"step_{self.step:07d}.pt", self.state())
+        for old in checkpoints(self.run)[:-KEEP_CHECKPOINTS]:
+            old.unlink()
+        return path
+
+    # -- one iteration ----------------------------------------------------------------
+    def draw(self) -> list[dict]:
+        """This process's share of the next batch (all ranks draw the same indices)."""
+        b = self.config.sizes.batch_size
+        idx = torch.randint(len(self.data), (b,), generator=self.batch_rng).tolist()
+        return [self.data[i] for i in idx[self.rank :: self.world]]
+
+    def train_step(self) -> dict[str, float]:
+        lr = self.lr_at(self.step)
+        for group in self.optimizer.param_groups:
+            group["lr"] = lr
+        samples = self.draw()
+        t0 = time.perf_counter()
+        self.model.train()
+        terms = self.net(samples, self.latent_rng)
+        total = terms["total"]
+        values = {k: float(v.detach()) for k, v in terms.items()}
+        if not math.isfinite(values["total"]):
+            self._stop(f"the loss is not finite ({_fmt(values)})", samples)
+        self.optimizer.zero_grad(set_to_none=True)
+        total.backward()
+        grads = [p.grad for p in self.model.parameters() if p.grad is not None]
+        if not all(bool(torch.isfinite(g).all()) for g in grads):
+            self._stop(f"a gradient is not finite (loss {_fmt(values)})", samples)
+        self.optimizer.step()
+        self.step += 1
+        return {
+            "step": self.step,
+            "lr": lr,
+            "windows": len(samples),
+            "particles": sum(int(s["pos_in"].shape[1]) for s in samples),
+            "seconds": time.perf_counter() - t0,
+            **values,
+        }
+
+    def _stop(self, what: str, samples: list[dict]) -> None:
+        last = latest_checkpoint(self.run)
+        where = f"{last} (step {load_checkpoint(last)['step']})" if last else "none yet"
+        scenes = ", ".join(f"{s['scene']}@{s['start']}" for s in samples)
+        raise TrainingError(
+            f"stopped at iteration {self.step + 1}: {what}. Windows: {scenes}. "
+            f"The last good checkpoint is {where}; check those scenes for NaN or inf "
+            "(liphys info), or start again with a lower learning rate (--lr)."
+        )
+
+    # -- the loop -----------------------------------------------------------------------
+    def fit(self, progress: bool = True, until: int | None = None) -> Path:
+        """Train to ``sizes.iterations`` (or stop early at step ``until``)."""
+        sizes = self.config.sizes
+        end = sizes.iterations if until is None else min(until, sizes.iterations)
+        log = self.run / "log.csv"
+        new_log = not log.exists()
+        bar = tqdm(
+            total=sizes.iterations,
+            initial=self.step,
+            desc=f"stage A {self.config.model.kind}",
+            unit="it",
+            disable=not progress or self.rank != 0,
+            dynamic_ncols=True,
+        )
+        with open(log, "a", newline="") as fh:
+            writer = csv.DictWriter(fh, fieldnames=LOG_FIELDS, extrasaction="ignore")
+            if new_log and self.rank == 0:
+                writer.writeheader()
+            try:
+                while self.step < end:
+                    row = self.train_step()
+                    row.setdefault("kl", "")
+                    if self.rank == 0:
+                        writer.writerow({k: _cell(v) for k, v in row.items()})
+                        fh.flush()
+                    bar.update(1)
+                    bar.set_postfix(loss=f"{row['total']:.4f}", pos=f"{row['position']:.4f}")
+                    if self.step % sizes.checkpoint_every == 0:
+                        self.save()
+            finally:
+                bar.close()
+        if latest_checkpoint(self.run) is None or self.step % sizes.checkpoint_every:
+            self.save()
+        return latest_checkpoint(self.run)
+
+
+def _fmt(values: dict) -> str:
+    return ", ".join(f"{k} {v:.4g}" for k, v in values.items())
+
+
+def _cell(v):
+    return f"{v:.6g}" if isinstance(v, float) else v
+
+
+def _run_info(config: TrainConfig) -> dict:
+    files = []
+    for p in config.data:
+        st = Path(p).stat()
+        manifest = Path(p).parent / "dataset.json"
+        files.append(
+            {
+                "path": p,
+                "bytes": st.st_size,
+                "dataset": json.loads(manifest.read_text()) if manifest.is_file() else None,
+            }
+        )
+    return {
+        "stage": "A",
+        "config": config.to_dict(),
+        "data_files": files,
+        "versions": {
+            "liphys": liphys.__version__,
+            "torch": torch.__version__,
+            "python": platform.python_version(),
+        },
+    }
+
+
+def train_simulator(
+    run, config: TrainConfig, progress: bool = True, until: int | None = None
+) -> Path:
+    """Start a run folder with ``config`` and train; returns the last checkpoint.
+    A folder that already holds a run is refused (use ``resume``). ``until`` stops at
+    that step, as an interruption would."""
+    run = Path(run)
+    if (run / "config.json").exists():
+        raise ConfigError(
+            f"{run} already holds a run; resume it (liphys train simulator --resume {run}) "
+            "or choose another --out"
+        )
+    trainer = StageATrainer(run, config)
+    if trainer.rank == 0:
+        run.mkdir(parents=True, exist_ok=True)
+        write_json_atomic(run / "config.json", _run_info(config))
+    return trainer.fit(progress, until)
+
+
+def resume(run, iterations: int | None = None, progress: bool = True) -> Path:
+    """Go on with a run from its newest checkpoint. ``iterations`` changes the run's
+    length, and with it the learning-rate schedule from here on."""
+    run = Path(run)
+    info = read_run_config(run)
+    config = TrainConfig.from_dict(info["config"])
+    if iterations is not None:
+        config = replace(config, sizes=replace(config.sizes, iterations=iterations))
+    trainer = StageATrainer(run, config)
+    last = latest_checkpoint(run)
+    if last is not None:
+        trainer.load_state(load_checkpoint(last, kind="simulator"))
+    if iterations is not None and trainer.rank == 0:
+        info["config"] = config.to_dict()
+        write_json_atomic(run / "config.json", info)
+    return trainer.fit(progress)
+
+
+def load_simulator(path, device="cpu") -> tuple[Simulator, dict]:
+    """A trained simulator from a run folder (its newest checkpoint) or a checkpoint file,
+    with the checkpoint's metadata."""
+    path = Path(path)
+    if path.is_dir():
+        last = latest_checkpoint(path)
+        if last is None:
+            raise DatasetError(f"{path}: the run has no checkpoint yet")
+        path = last
+    ck = load_checkpoint(path, kind="simulator")
+    model = build_simulator(SimulatorConfig.from_dict(ck["model_config"]))
+    model.load_state_dict(ck["model"])
+    model.to(device).eval()
+    return model, {k: ck[k] for k in ("step", "model_kind", "train_config") if k in ck}

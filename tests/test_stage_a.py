@@ -1,0 +1,288 @@
+"""Stage A: the simulators, their training loop and the particle-space evaluation."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from liphys.cli import main
+from liphys.data import ParticleSequences, ParticleWindows
+from liphys.errors import ConfigError, DatasetError
+from liphys.eval import EvalSettings, evaluate_method, table_markdown
+from liphys.models import (
+    KINDS,
+    CConvNet,
+    Neighbourhoods,
+    SceneBatch,
+    SimulatorConfig,
+    build_simulator,
+    kl_diag_gaussians,
+)
+from liphys.presets import get_simulator_preset
+from liphys.stages import (
+    TrainingError,
+    latest_checkpoint,
+    load_simulator,
+    make_config,
+    resume,
+    save_checkpoint,
+    train_simulator,
+)
+
+LEARNED = [k for k in KINDS if k != "constant_velocity"]
+TINY = get_simulator_preset("tiny")
+
+
+def _config(kind, radius=0.08, **kw):
+    return SimulatorConfig(
+        kind=kind,
+        particle_radius=radius,
+        channels=TINY.channels,
+        encoder_channels=TINY.encoder_channels,
+        gru_hidden=TINY.gru_hidden,
+        **kw,
+    )
+
+
+@pytest.fixture(scope="module")
+def windows(tiny_particles):
+    return ParticleWindows(tiny_particles / "train.h5", k=2, m=2)
+
+
+@pytest.fixture(scope="module")
+def sequences(tiny_particles):
+    return ParticleSequences(tiny_particles / "test.h5")
+
+
+@pytest.mark.parametrize("kind", LEARNED)
+def test_one_training_step_lowers_the_loss_on_a_fixed_batch(windows, kind):
+    torch.manual_seed(0)
+    model = build_simulator(_config(kind))
+    batch = [windows[0], windows[7], windows[-1]]
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+
+    def loss():
+        out = model.loss(batch, torch.Generator().manual_seed(3))
+        return out, {k: float(v.detach()) for k, v in out.items()}
+
+    terms, before = loss()
+    assert set(before) >= {"total", "position"} and math.isfinite(before["total"])
+    opt.zero_grad()
+    terms["total"].backward()
+    opt.step()
+    assert loss()[1]["total"] < before["total"]
+    if kind in ("probabilistic", "global_latent"):
+        assert before["kl"] > 0
+        assert before["total"] == pytest.approx(before["position"] + 0.1 * before["kl"], rel=1e-5)
+
+
+def test_kl_is_zero_for_equal_gaussians_and_matches_torch_otherwise():
+    g = torch.Generator().manual_seed(0)
+    mu = torch.randn(50, 8, generator=g)
+    std = torch.rand(50, 8, generator=g) + 0.1
+    assert torch.allclose(kl_diag_gaussians(mu, std, mu, std), torch.zeros(50), atol=1e-6)
+    mu2, std2 = mu + torch.randn(50, 8, generator=g), std * 1.5
+    ours = kl_diag_gaussians(mu, std, mu2, std2)
+    ref = torch.distributions.kl_divergence(
+        torch.distributions.Normal(mu, std), torch.distributions.Normal(mu2, std2)
+    ).sum(-1)
+    assert (ours > 0).all() and torch.allclose(ours, ref, atol=1e-5)
+    # By hand: N(0, 1) against N(1, 1) is 1/2 per dimension.
+    one = kl_diag_gaussians(torch.zeros(1, 8), torch.ones(1, 8), torch.ones(1, 8), torch.ones(1, 8))
+    assert float(one) == pytest.approx(4.0)
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_rollout_keeps_the_particle_count_and_stays_finite(sequences, kind):
+    torch.manual_seed(0)
+    model = build_simulator(_config(kind))
+    seq = sequences[0]
+    out = model.rollout([seq, seq], n_given=3, n_steps=12, generator=torch.Generator())
+    n = seq["pos"].shape[1]
+    assert [tuple(o.shape) for o in out] == [(15, n, 3)] * 2
+    assert all(torch.isfinite(o).all() for o in out)
+    assert torch.equal(out[0][:3], seq["pos"][:3])  # given frames are copied
+    if kind in ("probabilistic", "global_latent"):
+        assert not torch.equal(out[0], out[1])  # two latent samples differ
+    else:  # equal up to the rounding of the batch's scene offset
+        assert torch.allclose(out[0], out[1], atol=1e-4)
+
+
+def test_scenes_in_one_batch_do_not_see_each_other(sequences, windows):
+    torch.manual_seed(0)
+    net = CConvNet(4, (8, 16, 3), 0.36)
+    a, b = sequences[0], windows[0]
+    items = [{**a, "pos": a["pos"][:1]}, {**b, "pos": b["pos_in"][:1]}]
+
+    def run(its):
+        batch = SceneBatch.from_samples(its, 0.36)
+        pos = torch.cat([it["pos"][0] for it in its])
+        feats = torch.cat([torch.ones_like(pos[:, :1]), pos], 1)
+        return net(feats, pos, batch, Neighbourhoods.search(pos, batch, 0.36))
+
+    together = run(items)
+    alone = torch.cat([run(items[:1]), run(items[1:])])
+    assert torch.allclose(together, alone, atol=1e-6)
+
+
+def test_constant_velocity_is_exact_on_free_fall(sequences):
+    seq = dict(sequences[0])
+    t = torch.arange(30, dtype=torch.float32)[:, None, None] * 0.02
+    p0 = torch.tensor([[0.0, 2.0, 0.0], [0.3, 2.5, -0.2]])
+    v0 = torch.tensor([[0.5, 0.0, 0.1], [-0.2, 1.0, 0.0]])
+    g = torch.tensor([0.0, -9.81, 0.0])
+    seq["pos"] = p0 + v0 * t + 0.5 * g * t**2
+    seq["vel"] = v0 + g * t
+    seq["viscosity"] = seq["density"] = torch.ones(2)
+    model = build_simulator(SimulatorConfig(kind="constant_velocity", particle_radius=0.08))
+    res, _ = evaluate_method(
+        model, [seq], EvalSettings(1, 1, 10, 19, 5), "cv", "test", progress=False
+    )
+    assert max(res.d1 + res.d2 + res.dbar) < 1e-3  # mm
+    row = res.summary()
+    assert row["samples"] == 1 and "Constant" not in table_markdown([row])
+
+
+def _tiny_run(tmp_path, data, kind="probabilistic", name="run", iterations=4, **kw):
+    cfg = make_config(data, kind=kind, preset="tiny", iterations=iterations, checkpoint_every=2)
+    return tmp_path / name, cfg
+
+
+def test_resumed_run_is_bit_identical(tmp_path, tiny_particles):
+    run_a, cfg = _tiny_run(tmp_path, tiny_particles, name="a")
+    train_simulator(run_a, cfg, progress=False)
+    run_b = tmp_path / "b"
+    train_simulator(run_b, cfg, progress=False, until=2)  # as if stopped at step 2
+    assert latest_checkpoint(run_b).name == "step_0000002.pt"
+    resume(run_b, progress=False)
+    a, meta_a = load_simulator(run_a)
+    b, meta_b = load_simulator(run_b)
+    assert meta_a["step"] == meta_b["step"] == 4
+    for (k, x), y in zip(a.state_dict().items(), b.state_dict().values(), strict=True):
+        assert torch.equal(x, y), k
+    log_a = (run_a / "log.csv").read_text().splitlines()
+    log_b = (run_b / "log.csv").read_text().splitlines()
+    assert len(log_b) == 5  # one header, four iterations, nothing repeated
+    assert [r.split(",")[:4] for r in log_a] == [r.split(",")[:4] for r in log_b]
+    with pytest.raises(ConfigError, match="already holds a run"):
+        train_simulator(run_a, cfg, progress=False)
+
+
+def test_wrong_particle_radius_is_refused(tmp_path, tiny_particles, windows, sequences):
+    model = build_simulator(_config("cconv", radius=0.05))
+    with pytest.raises(ConfigError, match="particle radius 0.08 m but the model was built for"):
+        model.loss([windows[0]])
+    with pytest.raises(DatasetError, match="trained for particle radius 0.05"):
+        evaluate_method(model, [sequences[0]], EvalSettings(1, 1, 3, 5, 5), "m", "run", False)
+
+
+def test_checkpoint_of_another_kind_is_refused(tmp_path):
+    save_checkpoint(tmp_path / "r.pt", {"kind": "renderer", "model_kind": "physnerf"})
+    with pytest.raises(ConfigError, match="holds a 'renderer' checkpoint"):
+        load_simulator(tmp_path / "r.pt")
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(DatasetError, match="not a readable checkpoint"):
+        load_simulator(tmp_path / "junk.pt")
+    with pytest.raises(DatasetError, match="not a run folder"):
+        resume(tmp_path)
+
+
+def test_non_finite_loss_stops_with_the_last_good_checkpoint(tmp_path, tiny_particles):
+    from liphys.stages.stage_a import StageATrainer
+
+    run, cfg = _tiny_run(tmp_path, tiny_particles, kind="cconv", iterations=6)
+    calls = {"n": 0}
+    real = StageATrainer.train_step
+
+    def poisoned(self):
+        calls["n"] += 1
+        if calls["n"] == 4:  # the data turn bad at iteration 4
+            nan = torch.tensor(math.nan)
+            self.net = lambda samples, gen: {"total": nan, "position": nan}
+        return real(self)
+
+    StageATrainer.train_step = poisoned
+    try:
+        with pytest.raises(
+            TrainingError, match=r"iteration 4: the loss is not finite.*step_0000002"
+        ):
+            train_simulator(run, cfg, progress=False)
+    finally:
+        StageATrainer.train_step = real
+    assert latest_checkpoint(run).name == "step_0000002.pt"
+    model, meta = load_simulator(run)
+    assert meta["step"] == 2
+    assert all(torch.isfinite(p).all() for p in model.parameters())
+
+
+def test_cli_trains_and_writes_table2(tmp_path, tiny_particles, capsys):
+    for kind in ("probabilistic", "cconv"):
+        argv = [
+            "train",
+            "simulator",
+            "--data",
+            str(tiny_particles),
+            "--out",
+            str(tmp_path / kind),
+            "--model",
+            kind,
+            "--preset",
+            "tiny",
+            "--quiet",
+        ]
+        assert main(argv) == 0
+    out = tmp_path / "eval"
+    rc = main(
+        [
+            "evaluate",
+            "particles",
+            str(tmp_path / "probabilistic"),
+            str(tmp_path / "cconv"),
+            "--out",
+            str(out),
+            "--quiet",
+        ]
+    )
+    assert rc == 0
+    md = (out / "table2.md").read_text()
+    assert "Ours (probabilistic)" in md and "CConv" in md and "Constant velocity" in md
+    rows = (out / "table2.csv").read_text().splitlines()
+    assert len(rows) == 4 and rows[0].startswith("method,")
+    # The probabilistic row has 2 samples (tiny preset) and a spread.
+    prob = [r for r in rows if r.startswith("Ours")][0].split(",")
+    assert int(prob[rows[0].split(",").index("samples")]) == 2
+    assert (out / "rollouts").is_dir() and main(
+        ["show", str(out / "rollouts"), "--out", str(tmp_path / "r.png")]
+    ) == 0
+    assert main(["train", "simulator", "--resume", str(tmp_path / "cconv"), "--quiet"]) == 0
+    err = capsys.readouterr()
+    assert "d̄ (mm)" in err.out
+
+
+def test_cli_rejects_training_the_no_learning_baseline(tmp_path, tiny_particles, capsys):
+    argv = [
+        "train",
+        "simulator",
+        "--data",
+        str(tiny_particles),
+        "--out",
+        str(tmp_path / "x"),
+        "--model",
+        "constant_velocity",
+        "--preset",
+        "tiny",
+        "--quiet",
+    ]
+    assert main(argv) == 2
+    assert "nothing to train" in capsys.readouterr().err
+
+
+def test_mean_and_std_over_samples_are_reported():
+    from liphys.eval.particles import MethodResult
+
+    r = MethodResult("m", "probabilistic", "x", d1=[1.0, 3.0], d2=[2.0, 2.0], dbar=[10.0, 14.0])
+    s = r.summary()
+    assert s["d1_mm"] == 2.0 and s["d1_std_mm"] == 1.0 and s["dbar_mm"] == 12.0
+    assert "12.00 ± 2.00" in table_markdown([s])
+    assert np.isnan(s["rollout_ms_per_frame"])
