@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 
+from liphys.errors import ConfigError
 from liphys.ops import ContinuousConv, radius_search
 
 BACKENDS = ["fused", "plain"]
@@ -293,3 +294,36 @@ def test_inference_in_blocks_equals_autograd_path(backend):
     assert not blocks.requires_grad
     torch.testing.assert_close(whole, ref.detach())
     torch.testing.assert_close(blocks, ref.detach())
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_shared_geometry_equals_per_layer_geometry(backend):
+    """Layers of one network may share the pair interpolation: same outputs, same
+    gradients (features, weights, positions), with and without autograd."""
+    g = torch.Generator().manual_seed(11)
+    p = (torch.rand(400, 3, generator=g, dtype=torch.float64) * 0.5).requires_grad_(True)
+    f = torch.randn(400, 5, generator=g, dtype=torch.float64)
+    a = ContinuousConv(5, 6, radius=0.11, ignore_query_points=True, backend=backend).double()
+    b = ContinuousConv(6, 3, radius=0.11, ignore_query_points=True, backend=backend).double()
+    nb = radius_search(p, p, 0.11)
+
+    def net(shared):
+        geo = a.geometry(p, p, nb) if shared else None
+        return b(torch.tanh(a(f, p, p, nb, geometry=geo)), p, p, nb, geometry=geo)
+
+    ref = net(False)
+    (ref**2).sum().backward()
+    grads_ref = [t.grad.clone() for t in (p, a.weight, b.weight)]
+    for t in (p, a.weight, b.weight):
+        t.grad = None
+    out = net(True)
+    (out**2).sum().backward()
+    torch.testing.assert_close(out, ref)
+    for t, r in zip((p, a.weight, b.weight), grads_ref, strict=True):
+        torch.testing.assert_close(t.grad, r)
+    with torch.no_grad():
+        a.inference_block_pairs = b.inference_block_pairs = 500
+        torch.testing.assert_close(net(True), ref.detach())
+    other = ContinuousConv(5, 6, radius=0.2, backend=backend).double()
+    with pytest.raises(ConfigError, match="same kernel, radius"):
+        other(f, p, p, geometry=a.geometry(p, p, nb))

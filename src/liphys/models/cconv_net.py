@@ -67,11 +67,11 @@ class SceneBatch:
         counts, sidx, offs, boxes, normals, lo, hi = [], [], [], [], [], [], []
         for b, s in enumerate(samples):
             n = int(s["viscosity"].shape[0])
-            box, nrm = s["box"], s["box_normals"]
+            box, nrm = s["box"].float(), s["box_normals"].float()
             lo.append(box.min(0).values)
             hi.append(box.max(0).values)
-            if crop is not None:
-                p = crop[b].reshape(-1, 3)
+            if crop is not None and crop[b].numel():
+                p = crop[b].reshape(-1, 3).float()
                 reach = 2 * radius
                 keep = ((box >= p.min(0).values - reach) & (box <= p.max(0).values + reach)).all(1)
                 box, nrm = box[keep], nrm[keep]
@@ -173,16 +173,19 @@ class CConvNet(nn.Module):
     ) -> torch.Tensor:
         act = torch.tanh if self.activation == "tanh" else F.relu
         q = positions + batch.offset
+        # Every fluid layer has the same kernel on the same pairs: interpolate once.
+        fluid = self.conv0_fluid.geometry(q, q, nbh.fluid)
+        box = self.conv0_box.geometry(batch.box, q, nbh.boundary)
         x = torch.cat(
             [
-                self.conv0_box(batch.box_normals, batch.box, q, nbh.boundary),
-                self.conv0_fluid(features, q, q, nbh.fluid),
+                self.conv0_box(batch.box_normals, batch.box, q, geometry=box),
+                self.conv0_fluid(features, q, q, geometry=fluid),
                 self.dense0(features),
             ],
             1,
         )
         for conv, dense in zip(self.convs, self.denses, strict=True):
             h = act(x)
-            y = conv(h, q, q, nbh.fluid) + dense(h)
+            y = conv(h, q, q, geometry=fluid) + dense(h)
             x = y + x if y.shape == x.shape else y
         return x

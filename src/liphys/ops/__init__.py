@@ -3,6 +3,7 @@ continuous convolution. Plain torch: the same code runs on CPU and CUDA."""
 
 from liphys.ops.cconv import (
     ContinuousConv,
+    PairGeometry,
     ball_to_cube_radial,
     ball_to_cube_volume_preserving,
     window_poly6,
@@ -12,6 +13,7 @@ from liphys.ops.neighbors import Neighbors, radius_search, radius_search_brute_f
 __all__ = [
     "ContinuousConv",
     "Neighbors",
+    "PairGeometry",
     "ball_to_cube_radial",
     "ball_to_cube_volume_preserving",
     "radius_search",

@@ -186,12 +186,42 @@ class ContinuousConv(nn.Module):
     def neighbors(self, inp_positions: torch.Tensor, out_positions: torch.Tensor) -> Neighbors:
         return radius_search(out_positions, inp_positions, self.radius)
 
+    def geometry_key(self) -> tuple:
+        """What a shared ``PairGeometry`` must agree on."""
+        return (
+            self.kernel_size,
+            self.radius,
+            self.mapping,
+            self.window,
+            self.normalize,
+            self.ignore_query_points,
+        )
+
+    def geometry(
+        self,
+        inp_positions: torch.Tensor,
+        out_positions: torch.Tensor,
+        neighbors: Neighbors | None = None,
+    ) -> PairGeometry:
+        """The per-pair cells and weights of a neighbourhood. Layers with the same
+        ``geometry_key`` (kernel, radius, mapping, window) on the same points can share
+        one: a network computes it once instead of once per layer. Differentiable with
+        respect to both point sets."""
+        nb = neighbors if neighbors is not None else self.neighbors(inp_positions, out_positions)
+        q, j = nb.query_index, nb.point_index
+        rel = inp_positions[j] - out_positions[q]  # neighbour minus query, [M, 3]
+        if self.ignore_query_points:
+            keep = ~(rel.detach() == 0).all(1)
+            q, j, rel = q[keep], j[keep], rel[keep]
+        return self._pair_geometry(q, j, rel, out_positions.shape[0])
+
     def forward(
         self,
         features: torch.Tensor,
         inp_positions: torch.Tensor,
         out_positions: torch.Tensor,
         neighbors: Neighbors | None = None,
+        geometry: PairGeometry | None = None,
     ) -> torch.Tensor:
         if features.ndim != 2 or features.shape[0] != inp_positions.shape[0]:
             raise ConfigError(
@@ -203,37 +233,58 @@ class ContinuousConv(nn.Module):
                 f"features have {features.shape[1]} channels, the layer expects "
                 f"{self.weight.shape[3]}"
             )
-        nb = neighbors if neighbors is not None else self.neighbors(inp_positions, out_positions)
-        q, j = nb.query_index, nb.point_index
-        rel = inp_positions[j] - out_positions[q]  # neighbour minus query, [M, 3]
-        if self.ignore_query_points:
-            keep = ~(rel.detach() == 0).all(1)
-            q, j, rel = q[keep], j[keep], rel[keep]
         n_out = out_positions.shape[0]
         if self.backend == "open3d":
+            nb = (
+                neighbors if neighbors is not None else self.neighbors(inp_positions, out_positions)
+            )
+            q, j = nb.query_index, nb.point_index
+            rel = inp_positions[j] - out_positions[q]
+            if self.ignore_query_points:
+                keep = ~(rel.detach() == 0).all(1)
+                q, j, rel = q[keep], j[keep], rel[keep]
             return self._forward_open3d(features, inp_positions, out_positions, q, j, rel)
+        if geometry is not None:
+            if geometry.key != self.geometry_key() or geometry.n_out != n_out:
+                raise ConfigError(
+                    "a shared PairGeometry must come from a layer of the same "
+                    "kernel, radius, mapping and window, on the same points"
+                )
+            return self._contract_blocks(features, geometry)
         tensors = (features, inp_positions, out_positions, self.weight)
         if torch.is_grad_enabled() and any(t.requires_grad for t in tensors):
-            return self._forward_pairs(features, n_out, q, j, rel)
+            return self._contract(features, self.geometry(inp_positions, out_positions, neighbors))
         # Without autograd, blocks of queries keep the per-pair temporaries bounded.
+        nb = neighbors if neighbors is not None else self.neighbors(inp_positions, out_positions)
+        q, j = nb.query_index, nb.point_index
         splits = _splits(q, n_out)
         out = features.new_empty(n_out, self.weight.shape[4])
-        s = 0
-        while s < n_out:
-            limit = splits[s] + self.inference_block_pairs
-            e = int(torch.searchsorted(splits, limit, right=True)) - 1
-            e = min(max(e, s + 1), n_out)
-            a, b = int(splits[s]), int(splits[e])
-            out[s:e] = self._forward_pairs(features, e - s, q[a:b] - s, j[a:b], rel[a:b])
-            s = e
+        for s, e, a, b in _blocks(splits, self.inference_block_pairs):
+            jb = j[a:b]
+            rel = inp_positions[jb] - out_positions[q[a:b]]
+            qb = q[a:b] - s
+            if self.ignore_query_points:
+                keep = ~(rel == 0).all(1)
+                qb, jb, rel = qb[keep], jb[keep], rel[keep]
+            out[s:e] = self._contract(features, self._pair_geometry(qb, jb, rel, e - s))
         return out
 
-    def _forward_pairs(self, features, n_out, q, j, rel):
-        """``n_out`` output rows from the pairs (q, j) with relative positions ``rel``."""
-        c_out = self.weight.shape[4]
+    def _contract_blocks(self, features, geo: PairGeometry) -> torch.Tensor:
+        """``_contract`` on a shared geometry, in blocks of queries when no gradient is
+        needed (the grid ``[N_out, K^3, C_in]`` is the big temporary)."""
+        needs_grad = torch.is_grad_enabled() and (
+            features.requires_grad or self.weight.requires_grad or geo.w.requires_grad
+        )
+        if needs_grad:
+            return self._contract(features, geo)
+        out = features.new_empty(geo.n_out, self.weight.shape[4])
+        for s, e, a, b in _blocks(geo.splits(), self.inference_block_pairs):
+            out[s:e] = self._contract(features, geo.block(s, e, a, b))
+        return out
+
+    def _pair_geometry(self, q, j, rel, n_out) -> PairGeometry:
+        """Cells and trilinear-times-window weights of the pairs (q, j) at ``rel``."""
         kx, ky, kz = self.kernel_size
-        k3 = kx * ky * kz
-        c_in = features.shape[1]
         u = _MAPPINGS[self.mapping](rel / self.radius)
         size = torch.tensor([kx, ky, kz], dtype=u.dtype, device=u.device)
         g = ((u + 0.5) * (size - 1)).clamp(min=torch.zeros_like(size), max=size - 1)
@@ -255,29 +306,79 @@ class ContinuousConv(nn.Module):
         w = torch.stack([wt for _, wt in corners], 1)  # [M, 8]
         if self.window:
             w = w * imp[:, None]
+        return PairGeometry(q, j, cells, w, imp, n_out, self.geometry_key())
+
+    def _contract(self, features, geo: PairGeometry) -> torch.Tensor:
+        """``n_out`` output rows: scatter features into kernel cells, then one GEMM."""
+        c_out = self.weight.shape[4]
+        kx, ky, kz = self.kernel_size
+        k3 = kx * ky * kz
+        c_in = features.shape[1]
+        q, j, cells, n_out = geo.q, geo.j, geo.cells, geo.n_out
         weight = self.weight.reshape(k3 * c_in, c_out)
         if self._use_fused(features):
             from liphys.ops import _fused
 
-            splits = _splits(q, n_out)
-            w = w.to(features.dtype)
+            w = geo.w.to(features.dtype)
             if features.requires_grad:  # pairs grouped by input point, for grad_f
-                perm_j = torch.argsort(j, stable=True)
-                splits_j = _splits(j[perm_j], features.shape[0])
+                perm_j, splits_j = geo.by_input(features.shape[0])
             else:
                 perm_j = splits_j = torch.zeros(0, dtype=torch.long)
             grid = _fused.ScatterCells.apply(
-                features, w, cells, q, j, splits, perm_j, splits_j, k3
+                features, w, cells, q, j, geo.splits(), perm_j, splits_j, k3
             ).view(n_out * k3, c_in)
         else:
             fj = features[j]
             grid = features.new_zeros(n_out * k3, c_in)
             for c in range(8):
-                grid = grid.index_add(0, q * k3 + cells[:, c], fj * w[:, c, None])
+                grid = grid.index_add(0, q * k3 + cells[:, c], fj * geo.w[:, c, None])
         out = grid.view(n_out, k3 * c_in) @ weight
         if self.normalize:
-            norm = out.new_zeros(n_out).index_add(0, q, imp)
+            norm = out.new_zeros(n_out).index_add(0, q, geo.imp)
             out = out / torch.where(norm > 0, norm, torch.ones_like(norm))[:, None]
         if self.bias is not None:
             out = out + self.bias
         return out
+
+
+def _blocks(splits: torch.Tensor, max_pairs: int):
+    """Query ranges [s, e) holding about ``max_pairs`` pairs each, with their pair range."""
+    n_out = splits.shape[0] - 1
+    s = 0
+    while s < n_out:
+        limit = splits[s] + max_pairs
+        e = int(torch.searchsorted(splits, limit, right=True)) - 1
+        e = min(max(e, s + 1), n_out)
+        yield s, e, int(splits[s]), int(splits[e])
+        s = e
+
+
+class PairGeometry:
+    """Pairs ``q, j [M]`` (sorted by query), their kernel ``cells [M, 8]``, corner weights
+    ``w [M, 8]`` (trilinear times window) and window ``imp [M]``, for ``n_out`` queries.
+    Made by ``ContinuousConv.geometry``; ``key`` names the layers that may share it."""
+
+    def __init__(self, q, j, cells, w, imp, n_out: int, key: tuple):
+        self.q, self.j, self.cells, self.w, self.imp = q, j, cells, w, imp
+        self.n_out, self.key = n_out, key
+        self._splits = None
+        self._by_input: dict[int, tuple] = {}
+
+    def splits(self) -> torch.Tensor:
+        if self._splits is None:
+            self._splits = _splits(self.q, self.n_out)
+        return self._splits
+
+    def by_input(self, n_in: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """The pairs grouped by input point: a permutation and its row splits."""
+        if n_in not in self._by_input:
+            perm = torch.argsort(self.j, stable=True)
+            self._by_input[n_in] = (perm, _splits(self.j[perm], n_in))
+        return self._by_input[n_in]
+
+    def block(self, s: int, e: int, a: int, b: int) -> PairGeometry:
+        """Queries [s, e) whose pairs are [a, b), renumbered from 0."""
+        imp = None if self.imp is None else self.imp[a:b]
+        return PairGeometry(
+            self.q[a:b] - s, self.j[a:b], self.cells[a:b], self.w[a:b], imp, e - s, self.key
+        )

@@ -351,6 +351,18 @@ def train_simulator(
     return trainer.fit(progress, until)
 
 
+def _truncate_log(log: Path, step: int) -> None:
+    """Drop log rows after ``step``: iterations past the checkpoint are redone."""
+    if not log.exists():
+        return
+    lines = log.read_text().splitlines(keepends=True)
+    keep = lines[:1] + [ln for ln in lines[1:] if int(ln.split(",", 1)[0]) <= step]
+    if len(keep) != len(lines):
+        tmp = log.with_name(f".{log.name}.tmp")
+        tmp.write_text("".join(keep))
+        os.replace(tmp, log)
+
+
 def resume(run, iterations: int | None = None, progress: bool = True) -> Path:
     """Go on with a run from its newest checkpoint. ``iterations`` changes the run's
     length, and with it the learning-rate schedule from here on."""
@@ -363,6 +375,8 @@ def resume(run, iterations: int | None = None, progress: bool = True) -> Path:
     last = latest_checkpoint(run)
     if last is not None:
         trainer.load_state(load_checkpoint(last, kind="simulator"))
+    if trainer.rank == 0:
+        _truncate_log(run / "log.csv", trainer.step)
     if iterations is not None and trainer.rank == 0:
         info["config"] = config.to_dict()
         write_json_atomic(run / "config.json", info)

@@ -1,0 +1,141 @@
+"""Learned simulators against the solver they imitate: training iterations per second and
+rollout milliseconds per frame, next to SPlisHSPlasH's own stepping time per frame for
+the same scene, all measured in this run.
+
+    .venv/bin/python benchmarks/bench_simulator.py [--frames 40] [--skip-paper]
+
+Scenes: the Dam Break of ``bench_generate`` at the ``small`` radius (0.05 m) and the
+``paper`` radius (0.025 m, 10k particles). Models use the preset's widths (``small``
+for the small scene, ``paper`` for the paper scene) with untrained weights, which cost
+the same as trained ones. Training: one iteration (forward, backward, Adam) on
+``--batch`` windows of 2 given and 2 predicted frames of the scene. Rollout: no
+gradient, after 2 warm-up steps. Ratio = model ms per frame / solver ms per frame
+(below 1: the learned simulator is cheaper than the solver).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import time
+
+import torch
+
+from bench_generate import dam_break  # noqa: E402 - run from benchmarks/
+from liphys.generate.pipeline import scene_record
+from liphys.models import SimulatorConfig, build_simulator
+from liphys.presets import get_preset, get_simulator_preset
+from liphys.sph import SolverRunner, SolverSettings
+
+
+def _item(rec) -> dict:
+    return {
+        "pos": torch.from_numpy(rec.positions),
+        "vel": torch.from_numpy(rec.velocities),
+        "box": torch.from_numpy(rec.boundary_positions),
+        "box_normals": torch.from_numpy(rec.boundary_normals),
+        "viscosity": torch.from_numpy(rec.viscosity),
+        "density": torch.from_numpy(rec.density),
+        "particle_radius": float(rec.attrs["particle_radius"]),
+        "dt": float(rec.attrs["dt"]),
+        "scene": rec.name,
+    }
+
+
+def _window(item: dict, start: int) -> dict:
+    s = slice(start, start + 2)
+    o = slice(start + 2, start + 4)
+    return {
+        **item,
+        "pos_in": item["pos"][s],
+        "vel_in": item["vel"][s],
+        "pos_out": item["pos"][o],
+        "vel_out": item["vel"][o],
+        "start": start,
+    }
+
+
+def _timed(fn, repeats: int) -> float:
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=40)
+    ap.add_argument("--steps", type=int, default=10, help="rollout frames timed")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--batch", type=int, default=4, help="windows per training iteration")
+    ap.add_argument("--paper-batch", type=int, default=1, help="the same at the paper size")
+    ap.add_argument("--skip-paper", action="store_true")
+    ap.add_argument("--cache", default=None)
+    args = ap.parse_args()
+    torch.manual_seed(0)
+    print(
+        f"torch {torch.__version__}, {torch.get_num_threads()} threads, "
+        f"OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', '-')}"
+    )
+
+    rows = []
+    for name in ["small"] if args.skip_paper else ["small", "paper"]:
+        preset = get_preset(name, n_frames=args.frames)
+        sizes = get_simulator_preset(name)
+        settings = SolverSettings(map_cells_per_metre=preset.map_cells_per_metre)
+        spec = dam_break(preset.particle_radius, args.frames)
+        runner = SolverRunner(settings, cache_dir=args.cache)
+        runner.prepare([spec])
+        res = runner.run(spec)
+        solver_ms = 1000 * float(res.stats["stepping_s"]) / (args.frames - 1)
+        item = _item(scene_record(res, settings))
+        n = item["pos"].shape[1]
+        batch = args.batch if name == "small" else args.paper_batch
+        wins = [_window(item, (2 + 3 * i) % (args.frames - 4)) for i in range(batch)]
+        for kind in ("constant_velocity", "cconv", "probabilistic"):
+            cfg = SimulatorConfig(
+                kind=kind,
+                particle_radius=preset.particle_radius,
+                channels=sizes.channels,
+                encoder_channels=sizes.encoder_channels,
+                gru_hidden=sizes.gru_hidden,
+            )
+            model = build_simulator(cfg)
+            it_s = float("nan")
+            if kind != "constant_velocity":
+                opt = torch.optim.Adam(model.parameters(), 1e-3)
+
+                def step(model=model, opt=opt, wins=wins):
+                    opt.zero_grad()
+                    model.loss(wins)["total"].backward()
+                    opt.step()
+
+                step()  # warm-up
+                it_s = 1.0 / _timed(step, args.repeats)
+            model.rollout([item], 2, 2)  # warm-up
+            ms = 1000 * _timed(
+                lambda m=model, it=item: m.rollout([it], 2, args.steps), args.repeats
+            )
+            ms /= args.steps
+            rows.append((name, n, kind, batch, it_s, ms, solver_ms))
+            print(f"  {name} {kind}: {ms:.1f} ms/frame", flush=True)
+
+    print()
+    print(
+        "| scene | particles | model | train batch | train it/s | rollout ms/frame "
+        "| SPlisHSPlasH ms/frame | ratio model/solver |"
+    )
+    print("|---|---:|---|---:|---:|---:|---:|---:|")
+    for name, n, kind, batch, it_s, ms, solver_ms in rows:
+        its = "-" if it_s != it_s else f"{it_s:.2f}"
+        print(
+            f"| {name}: dam break | {n:,} | {kind} | {batch} | {its} | {ms:.1f} "
+            f"| {solver_ms:.1f} | {ms / solver_ms:.3f} |"
+        )
+
+
+if __name__ == "__main__":
+    main()
