@@ -286,3 +286,45 @@ def test_mean_and_std_over_samples_are_reported():
     assert s["d1_mm"] == 2.0 and s["d1_std_mm"] == 1.0 and s["dbar_mm"] == 12.0
     assert "12.00 ± 2.00" in table_markdown([s])
     assert np.isnan(s["rollout_ms_per_frame"])
+
+
+def test_torchrun_trains_one_model_on_two_processes(tmp_path, tiny_particles):
+    import os
+    import shutil
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    torchrun = Path(sys.executable).with_name("torchrun")
+    liphys = Path(sys.executable).with_name("liphys")
+    if not torchrun.exists() or not liphys.exists():
+        pytest.skip("torchrun or the liphys script is not installed beside python")
+    run = tmp_path / "ddp"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    cmd = [
+        str(torchrun),
+        "--nproc-per-node",
+        "2",
+        "--master-port",
+        "29531",
+        str(liphys),
+        "train",
+        "simulator",
+        "--data",
+        str(tiny_particles),
+        "--out",
+        str(run),
+        "--preset",
+        "tiny",
+        "--model",
+        "cconv",
+        "--iterations",
+        "4",
+        "--quiet",
+    ]
+    res = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert len((run / "log.csv").read_text().splitlines()) == 5
+    model, meta = load_simulator(run)
+    assert meta["step"] == 4
+    shutil.rmtree(run)

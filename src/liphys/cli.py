@@ -96,7 +96,12 @@ def _show(args) -> int:
     out = args.out or (Path(args.path) if Path(args.path).is_dir() else Path(args.path).parent)
     if out.suffix == "":
         out = out / ("preview.gif" if args.animate else "preview.png")
-    if out.suffix.lower() in (".gif",):
+    if args.truth is not None:
+        from liphys.viz import show_comparison
+
+        truth = load_scenes(args.truth, scenes=[r.name for r in recs])
+        show_comparison(truth, recs, out, n_cols=args.columns)
+    elif out.suffix.lower() in (".gif",):
         show_animation(recs[0], out)
     else:
         show_picture(recs, out, n_cols=args.columns)
@@ -288,6 +293,12 @@ def build_parser() -> argparse.ArgumentParser:
     sh.add_argument("--limit", type=int, default=4, help="scenes in the picture (default 4)")
     sh.add_argument("--columns", type=int, default=5, help="frames per scene (default 5)")
     sh.add_argument("--animate", action="store_true", help="write a GIF of the first scene")
+    sh.add_argument(
+        "--truth",
+        type=Path,
+        default=None,
+        help="ground truth (test split) to show under rollouts of liphys evaluate",
+    )
     sh.set_defaults(func=_show)
 
     inf = sub.add_parser("info", help="summarise a dataset folder or split file")

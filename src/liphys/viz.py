@@ -140,3 +140,61 @@ def show_animation(rec: SceneRecord, out: Path, fps: float = 25.0, max_frames: i
     out.parent.mkdir(parents=True, exist_ok=True)
     iio.imwrite(out, np.stack(frames), duration=1000.0 / fps, loop=0)
     return out
+
+
+def show_comparison(
+    truth: list[SceneRecord], preds: list[SceneRecord], out: Path, n_cols: int = 5
+) -> Path:
+    """Rollouts under their ground truth: per scene a row of the truth and a row of the
+    prediction at the same frames (the prediction's length sets the frames). A ``.gif``
+    ``out`` animates the first scene, truth and prediction side by side."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    by_name = {r.name: r for r in truth}
+    missing = [p.name for p in preds if p.name not in by_name]
+    if missing:
+        raise DatasetError(f"no ground truth for the rollouts {missing}; give their test split")
+    pairs = [(by_name[p.name], p) for p in preds]
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if out.suffix.lower() == ".gif":
+        return _comparison_animation(*pairs[0], out)
+    fig = plt.figure(figsize=(2.6 * n_cols, 2.9 * 2 * len(pairs)))
+    for i, (t, p) in enumerate(pairs):
+        ks = np.linspace(0, p.n_frames - 1, n_cols).round().astype(int)
+        for row, (rec, label) in enumerate(((t, "truth"), (p, p.attrs.get("method", "model")))):
+            for j, k in enumerate(ks):
+                ax = fig.add_subplot(
+                    2 * len(pairs), n_cols, (2 * i + row) * n_cols + j + 1, projection="3d"
+                )
+                _scatter(ax, rec, int(k))
+                title = f"t = {t.frame_times[k]:.2f} s"
+                if j == 0:
+                    title = f"{t.name}: {label}\n{title}"
+                ax.set_title(title, fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
+def _comparison_animation(truth: SceneRecord, pred: SceneRecord, out: Path) -> Path:
+    import imageio.v3 as iio
+    import matplotlib.pyplot as plt
+
+    frames = []
+    fig = plt.figure(figsize=(8, 4))
+    for k in range(pred.n_frames):
+        fig.clf()
+        for c, (rec, label) in enumerate(((truth, "truth"), (pred, pred.attrs.get("method")))):
+            ax = fig.add_subplot(1, 2, c + 1, projection="3d")
+            _scatter(ax, rec, k)
+            ax.set_title(f"{label}  t = {truth.frame_times[k]:.2f} s", fontsize=8)
+        fig.canvas.draw()
+        frames.append(np.asarray(fig.canvas.buffer_rgba())[..., :3].copy())
+    plt.close(fig)
+    iio.imwrite(out, np.stack(frames), duration=40.0, loop=0)
+    return out

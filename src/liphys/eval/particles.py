@@ -235,6 +235,15 @@ def write_rollouts(path: Path, truth_file: Path, rollouts: dict[str, np.ndarray]
     return path
 
 
+def _picture(rollouts: Path, split: Path) -> Path:
+    """``rollouts.png``: each saved rollout under its ground truth."""
+    from liphys.viz import load_scenes, show_comparison
+
+    preds = load_scenes(rollouts, limit=1000)
+    truth = load_scenes(split, scenes=[p.name for p in preds])
+    return show_comparison(truth, preds, rollouts.with_suffix(".png"))
+
+
 def write_table(out: Path, rows: list[dict], results: list[MethodResult], settings: EvalSettings):
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -284,14 +293,19 @@ def evaluate_particles(
         raise ConfigError("nothing to evaluate: give at least one run")
     split = find_test_split(data)
     seqs = ParticleSequences(split)
-    results, rows = [], []
+    results, rows, stems = [], [], set()
     for name, source, model in methods:
         res, kept = evaluate_method(model, seqs, settings, name, source, keep_rollouts, progress)
         results.append(res)
         rows.append(res.summary())
         if out is not None and kept:
-            stem = "".join(c if c.isalnum() or c in "-_" else "_" for c in name)
-            write_rollouts(Path(out) / "rollouts" / f"{stem}.h5", split, kept, name)
+            stem, i = model.config.kind, 1
+            while stem in stems:
+                i += 1
+                stem = f"{model.config.kind}_{i}"
+            stems.add(stem)
+            path = write_rollouts(Path(out) / "rollouts" / f"{stem}.h5", split, kept, name)
+            _picture(path, split)
     md = table_markdown(rows) if out is None else write_table(out, rows, results, settings)
     return rows, md
 

@@ -344,6 +344,11 @@ def train_simulator(
             f"{run} already holds a run; resume it (liphys train simulator --resume {run}) "
             "or choose another --out"
         )
+    _, world = _dist()
+    if world > 1:  # every rank has looked before rank 0 writes
+        import torch.distributed as dist
+
+        dist.barrier()
     trainer = StageATrainer(run, config)
     if trainer.rank == 0:
         run.mkdir(parents=True, exist_ok=True)
