@@ -18,6 +18,7 @@ lint:
 bench:
 	$(PY) benchmarks/bench_generate.py
 	$(PY) benchmarks/bench_ops.py
+	$(PY) benchmarks/bench_simulator.py
 
 clean:
 	rm -rf runs .pytest_cache .ruff_cache

@@ -242,13 +242,16 @@ def test_cli_trains_and_writes_table2(tmp_path, tiny_particles, capsys):
             "--out",
             str(out),
             "--quiet",
+            "--latent-means",
         ]
     )
     assert rc == 0
     md = (out / "table2.md").read_text()
     assert "Ours (probabilistic)" in md and "CConv" in md and "Constant velocity" in md
     rows = (out / "table2.csv").read_text().splitlines()
-    assert len(rows) == 4 and rows[0].startswith("method,")
+    assert len(rows) == 5 and rows[0].startswith("method,")
+    means = [r for r in rows if "latent means" in r][0].split(",")
+    assert int(means[rows[0].split(",").index("samples")]) == 1
     # The probabilistic row has 2 samples (tiny preset) and a spread.
     prob = [r for r in rows if r.startswith("Ours")][0].split(",")
     assert int(prob[rows[0].split(",").index("samples")]) == 2

@@ -183,6 +183,7 @@ def _evaluate(args) -> int:
         preset=args.preset,
         out=args.out,
         constant_velocity=not args.no_constant_velocity,
+        latent_means=args.latent_means,
         device=args.device,
         keep_rollouts=args.rollouts,
         progress=not args.quiet,
@@ -280,6 +281,11 @@ def build_parser() -> argparse.ArgumentParser:
     ep.add_argument("--rollouts", type=int, default=2, help="scenes whose rollouts are saved")
     ep.add_argument(
         "--no-constant-velocity", action="store_true", help="leave out the no-learning baseline"
+    )
+    ep.add_argument(
+        "--latent-means",
+        action="store_true",
+        help="also run latent models on their latent means (no sampling)",
     )
     ep.add_argument("--device", default="cpu")
     ep.add_argument("--quiet", action="store_true")

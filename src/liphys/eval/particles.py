@@ -118,11 +118,13 @@ def evaluate_method(
     source: str,
     keep_rollouts: int = 0,
     progress: bool = True,
+    sample: bool = True,
 ) -> tuple[MethodResult, dict[str, np.ndarray]]:
     """Evaluate one model; returns its row and the first sample's rollouts of the first
-    ``keep_rollouts`` scenes (name -> positions [T, N, 3])."""
+    ``keep_rollouts`` scenes (name -> positions [T, N, 3]). ``sample=False`` runs a
+    probabilistic model once on its latent means instead of drawing samples."""
     s = settings
-    n_samples = s.samples if model.probabilistic else 1
+    n_samples = s.samples if model.probabilistic and sample else 1
     res = MethodResult(name, model.config.kind, source)
     kept: dict[str, np.ndarray] = {}
     d1 = np.zeros((n_samples, 0))
@@ -141,7 +143,7 @@ def evaluate_method(
         gen = torch.Generator(model.device).manual_seed(s.seed * 100_003 + si)
         starts = list(range(0, T - 3, s.short_stride))
         wins = [_scene_item(seq, a, 4) for a in starts for _ in range(n_samples)]
-        preds = _batched_rollout(model, wins, 2, 2, True, gen)
+        preds = _batched_rollout(model, wins, 2, 2, sample, gen)
         e1 = np.zeros((n_samples, len(starts)))
         e2 = np.zeros_like(e1)
         for w, (a, pred) in enumerate(
@@ -151,7 +153,7 @@ def evaluate_method(
             e1[i, k] = one_to_one_distance(pred[2], seq["pos"][a + 2])
             e2[i, k] = one_to_one_distance(pred[3], seq["pos"][a + 3])
         t0 = time.perf_counter()
-        longs = _batched_rollout(model, [seq] * n_samples, s.n_given, steps, True, gen)
+        longs = _batched_rollout(model, [seq] * n_samples, s.n_given, steps, sample, gen)
         rollout_time += time.perf_counter() - t0
         rollout_frames += steps * n_samples
         true = seq["pos"][s.n_given : s.n_given + steps]
@@ -279,14 +281,14 @@ def find_test_split(data: Path) -> Path:
 
 
 def evaluate_particles(
-    methods: list[tuple[str, str, Simulator]],
+    methods: list[tuple[str, str, Simulator, bool]],
     data: Path,
     settings: EvalSettings,
     out: Path | None = None,
     keep_rollouts: int = 2,
     progress: bool = True,
 ) -> tuple[list[dict], str]:
-    """Evaluate ``(name, source, model)`` triples on the test split of ``data``; writes
+    """Evaluate ``(name, source, model, sample)`` on the test split of ``data``; writes
     ``table2.md``, ``table2.csv``, ``table2.json`` and ``rollouts/*.h5`` under ``out``.
     Returns the rows and the Markdown table."""
     if not methods:
@@ -294,15 +296,18 @@ def evaluate_particles(
     split = find_test_split(data)
     seqs = ParticleSequences(split)
     results, rows, stems = [], [], set()
-    for name, source, model in methods:
-        res, kept = evaluate_method(model, seqs, settings, name, source, keep_rollouts, progress)
+    for name, source, model, sample in methods:
+        res, kept = evaluate_method(
+            model, seqs, settings, name, source, keep_rollouts, progress, sample
+        )
         results.append(res)
         rows.append(res.summary())
         if out is not None and kept:
-            stem, i = model.config.kind, 1
+            base = model.config.kind if sample else f"{model.config.kind}_means"
+            stem, i = base, 1
             while stem in stems:
                 i += 1
-                stem = f"{model.config.kind}_{i}"
+                stem = f"{base}_{i}"
             stems.add(stem)
             path = write_rollouts(Path(out) / "rollouts" / f"{stem}.h5", split, kept, name)
             _picture(path, split)
@@ -316,13 +321,15 @@ def evaluate_runs(
     preset: str | None = None,
     out: Path | None = None,
     constant_velocity: bool = True,
+    latent_means: bool = False,
     device: str = "cpu",
     keep_rollouts: int = 2,
     progress: bool = True,
     **overrides,
 ) -> tuple[list[dict], str]:
     """Table 2 for trained runs (their newest checkpoints) plus, by default, the
-    constant-velocity baseline. ``data`` defaults to the first run's dataset folder and
+    constant-velocity baseline; ``latent_means`` adds a row per latent model run on its
+    latent means instead of samples. ``data`` defaults to the first run's dataset folder and
     the sizes to its preset; ``overrides`` (``scenes``, ``samples``, ...) change them."""
     from liphys.models import SimulatorConfig, build_simulator
     from liphys.presets import get_simulator_preset
@@ -335,7 +342,10 @@ def evaluate_runs(
         tc = meta.get("train_config", {})
         first_cfg = first_cfg or tc
         kind = meta["model_kind"]
-        methods.append((METHOD_NAMES.get(kind, kind), f"{run} (step {meta['step']})", model))
+        src = f"{run} (step {meta['step']})"
+        methods.append((METHOD_NAMES.get(kind, kind), src, model, True))
+        if latent_means and model.probabilistic:
+            methods.append((f"{METHOD_NAMES.get(kind, kind)} on latent means", src, model, False))
     if data is None:
         if not first_cfg:
             raise ConfigError("give --data: there is no run to take the dataset from")
@@ -360,6 +370,12 @@ def evaluate_runs(
             kind="constant_velocity", particle_radius=seq["particle_radius"], dt=seq["dt"]
         )
         methods.insert(
-            0, (METHOD_NAMES["constant_velocity"], "no training", build_simulator(cfg).to(device))
+            0,
+            (
+                METHOD_NAMES["constant_velocity"],
+                "no training",
+                build_simulator(cfg).to(device),
+                True,
+            ),
         )
     return evaluate_particles(methods, data, settings, out, keep_rollouts, progress)
