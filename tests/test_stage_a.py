@@ -261,6 +261,21 @@ def test_cli_trains_and_writes_table2(tmp_path, tiny_particles, capsys):
     assert main(["train", "simulator", "--resume", str(tmp_path / "cconv"), "--quiet"]) == 0
     err = capsys.readouterr()
     assert "d̄ (mm)" in err.out
+    curves = tmp_path / "curves.png"
+    assert (
+        main(
+            ["plot", str(tmp_path / "probabilistic"), str(tmp_path / "cconv"), "--out", str(curves)]
+        )
+        == 0
+    )
+    assert curves.stat().st_size > 10_000
+    # A checkpoint of another model type in a run folder is refused by name.
+    import shutil
+
+    src = latest_checkpoint(tmp_path / "cconv")
+    shutil.copy(src, tmp_path / "probabilistic" / "checkpoints" / "step_9999999.pt")
+    assert main(["train", "simulator", "--resume", str(tmp_path / "probabilistic")]) == 2
+    assert "holds a cconv model, the run a probabilistic one" in capsys.readouterr().err
 
 
 def test_cli_rejects_training_the_no_learning_baseline(tmp_path, tiny_particles, capsys):

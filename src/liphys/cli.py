@@ -109,6 +109,13 @@ def _show(args) -> int:
     return 0
 
 
+def _plot(args) -> int:
+    from liphys.viz import plot_training
+
+    print(f"wrote {plot_training(args.runs, args.out, smooth=args.smooth)}")
+    return 0
+
+
 def _info(args) -> int:
     from liphys.data import ParticleFile
     from liphys.viz import split_files
@@ -168,6 +175,7 @@ def _train(args) -> int:
             iterations=args.iterations,
             batch_size=args.batch_size,
             lr=args.lr,
+            beta=args.beta,
         )
         last = train_simulator(args.out, config, progress=not args.quiet)
     print(f"wrote {last}")
@@ -255,6 +263,7 @@ def build_parser() -> argparse.ArgumentParser:
     ts.add_argument("--iterations", type=int, default=None, help="override the iterations")
     ts.add_argument("--batch-size", type=int, default=None, help="override windows per batch")
     ts.add_argument("--lr", type=float, default=None, help="override the learning rate")
+    ts.add_argument("--beta", type=float, default=None, help="KL weight (default 0.1, Eq. 2)")
     ts.add_argument(
         "--window",
         type=int,
@@ -306,6 +315,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="ground truth (test split) to show under rollouts of liphys evaluate",
     )
     sh.set_defaults(func=_show)
+
+    pl = sub.add_parser("plot", help="training curves of run folders (log.csv)")
+    pl.add_argument("runs", type=Path, nargs="+")
+    pl.add_argument("--out", type=Path, required=True, help="output .png")
+    pl.add_argument("--smooth", type=int, default=50, help="running-mean window (default 50)")
+    pl.set_defaults(func=_plot)
 
     inf = sub.add_parser("info", help="summarise a dataset folder or split file")
     inf.add_argument("path", type=Path)

@@ -198,3 +198,46 @@ def _comparison_animation(truth: SceneRecord, pred: SceneRecord, out: Path) -> P
     plt.close(fig)
     iio.imwrite(out, np.stack(frames), duration=40.0, loop=0)
     return out
+
+
+def plot_training(runs: list[Path], out: Path, smooth: int = 50) -> Path:
+    """Training curves of Stage A runs (their ``log.csv``): the position term and, for
+    latent models, the KL term, each a running mean over ``smooth`` iterations."""
+    import csv
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    for run in runs:
+        log = Path(run) / "log.csv"
+        if not log.is_file():
+            raise DatasetError(f"{run}: no log.csv; is it a run folder of liphys train?")
+        with open(log) as fh:
+            rows = list(csv.DictReader(fh))
+        if not rows:
+            continue
+        step = np.array([int(r["step"]) for r in rows])
+        for ax, key in zip(axes, ("position", "kl"), strict=True):
+            vals = [r[key] for r in rows]
+            if not all(vals):
+                continue
+            v = np.array(vals, dtype=float)
+            k = max(1, min(smooth, len(v)))
+            mean = np.convolve(v, np.ones(k) / k, mode="valid")
+            ax.plot(step[k - 1 :], mean, label=Path(run).name)
+    axes[0].set_title("position term of Eq. 2 (running mean)")
+    axes[1].set_title("KL(posterior || prior) (running mean)")
+    for ax in axes:
+        ax.set_xlabel("iteration")
+        ax.set_yscale("log")
+        if ax.lines:
+            ax.legend(fontsize=8)
+    fig.tight_layout()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out

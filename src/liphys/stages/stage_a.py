@@ -122,9 +122,11 @@ def make_config(
     window: tuple[int, int] = (2, 2),
     seed: int = 0,
     device: str | None = None,
+    beta: float | None = None,
     **overrides,
 ) -> TrainConfig:
-    """A run's config from a dataset and a preset; ``overrides`` change preset fields."""
+    """A run's config from a dataset and a preset; ``overrides`` change preset fields,
+    ``beta`` the weight of the KL term (the paper: 0.1)."""
     paths = _split_paths(data)
     sizes = get_simulator_preset(preset, **overrides)
     ds = ParticleWindows(paths, k=window[0], m=window[1])
@@ -136,6 +138,7 @@ def make_config(
         channels=sizes.channels,
         encoder_channels=sizes.encoder_channels,
         gru_hidden=sizes.gru_hidden,
+        **({} if beta is None else {"beta": beta}),
     )
     if device is None:
         device = "cuda" if torch.cuda.is_available() else "cpu"
