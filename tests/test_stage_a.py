@@ -346,3 +346,11 @@ def test_torchrun_trains_one_model_on_two_processes(tmp_path, tiny_particles):
     model, meta = load_simulator(run)
     assert meta["step"] == 4
     shutil.rmtree(run)
+
+
+def test_five_from_five_windows_train(tmp_path, tiny_particles):
+    cfg = make_config(tiny_particles, "probabilistic", "tiny", window=(5, 5), iterations=2)
+    assert (cfg.window_in, cfg.window_out) == (5, 5)
+    train_simulator(tmp_path / "r", cfg, progress=False)
+    rows = (tmp_path / "r" / "log.csv").read_text().splitlines()[1:]
+    assert len(rows) == 2 and all(math.isfinite(float(r.split(",")[1])) for r in rows)
