@@ -140,6 +140,11 @@ def test_constant_velocity_is_exact_on_free_fall(sequences):
         model, [seq], EvalSettings(1, 1, 10, 19, 5), "cv", "test", progress=False
     )
     assert max(res.d1 + res.d2 + res.dbar) < 1e-3  # mm
+    assert res.escaped == [0.0]
+    from liphys.eval.particles import escaped_fraction
+
+    leaked = torch.tensor([[0.0, 1.0, 0.0], [0.0, -0.5, 0.0], [5.0, 1.0, 0.0], [0.9, 3.0, 0.9]])
+    assert escaped_fraction(leaked, seq) == 0.5
     row = res.summary()
     assert row["samples"] == 1 and "Constant" not in table_markdown([row])
 

@@ -64,6 +64,8 @@ class MethodResult:
     dbar: list[float] = field(default_factory=list)
     per_scene: list[dict] = field(default_factory=list)
     ms_per_frame: float = float("nan")
+    escaped: list[float] = field(default_factory=list)
+    """Per sample: percent of predicted particles outside the container at the last frame."""
 
     def summary(self) -> dict:
         def ms(v):
@@ -74,8 +76,18 @@ class MethodResult:
         for key in ("d1", "d2", "dbar"):
             out[f"{key}_mm"], out[f"{key}_std_mm"] = ms(getattr(self, key))
         out["samples"] = len(self.dbar)
+        out["escaped_pct"], _ = ms(self.escaped) if self.escaped else (float("nan"), 0.0)
         out["rollout_ms_per_frame"] = self.ms_per_frame
         return out
+
+
+def escaped_fraction(pos: torch.Tensor, seq: dict) -> float:
+    """Fraction of particles ``[N, 3]`` more than one particle radius outside the
+    container's boundary particles' bounding box (fluid that leaked through a wall)."""
+    lo = seq["box"].min(0).values - seq["particle_radius"]
+    hi = seq["box"].max(0).values + seq["particle_radius"]
+    out = ((pos < lo) | (pos > hi)).any(1)
+    return float(out.float().mean())
 
 
 def _scene_item(seq: dict, start: int, length: int) -> dict:
@@ -130,6 +142,7 @@ def evaluate_method(
     d1 = np.zeros((n_samples, 0))
     d2 = np.zeros((n_samples, 0))
     db = np.zeros((n_samples, 0))
+    es = np.zeros((n_samples, 0))
     n_scenes = min(s.scenes, len(data))
     rollout_time = rollout_frames = 0
     bar = tqdm(total=n_scenes, desc=f"evaluate {name}", unit="scene", disable=not progress)
@@ -158,9 +171,11 @@ def evaluate_method(
         rollout_frames += steps * n_samples
         true = seq["pos"][s.n_given : s.n_given + steps]
         dbs = np.array([mean_nearest_distance(p[s.n_given :], true) for p in longs])
+        esc = np.array([escaped_fraction(p[-1], seq) for p in longs])
         d1 = np.concatenate([d1, e1.mean(1, keepdims=True)], 1)
         d2 = np.concatenate([d2, e2.mean(1, keepdims=True)], 1)
         db = np.concatenate([db, dbs[:, None]], 1)
+        es = np.concatenate([es, esc[:, None]], 1)
         res.per_scene.append(
             {
                 "scene": seq["scene"],
@@ -169,6 +184,7 @@ def evaluate_method(
                 "d2_mm": 1000 * float(e2.mean()),
                 "dbar_mm": 1000 * float(dbs.mean()),
                 "dbar_std_mm": 1000 * float(dbs.std()),
+                "escaped_pct": 100 * float(esc.mean()),
             }
         )
         if si < keep_rollouts:
@@ -179,6 +195,7 @@ def evaluate_method(
     res.d1 = (1000 * d1.mean(1)).tolist()
     res.d2 = (1000 * d2.mean(1)).tolist()
     res.dbar = (1000 * db.mean(1)).tolist()
+    res.escaped = (100 * es.mean(1)).tolist()
     res.ms_per_frame = 1000 * rollout_time / max(rollout_frames, 1)
     return res, kept
 
@@ -189,15 +206,16 @@ def _pm(mean: float, std: float, samples: int) -> str:
 
 def table_markdown(rows: list[dict]) -> str:
     lines = [
-        "| Method | d_{t+1} (mm) | d_{t+2} (mm) | d̄ (mm) | samples | rollout ms/frame |",
-        "|---|---:|---:|---:|---:|---:|",
+        "| Method | d_{t+1} (mm) | d_{t+2} (mm) | d̄ (mm) | samples | escaped (%) "
+        "| rollout ms/frame |",
+        "|---|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
         n = r["samples"]
         lines.append(
             f"| {r['method']} | {_pm(r['d1_mm'], r['d1_std_mm'], n)} | "
             f"{_pm(r['d2_mm'], r['d2_std_mm'], n)} | {_pm(r['dbar_mm'], r['dbar_std_mm'], n)} "
-            f"| {n} | {r['rollout_ms_per_frame']:.1f} |"
+            f"| {n} | {r['escaped_pct']:.1f} | {r['rollout_ms_per_frame']:.1f} |"
         )
     return "\n".join(lines) + "\n"
 
