@@ -107,6 +107,10 @@ def test_rollout_keeps_the_particle_count_and_stays_finite(sequences, kind):
         assert not torch.equal(out[0], out[1])  # two latent samples differ
     else:  # equal up to the rounding of the batch's scene offset
         assert torch.allclose(out[0], out[1], atol=1e-4)
+    from liphys.eval.particles import escaped_fraction
+
+    clamped = model.rollout([seq], 3, 12, generator=torch.Generator(), clamp=True)[0]
+    assert all(escaped_fraction(p, seq) == 0 for p in clamped)
 
 
 def test_scenes_in_one_batch_do_not_see_each_other(sequences, windows):
@@ -248,13 +252,15 @@ def test_cli_trains_and_writes_table2(tmp_path, tiny_particles, capsys):
             str(out),
             "--quiet",
             "--latent-means",
+            "--clamped",
         ]
     )
     assert rc == 0
     md = (out / "table2.md").read_text()
     assert "Ours (probabilistic)" in md and "CConv" in md and "Constant velocity" in md
     rows = (out / "table2.csv").read_text().splitlines()
-    assert len(rows) == 5 and rows[0].startswith("method,")
+    assert len(rows) == 7 and rows[0].startswith("method,")
+    assert sum("with clamping" in r for r in rows) == 2
     means = [r for r in rows if "latent means" in r][0].split(",")
     assert int(means[rows[0].split(",").index("samples")]) == 1
     # The probabilistic row has 2 samples (tiny preset) and a spread.

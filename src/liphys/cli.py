@@ -192,6 +192,7 @@ def _evaluate(args) -> int:
         out=args.out,
         constant_velocity=not args.no_constant_velocity,
         latent_means=args.latent_means,
+        clamped=args.clamped,
         device=args.device,
         keep_rollouts=args.rollouts,
         progress=not args.quiet,
@@ -295,6 +296,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--latent-means",
         action="store_true",
         help="also run latent models on their latent means (no sampling)",
+    )
+    ep.add_argument(
+        "--clamped",
+        action="store_true",
+        help="also rows whose rollouts are pushed back into the container (a diagnostic)",
     )
     ep.add_argument("--device", default="cpu")
     ep.add_argument("--quiet", action="store_true")

@@ -98,18 +98,22 @@ def _scene_item(seq: dict, start: int, length: int) -> dict:
     }
 
 
-def _batched_rollout(model, items, n_given, n_steps, sample, generator):
+def _batched_rollout(model, items, n_given, n_steps, sample, generator, clamp=False):
     """``model.rollout`` over ``items`` in chunks of at most MAX_BATCH_PARTICLES."""
     out, chunk, size = [], [], 0
+
+    def run(chunk):
+        return model.rollout(chunk, n_given, n_steps, sample, generator=generator, clamp=clamp)
+
     for it in items:
         n = int(it["pos"].shape[1])
         if chunk and size + n > MAX_BATCH_PARTICLES:
-            out += model.rollout(chunk, n_given, n_steps, sample, generator=generator)
+            out += run(chunk)
             chunk, size = [], 0
         chunk.append(it)
         size += n
     if chunk:
-        out += model.rollout(chunk, n_given, n_steps, sample, generator=generator)
+        out += run(chunk)
     return out
 
 
@@ -131,10 +135,12 @@ def evaluate_method(
     keep_rollouts: int = 0,
     progress: bool = True,
     sample: bool = True,
+    clamp: bool = False,
 ) -> tuple[MethodResult, dict[str, np.ndarray]]:
     """Evaluate one model; returns its row and the first sample's rollouts of the first
     ``keep_rollouts`` scenes (name -> positions [T, N, 3]). ``sample=False`` runs a
-    probabilistic model once on its latent means instead of drawing samples."""
+    probabilistic model once on its latent means instead of drawing samples; ``clamp``
+    keeps the long rollouts inside the container (see ``Simulator.rollout``)."""
     s = settings
     n_samples = s.samples if model.probabilistic and sample else 1
     res = MethodResult(name, model.config.kind, source)
@@ -166,7 +172,7 @@ def evaluate_method(
             e1[i, k] = one_to_one_distance(pred[2], seq["pos"][a + 2])
             e2[i, k] = one_to_one_distance(pred[3], seq["pos"][a + 3])
         t0 = time.perf_counter()
-        longs = _batched_rollout(model, [seq] * n_samples, s.n_given, steps, sample, gen)
+        longs = _batched_rollout(model, [seq] * n_samples, s.n_given, steps, sample, gen, clamp)
         rollout_time += time.perf_counter() - t0
         rollout_frames += steps * n_samples
         true = seq["pos"][s.n_given : s.n_given + steps]
@@ -299,14 +305,15 @@ def find_test_split(data: Path) -> Path:
 
 
 def evaluate_particles(
-    methods: list[tuple[str, str, Simulator, bool]],
+    methods: list[tuple],
     data: Path,
     settings: EvalSettings,
     out: Path | None = None,
     keep_rollouts: int = 2,
     progress: bool = True,
 ) -> tuple[list[dict], str]:
-    """Evaluate ``(name, source, model, sample)`` on the test split of ``data``; writes
+    """Evaluate ``(name, source, model, sample[, clamp])`` on the test split of ``data``;
+    writes
     ``table2.md``, ``table2.csv``, ``table2.json`` and ``rollouts/*.h5`` under ``out``.
     Returns the rows and the Markdown table."""
     if not methods:
@@ -314,14 +321,15 @@ def evaluate_particles(
     split = find_test_split(data)
     seqs = ParticleSequences(split)
     results, rows, stems = [], [], set()
-    for name, source, model, sample in methods:
+    for name, source, model, sample, *rest in methods:
+        clamp = bool(rest and rest[0])
         res, kept = evaluate_method(
-            model, seqs, settings, name, source, keep_rollouts, progress, sample
+            model, seqs, settings, name, source, keep_rollouts, progress, sample, clamp
         )
         results.append(res)
         rows.append(res.summary())
         if out is not None and kept:
-            base = model.config.kind if sample else f"{model.config.kind}_means"
+            base = model.config.kind + ("" if sample else "_means") + ("_clamped" if clamp else "")
             stem, i = base, 1
             while stem in stems:
                 i += 1
@@ -340,6 +348,7 @@ def evaluate_runs(
     out: Path | None = None,
     constant_velocity: bool = True,
     latent_means: bool = False,
+    clamped: bool = False,
     device: str = "cpu",
     keep_rollouts: int = 2,
     progress: bool = True,
@@ -347,7 +356,8 @@ def evaluate_runs(
 ) -> tuple[list[dict], str]:
     """Table 2 for trained runs (their newest checkpoints) plus, by default, the
     constant-velocity baseline; ``latent_means`` adds a row per latent model run on its
-    latent means instead of samples. ``data`` defaults to the first run's dataset folder and
+    latent means instead of samples, ``clamped`` a row per learned model whose long
+    rollouts are kept inside the container. ``data`` defaults to the first run's dataset folder and
     the sizes to its preset; ``overrides`` (``scenes``, ``samples``, ...) change them."""
     from liphys.models import SimulatorConfig, build_simulator
     from liphys.presets import get_simulator_preset
@@ -364,6 +374,8 @@ def evaluate_runs(
         methods.append((METHOD_NAMES.get(kind, kind), src, model, True))
         if latent_means and model.probabilistic:
             methods.append((f"{METHOD_NAMES.get(kind, kind)} on latent means", src, model, False))
+        if clamped:
+            methods.append((f"{METHOD_NAMES.get(kind, kind)} with clamping", src, model, True, True))
     if data is None:
         if not first_cfg:
             raise ConfigError("give --data: there is no run to take the dataset from")

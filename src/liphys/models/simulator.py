@@ -149,10 +149,13 @@ class Simulator(nn.Module):
         sample: bool = True,
         progress=None,
         generator: torch.Generator | None = None,
+        clamp: bool = False,
     ) -> list[torch.Tensor]:
         """Continue each scene (items with ``pos, vel [T, N, 3]``) from its first
         ``n_given`` frames for ``n_steps``; per scene ``[n_given + n_steps, N, 3]``
-        positions, the given frames copied. ``sample=False`` uses latent means."""
+        positions, the given frames copied. ``sample=False`` uses latent means.
+        ``clamp`` pushes particles back into the container's bounding box after every
+        step (a diagnostic that takes boundary leaks out of the comparison)."""
         if n_given < 1:
             raise ConfigError("a rollout needs at least one given frame")
         batch = SceneBatch.from_samples(samples, self.config.radius, self.device)
@@ -164,6 +167,8 @@ class Simulator(nn.Module):
         p, v = pos[-1], vel[-1]
         for _ in range(n_steps):
             p, v = self.advance(state, p, v, sample=sample)
+            if clamp:
+                p, v = clamp_to_container(batch, p, v, self.config)
             out.append(p)
             if progress is not None:
                 progress.update(1)
@@ -281,19 +286,23 @@ class CConvSimulator(Simulator):
         return {"total": pos_loss, "position": pos_loss}
 
 
+def clamp_to_container(batch: SceneBatch, pos, vel, config: SimulatorConfig):
+    """Positions pushed back into each container's inner bounds (one particle radius
+    inside its boundary particles); a clamped velocity component is set to zero."""
+    lo = batch.lo[batch.scene_index] + config.particle_radius
+    hi = batch.hi[batch.scene_index] - config.particle_radius
+    q = torch.maximum(torch.minimum(pos, hi), lo)
+    return q, torch.where(q == pos, vel, torch.zeros_like(vel))
+
+
 class ConstantVelocity(Simulator):
     """p_{t+1} = p_t + dt v_t + dt^2 g / 2, clamped into the container's inner bounds
     (one particle radius inside the boundary particles); nothing to learn."""
 
     def advance(self, state, pos, vel, sample=True):
-        cfg, b = self.config, state.batch
+        cfg = self.config
         vel1 = vel + cfg.dt * self.gravity
-        p = pos + cfg.dt * (vel + vel1) / 2
-        lo = b.lo[b.scene_index] + cfg.particle_radius
-        hi = b.hi[b.scene_index] - cfg.particle_radius
-        q = torch.maximum(torch.minimum(p, hi), lo)
-        # Free flight keeps its exact velocity; a clamped component stops.
-        return q, torch.where(q == p, vel1, torch.zeros_like(vel1))
+        return clamp_to_container(state.batch, pos + cfg.dt * (vel + vel1) / 2, vel1, cfg)
 
     def loss(self, samples, generator=None):
         raise ConfigError("the constant-velocity baseline has nothing to train")
