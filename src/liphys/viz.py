@@ -14,6 +14,17 @@ from liphys.scenes import make_container
 _COLOURS = np.array([[0.12, 0.47, 0.71], [0.89, 0.47, 0.12], [0.17, 0.63, 0.17], [0.58, 0.4, 0.74]])
 
 
+def _save(fig, out: Path) -> Path:
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
 def split_files(path: Path) -> list[Path]:
     """The split files of a dataset folder, or the one file given."""
     path = Path(path)
@@ -109,12 +120,7 @@ def show_picture(records: list[SceneRecord], out: Path, n_cols: int = 5) -> Path
                 props = ", ".join(f"ρ={b['density']:.0f} ν={b['viscosity']:.3f}" for b in info)
                 title = f"{rec.name}: {bodies} ({rec.n_particles} p)\n{props}\n{title}"
             ax.set_title(title, fontsize=7)
-    fig.tight_layout()
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out
+    return _save(fig, out)
 
 
 def show_animation(rec: SceneRecord, out: Path, fps: float = 25.0, max_frames: int = 100) -> Path:
@@ -158,10 +164,8 @@ def show_comparison(
     if missing:
         raise DatasetError(f"no ground truth for the rollouts {missing}; give their test split")
     pairs = [(by_name[p.name], p) for p in preds]
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    if out.suffix.lower() == ".gif":
-        return _comparison_animation(*pairs[0], out)
+    if Path(out).suffix.lower() == ".gif":
+        return _comparison_animation(*pairs[0], Path(out))
     fig = plt.figure(figsize=(2.6 * n_cols, 2.9 * 2 * len(pairs)))
     for i, (t, p) in enumerate(pairs):
         ks = np.linspace(0, p.n_frames - 1, n_cols).round().astype(int)
@@ -175,10 +179,7 @@ def show_comparison(
                 if j == 0:
                     title = f"{t.name}: {label}\n{title}"
                 ax.set_title(title, fontsize=7)
-    fig.tight_layout()
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out
+    return _save(fig, out)
 
 
 def _comparison_animation(truth: SceneRecord, pred: SceneRecord, out: Path) -> Path:
@@ -196,6 +197,7 @@ def _comparison_animation(truth: SceneRecord, pred: SceneRecord, out: Path) -> P
         fig.canvas.draw()
         frames.append(np.asarray(fig.canvas.buffer_rgba())[..., :3].copy())
     plt.close(fig)
+    out.parent.mkdir(parents=True, exist_ok=True)
     iio.imwrite(out, np.stack(frames), duration=40.0, loop=0)
     return out
 
@@ -235,9 +237,4 @@ def plot_training(runs: list[Path], out: Path, smooth: int = 50) -> Path:
         ax.set_yscale("log")
         if ax.lines:
             ax.legend(fontsize=8)
-    fig.tight_layout()
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out
+    return _save(fig, out)
