@@ -369,13 +369,13 @@ def evaluate_runs(
         model, meta = load_simulator(run, device)
         tc = meta.get("train_config", {})
         first_cfg = first_cfg or tc
-        kind = meta["model_kind"]
+        label = METHOD_NAMES.get(meta["model_kind"], meta["model_kind"])
         src = f"{run} (step {meta['step']})"
-        methods.append((METHOD_NAMES.get(kind, kind), src, model, True))
+        methods.append((label, src, model, True))
         if latent_means and model.probabilistic:
-            methods.append((f"{METHOD_NAMES.get(kind, kind)} on latent means", src, model, False))
+            methods.append((f"{label} on latent means", src, model, False))
         if clamped:
-            methods.append((f"{METHOD_NAMES.get(kind, kind)} with clamping", src, model, True, True))
+            methods.append((f"{label} with clamping", src, model, True, True))
     if data is None:
         if not first_cfg:
             raise ConfigError("give --data: there is no run to take the dataset from")

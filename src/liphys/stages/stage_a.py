@@ -166,8 +166,9 @@ class StageATrainer:
                 f"{config.model.particle_radius:g} m; train on data of that radius or start "
                 "a new run on this dataset"
             )
-        torch.manual_seed(config.seed)  # initial weights; the run's own RNGs follow
-        self.model: Simulator = build_simulator(config.model).to(self.device)
+        with torch.random.fork_rng(devices=[]):  # seeded initial weights, global RNG untouched
+            torch.manual_seed(config.seed)
+            self.model: Simulator = build_simulator(config.model).to(self.device)
         self.net = self.model
         if self.world > 1:
             from torch.nn.parallel import DistributedDataParallel
