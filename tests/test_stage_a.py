@@ -356,6 +356,23 @@ def test_torchrun_trains_one_model_on_two_processes(tmp_path, tiny_particles):
     assert len((run / "log.csv").read_text().splitlines()) == 5
     model, meta = load_simulator(run)
     assert meta["step"] == 4
+    # Resume on two processes: each rank gets its own latent generator back.
+    resume_cmd = cmd[:6] + [
+        "train",
+        "simulator",
+        "--resume",
+        str(run),
+        "--iterations",
+        "6",
+        "--quiet",
+    ]
+    res = subprocess.run(resume_cmd, env=env, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert load_simulator(run)[1]["step"] == 6
+    ck = torch.load(latest_checkpoint(run), weights_only=False)
+    a, b = ck["latent_rng_by_rank"]
+    assert not torch.equal(a, b)
+    assert len((run / "log.csv").read_text().splitlines()) == 7
     shutil.rmtree(run)
 
 
@@ -365,3 +382,18 @@ def test_five_from_five_windows_train(tmp_path, tiny_particles):
     train_simulator(tmp_path / "r", cfg, progress=False)
     rows = (tmp_path / "r" / "log.csv").read_text().splitlines()[1:]
     assert len(rows) == 2 and all(math.isfinite(float(r.split(",")[1])) for r in rows)
+
+
+def test_bad_windows_and_evaluation_settings_are_refused(tiny_particles, tmp_path):
+    from liphys.eval import evaluate_runs
+
+    with pytest.raises(ConfigError, match="at least 1 given and 1 predicted"):
+        make_config(tiny_particles, "cconv", "tiny", window=(2, 0))
+    with pytest.raises(ConfigError, match="samples must be at least 1"):
+        evaluate_runs([], data=tiny_particles, preset="tiny", samples=0, progress=False)
+    log = tmp_path / "log.csv"
+    log.write_text("step,total\n1,0.5\n2,0.4\n3,0.")  # the last row torn by a kill
+    from liphys.stages.stage_a import _truncate_log
+
+    _truncate_log(log, 2)
+    assert log.read_text() == "step,total\n1,0.5\n2,0.4\n"

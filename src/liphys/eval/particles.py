@@ -393,6 +393,8 @@ def evaluate_runs(
         if v is not None:
             if not hasattr(settings, k):
                 raise ConfigError(f"unknown evaluation setting {k!r}")
+            if k in ("scenes", "samples", "rollout_steps", "n_given", "short_stride") and v < 1:
+                raise ConfigError(f"{k} must be at least 1, got {v}")
             setattr(settings, k, v)
     if constant_velocity:
         seq = ParticleSequences(find_test_split(data))[0]

@@ -178,14 +178,14 @@ class CConvNet(nn.Module):
         box = self.conv0_box.geometry(batch.box, q, nbh.boundary)
         x = torch.cat(
             [
-                self.conv0_box(batch.box_normals, batch.box, q, geometry=box),
-                self.conv0_fluid(features, q, q, geometry=fluid),
+                self.conv0_box(batch.box_normals, batch.box, q, nbh.boundary, geometry=box),
+                self.conv0_fluid(features, q, q, nbh.fluid, geometry=fluid),
                 self.dense0(features),
             ],
             1,
         )
         for conv, dense in zip(self.convs, self.denses, strict=True):
             h = act(x)
-            y = conv(h, q, q, geometry=fluid) + dense(h)
+            y = conv(h, q, q, nbh.fluid, geometry=fluid) + dense(h)
             x = y + x if y.shape == x.shape else y
         return x

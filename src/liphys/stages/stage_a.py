@@ -127,6 +127,8 @@ def make_config(
 ) -> TrainConfig:
     """A run's config from a dataset and a preset; ``overrides`` change preset fields,
     ``beta`` the weight of the KL term (the paper: 0.1)."""
+    if window[0] < 1 or window[1] < 1:
+        raise ConfigError(f"--window needs at least 1 given and 1 predicted frame, got {window}")
     paths = _split_paths(data)
     sizes = get_simulator_preset(preset, **overrides)
     ds = ParticleWindows(paths, k=window[0], m=window[1])
@@ -158,6 +160,11 @@ class StageATrainer:
             self.device = torch.device(config.device)
         if config.model.kind == "constant_velocity":
             raise ConfigError("the constant-velocity baseline has nothing to train")
+        if config.sizes.batch_size % self.world:
+            raise ConfigError(
+                f"the batch of {config.sizes.batch_size} windows does not split over "
+                f"{self.world} processes; choose --batch-size as a multiple of {self.world}"
+            )
         self.data = ParticleWindows(config.data, k=config.window_in, m=config.window_out)
         r = _dataset_radius(self.data)
         if abs(r - config.model.particle_radius) > 1e-6 * r:
@@ -176,6 +183,7 @@ class StageATrainer:
             self.net = DistributedDataParallel(self.model)
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=config.sizes.lr)
         self.step = 0
+        self._saved_at = -1
         self.batch_rng = torch.Generator().manual_seed(config.seed)
         self.latent_rng = torch.Generator(self.device).manual_seed(config.seed + 1 + self.rank)
 
@@ -199,6 +207,7 @@ class StageATrainer:
             "optimizer": self.optimizer.state_dict(),
             "batch_rng": self.batch_rng.get_state(),
             "latent_rng": self.latent_rng.get_state(),
+            "latent_rng_by_rank": self._gather_latent_states(),
             "versions": {"liphys": liphys.__version__, "torch": torch.__version__},
         }
 
@@ -211,13 +220,34 @@ class StageATrainer:
         self.model.load_state_dict(ck["model"])
         self.optimizer.load_state_dict(ck["optimizer"])
         self.step = int(ck["step"])
+        self._saved_at = self.step
         self.batch_rng.set_state(ck["batch_rng"])
-        self.latent_rng.set_state(ck["latent_rng"])
+        by_rank = ck.get("latent_rng_by_rank") or [ck["latent_rng"]]
+        if len(by_rank) != self.world:
+            raise ConfigError(
+                f"the checkpoint was written by {len(by_rank)} processes, this run has "
+                f"{self.world}; resume with the same number of processes"
+            )
+        self.latent_rng.set_state(by_rank[self.rank])
+
+    def _gather_latent_states(self) -> list:
+        """Every rank's latent generator state (each rank draws its own noise)."""
+        mine = self.latent_rng.get_state()
+        if self.world == 1:
+            return [mine]
+        import torch.distributed as dist
+
+        out = [None] * self.world
+        dist.all_gather_object(out, mine)
+        return out
 
     def save(self) -> Path | None:
+        """Checkpoint now; every rank must call it (they share their RNG states)."""
+        state = self.state()
+        self._saved_at = self.step
         if self.rank != 0:
             return None
-        path = save_checkpoint(self.run / "checkpoints" / f"step_{self.step:07d}.pt", self.state())
+        path = save_checkpoint(self.run / "checkpoints" / f"step_{self.step:07d}.pt", state)
         for old in checkpoints(self.run)[:-KEEP_CHECKPOINTS]:
             old.unlink()
         return path
@@ -239,7 +269,7 @@ class StageATrainer:
         terms = self.net(samples, self.latent_rng)
         total = terms["total"]
         values = {k: float(v.detach()) for k, v in terms.items()}
-        if not math.isfinite(values["total"]):
+        if not self._all_finite(values["total"]):
             self._stop(f"the loss is not finite ({_fmt(values)})", samples)
         self.optimizer.zero_grad(set_to_none=True)
         total.backward()
@@ -256,6 +286,17 @@ class StageATrainer:
             "seconds": time.perf_counter() - t0,
             **values,
         }
+
+    def _all_finite(self, value: float) -> bool:
+        """Whether the loss is finite on every rank (all ranks stop together)."""
+        ok = math.isfinite(value)
+        if self.world == 1:
+            return ok
+        import torch.distributed as dist
+
+        flag = torch.tensor([1.0 if ok else 0.0], device=self.device)
+        dist.all_reduce(flag, op=dist.ReduceOp.MIN)
+        return bool(flag.item() > 0)
 
     def _stop(self, what: str, samples: list[dict]) -> None:
         last = latest_checkpoint(self.run)
@@ -282,7 +323,7 @@ class StageATrainer:
             disable=not progress or self.rank != 0,
             dynamic_ncols=True,
         )
-        with open(log, "a", newline="") as fh:
+        with open(log if self.rank == 0 else os.devnull, "a", newline="") as fh:
             writer = csv.DictWriter(fh, fieldnames=LOG_FIELDS, extrasaction="ignore")
             if new_log and self.rank == 0:
                 writer.writeheader()
@@ -299,7 +340,7 @@ class StageATrainer:
                         self.save()
             finally:
                 bar.close()
-        if latest_checkpoint(self.run) is None or self.step % sizes.checkpoint_every:
+        if self._saved_at != self.step:  # the same decision on every rank
             self.save()
         return latest_checkpoint(self.run)
 
@@ -348,15 +389,17 @@ def train_simulator(
             f"{run} already holds a run; resume it (liphys train simulator --resume {run}) "
             "or choose another --out"
         )
-    _, world = _dist()
+    rank, world = _dist()
     if world > 1:  # every rank has looked before rank 0 writes
         import torch.distributed as dist
 
         dist.barrier()
-    trainer = StageATrainer(run, config)
-    if trainer.rank == 0:
+    if rank == 0:
         run.mkdir(parents=True, exist_ok=True)
         write_json_atomic(run / "config.json", _run_info(config))
+    if world > 1:  # the folder exists before any rank trains
+        dist.barrier()
+    trainer = StageATrainer(run, config)
     return trainer.fit(progress, until)
 
 
@@ -365,7 +408,12 @@ def _truncate_log(log: Path, step: int) -> None:
     if not log.exists():
         return
     lines = log.read_text().splitlines(keepends=True)
-    keep = lines[:1] + [ln for ln in lines[1:] if int(ln.split(",", 1)[0]) <= step]
+
+    def kept(line: str) -> bool:  # a row torn by a kill does not parse: drop it
+        head = line.split(",", 1)[0]
+        return head.isdigit() and int(head) <= step and line.endswith("\n")
+
+    keep = lines[:1] + [ln for ln in lines[1:] if kept(ln)]
     if len(keep) != len(lines):
         tmp = log.with_name(f".{log.name}.tmp")
         tmp.write_text("".join(keep))
