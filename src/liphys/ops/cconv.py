@@ -208,12 +208,17 @@ class ContinuousConv(nn.Module):
         one: a network computes it once instead of once per layer. Differentiable with
         respect to both point sets."""
         nb = neighbors if neighbors is not None else self.neighbors(inp_positions, out_positions)
-        q, j = nb.query_index, nb.point_index
-        rel = inp_positions[j] - out_positions[q]  # neighbour minus query, [M, 3]
+        q, j, rel = self._relative(inp_positions, out_positions, nb.query_index, nb.point_index)
+        return self._pair_geometry(q, j, rel, out_positions.shape[0])
+
+    def _relative(self, inp_positions, out_positions, q, j):
+        """The pairs (q, j) with their relative positions (neighbour minus query,
+        ``[M, 3]``), without coordinate-equal pairs when ``ignore_query_points``."""
+        rel = inp_positions[j] - out_positions[q]
         if self.ignore_query_points:
             keep = ~(rel.detach() == 0).all(1)
             q, j, rel = q[keep], j[keep], rel[keep]
-        return self._pair_geometry(q, j, rel, out_positions.shape[0])
+        return q, j, rel
 
     def forward(
         self,
@@ -234,15 +239,11 @@ class ContinuousConv(nn.Module):
                 f"{self.weight.shape[3]}"
             )
         n_out = out_positions.shape[0]
+        nb = neighbors
+        if nb is None and (geometry is None or self.backend == "open3d"):
+            nb = self.neighbors(inp_positions, out_positions)
         if self.backend == "open3d":
-            nb = (
-                neighbors if neighbors is not None else self.neighbors(inp_positions, out_positions)
-            )
-            q, j = nb.query_index, nb.point_index
-            rel = inp_positions[j] - out_positions[q]
-            if self.ignore_query_points:
-                keep = ~(rel.detach() == 0).all(1)
-                q, j, rel = q[keep], j[keep], rel[keep]
+            q, j, rel = self._relative(inp_positions, out_positions, nb.query_index, nb.point_index)
             return self._forward_open3d(features, inp_positions, out_positions, q, j, rel)
         if geometry is not None:
             if geometry.key != self.geometry_key() or geometry.n_out != n_out:
@@ -253,20 +254,13 @@ class ContinuousConv(nn.Module):
             return self._contract_blocks(features, geometry)
         tensors = (features, inp_positions, out_positions, self.weight)
         if torch.is_grad_enabled() and any(t.requires_grad for t in tensors):
-            return self._contract(features, self.geometry(inp_positions, out_positions, neighbors))
+            return self._contract(features, self.geometry(inp_positions, out_positions, nb))
         # Without autograd, blocks of queries keep the per-pair temporaries bounded.
-        nb = neighbors if neighbors is not None else self.neighbors(inp_positions, out_positions)
         q, j = nb.query_index, nb.point_index
-        splits = _splits(q, n_out)
         out = features.new_empty(n_out, self.weight.shape[4])
-        for s, e, a, b in _blocks(splits, self.inference_block_pairs):
-            jb = j[a:b]
-            rel = inp_positions[jb] - out_positions[q[a:b]]
-            qb = q[a:b] - s
-            if self.ignore_query_points:
-                keep = ~(rel == 0).all(1)
-                qb, jb, rel = qb[keep], jb[keep], rel[keep]
-            out[s:e] = self._contract(features, self._pair_geometry(qb, jb, rel, e - s))
+        for s, e, a, b in _blocks(_splits(q, n_out), self.inference_block_pairs):
+            qb, jb, rel = self._relative(inp_positions, out_positions, q[a:b], j[a:b])
+            out[s:e] = self._contract(features, self._pair_geometry(qb - s, jb, rel, e - s))
         return out
 
     def _contract_blocks(self, features, geo: PairGeometry) -> torch.Tensor:
