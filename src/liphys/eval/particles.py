@@ -26,6 +26,7 @@ import torch
 from tqdm.auto import tqdm
 
 from liphys.data import ParticleFile, ParticleSequences, assemble_split, write_scene_file
+from liphys.data.files import split_path
 from liphys.errors import ConfigError, DatasetError
 from liphys.eval.metrics import mean_nearest_distance, one_to_one_distance
 from liphys.models import Simulator
@@ -119,7 +120,7 @@ def _batched_rollout(model, items, n_given, n_steps, sample, generator, clamp=Fa
 
 def check_compatible(model: Simulator, seq: dict, source: str) -> None:
     r, mr = float(seq["particle_radius"]), model.config.particle_radius
-    if abs(r - mr) > 1e-6 * mr:
+    if not model.config.fits_radius(r):
         raise DatasetError(
             f"{source} was trained for particle radius {mr:g} m, but scene {seq['scene']} has "
             f"{r:g} m; evaluate on data of the model's radius"
@@ -145,10 +146,8 @@ def evaluate_method(
     n_samples = s.samples if model.probabilistic and sample else 1
     res = MethodResult(name, model.config.kind, source)
     kept: dict[str, np.ndarray] = {}
-    d1 = np.zeros((n_samples, 0))
-    d2 = np.zeros((n_samples, 0))
-    db = np.zeros((n_samples, 0))
-    es = np.zeros((n_samples, 0))
+    # Per scene, one value per sample: d_{t+1}, d_{t+2}, d̄ and the escaped fraction.
+    cols: dict[str, list[np.ndarray]] = {"d1": [], "d2": [], "db": [], "es": []}
     n_scenes = min(s.scenes, len(data))
     rollout_time = rollout_frames = 0
     bar = tqdm(total=n_scenes, desc=f"evaluate {name}", unit="scene", disable=not progress)
@@ -165,10 +164,9 @@ def evaluate_method(
         preds = _batched_rollout(model, wins, 2, 2, sample, gen)
         e1 = np.zeros((n_samples, len(starts)))
         e2 = np.zeros_like(e1)
-        for w, (a, pred) in enumerate(
-            zip([a for a in starts for _ in range(n_samples)], preds, strict=True)
-        ):
-            i, k = w % n_samples, w // n_samples
+        for w, pred in enumerate(preds):
+            k, i = divmod(w, n_samples)
+            a = starts[k]
             e1[i, k] = one_to_one_distance(pred[2], seq["pos"][a + 2])
             e2[i, k] = one_to_one_distance(pred[3], seq["pos"][a + 3])
         t0 = time.perf_counter()
@@ -178,10 +176,8 @@ def evaluate_method(
         true = seq["pos"][s.n_given : s.n_given + steps]
         dbs = np.array([mean_nearest_distance(p[s.n_given :], true) for p in longs])
         esc = np.array([escaped_fraction(p[-1], seq) for p in longs])
-        d1 = np.concatenate([d1, e1.mean(1, keepdims=True)], 1)
-        d2 = np.concatenate([d2, e2.mean(1, keepdims=True)], 1)
-        db = np.concatenate([db, dbs[:, None]], 1)
-        es = np.concatenate([es, esc[:, None]], 1)
+        for key, v in (("d1", e1.mean(1)), ("d2", e2.mean(1)), ("db", dbs), ("es", esc)):
+            cols[key].append(v)
         res.per_scene.append(
             {
                 "scene": seq["scene"],
@@ -196,8 +192,9 @@ def evaluate_method(
         if si < keep_rollouts:
             kept[seq["scene"]] = longs[0].numpy()
         bar.update(1)
-        bar.set_postfix(dbar_mm=f"{1000 * db.mean():.1f}")
+        bar.set_postfix(dbar_mm=f"{1000 * np.mean(cols['db']):.1f}")
     bar.close()
+    d1, d2, db, es = (np.stack(cols[k], 1) for k in ("d1", "d2", "db", "es"))
     res.d1 = (1000 * d1.mean(1)).tolist()
     res.d2 = (1000 * d2.mean(1)).tolist()
     res.dbar = (1000 * db.mean(1)).tolist()
@@ -294,16 +291,6 @@ def write_table(out: Path, rows: list[dict], results: list[MethodResult], settin
     return md
 
 
-def find_test_split(data: Path) -> Path:
-    """The test split of a dataset folder, or the split file given."""
-    p = Path(data)
-    if p.is_dir():
-        p = p / "test.h5"
-    if not p.is_file():
-        raise DatasetError(f"{p}: no such split file; give a particle dataset folder with test.h5")
-    return p
-
-
 def evaluate_particles(
     methods: list[tuple],
     data: Path,
@@ -318,7 +305,7 @@ def evaluate_particles(
     Returns the rows and the Markdown table."""
     if not methods:
         raise ConfigError("nothing to evaluate: give at least one run")
-    split = find_test_split(data)
+    split = split_path(data, "test")
     seqs = ParticleSequences(split)
     results, rows, stems = [], [], set()
     for name, source, model, sample, *rest in methods:
@@ -397,9 +384,10 @@ def evaluate_runs(
                 raise ConfigError(f"{k} must be at least 1, got {v}")
             setattr(settings, k, v)
     if constant_velocity:
-        seq = ParticleSequences(find_test_split(data))[0]
+        with ParticleFile(split_path(data, "test")) as pf:
+            attrs = pf.attrs(pf.scenes[0])
         cfg = SimulatorConfig(
-            kind="constant_velocity", particle_radius=seq["particle_radius"], dt=seq["dt"]
+            kind="constant_velocity", particle_radius=attrs["particle_radius"], dt=attrs["dt"]
         )
         methods.insert(
             0,

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import shutil
 import time
 from dataclasses import asdict, dataclass, field
@@ -24,6 +23,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from liphys import __version__
+from liphys.data.files import write_json_atomic
 from liphys.data.h5 import FORMAT_NAME, SceneRecord, assemble_split, write_scene_file
 from liphys.errors import DatasetError
 from liphys.presets import GeneratePreset
@@ -84,12 +84,6 @@ def _recipe_hash(
         for s in specs[split]:
             h.update(s.to_json().encode())
     return h.hexdigest()[:16]
-
-
-def _write_json(path: Path, obj) -> None:
-    tmp = path.with_name(path.name + ".partial")
-    tmp.write_text(json.dumps(obj, indent=2, sort_keys=True))
-    os.replace(tmp, path)
 
 
 def _claim_folder(out: Path, manifest: dict) -> dict | None:
@@ -213,7 +207,7 @@ def generate(
     }
     runner = SolverRunner(settings, cache_dir=cache_dir, workers=workers)  # validates first
     _claim_folder(out, manifest)
-    _write_json(out / MANIFEST, manifest)
+    write_json_atomic(out / MANIFEST, manifest)
     summary = GenerationSummary(out=out, kind=kind)
     t0 = time.perf_counter()
 
@@ -295,6 +289,6 @@ def generate(
     shutil.rmtree(out / ".scenes", ignore_errors=True)
     manifest["splits"] = summary.splits
     manifest["status"] = "complete"
-    _write_json(out / MANIFEST, manifest)
+    write_json_atomic(out / MANIFEST, manifest)
     summary.wall_s = time.perf_counter() - t0
     return summary

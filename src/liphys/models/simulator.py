@@ -23,6 +23,7 @@ deterministic and the probabilistic models share the loop.
 
 from __future__ import annotations
 
+import abc
 from dataclasses import asdict, dataclass, field
 
 import torch
@@ -85,6 +86,10 @@ class SimulatorConfig:
     def radius(self) -> float:
         return self.radius_scale * self.particle_radius
 
+    def fits_radius(self, r: float) -> bool:
+        """Whether data of particle radius ``r`` (m) is what the model was built for."""
+        return abs(float(r) - self.particle_radius) <= 1e-6 * self.particle_radius
+
     def to_dict(self) -> dict:
         return asdict(self)
 
@@ -112,7 +117,7 @@ def _stack_frames(samples: list[dict], key: str, device) -> torch.Tensor:
     return torch.cat([s[key] for s in samples], 1).float().to(device)
 
 
-class Simulator(nn.Module):
+class Simulator(nn.Module, abc.ABC):
     """The interface of every particle simulator; see the module docstring."""
 
     def __init__(self, config: SimulatorConfig):
@@ -133,11 +138,11 @@ class Simulator(nn.Module):
         """Read the given frames ``pos, vel [k, N, 3]``; nothing to read by default."""
         return RolloutState(batch)
 
+    @abc.abstractmethod
     def advance(
         self, state: RolloutState, pos: torch.Tensor, vel: torch.Tensor, sample: bool = True
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """The next ``pos, vel [N, 3]`` from the current ones."""
-        raise NotImplementedError
 
     # -- rollouts ---------------------------------------------------------------
     @torch.no_grad()
@@ -179,17 +184,17 @@ class Simulator(nn.Module):
     def forward(self, samples: list[dict], generator=None) -> dict[str, torch.Tensor]:
         return self.loss(samples, generator)
 
+    @abc.abstractmethod
     def loss(self, samples: list[dict], generator=None) -> dict[str, torch.Tensor]:
         """Loss terms on windows (``pos_in, vel_in [k, N, 3]``, ``pos_out [m, N, 3]``):
         ``total``, ``position`` and, for latent models, ``kl``. Latent samples come
         from ``generator`` (a ``torch.Generator``; default: torch's own)."""
-        raise NotImplementedError
 
     def _window(self, samples: list[dict]):
         cfg = self.config
         for s in samples:
             r = float(s["particle_radius"])
-            if abs(r - cfg.particle_radius) > 1e-6 * cfg.particle_radius:
+            if not cfg.fits_radius(r):
                 raise ConfigError(
                     f"scene {s.get('scene', '?')} has particle radius {r:g} m but the model "
                     f"was built for {cfg.particle_radius:g} m; train a model for this radius "

@@ -70,10 +70,3 @@ def read_run_config(run: Path) -> dict:
     if not p.is_file():
         raise DatasetError(f"{run}: not a run folder (no config.json)")
     return json.loads(p.read_text())
-
-
-def write_json_atomic(path: Path, obj) -> None:
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(obj, indent=2, sort_keys=True) + "\n")
-    os.replace(tmp, path)

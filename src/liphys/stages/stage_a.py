@@ -31,6 +31,7 @@ from tqdm.auto import tqdm
 
 import liphys
 from liphys.data import ParticleWindows
+from liphys.data.files import split_path, write_json_atomic
 from liphys.errors import ConfigError, DatasetError, LiphysError
 from liphys.models import Simulator, SimulatorConfig, build_simulator
 from liphys.presets import SimulatorPreset, get_simulator_preset
@@ -40,7 +41,6 @@ from liphys.stages.checkpoint import (
     load_checkpoint,
     read_run_config,
     save_checkpoint,
-    write_json_atomic,
 )
 
 LOG_FIELDS = ("step", "total", "position", "kl", "lr", "windows", "particles", "seconds")
@@ -87,15 +87,7 @@ class TrainConfig:
 def _split_paths(data) -> tuple[str, ...]:
     """The training split files of a dataset folder (``train.h5``) or files given."""
     items = [data] if isinstance(data, (str, os.PathLike)) else list(data)
-    out = []
-    for item in items:
-        p = Path(item)
-        if p.is_dir():
-            p = p / "train.h5"
-        if not p.is_file():
-            raise DatasetError(f"{p}: no such split file; give a dataset folder with train.h5")
-        out.append(str(p.resolve()))
-    return tuple(out)
+    return tuple(str(split_path(item, "train").resolve()) for item in items)
 
 
 def _dataset_radius(ds: ParticleWindows) -> float:
@@ -167,7 +159,7 @@ class StageATrainer:
             )
         self.data = ParticleWindows(config.data, k=config.window_in, m=config.window_out)
         r = _dataset_radius(self.data)
-        if abs(r - config.model.particle_radius) > 1e-6 * r:
+        if not config.model.fits_radius(r):
             raise DatasetError(
                 f"{config.data[0]}: particle radius {r:g} m, but the model was built for "
                 f"{config.model.particle_radius:g} m; train on data of that radius or start "
