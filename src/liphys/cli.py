@@ -90,6 +90,8 @@ def _sensitivity(args) -> int:
 
 
 def _show(args) -> int:
+    if (Path(args.path) / "transforms.json").is_file():
+        return _show_video(args)
     from liphys.viz import load_scenes, show_animation, show_picture
 
     recs = load_scenes(args.path, split=args.split, scenes=args.scene or None, limit=args.limit)
@@ -205,6 +207,147 @@ def _evaluate(args) -> int:
     return 0
 
 
+def _visual_preset(args):
+    from liphys.presets import get_visual_preset
+
+    return get_visual_preset(
+        args.preset,
+        n_frames=getattr(args, "frames", None),
+        n_views=getattr(args, "views", None),
+        width=getattr(args, "size", None),
+        height=getattr(args, "size", None),
+        spp=getattr(args, "spp", None),
+    )
+
+
+def _generate_video(args) -> int:
+    from liphys.render.video import generate_video, truth_path
+
+    video = generate_video(
+        args.data,
+        args.out,
+        _visual_preset(args),
+        scene=args.scene,
+        split=args.split,
+        material=args.material,
+        variant=args.variant,
+        workers=args.workers,
+        seed=args.seed,
+        progress=not args.quiet,
+    )
+    n = sum(len(f) for f in video.frames)
+    print(
+        f"wrote {args.out}: {video.n_frames} frames x {len(video.frames[0])} views "
+        f"({n} images, {video.size[0]}x{video.size[1]}); true particles in "
+        f"{truth_path(args.out)}"
+    )
+    return 0
+
+
+def _train_renderer(args) -> int:
+    from liphys.stages.renderer import make_renderer_config, train_renderer
+
+    if args.resume is not None:
+        metrics = train_renderer(args.resume, None, progress=not args.quiet)
+        run = args.resume
+    else:
+        if not args.videos or args.out is None:
+            raise ConfigError("give VIDEO... and --out RUN (or --resume RUN)")
+        preset = _visual_preset(args)
+        cfg = make_renderer_config(
+            args.videos,
+            preset,
+            args.preset,
+            particles=args.particles,
+            iterations=args.iterations,
+            frames=args.frame,
+            holdout_views=args.holdout_views,
+            lr=args.lr,
+            seed=args.seed,
+            device=args.device,
+            init=args.init,
+            query=args.query,
+        )
+        metrics = train_renderer(
+            args.out,
+            cfg,
+            rays_per_batch=preset.rays_per_batch,
+            checkpoint_every=preset.renderer_checkpoint_every,
+            progress=not args.quiet,
+        )
+        run = args.out
+    which = "held-out" if metrics["heldout"] else "training"
+    print(f"wrote {run}: PSNR {metrics['psnr']:.2f} dB on {metrics['views']} {which} views")
+    return 0
+
+
+def _estimate_initial(args) -> int:
+    from liphys.data.video import VideoFolder
+    from liphys.render.video import truth_path
+    from liphys.stages.initial_state import estimate_initial, write_estimate
+
+    video = VideoFolder(args.video)
+    out = args.out or Path(args.video).with_name(Path(args.video).name + ".initial")
+    est = estimate_initial(
+        video,
+        _visual_preset(args),
+        frame=args.frame,
+        sampling=args.sampling,
+        seed=args.seed,
+        progress=not args.quiet,
+    )
+    truth = args.truth
+    if truth is None and truth_path(args.video).is_file():
+        truth = truth_path(args.video)
+    report = write_estimate(est, video, out, truth=truth)
+    s = report["estimate"]
+    print(
+        f"wrote {out}: {s['n_particles']} particles in {s['occupied_voxels']} voxels "
+        f"({s['volume_m3']:.4f} m^3), {s['seconds']:.1f} s"
+    )
+    if "comparison" in report:
+        c = report["comparison"]
+        print(
+            f"against {truth}: volume IoU {c['iou']:.3f}, estimated-to-true "
+            f"{c['est_to_true_mm']:.1f} mm, true-to-estimated {c['true_to_est_mm']:.1f} mm"
+        )
+    return 0
+
+
+def _show_video(args) -> int:
+    import torch
+
+    from liphys.data.video import VideoFolder
+    from liphys.render.video import truth_path
+    from liphys.stages.renderer import FrameRays, load_renderer, read_particles, render_view
+    from liphys.viz import show_video
+
+    video = VideoFolder(args.path)
+    particles = None
+    label = "particles"
+    if args.particles is not None:
+        particles = read_particles(args.particles)
+        label = Path(args.particles).name
+    elif truth_path(args.path).is_file():
+        particles = read_particles(truth_path(args.path))
+        label = "true particles"
+    if particles is not None:
+        particles = particles[min(args.frame, len(particles) - 1)]
+    renders = None
+    if args.renderer is not None:
+        if particles is None:
+            raise ConfigError("a renderer needs particles: pass --particles P.h5")
+        model = load_renderer(args.renderer)
+        fr = FrameRays(video, args.frame, "cpu")
+        x = torch.from_numpy(particles).float()
+        bg = torch.from_numpy(video.background)
+        renders = [render_view(model, fr, v, x, bg) for v in range(min(args.views, len(fr.views)))]
+    out = args.out or Path(args.path) / ".." / f"{Path(args.path).name}.png"
+    show_video(video, out, args.frame, args.views, renders, "PhysNeRF", particles, label)
+    print(f"wrote {Path(out).resolve()}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="liphys", description=__doc__)
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -249,6 +392,27 @@ def build_parser() -> argparse.ArgumentParser:
     _add_common(gs)
     gs.set_defaults(func=_sensitivity)
 
+    gv = gsub.add_parser(
+        "video", help="a multi-view video of one scene (splashsurf + Mitsuba), resumable"
+    )
+    gv.add_argument("--data", type=Path, required=True, help="dataset folder or split file")
+    gv.add_argument("--scene", default=None, help="scene name (default: the first)")
+    gv.add_argument("--split", default="test", help="split of a dataset folder (default test)")
+    gv.add_argument("--out", type=Path, required=True, help="video folder to write")
+    gv.add_argument("--preset", default="small", help="tiny | small | paper (default: small)")
+    gv.add_argument("--frames", type=int, default=None, help="override frames")
+    gv.add_argument("--views", type=int, default=None, help="override cameras")
+    gv.add_argument("--size", type=int, default=None, help="override image width and height")
+    gv.add_argument("--spp", type=int, default=None, help="override samples per pixel")
+    gv.add_argument("--material", default="dyed", help="dyed (default) | dielectric")
+    gv.add_argument(
+        "--variant", default="scalar_rgb", help="Mitsuba variant: scalar_rgb | llvm_ad_rgb"
+    )
+    gv.add_argument("--workers", type=int, default=2, help="frames rendered in parallel")
+    gv.add_argument("--seed", type=int, default=0, help="camera rig and sampler seed")
+    gv.add_argument("--quiet", action="store_true")
+    gv.set_defaults(func=_generate_video)
+
     tr = sub.add_parser("train", help="train a model (Stage A: the particle simulator)")
     tsub = tr.add_subparsers(dest="what", required=True)
     ts = tsub.add_parser("simulator", help="Stage A on a particle dataset; resumable")
@@ -278,6 +442,50 @@ def build_parser() -> argparse.ArgumentParser:
     ts.add_argument("--quiet", action="store_true", help="no progress bar")
     ts.set_defaults(func=_train)
 
+    trr = tsub.add_parser(
+        "renderer", help="PhysNeRF on videos with known particles (pretrain or --init fine-tune)"
+    )
+    trr.add_argument("videos", type=Path, nargs="*", help="video folders")
+    trr.add_argument("--out", type=Path, default=None, help="new run folder")
+    trr.add_argument("--resume", type=Path, default=None, help="go on with this run folder")
+    trr.add_argument(
+        "--particles",
+        type=Path,
+        action="append",
+        default=None,
+        help="particle file per video (default: the true particles beside each video)",
+    )
+    trr.add_argument(
+        "--frame", type=int, action="append", default=None, help="frame to use (repeatable)"
+    )
+    trr.add_argument(
+        "--holdout-views", type=int, default=0, help="last views of each frame kept for PSNR"
+    )
+    trr.add_argument("--init", type=Path, default=None, help="start from this renderer run")
+    trr.add_argument("--preset", default="small", help="tiny | small | paper (default: small)")
+    trr.add_argument("--iterations", type=int, default=None)
+    trr.add_argument("--lr", type=float, default=None)
+    trr.add_argument("--seed", type=int, default=0)
+    trr.add_argument("--device", default=None, help="cpu or cuda (default: cuda when present)")
+    trr.add_argument("--query", default="fused", help="ball query: fused (default) | plain")
+    trr.add_argument("--quiet", action="store_true")
+    trr.set_defaults(func=_train_renderer)
+
+    es = sub.add_parser(
+        "estimate-initial", help="the first frame's particles from a video's images"
+    )
+    es.add_argument("video", type=Path, help="video folder")
+    es.add_argument("--out", type=Path, default=None, help="output folder (default VIDEO.initial)")
+    es.add_argument("--preset", default="small", help="tiny | small | paper (default: small)")
+    es.add_argument("--frame", type=int, default=0)
+    es.add_argument("--sampling", default="random", help="random (default) | lattice")
+    es.add_argument(
+        "--truth", type=Path, default=None, help="true particles to compare with (reporting only)"
+    )
+    es.add_argument("--seed", type=int, default=0)
+    es.add_argument("--quiet", action="store_true")
+    es.set_defaults(func=_estimate_initial)
+
     ev = sub.add_parser("evaluate", help="evaluate trained models (Table 2)")
     esub = ev.add_subparsers(dest="what", required=True)
     ep = esub.add_parser("particles", help="particle-space errors on the held-out test scenes")
@@ -306,8 +514,10 @@ def build_parser() -> argparse.ArgumentParser:
     ep.add_argument("--quiet", action="store_true")
     ep.set_defaults(func=_evaluate)
 
-    sh = sub.add_parser("show", help="write a picture (.png) or animation (.gif) of scenes")
-    sh.add_argument("path", type=Path, help="dataset folder or split file")
+    sh = sub.add_parser(
+        "show", help="a picture (.png) or animation (.gif) of scenes, or of a video folder"
+    )
+    sh.add_argument("path", type=Path, help="dataset folder, split file or video folder")
     sh.add_argument("--out", type=Path, default=None, help="output .png or .gif")
     sh.add_argument("--split", default=None, help="split name (file stem), e.g. train")
     sh.add_argument("--scene", action="append", help="scene name (repeatable)")
@@ -320,6 +530,10 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="ground truth (test split) to show under rollouts of liphys evaluate",
     )
+    sh.add_argument("--renderer", type=Path, default=None, help="video: PhysNeRF run to render")
+    sh.add_argument("--particles", type=Path, default=None, help="video: particles to show")
+    sh.add_argument("--frame", type=int, default=0, help="video: frame (default 0)")
+    sh.add_argument("--views", type=int, default=4, help="video: views shown (default 4)")
     sh.set_defaults(func=_show)
 
     pl = sub.add_parser("plot", help="training curves of run folders (log.csv)")

@@ -172,3 +172,102 @@ def get_simulator_preset(name: str, **overrides) -> SimulatorPreset:
     if not p.lr > 0:
         raise ConfigError(f"the learning rate must be positive, got {p.lr}")
     return p
+
+
+@dataclass(frozen=True)
+class VisualPreset:
+    """Sizes of the visual side: ground-truth videos, PhysNeRF and initial-state estimation."""
+
+    width: int
+    """Image width and height, pixels (the paper: 400 x 400)."""
+    height: int
+    n_views: int
+    """Cameras on the upper hemisphere (the paper: 20)."""
+    n_frames: int
+    """Frames of a video (the paper: 60, 50 for inference and 10 for validation)."""
+    spp: int
+    """Mitsuba samples per pixel of the ground-truth images."""
+    fov_deg: float = 40.0
+    """Horizontal field of view of the cameras."""
+    # PhysNeRF
+    nerf_width: int = 256
+    """Hidden width of PhysNeRF's MLPs (NeRF: 256)."""
+    nerf_depth: int = 8
+    """Hidden layers of the density trunk (NeRF: 8, with a skip at the middle)."""
+    n_coarse: int = 64
+    """Coarse samples per ray (the paper: 64)..."""
+    n_fine: int = 128
+    """...and fine samples (the paper: 128)."""
+    n_neighbours: int = 20
+    """Particles of a sample point's encoding (the paper: 20; x1.3 for the coarse network)."""
+    radius_scale: float = 3.0
+    """Encoding radius in particle radii (the paper: 3; x1.3 for the coarse network)."""
+    coarse_scale: float = 1.3
+    renderer_iterations: int = 100_000
+    """Renderer pretraining iterations."""
+    finetune_iterations: int = 100_000
+    """Fine-tuning iterations on a new video's first frame (the paper: 100k)."""
+    rays_per_batch: int = 1024
+    renderer_lr: float = 5e-4
+    renderer_checkpoint_every: int = 5000
+    # initial state
+    grid_cells: int = 128
+    """Voxel cells along the longest side of the scene bounds (initial state)."""
+    grid_iterations: int = 3000
+    """Optimisation steps of the voxel radiance field."""
+    grid_rays: int = 4096
+    """Rays per step of the voxel radiance field."""
+
+
+VISUAL_PRESETS = {
+    "tiny": VisualPreset(
+        16,
+        16,
+        n_views=3,
+        n_frames=3,
+        spp=4,
+        nerf_width=32,
+        nerf_depth=2,
+        n_coarse=16,
+        n_fine=16,
+        renderer_iterations=60,
+        finetune_iterations=20,
+        rays_per_batch=256,
+        renderer_lr=2e-3,
+        renderer_checkpoint_every=30,
+        grid_cells=24,
+        grid_iterations=150,
+        grid_rays=512,
+    ),
+    "small": VisualPreset(
+        96,
+        96,
+        n_views=10,
+        n_frames=60,
+        spp=16,
+        nerf_width=128,
+        nerf_depth=4,
+        n_coarse=32,
+        n_fine=64,
+        renderer_iterations=2000,
+        finetune_iterations=500,
+        rays_per_batch=512,
+        renderer_lr=1e-3,
+        renderer_checkpoint_every=250,
+        grid_cells=64,
+        grid_iterations=600,
+        grid_rays=2048,
+    ),
+    "paper": VisualPreset(400, 400, n_views=20, n_frames=60, spp=64),
+}
+
+
+def get_visual_preset(name: str, **overrides) -> VisualPreset:
+    """A visual preset by name, with fields overridden (``None`` values are ignored)."""
+    p = _resolve(VISUAL_PRESETS, name, overrides)
+    for k in ("width", "height", "n_views", "n_frames", "spp", "n_coarse", "n_neighbours"):
+        if getattr(p, k) < 1:
+            raise ConfigError(f"{k} must be >= 1, got {getattr(p, k)}")
+    if p.n_fine < 0:
+        raise ConfigError(f"n_fine must be >= 0, got {p.n_fine}")
+    return p

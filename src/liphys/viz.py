@@ -238,3 +238,55 @@ def plot_training(runs: list[Path], out: Path, smooth: int = 50) -> Path:
         if ax.lines:
             ax.legend(fontsize=8)
     return _save(fig, out)
+
+
+def show_video(
+    video,
+    out: Path,
+    frame: int = 0,
+    n_views: int = 4,
+    renders: list[np.ndarray] | None = None,
+    render_label: str = "PhysNeRF",
+    particles: np.ndarray | None = None,
+    particles_label: str = "estimated particles",
+) -> Path:
+    """A grid over views of one frame: the video's images, then (when given) the
+    renderer's images of the same views, then particles projected into the views."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from liphys.data.video import VideoFolder
+    from liphys.render.cameras import project
+
+    v = video if isinstance(video, VideoFolder) else VideoFolder(video)
+    views = v.frames[frame][:n_views]
+    gt = v.composite(frame)[: len(views)]
+    rows = [("ground truth", gt)]
+    if renders is not None:
+        rows.append((render_label, renders[: len(views)]))
+    if particles is not None:
+        rows.append((particles_label, None))
+    fig, axes = plt.subplots(
+        len(rows), len(views), figsize=(2.6 * len(views), 2.6 * len(rows)), squeeze=False
+    )
+    for r, (label, imgs) in enumerate(rows):
+        for k, view in enumerate(views):
+            ax = axes[r, k]
+            if imgs is not None:
+                ax.imshow(np.clip(imgs[k], 0, 1))
+            else:
+                ax.imshow(0.35 + 0.65 * np.clip(gt[k], 0, 1))
+                uv, front = project(particles, view.c2w, view.intr)
+                ax.scatter(uv[front, 0] - 0.5, uv[front, 1] - 0.5, s=2, c="crimson", lw=0)
+                ax.set_xlim(-0.5, view.intr.w - 0.5)
+                ax.set_ylim(view.intr.h - 0.5, -0.5)
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if k == 0:
+                ax.set_ylabel(label)
+            if r == 0:
+                ax.set_title(view.path.name, fontsize=8)
+    fig.suptitle(f"{v.path.name}, frame {frame}")
+    return _save(fig, out)

@@ -1,0 +1,230 @@
+"""Multi-view videos: a folder of RGBA PNGs with a NeRF/D-NeRF ``transforms.json``.
+
+Layout written by ``liphys generate video`` (and read from any tool that follows the
+convention, Blender's NeRF exporters included)::
+
+    VIDEO/transforms.json   camera_angle_x, fl_x, fl_y, cx, cy, w, h,
+                            frames[]: file_path, transform_matrix (camera-to-world,
+                            OpenGL axes), time (D-NeRF: 0 at the first frame, 1 at the last)
+    VIDEO/scene.json        what a user knows: particle_radius, bounds [lo, hi],
+                            container, fps, background
+    VIDEO/images/*.png      RGBA, straight alpha
+
+Frames sharing a ``time`` are the views of one instant. Per-frame ``fl_x`` / ``fl_y`` /
+``cx`` / ``cy`` / ``camera_angle_x`` override the global intrinsics. ``file_path`` is
+relative to the folder and may omit ``.png`` (as NeRF's synthetic scenes do).
+Ground-truth particles of synthetic videos are kept outside this folder.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from liphys.data.files import write_json_atomic
+from liphys.errors import DatasetError
+from liphys.render.cameras import Intrinsics, check_rigid, project
+
+TRANSFORMS = "transforms.json"
+SCENE = "scene.json"
+
+
+@dataclass(frozen=True)
+class View:
+    """One image of a video: its file, camera and intrinsics."""
+
+    path: Path
+    c2w: np.ndarray
+    intr: Intrinsics
+
+
+def _read_json(path: Path) -> dict:
+    if not path.is_file():
+        raise DatasetError(f"{path}: missing; a video folder needs {TRANSFORMS} and {SCENE}")
+    try:
+        obj = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise DatasetError(f"{path}: not valid JSON ({e})") from e
+    if not isinstance(obj, dict):
+        raise DatasetError(f"{path}: expected a JSON object at the top level")
+    return obj
+
+
+def _image_size(path: Path) -> tuple[int, int]:
+    from PIL import Image
+
+    with Image.open(path) as im:
+        return im.size  # (w, h)
+
+
+class VideoFolder:
+    """A checked multi-view video. ``frames[t]`` lists the views at the t-th time.
+
+    Every check names the file at fault: missing images, images whose size differs from
+    the intrinsics, camera matrices that are not rigid, frames without ``time``, and
+    instants at which no camera sees the scene bounds.
+    """
+
+    def __init__(self, path):
+        self.path = Path(path)
+        if not self.path.is_dir():
+            raise DatasetError(f"{self.path}: no such video folder")
+        tf_path = self.path / TRANSFORMS
+        tf = _read_json(tf_path)
+        self.scene = _read_json(self.path / SCENE)
+        for key in ("particle_radius", "bounds"):
+            if key not in self.scene:
+                raise DatasetError(f"{self.path / SCENE}: missing {key!r}")
+        self.radius = float(self.scene["particle_radius"])
+        lo, hi = (np.asarray(b, dtype=np.float64) for b in self.scene["bounds"])
+        if lo.shape != (3,) or hi.shape != (3,) or not np.all(hi > lo):
+            raise DatasetError(f"{self.path / SCENE}: bounds must be [[x,y,z], [x,y,z]], lo < hi")
+        self.bounds = (lo, hi)
+        self.fps = float(self.scene.get("fps", 50.0))
+        self.background = np.asarray(self.scene.get("background", [1.0, 1.0, 1.0]), np.float32)
+
+        frames = tf.get("frames")
+        if not isinstance(frames, list) or not frames:
+            raise DatasetError(f"{tf_path}: no frames")
+        by_time: dict[float, list[View]] = {}
+        size = None
+        missing = []
+        for i, fr in enumerate(frames):
+            where = f"{tf_path}: frames[{i}]"
+            if "time" not in fr:
+                raise DatasetError(
+                    f"{where} ({fr.get('file_path', '?')}) has no 'time'; a video needs the "
+                    "D-NeRF 'time' of every image (0 at the first frame, 1 at the last)"
+                )
+            if "file_path" not in fr or "transform_matrix" not in fr:
+                raise DatasetError(f"{where} needs 'file_path' and 'transform_matrix'")
+            img = self.path / fr["file_path"]
+            if img.suffix.lower() != ".png" and not img.is_file():
+                img = img.with_name(img.name + ".png")
+            if not img.is_file():
+                missing.append(str(img))
+                continue
+            c2w = np.asarray(fr["transform_matrix"], dtype=np.float64)
+            why = check_rigid(c2w)
+            if why:
+                raise DatasetError(
+                    f"{where} ({img.name}): transform_matrix {why}; it must be a rigid "
+                    "camera-to-world transform"
+                )
+            if c2w.shape == (3, 4):
+                c2w = np.vstack([c2w, [0, 0, 0, 1]])
+            w, h = _image_size(img)
+            if size is None:
+                size = (w, h)
+            elif (w, h) != size:
+                raise DatasetError(
+                    f"{img}: image is {w}x{h} but earlier images are {size[0]}x{size[1]}; "
+                    "all views must have one size"
+                )
+            intr = self._intrinsics({**tf, **fr}, w, h, where)
+            by_time.setdefault(float(fr["time"]), []).append(View(img, c2w, intr))
+        if missing:
+            more = f" and {len(missing) - 3} more" if len(missing) > 3 else ""
+            raise DatasetError(
+                f"{tf_path}: {len(missing)} image(s) missing: {', '.join(missing[:3])}{more}"
+            )
+        self.times = sorted(by_time)
+        self.frames = [by_time[t] for t in self.times]
+        self.size = size
+        centre = 0.5 * (lo + hi)
+        for t, views in zip(self.times, self.frames, strict=True):
+            if not any(self._sees(v, centre) for v in views):
+                raise DatasetError(
+                    f"{tf_path}: no camera at time {t} looks at the scene bounds' centre "
+                    f"{centre.round(3).tolist()} (first image {views[0].path.name}); check the "
+                    "camera matrices (OpenGL axes: the camera looks down -z) and scene.json"
+                )
+
+    @staticmethod
+    def _intrinsics(d: dict, w: int, h: int, where: str) -> Intrinsics:
+        if "fl_x" in d:
+            fx = float(d["fl_x"])
+            fy = float(d.get("fl_y", fx))
+        elif "camera_angle_x" in d:
+            fx = 0.5 * w / math.tan(0.5 * float(d["camera_angle_x"]))
+            fy = (
+                0.5 * h / math.tan(0.5 * float(d["camera_angle_y"]))
+                if "camera_angle_y" in d
+                else fx
+            )
+        else:
+            raise DatasetError(f"{where}: no intrinsics (camera_angle_x or fl_x)")
+        for k in ("w", "h"):
+            if k in d and int(d[k]) != (w if k == "w" else h):
+                raise DatasetError(
+                    f"{where}: {k} = {d[k]} in the file but the image is {w}x{h}; resize the "
+                    "images or fix w/h"
+                )
+        return Intrinsics(fx, fy, float(d.get("cx", 0.5 * w)), float(d.get("cy", 0.5 * h)), w, h)
+
+    @staticmethod
+    def _sees(v: View, point: np.ndarray) -> bool:
+        uv, front = project(point[None], v.c2w, v.intr)
+        u, vv = uv[0]
+        return bool(front[0]) and 0 <= u <= v.intr.w and 0 <= vv <= v.intr.h
+
+    @property
+    def n_frames(self) -> int:
+        return len(self.frames)
+
+    def images(self, t: int) -> np.ndarray:
+        """RGBA ``[V, h, w, 4]`` float32 in [0, 1] of frame ``t`` (alpha 1 when absent)."""
+        import imageio.v3 as iio
+
+        out = []
+        for v in self.frames[t]:
+            im = np.asarray(iio.imread(v.path), dtype=np.float32)
+            if im.dtype == np.uint16 or im.max() > 255.5:
+                im = im / 65535.0
+            else:
+                im = im / 255.0
+            if im.ndim == 2:
+                im = np.repeat(im[..., None], 3, -1)
+            if im.shape[-1] == 3:
+                im = np.concatenate([im, np.ones_like(im[..., :1])], -1)
+            out.append(im[..., :4])
+        arr = np.stack(out)
+        if not np.any(arr[..., 3] > 0.5):
+            raise DatasetError(
+                f"{self.frames[t][0].path.parent}: no view of frame {t} shows the fluid (every "
+                f"pixel of {', '.join(v.path.name for v in self.frames[t][:3])}... is transparent)"
+            )
+        return arr
+
+    def composite(self, t: int) -> np.ndarray:
+        """RGB ``[V, h, w, 3]`` of frame ``t`` over the video's plain background."""
+        im = self.images(t)
+        return im[..., :3] * im[..., 3:] + self.background * (1.0 - im[..., 3:])
+
+
+def write_video_metadata(
+    folder: Path,
+    intr: Intrinsics,
+    views: list[tuple[str, np.ndarray, float]],
+    scene: dict,
+) -> None:
+    """Write ``transforms.json`` (``views``: ``(file_path, c2w, time)``) and ``scene.json``."""
+    tf = {
+        "camera_angle_x": intr.camera_angle_x,
+        "fl_x": intr.fl_x,
+        "fl_y": intr.fl_y,
+        "cx": intr.cx,
+        "cy": intr.cy,
+        "w": intr.w,
+        "h": intr.h,
+        "frames": [
+            {"file_path": p, "transform_matrix": np.asarray(m).tolist(), "time": float(t)}
+            for p, m, t in views
+        ],
+    }
+    write_json_atomic(folder / SCENE, scene)
+    write_json_atomic(folder / TRANSFORMS, tf)

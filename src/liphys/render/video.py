@@ -1,0 +1,205 @@
+"""``liphys generate video``: a multi-view ground-truth video of one simulated scene.
+
+Each frame's particles become a splashsurf surface, rendered by Mitsuba from a fixed
+rig of cameras on the upper hemisphere. Frames render in parallel (one process each),
+images are written atomically and a rerun skips frames already on disk.
+``transforms.json`` is written last, so a folder without it is unfinished. The frames'
+true particles go to ``truth_path(video)``, a standard particle split file beside the
+folder, never inside it.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import multiprocessing as mp
+import os
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from liphys.data.files import split_path
+from liphys.data.h5 import ParticleFile, SceneRecord, write_scene_file
+from liphys.data.video import VideoFolder, write_video_metadata
+from liphys.errors import ConfigError
+from liphys.presets import VisualPreset
+from liphys.render.cameras import Intrinsics, hemisphere_rig
+from liphys.render.pbr import MATERIALS, VARIANTS, reconstruct_surface, render_views
+
+
+def truth_path(video) -> Path:
+    """Where a synthetic video's true particles live: ``VIDEO.particles.h5`` beside it."""
+    v = Path(video)
+    return v.with_name(v.name + ".particles.h5")
+
+
+def image_name(t: int, view: int) -> str:
+    return f"images/f{t:03d}_v{view:02d}.png"
+
+
+@dataclass(frozen=True)
+class VideoJob:
+    t: int
+    positions: np.ndarray
+    radius: float
+    cameras: list
+    intr: Intrinsics
+    spp: int
+    material: str
+    variant: str
+    seed: int
+    folder: Path
+
+
+def scene_bounds(positions: np.ndarray, radius: float, container) -> tuple[np.ndarray, np.ndarray]:
+    """The fluid's box over all frames, padded by 4 r, inside the container."""
+    lo = positions.reshape(-1, 3).min(0) - 4 * radius
+    hi = positions.reshape(-1, 3).max(0) + 4 * radius
+    return np.maximum(lo, container.lo), np.minimum(hi, container.hi)
+
+
+def rig_for(bounds, preset: VisualPreset, seed: int) -> tuple[list[np.ndarray], Intrinsics]:
+    """Cameras around ``bounds`` whose field of view holds its bounding sphere."""
+    lo, hi = bounds
+    centre = 0.5 * (lo + hi)
+    r = 0.5 * float(np.linalg.norm(hi - lo))
+    distance = 1.05 * r / math.sin(0.5 * math.radians(preset.fov_deg))
+    intr = Intrinsics.from_fov(preset.fov_deg, preset.width, preset.height)
+    return hemisphere_rig(preset.n_views, centre, distance, seed=seed), intr
+
+
+def _init_worker(variant: str) -> None:
+    os.environ["OMP_NUM_THREADS"] = "1"
+    from liphys.render.pbr import set_variant
+
+    set_variant(variant, threads=1)
+
+
+def _save_png(path: Path, img: np.ndarray) -> None:
+    import imageio.v3 as iio
+
+    tmp = path.with_name(path.stem + ".partial.png")
+    iio.imwrite(tmp, (np.clip(img, 0, 1) * 255 + 0.5).astype(np.uint8))
+    os.replace(tmp, path)
+
+
+def render_frame(job: VideoJob) -> int:
+    """Reconstruct and render one frame's views; returns the frame index."""
+    v, f, n = reconstruct_surface(job.positions, job.radius)
+    images = render_views(
+        v,
+        f,
+        n,
+        job.cameras,
+        job.intr,
+        job.spp,
+        job.material,
+        job.seed * 100_003 + job.t,
+        job.variant,
+    )
+    for k, img in enumerate(images):
+        _save_png(job.folder / image_name(job.t, k), img)
+    return job.t
+
+
+def generate_video(
+    data,
+    out,
+    preset: VisualPreset,
+    scene: str | None = None,
+    split: str = "test",
+    material: str = "dyed",
+    variant: str = "scalar_rgb",
+    workers: int = 2,
+    seed: int = 0,
+    progress: bool = True,
+) -> VideoFolder:
+    """Render ``preset.n_frames`` frames of one scene into the video folder ``out``."""
+    if material not in MATERIALS:
+        raise ConfigError(f"unknown material {material!r}; choose {', '.join(MATERIALS)}")
+    if variant not in VARIANTS:
+        raise ConfigError(f"unknown Mitsuba variant {variant!r}; choose {', '.join(VARIANTS)}")
+    from liphys.scenes.containers import make_container
+
+    path = split_path(data, split) if Path(data).is_dir() else Path(data)
+    with ParticleFile(path) as pf:
+        if not pf.scenes:
+            raise ConfigError(f"{path}: holds no scenes")
+        name = scene or pf.scenes[0]
+        rec = pf.read(name)
+    n_frames = min(preset.n_frames, rec.n_frames)
+    radius = float(rec.attrs["particle_radius"])
+    pos = rec.positions[:n_frames]
+    container = make_container(rec.attrs["container"])
+    bounds = scene_bounds(pos, radius, container)
+    cameras, intr = rig_for(bounds, preset, seed)
+
+    out = Path(out)
+    (out / "images").mkdir(parents=True, exist_ok=True)
+    jobs = [
+        VideoJob(t, pos[t], radius, cameras, intr, preset.spp, material, variant, seed, out)
+        for t in range(n_frames)
+        if not all((out / image_name(t, k)).is_file() for k in range(preset.n_views))
+    ]
+    bar = tqdm(
+        total=n_frames,
+        initial=n_frames - len(jobs),
+        desc="render",
+        unit="frame",
+        disable=not progress,
+    )
+    if workers <= 1:
+        from liphys.render.pbr import set_variant
+
+        set_variant(variant)
+        for job in jobs:
+            render_frame(job)
+            bar.update()
+    else:
+        ctx = mp.get_context("spawn")
+        with ProcessPoolExecutor(workers, ctx, initializer=_init_worker, initargs=(variant,)) as ex:
+            for _ in ex.map(render_frame, jobs):
+                bar.update()
+    bar.close()
+
+    # Truth first, metadata last: a folder with transforms.json is complete.
+    truth = SceneRecord(
+        name=name,
+        positions=pos,
+        velocities=rec.velocities[:n_frames],
+        frame_times=rec.frame_times[:n_frames],
+        body_index=rec.body_index,
+        viscosity=rec.viscosity,
+        density=rec.density,
+        boundary_positions=rec.boundary_positions,
+        boundary_normals=rec.boundary_normals,
+        attrs={
+            **{
+                k: json.dumps(v) if isinstance(v, (dict, list)) else v for k, v in rec.attrs.items()
+            },
+            "n_frames": n_frames,
+            "source": str(path),
+        },
+    )
+    write_scene_file(truth_path(out), "video", truth)
+    views = [
+        (image_name(t, k), cameras[k], t / max(n_frames - 1, 1))
+        for t in range(n_frames)
+        for k in range(preset.n_views)
+    ]
+    info = {
+        "particle_radius": radius,
+        "bounds": [bounds[0].tolist(), bounds[1].tolist()],
+        "container": rec.attrs["container"],
+        "container_box": [list(container.lo), list(container.hi)],
+        "fps": float(rec.attrs.get("fps", 50.0)),
+        "n_frames": n_frames,
+        "background": [1.0, 1.0, 1.0],
+        "material": material,
+        "source_scene": name,
+    }
+    write_video_metadata(out, intr, views, info)
+    return VideoFolder(out)
