@@ -219,6 +219,8 @@ class PhysNeRF(nn.Module):
         x = (origins[:, None] + t[..., None] * directions[:, None]).reshape(-1, 3)
         o = origins[:, None].expand(r, s, 3).reshape(-1, 3)
         d = directions[:, None].expand(r, s, 3).reshape(-1, 3)
+        if particles.shape[0] == 0:  # no fluid: empty space everywhere
+            return x.new_zeros(r, s), x.new_zeros(r, s, 3)
         rs = c.radius_scale * c.particle_radius * scale
         k = max(1, round(c.n_neighbours * scale))
         index, mask = ball_query(x.detach(), particles, rs, k, query or c.query)

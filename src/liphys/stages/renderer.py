@@ -152,9 +152,11 @@ def _sources(cfg: RendererRunConfig):
     parts = []
     for v, p in zip(videos, cfg.particles, strict=True):
         x = read_particles(p)
-        if x.shape[0] < v.n_frames:
+        need = max(cfg.frames) + 1 if cfg.frames else v.n_frames
+        if x.shape[0] < need:
             raise DatasetError(
-                f"{p}: {x.shape[0]} frames of particles, but video {v.path} has {v.n_frames}"
+                f"{p}: {x.shape[0]} frame(s) of particles, but {need} frames of video {v.path} "
+                "are to be used; pass --frame to choose frames"
             )
         parts.append(x)
     return videos, parts
@@ -178,13 +180,13 @@ class RendererTrainer:
                 f"the renderer is for particle radius {mc.particle_radius}, the videos for "
                 f"{self.videos[0].radius}"
             )
+        torch.manual_seed(cfg.seed)
         self.model = PhysNeRF(mc).to(self.device)
         self.opt = torch.optim.Adam(self.model.parameters(), lr=cfg.lr)
         self.sched = torch.optim.lr_scheduler.LambdaLR(
             self.opt, lambda it: 0.1 ** (it / max(cfg.iterations, 1))
         )
         self.gen = torch.Generator().manual_seed(cfg.seed)
-        torch.manual_seed(cfg.seed)
         self.step = 0
         self.pairs = [
             (i, t)
