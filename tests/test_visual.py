@@ -286,7 +286,7 @@ def _brute_ball(points, particles, radius, k):
     return out
 
 
-@pytest.mark.parametrize("backend", ["fused", "plain"])
+@pytest.mark.parametrize("backend", ["fused", "sort", "plain"])
 def test_ball_query_matches_brute_force(backend):
     g = torch.Generator().manual_seed(0)
     particles = torch.rand(300, 3, generator=g, dtype=torch.float64) * 0.5

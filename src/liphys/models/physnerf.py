@@ -30,7 +30,7 @@ from torch import nn
 from liphys.errors import ConfigError
 from liphys.ops.neighbors import radius_search
 
-QUERY_BACKENDS = ("fused", "plain")
+QUERY_BACKENDS = ("fused", "sort", "plain")
 
 
 @dataclass(frozen=True)
@@ -50,8 +50,8 @@ class PhysNeRFConfig:
     positional encoding (default: the 2 x 4 x 2 m box)."""
     half_extent: float = 2.0
     query: str = "fused"
-    """Ball query: ``fused`` (liphys's cell-list radius search, then the nearest K) or
-    ``plain`` (brute-force distances and top-k in torch: the baseline)."""
+    """Ball query: ``fused`` (liphys's cell-list kernel) or ``plain`` (brute-force
+    distances and top-k in torch: the baseline); see ``ball_query``."""
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -69,9 +69,11 @@ def ball_query(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The ``k`` nearest particles within ``radius`` of each point.
 
-    Returns ``index [Q, k]`` (0 where padded) and ``mask [Q, k]``, nearest first. The
-    ``fused`` backend takes every pair from ``radius_search`` and keeps the nearest ``k``
-    per point with one sort; ``plain`` computes all distances in chunks and uses ``topk``.
+    Returns ``index [Q, k]`` (0 where padded) and ``mask [Q, k]``, nearest first (ties:
+    lower index first). ``fused``: on the CPU, the C++ cell-list kernel of
+    ``liphys.ops`` keeps each point's nearest ``k`` as it visits the cells; elsewhere,
+    ``sort``: every pair from ``radius_search`` (the torch grid on CUDA) and one sort.
+    ``plain`` (the baseline): all distances in chunks, then ``topk``.
     """
     q = points.shape[0]
     dev = points.device
@@ -89,8 +91,17 @@ def ball_query(
             index[s : s + step, :kk] = ik
             mask[s : s + step, :kk] = dk <= radius * radius
         return index, mask
-    if backend != "fused":
+    if backend not in QUERY_BACKENDS:
         raise ConfigError(f"unknown ball query {backend!r}; use {', '.join(QUERY_BACKENDS)}")
+    if backend == "fused" and dev.type == "cpu":
+        from liphys.ops import _fused
+
+        if _fused.available():
+            index, count = _fused.module().knn_radius(
+                pts.contiguous(), par.contiguous(), float(radius), int(k)
+            )
+            return index, torch.arange(k) < count[:, None]
+    # "sort" (and "fused" off the CPU): every pair from the radius search, then one sort.
     nb = radius_search(pts, par, radius, backend="auto")
     if len(nb) == 0:
         return index, mask

@@ -116,42 +116,45 @@ std::vector<torch::Tensor> scatter_cells_backward(
   return {gf, gw};
 }
 
-// Fixed-radius search on a cell list: points sorted by cell (cells of the radius), each
-// query visits the 27 cells around its own. Two parallel passes (count, then fill) give
-// the pairs sorted by query and, within a query, by point index. Distances are decided
-// in the inputs' dtype as (dx*dx + dy*dy) + dz*dz <= T(r*r), like the torch reference.
+// A cell list of points: points sorted by cell (cells of edge h), so that a query can
+// visit the 27 cells around its own. The grid's origin is the corner of the points'
+// and the queries' box, so cell coordinates are never negative.
 template <typename T>
-std::vector<torch::Tensor> radius_search_impl(const torch::Tensor& qt, const torch::Tensor& pt,
-                                              double radius, bool exclude_self) {
-  const int64_t nq = qt.size(0), np_ = pt.size(0);
-  const T* q = qt.data_ptr<T>();
-  const T* p = pt.data_ptr<T>();
-  double lo[3] = {1e300, 1e300, 1e300};
-  for (int64_t i = 0; i < np_; ++i)
-    for (int a = 0; a < 3; ++a) lo[a] = std::min(lo[a], (double)p[i * 3 + a]);
-  for (int64_t i = 0; i < nq; ++i)
-    for (int a = 0; a < 3; ++a) lo[a] = std::min(lo[a], (double)q[i * 3 + a]);
+struct CellList {
   using Cell = std::array<int64_t, 3>;
-  auto cell_of = [&](const T* x) {
-    return Cell{(int64_t)std::floor(((double)x[0] - lo[0]) / radius),
-                (int64_t)std::floor(((double)x[1] - lo[1]) / radius),
-                (int64_t)std::floor(((double)x[2] - lo[2]) / radius)};
-  };
-  std::vector<Cell> pc(np_);
-  std::vector<int64_t> order(np_);
-  for (int64_t i = 0; i < np_; ++i) { pc[i] = cell_of(p + i * 3); order[i] = i; }
-  std::sort(order.begin(), order.end(), [&](int64_t a, int64_t b) {
-    return pc[a] != pc[b] ? pc[a] < pc[b] : a < b;
-  });
+  const T* p;
+  double lo[3] = {1e300, 1e300, 1e300};
+  double h;
   std::vector<Cell> cells;
-  std::vector<int64_t> start;
-  for (int64_t k = 0; k < np_; ++k) {
-    if (k == 0 || pc[order[k]] != cells.back()) { cells.push_back(pc[order[k]]); start.push_back(k); }
+  std::vector<int64_t> start, order;
+
+  CellList(const T* p_, int64_t np_, const T* q, int64_t nq, double h_) : p(p_), h(h_) {
+    for (int64_t i = 0; i < np_; ++i)
+      for (int a = 0; a < 3; ++a) lo[a] = std::min(lo[a], (double)p[i * 3 + a]);
+    for (int64_t i = 0; i < nq; ++i)
+      for (int a = 0; a < 3; ++a) lo[a] = std::min(lo[a], (double)q[i * 3 + a]);
+    std::vector<Cell> pc(np_);
+    order.resize(np_);
+    for (int64_t i = 0; i < np_; ++i) { pc[i] = cell_of(p + i * 3); order[i] = i; }
+    std::sort(order.begin(), order.end(), [&](int64_t a, int64_t b) {
+      return pc[a] != pc[b] ? pc[a] < pc[b] : a < b;
+    });
+    for (int64_t k = 0; k < np_; ++k) {
+      if (k == 0 || pc[order[k]] != cells.back()) { cells.push_back(pc[order[k]]); start.push_back(k); }
+    }
+    start.push_back(np_);
   }
-  start.push_back(np_);
-  const T r2 = (T)(radius * radius);
-  auto visit = [&](int64_t i, auto&& emit) {
-    const T* x = q + i * 3;
+
+  Cell cell_of(const T* x) const {
+    return Cell{(int64_t)std::floor(((double)x[0] - lo[0]) / h),
+                (int64_t)std::floor(((double)x[1] - lo[1]) / h),
+                (int64_t)std::floor(((double)x[2] - lo[2]) / h)};
+  }
+
+  // Calls emit(j, d2) for every point in the 27 cells around x (d2 in T, as the torch
+  // reference computes it: (dx*dx + dy*dy) + dz*dz).
+  template <typename F>
+  void visit(const T* x, F&& emit) const {
     const Cell c = cell_of(x);
     for (int64_t dx = -1; dx <= 1; ++dx)
       for (int64_t dy = -1; dy <= 1; ++dy)
@@ -162,13 +165,27 @@ std::vector<torch::Tensor> radius_search_impl(const torch::Tensor& qt, const tor
           const int64_t ci = it - cells.begin();
           for (int64_t k = start[ci]; k < start[ci + 1]; ++k) {
             const int64_t jj = order[k];
-            if (exclude_self && jj == i) continue;
             const T* y = p + jj * 3;
             const T ex = x[0] - y[0], ey = x[1] - y[1], ez = x[2] - y[2];
-            const T d2 = (ex * ex + ey * ey) + ez * ez;
-            if (d2 <= r2) emit(jj);
+            emit(jj, (ex * ex + ey * ey) + ez * ez);
           }
         }
+  }
+};
+
+// Fixed-radius search: two parallel passes (count, then fill) give the pairs sorted by
+// query and, within a query, by point index.
+template <typename T>
+std::vector<torch::Tensor> radius_search_impl(const torch::Tensor& qt, const torch::Tensor& pt,
+                                              double radius, bool exclude_self) {
+  const int64_t nq = qt.size(0), np_ = pt.size(0);
+  const T* q = qt.data_ptr<T>();
+  const CellList<T> grid(pt.data_ptr<T>(), np_, q, nq, radius);
+  const T r2 = (T)(radius * radius);
+  auto visit = [&](int64_t i, auto&& emit) {
+    grid.visit(q + i * 3, [&](int64_t jj, T d2) {
+      if (d2 <= r2 && !(exclude_self && jj == i)) emit(jj);
+    });
   };
   auto splits = torch::zeros({nq + 1}, torch::kLong);
   int64_t* sp = splits.data_ptr<int64_t>();
@@ -192,6 +209,58 @@ std::vector<torch::Tensor> radius_search_impl(const torch::Tensor& qt, const tor
   return {qi, pj, splits};
 }
 
+// The k nearest points within the radius of each query, nearest first (ties: lower
+// index first), by insertion into a per-query list of k: index [Q, k] (0 where there
+// are fewer) and count [Q].
+template <typename T>
+std::vector<torch::Tensor> knn_radius_impl(const torch::Tensor& qt, const torch::Tensor& pt,
+                                           double radius, int64_t k) {
+  const int64_t nq = qt.size(0), np_ = pt.size(0);
+  const T* q = qt.data_ptr<T>();
+  const CellList<T> grid(pt.data_ptr<T>(), np_, q, nq, radius);
+  const T r2 = (T)(radius * radius);
+  auto index = torch::zeros({nq, k}, torch::kLong);
+  auto count = torch::zeros({nq}, torch::kLong);
+  int64_t* io = index.data_ptr<int64_t>();
+  int64_t* co = count.data_ptr<int64_t>();
+#pragma omp parallel
+  {
+    std::vector<T> bd(k);
+    std::vector<int64_t> bj(k);
+#pragma omp for schedule(dynamic, 256)
+    for (int64_t i = 0; i < nq; ++i) {
+      int64_t n = 0;
+      grid.visit(q + i * 3, [&](int64_t jj, T d2) {
+        if (d2 > r2) return;
+        if (n == k && (d2 > bd[k - 1] || (d2 == bd[k - 1] && jj > bj[k - 1]))) return;
+        int64_t pos = n < k ? n++ : k - 1;
+        while (pos > 0 && (bd[pos - 1] > d2 || (bd[pos - 1] == d2 && bj[pos - 1] > jj))) {
+          bd[pos] = bd[pos - 1];
+          bj[pos] = bj[pos - 1];
+          --pos;
+        }
+        bd[pos] = d2;
+        bj[pos] = jj;
+      });
+      for (int64_t a = 0; a < n; ++a) io[i * k + a] = bj[a];
+      co[i] = n;
+    }
+  }
+  return {index, count};
+}
+
+std::vector<torch::Tensor> knn_radius(torch::Tensor queries, torch::Tensor points, double radius,
+                                      int64_t k) {
+  check(queries, "queries", 2); check(points, "points", 2);
+  TORCH_CHECK(queries.scalar_type() == points.scalar_type(), "queries and points differ in dtype");
+  TORCH_CHECK(k >= 1, "k must be >= 1");
+  std::vector<torch::Tensor> out;
+  AT_DISPATCH_FLOATING_TYPES(points.scalar_type(), "knn_radius", [&] {
+    out = knn_radius_impl<scalar_t>(queries, points, radius, k);
+  });
+  return out;
+}
+
 std::vector<torch::Tensor> radius_search(torch::Tensor queries, torch::Tensor points,
                                          double radius, bool exclude_self) {
   check(queries, "queries", 2); check(points, "points", 2);
@@ -205,6 +274,7 @@ std::vector<torch::Tensor> radius_search(torch::Tensor queries, torch::Tensor po
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("radius_search", &radius_search, "fixed-radius neighbour search (cell list)");
+  m.def("knn_radius", &knn_radius, "the k nearest points within a radius (cell list)");
   m.def("scatter_cells", &scatter_cells, "G[q, cell] += w * f[j] over query rows");
   m.def("scatter_cells_backward", &scatter_cells_backward, "gradients of scatter_cells");
 }

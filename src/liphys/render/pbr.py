@@ -89,7 +89,11 @@ def set_variant(variant: str, threads: int | None = None):
     if variant not in VARIANTS:
         raise ConfigError(f"unknown Mitsuba variant {variant!r}; choose {', '.join(VARIANTS)}")
     if variant.startswith("llvm") and "DRJIT_LIBLLVM_PATH" not in os.environ:
-        for cand in ("/usr/lib/llvm-19/lib/libLLVM.so.1", "/usr/lib/llvm-19/lib/libLLVM-19.so"):
+        for cand in (
+            "/usr/lib/x86_64-linux-gnu/libLLVM-19.so",
+            "/usr/lib/aarch64-linux-gnu/libLLVM-19.so",
+            "/usr/lib/llvm-19/lib/libLLVM.so",
+        ):
             if Path(cand).exists():
                 os.environ["DRJIT_LIBLLVM_PATH"] = cand
                 break
