@@ -19,6 +19,7 @@ bench:
 	$(PY) benchmarks/bench_generate.py
 	$(PY) benchmarks/bench_ops.py
 	$(PY) benchmarks/bench_simulator.py
+	$(PY) benchmarks/bench_render.py
 
 clean:
 	rm -rf runs .pytest_cache .ruff_cache

@@ -18,7 +18,8 @@ LIPHYS_TORCH=${LIPHYS_TORCH:-torch==2.13.0}
 # pysplishsplash's bundled libGLU needs the system GL dispatch library (libglvnd0, libgl1).
 need_apt=()
 # open3d-cpu (the reference CConv the tests compare against) needs libusb-1.0-0.
-for pkg in libglvnd0 libgl1 libusb-1.0-0; do
+# Mitsuba's llvm_ad_rgb variant (liphys generate video --variant llvm_ad_rgb) needs LLVM 19.
+for pkg in libglvnd0 libgl1 libusb-1.0-0 libllvm19; do
     dpkg-query -W -f='${Status}' "$pkg" 2>/dev/null | grep -q "install ok installed" || need_apt+=("$pkg")
 done
 if [ ${#need_apt[@]} -gt 0 ]; then
