@@ -531,3 +531,79 @@ def test_cli_video_renderer_initial_state_and_pictures(tmp_path):
     assert grid.stat().st_size > 10_000
     assert main(["train", "renderer", "--resume", str(run), "--quiet"]) == 0  # already done
     assert main(["estimate-initial", str(tmp_path / "nowhere")]) == 2
+
+
+def test_reads_16_bit_and_grey_alpha_images_and_frame_intrinsics(cuboid_video, tmp_path):
+    import imageio.v3 as iio
+
+    dst = _copy(cuboid_video, tmp_path)
+    ref = VideoFolder(dst).images(0)
+    p16, pla = dst / "images" / "f000_v00.png", dst / "images" / "f000_v01.png"
+    im16 = (ref[0, ..., 0] * 65535 / 3).round().astype(np.uint16)  # dim 16-bit grey
+    iio.imwrite(p16, im16)
+    la = np.stack(
+        [(ref[1, ..., 0] * 255).astype(np.uint8), (ref[1, ..., 3] * 255).astype(np.uint8)], -1
+    )
+    iio.imwrite(pla, la)
+
+    def own_fov(tf):
+        tf["frames"][2]["camera_angle_x"] = 0.5
+
+    _edit(dst, own_fov)
+    v = VideoFolder(dst)
+    im = v.images(0)
+    np.testing.assert_allclose(im[0, ..., 1], im16 / 65535.0, atol=1e-6)
+    assert (im[0, ..., 3] == 1).all()
+    np.testing.assert_allclose(im[1, ..., 3], ref[1, ..., 3], atol=1 / 255)
+    np.testing.assert_array_equal(im[1, ..., 0], im[1, ..., 2])
+    assert v.frames[0][2].intr.fl_x == pytest.approx(16 / math.tan(0.25))
+    assert v.frames[0][3].intr.fl_x == pytest.approx(cuboid_video.frames[0][3].intr.fl_x)
+
+
+def test_ball_query_refuses_bad_input():
+    p = torch.rand(10, 3)
+    for backend in ("fused", "sort", "plain"):
+        with pytest.raises(ConfigError):
+            ball_query(p, p, 0.0, 4, backend)
+        bad = p.clone()
+        bad[3, 1] = float("nan")
+        with pytest.raises(ConfigError):
+            ball_query(p, bad, 0.1, 4, backend)
+        with pytest.raises(ConfigError):
+            ball_query(p[:, :2], p, 0.1, 4, backend)
+
+
+def test_fine_tune_stopped_before_its_first_checkpoint_resumes_from_init(cuboid_video, tmp_path):
+    from liphys.stages import renderer as rmod
+
+    cfg, _ = _renderer_cfg(cuboid_video, tmp_path, iterations=4)
+    rmod.train_renderer(tmp_path / "pre", cfg, 64, 4, progress=False)
+    ft, _ = _renderer_cfg(cuboid_video, tmp_path, iterations=4, init=tmp_path / "pre", frames=[0])
+    rmod.train_renderer(tmp_path / "ft_a", ft, 64, 4, progress=False)
+    orig = rmod.RendererTrainer.train_step
+
+    def stop(self):
+        if self.step == 2:
+            raise KeyboardInterrupt
+        return orig(self)
+
+    rmod.RendererTrainer.train_step = stop
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            rmod.train_renderer(tmp_path / "ft_b", ft, 64, 4, progress=False)
+    finally:
+        rmod.RendererTrainer.train_step = orig
+    assert not list((tmp_path / "ft_b").glob("checkpoints/*.pt"))
+    rmod.train_renderer(tmp_path / "ft_b", None, progress=False)
+    a, b = rmod.load_renderer(tmp_path / "ft_a"), rmod.load_renderer(tmp_path / "ft_b")
+    for va, vb in zip(a.state_dict().values(), b.state_dict().values(), strict=True):
+        assert torch.equal(va, vb)
+
+
+def test_held_out_views_are_never_sampled(cuboid_video):
+    from liphys.stages.renderer import FrameRays
+
+    fr = FrameRays(cuboid_video, 0, "cpu")
+    flat = fr.sample(4000, torch.Generator().manual_seed(0), n_views=4)
+    view = flat // (32 * 32)
+    assert view.max() == 3 and len(torch.unique(view)) == 4

@@ -125,7 +125,7 @@ class VideoFolder:
                     f"{img}: image is {w}x{h} but earlier images are {size[0]}x{size[1]}; "
                     "all views must have one size"
                 )
-            intr = self._intrinsics({**tf, **fr}, w, h, where)
+            intr = self._intrinsics(tf, fr, w, h, where)
             by_time.setdefault(float(fr["time"]), []).append(View(img, c2w, intr))
         if missing:
             more = f" and {len(missing) - 3} more" if len(missing) > 3 else ""
@@ -145,21 +145,26 @@ class VideoFolder:
                 )
 
     @staticmethod
-    def _intrinsics(d: dict, w: int, h: int, where: str) -> Intrinsics:
+    def _intrinsics(tf: dict, fr: dict, w: int, h: int, where: str) -> Intrinsics:
+        """Intrinsics of one image: the frame's own keys override the file's; a frame's
+        ``camera_angle_x`` overrides a global ``fl_x``."""
+        own_fov = "camera_angle_x" in fr and "fl_x" not in fr
+        d = {k: v for k, v in tf.items() if not (own_fov and k in ("fl_x", "fl_y"))}
+        d.update(fr)
         if "fl_x" in d:
             fx = float(d["fl_x"])
             fy = float(d.get("fl_y", fx))
         elif "camera_angle_x" in d:
             fx = 0.5 * w / math.tan(0.5 * float(d["camera_angle_x"]))
             fy = (
-                0.5 * h / math.tan(0.5 * float(d["camera_angle_y"]))
-                if "camera_angle_y" in d
+                0.5 * h / math.tan(0.5 * float(d.get("camera_angle_y", 0.0)))
+                if ("camera_angle_y" in d)
                 else fx
             )
         else:
             raise DatasetError(f"{where}: no intrinsics (camera_angle_x or fl_x)")
-        for k in ("w", "h"):
-            if k in d and int(d[k]) != (w if k == "w" else h):
+        for k, size in (("w", w), ("h", h)):
+            if k in d and int(d[k]) != size:
                 raise DatasetError(
                     f"{where}: {k} = {d[k]} in the file but the image is {w}x{h}; resize the "
                     "images or fix w/h"
@@ -182,16 +187,18 @@ class VideoFolder:
 
         out = []
         for v in self.frames[t]:
-            im = np.asarray(iio.imread(v.path), dtype=np.float32)
-            if im.dtype == np.uint16 or im.max() > 255.5:
-                im = im / 65535.0
-            else:
-                im = im / 255.0
+            raw = np.asarray(iio.imread(v.path))
+            scale = 65535.0 if raw.dtype == np.uint16 else 255.0
+            im = raw.astype(np.float32) / scale
             if im.ndim == 2:
-                im = np.repeat(im[..., None], 3, -1)
+                im = im[..., None]
+            if im.shape[-1] in (1, 2):  # grey, grey + alpha
+                im = np.concatenate([np.repeat(im[..., :1], 3, -1), im[..., 1:]], -1)
             if im.shape[-1] == 3:
                 im = np.concatenate([im, np.ones_like(im[..., :1])], -1)
-            out.append(im[..., :4])
+            if im.ndim != 3 or im.shape[-1] != 4:
+                raise DatasetError(f"{v.path}: {list(raw.shape)} is not a grey, RGB or RGBA image")
+            out.append(im)
         arr = np.stack(out)
         if not np.any(arr[..., 3] > 0.5):
             raise DatasetError(

@@ -28,7 +28,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from liphys.errors import ConfigError
-from liphys.ops.neighbors import radius_search
+from liphys.ops.neighbors import _check, radius_search
 
 QUERY_BACKENDS = ("fused", "sort", "plain")
 
@@ -75,6 +75,7 @@ def ball_query(
     ``sort``: every pair from ``radius_search`` (the torch grid on CUDA) and one sort.
     ``plain`` (the baseline): all distances in chunks, then ``topk``.
     """
+    _check(points, particles, radius)
     q = points.shape[0]
     dev = points.device
     index = torch.zeros(q, k, dtype=torch.long, device=dev)
@@ -86,7 +87,9 @@ def ball_query(
         kk = min(k, par.shape[0])
         step = max(1, 4_000_000 // par.shape[0])
         for s in range(0, q, step):
-            d2 = torch.cdist(pts[s : s + step], par).square()
+            d2 = torch.cdist(
+                pts[s : s + step], par, compute_mode="donot_use_mm_for_euclid_dist"
+            ).square()
             dk, ik = torch.topk(d2, kk, dim=1, largest=False)
             index[s : s + step, :kk] = ik
             mask[s : s + step, :kk] = dk <= radius * radius
@@ -109,7 +112,7 @@ def ball_query(
     d2 = (pts[qi] - par[pj]).square().sum(-1)
     # Sort the pairs by (query, distance): within a query, distances are < radius^2 + 1.
     key = qi.to(torch.float64) * (radius * radius + 1.0) + d2.to(torch.float64)
-    order = torch.argsort(key)
+    order = torch.argsort(key, stable=True)  # pairs come sorted by point: ties keep it
     qi, pj = qi[order], pj[order]
     rank = torch.arange(len(qi), device=dev) - nb.row_splits[qi]
     keep = rank < k

@@ -254,6 +254,8 @@ std::vector<torch::Tensor> knn_radius(torch::Tensor queries, torch::Tensor point
   check(queries, "queries", 2); check(points, "points", 2);
   TORCH_CHECK(queries.scalar_type() == points.scalar_type(), "queries and points differ in dtype");
   TORCH_CHECK(k >= 1, "k must be >= 1");
+  TORCH_CHECK(radius > 0, "radius must be positive");
+  TORCH_CHECK(queries.size(1) == 3 && points.size(1) == 3, "queries and points must be [N, 3]");
   std::vector<torch::Tensor> out;
   AT_DISPATCH_FLOATING_TYPES(points.scalar_type(), "knn_radius", [&] {
     out = knn_radius_impl<scalar_t>(queries, points, radius, k);

@@ -150,6 +150,14 @@ def render_views(
     The scene is the mesh under a white sky and a sun from above; pixels that see no
     fluid have alpha 0, so the images composite onto any plain background.
     """
+    if abs(intr.fl_x - intr.fl_y) > 1e-6 * intr.fl_x or (intr.cx, intr.cy) != (
+        0.5 * intr.w,
+        0.5 * intr.h,
+    ):
+        raise ConfigError(
+            "ground-truth renders need square pixels and a centred principal point "
+            "(Intrinsics.from_fov)"
+        )
     mi = set_variant(variant)
     with tempfile.TemporaryDirectory() as tmp:
         ply = Path(tmp) / "fluid.ply"

@@ -65,10 +65,12 @@ def centres(lo, h, shape) -> np.ndarray:
 
 
 def visual_hull(video: VideoFolder, frame: int, lo, h, shape, images=None) -> np.ndarray:
-    """Voxels whose centre every camera that sees it sees as fluid (alpha > 0.5)."""
+    """Voxels seen by at least one camera, and as fluid (alpha > 0.5) by every camera
+    that sees them."""
     im = video.images(frame) if images is None else images
     c = centres(lo, h, shape)
     keep = np.ones(len(c), bool)
+    seen = np.zeros(len(c), np.int64)
     for v, view in enumerate(video.frames[frame]):
         uv, front = project(c, view.c2w, view.intr)
         u = np.floor(uv[:, 0]).astype(np.int64)
@@ -77,7 +79,8 @@ def visual_hull(video: VideoFolder, frame: int, lo, h, shape, images=None) -> np
         a = np.zeros(len(c))
         a[inside] = im[v, w[inside], u[inside], 3]
         keep &= ~inside | (a > 0.5)
-    return keep.reshape(shape)
+        seen += inside
+    return (keep & (seen > 0)).reshape(shape)  # a voxel no camera sees is not evidence
 
 
 class VoxelField(torch.nn.Module):
@@ -203,6 +206,11 @@ def estimate_initial(
         alpha = field.alpha_of(c, h).numpy().reshape(sub.shape)
     occupied = np.zeros(shape, bool)
     occupied[a[0] : b[0], a[1] : b[1], a[2] : b[2]] = ndimage.binary_fill_holes((alpha > 0.5) & sub)
+    if not occupied.any():
+        raise DatasetError(
+            f"{video.path}: the radiance field of frame {frame} is empty after fitting; "
+            "check that the images' alpha marks the fluid and that scene.json's bounds hold it"
+        )
     positions = sample_particles(occupied, lo, h, video.radius, sampling, seed)
     stats = {
         "frame": frame,

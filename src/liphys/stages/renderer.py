@@ -93,12 +93,14 @@ class FrameRays:
         dev = self.device
         return o.to(dev), d.to(dev), near.to(dev), far.to(dev), hit.to(dev), target.to(dev)
 
-    def sample(self, n: int, gen: torch.Generator) -> torch.Tensor:
-        total = len(self.views) * self.h * self.w
-        n_fg = n // 2 if len(self.fg) else 0
+    def sample(self, n: int, gen: torch.Generator, n_views: int | None = None) -> torch.Tensor:
+        """``n`` flat pixel ids of the first ``n_views`` views: half on the fluid."""
+        total = (n_views or len(self.views)) * self.h * self.w
+        fg = self.fg[self.fg < total]
+        n_fg = n // 2 if len(fg) else 0
         picks = [torch.randint(total, (n - n_fg,), generator=gen)]
         if n_fg:
-            picks.append(self.fg[torch.randint(len(self.fg), (n_fg,), generator=gen)])
+            picks.append(fg[torch.randint(len(fg), (n_fg,), generator=gen)])
         return torch.cat(picks)
 
 
@@ -152,7 +154,8 @@ def _sources(cfg: RendererRunConfig):
     parts = []
     for v, p in zip(videos, cfg.particles, strict=True):
         x = read_particles(p)
-        need = max(cfg.frames) + 1 if cfg.frames else v.n_frames
+        used = [t for t in cfg.frames if t < v.n_frames] if cfg.frames else [v.n_frames - 1]
+        need = max(used, default=-1) + 1
         if x.shape[0] < need:
             raise DatasetError(
                 f"{p}: {x.shape[0]} frame(s) of particles, but {need} frames of video {v.path} "
@@ -210,7 +213,6 @@ class RendererTrainer:
                         f"--holdout-views {self.cfg.holdout_views} leaves no training view of "
                         f"{self.videos[i].path} ({len(fr.views)} views)"
                     )
-                fr.fg = fr.fg[fr.fg < keep * fr.h * fr.w]
                 fr.n_train_views = keep
             self._cache[(i, t)] = fr
         return self._cache[(i, t)]
@@ -232,6 +234,7 @@ class RendererTrainer:
             "scheduler": self.sched.state_dict(),
             "rng": self.gen.get_state(),
             "torch_rng": torch.get_rng_state(),
+            "cuda_rng": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
         }
 
     def load_state(self, ck: dict) -> None:
@@ -240,16 +243,21 @@ class RendererTrainer:
         self.sched.load_state_dict(ck["scheduler"])
         self.gen.set_state(ck["rng"])
         torch.set_rng_state(ck["torch_rng"])
+        if ck.get("cuda_rng") is not None and torch.cuda.is_available():
+            torch.cuda.set_rng_state_all(ck["cuda_rng"])
         self.step = int(ck["step"])
 
     def train_step(self) -> dict:
         i, t = self.pairs[int(torch.randint(len(self.pairs), (1,), generator=self.gen))]
         fr = self.frame(i, t)
-        flat = fr.sample(self.rays_per_batch, self.gen)
-        if self.cfg.holdout_views:
-            flat = flat % (fr.n_train_views * fr.h * fr.w)
+        flat = fr.sample(self.rays_per_batch, self.gen, getattr(fr, "n_train_views", None))
         o, d, near, far, hit, target = fr.rays(flat)
         sel = torch.nonzero(hit).squeeze(1)
+        if len(sel) == 0:
+            raise ConfigError(
+                f"no ray of frame {t} of {self.videos[i].path} crosses the scene bounds of "
+                "scene.json; check the bounds and the cameras"
+            )
         bg = self.background(i)
         out = self.model(
             o[sel], d[sel], near[sel], far[sel], self.positions(i, t), bg, perturb=True
@@ -306,16 +314,14 @@ def train_renderer(
             raise ConfigError(f"{run} already holds a run; pass --resume {run} to continue it")
         resume = False
     trainer = RendererTrainer(run, cfg, rays_per_batch)
-    if resume:
-        ck = latest_checkpoint(run)
-        if ck is not None:
-            trainer.load_state(load_checkpoint(ck, kind="renderer"))
-    else:
+    ck = latest_checkpoint(run) if resume else None
+    if ck is not None:
+        trainer.load_state(load_checkpoint(ck, kind="renderer"))
+    elif cfg.init:  # a new fine-tuning run, or one stopped before its first checkpoint
+        src = latest_checkpoint(Path(cfg.init)) or Path(cfg.init)
+        trainer.model.load_state_dict(load_checkpoint(src, kind="renderer")["model"])
+    if not resume:
         run.mkdir(parents=True, exist_ok=True)
-        if cfg.init:
-            src = latest_checkpoint(Path(cfg.init)) or Path(cfg.init)
-            ck = load_checkpoint(src, kind="renderer")
-            trainer.model.load_state_dict(ck["model"])
         write_json_atomic(
             run / "config.json",
             {**asdict(cfg), "rays_per_batch": rays_per_batch, "checkpoint_every": checkpoint_every},
