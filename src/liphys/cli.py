@@ -277,7 +277,8 @@ def _train_renderer(args) -> int:
         )
         run = args.out
     which = "held-out" if metrics["heldout"] else "training"
-    print(f"wrote {run}: PSNR {metrics['psnr']:.2f} dB on {metrics['views']} {which} views")
+    start = f" (from {metrics['psnr_start']:.2f} dB)" if "psnr_start" in metrics else ""
+    print(f"wrote {run}: PSNR {metrics['psnr']:.2f} dB{start} on {metrics['views']} {which} views")
     return 0
 
 
@@ -406,7 +407,10 @@ def build_parser() -> argparse.ArgumentParser:
     gv.add_argument("--spp", type=int, default=None, help="override samples per pixel")
     gv.add_argument("--material", default="dyed", help="dyed (default) | dielectric")
     gv.add_argument(
-        "--variant", default="scalar_rgb", help="Mitsuba variant: scalar_rgb | llvm_ad_rgb"
+        "--variant",
+        default="auto",
+        help="Mitsuba variant: auto (llvm_ad_rgb when LLVM 19 is installed) | scalar_rgb | "
+        "llvm_ad_rgb",
     )
     gv.add_argument("--workers", type=int, default=2, help="frames rendered in parallel")
     gv.add_argument("--seed", type=int, default=0, help="camera rig and sampler seed")

@@ -84,24 +84,42 @@ def write_ply(path: Path, vertices: np.ndarray, faces: np.ndarray, normals: np.n
         fh.write(f.tobytes())
 
 
+LLVM_CANDIDATES = (
+    "/usr/lib/x86_64-linux-gnu/libLLVM-19.so",
+    "/usr/lib/aarch64-linux-gnu/libLLVM-19.so",
+    "/usr/lib/llvm-19/lib/libLLVM.so",
+)
+
+
+def _find_llvm() -> str | None:
+    if "DRJIT_LIBLLVM_PATH" in os.environ:
+        return os.environ["DRJIT_LIBLLVM_PATH"]
+    return next((c for c in LLVM_CANDIDATES if Path(c).exists()), None)
+
+
+def resolve_variant(variant: str) -> str:
+    """``auto``: ``llvm_ad_rgb`` when LLVM 19 is installed (about twice as fast at the
+    paper's image size), else ``scalar_rgb``."""
+    if variant == "auto":
+        return "llvm_ad_rgb" if _find_llvm() else "scalar_rgb"
+    if variant not in VARIANTS:
+        raise ConfigError(
+            f"unknown Mitsuba variant {variant!r}; choose auto, {', '.join(VARIANTS)}"
+        )
+    return variant
+
+
 def set_variant(variant: str, threads: int | None = None):
     """Import Mitsuba with ``variant``; ``llvm_ad_rgb`` finds Debian's libLLVM 19."""
-    if variant not in VARIANTS:
-        raise ConfigError(f"unknown Mitsuba variant {variant!r}; choose {', '.join(VARIANTS)}")
-    if variant.startswith("llvm") and "DRJIT_LIBLLVM_PATH" not in os.environ:
-        for cand in (
-            "/usr/lib/x86_64-linux-gnu/libLLVM-19.so",
-            "/usr/lib/aarch64-linux-gnu/libLLVM-19.so",
-            "/usr/lib/llvm-19/lib/libLLVM.so",
-        ):
-            if Path(cand).exists():
-                os.environ["DRJIT_LIBLLVM_PATH"] = cand
-                break
-        else:
+    variant = resolve_variant(variant)
+    if variant.startswith("llvm"):
+        lib = _find_llvm()
+        if lib is None:
             raise LiphysError(
-                "llvm_ad_rgb needs LLVM 19 (Debian's libllvm19) and DRJIT_LIBLLVM_PATH pointing "
-                "at its libLLVM; install it or use --variant scalar_rgb"
+                "llvm_ad_rgb needs LLVM 19 (Debian's libllvm19; `make setup` installs it) or "
+                "DRJIT_LIBLLVM_PATH pointing at a libLLVM; or use --variant scalar_rgb"
             )
+        os.environ["DRJIT_LIBLLVM_PATH"] = lib
     import drjit as dr
     import mitsuba as mi
 
@@ -143,7 +161,7 @@ def render_views(
     spp: int,
     material: str = "dyed",
     seed: int = 0,
-    variant: str = "scalar_rgb",
+    variant: str = "auto",
 ) -> list[np.ndarray]:
     """Straight-alpha sRGB RGBA images ``[h, w, 4]`` in [0, 1], one per camera.
 

@@ -27,7 +27,7 @@ from liphys.data.video import VideoFolder, write_video_metadata
 from liphys.errors import ConfigError
 from liphys.presets import VisualPreset
 from liphys.render.cameras import Intrinsics, hemisphere_rig
-from liphys.render.pbr import MATERIALS, VARIANTS, reconstruct_surface, render_views
+from liphys.render.pbr import MATERIALS, reconstruct_surface, render_views, resolve_variant
 
 
 def truth_path(video) -> Path:
@@ -112,7 +112,7 @@ def generate_video(
     scene: str | None = None,
     split: str = "test",
     material: str = "dyed",
-    variant: str = "scalar_rgb",
+    variant: str = "auto",
     workers: int = 2,
     seed: int = 0,
     progress: bool = True,
@@ -120,8 +120,7 @@ def generate_video(
     """Render ``preset.n_frames`` frames of one scene into the video folder ``out``."""
     if material not in MATERIALS:
         raise ConfigError(f"unknown material {material!r}; choose {', '.join(MATERIALS)}")
-    if variant not in VARIANTS:
-        raise ConfigError(f"unknown Mitsuba variant {variant!r}; choose {', '.join(VARIANTS)}")
+    variant = resolve_variant(variant)
     from liphys.scenes.containers import make_container
 
     path = split_path(data, split) if Path(data).is_dir() else Path(data)
@@ -199,6 +198,8 @@ def generate_video(
         "n_frames": n_frames,
         "background": [1.0, 1.0, 1.0],
         "material": material,
+        "mitsuba_variant": variant,
+        "spp": preset.spp,
         "source_scene": name,
     }
     write_video_metadata(out, intr, views, info)

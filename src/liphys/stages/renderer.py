@@ -9,13 +9,15 @@ Each iteration draws one (video, frame) and a batch of its rays: half through pi
 that show the fluid, half anywhere the scene bounds are seen. The loss is NeRF's: the
 squared error of the coarse and the fine colours, composited over the known
 background. Adam, with the rate decaying exponentially to a tenth over the run. A run
-folder holds ``config.json``, ``log.csv``, atomic checkpoints and ``metrics.json``
-(PSNR of held-out views); ``--resume`` continues it.
+folder holds ``config.json``, ``log.csv``, atomic checkpoints, ``metrics_start.json``
+and ``metrics.json`` (PSNR of the held-out views before and after); ``--resume``
+continues it.
 """
 
 from __future__ import annotations
 
 import csv
+import json
 import math
 import time
 from dataclasses import asdict, dataclass, field
@@ -326,6 +328,9 @@ def train_renderer(
             run / "config.json",
             {**asdict(cfg), "rays_per_batch": rays_per_batch, "checkpoint_every": checkpoint_every},
         )
+    start_path = run / "metrics_start.json"
+    if not start_path.exists() and trainer.step == 0:  # the same views before training
+        write_json_atomic(start_path, trainer.evaluate())
     log_path = run / "log.csv"
     rows = []
     if trainer.step and log_path.exists():  # keep rows up to the checkpoint, drop the rest
@@ -369,6 +374,8 @@ def train_renderer(
                     old.unlink()
         bar.close()
     metrics = trainer.evaluate()
+    if start_path.exists():
+        metrics["psnr_start"] = json.loads(start_path.read_text())["psnr"]
     write_json_atomic(run / "metrics.json", metrics)
     return metrics
 
