@@ -28,9 +28,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from liphys.errors import ConfigError
-from liphys.ops.neighbors import _check, radius_search
-
-QUERY_BACKENDS = ("fused", "sort", "plain")
+from liphys.ops.neighbors import BALL_QUERY_BACKENDS as QUERY_BACKENDS
+from liphys.ops.neighbors import ball_query  # noqa: F401 - part of this module's API
 
 
 @dataclass(frozen=True)
@@ -62,63 +61,6 @@ def positional_encoding(x: torch.Tensor, n_freq: int) -> torch.Tensor:
     freqs = (2.0 ** torch.arange(n_freq, device=x.device, dtype=x.dtype)) * torch.pi
     xf = x[..., None, :] * freqs[:, None]
     return torch.cat([x, xf.sin().flatten(-2), xf.cos().flatten(-2)], -1)
-
-
-def ball_query(
-    points: torch.Tensor, particles: torch.Tensor, radius: float, k: int, backend: str = "fused"
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """The ``k`` nearest particles within ``radius`` of each point.
-
-    Returns ``index [Q, k]`` (0 where padded) and ``mask [Q, k]``, nearest first (ties:
-    lower index first). ``fused``: on the CPU, the C++ cell-list kernel of
-    ``liphys.ops`` keeps each point's nearest ``k`` as it visits the cells; elsewhere,
-    ``sort``: every pair from ``radius_search`` (the torch grid on CUDA) and one sort.
-    ``plain`` (the baseline): all distances in chunks, then ``topk``.
-    """
-    _check(points, particles, radius)
-    q = points.shape[0]
-    dev = points.device
-    index = torch.zeros(q, k, dtype=torch.long, device=dev)
-    mask = torch.zeros(q, k, dtype=torch.bool, device=dev)
-    if q == 0 or particles.shape[0] == 0:
-        return index, mask
-    pts, par = points.detach(), particles.detach().to(points.dtype)
-    if backend == "plain":
-        kk = min(k, par.shape[0])
-        step = max(1, 4_000_000 // par.shape[0])
-        for s in range(0, q, step):
-            d2 = torch.cdist(
-                pts[s : s + step], par, compute_mode="donot_use_mm_for_euclid_dist"
-            ).square()
-            dk, ik = torch.topk(d2, kk, dim=1, largest=False)
-            index[s : s + step, :kk] = ik
-            mask[s : s + step, :kk] = dk <= radius * radius
-        return index, mask
-    if backend not in QUERY_BACKENDS:
-        raise ConfigError(f"unknown ball query {backend!r}; use {', '.join(QUERY_BACKENDS)}")
-    if backend == "fused" and dev.type == "cpu":
-        from liphys.ops import _fused
-
-        if _fused.available():
-            index, count = _fused.module().knn_radius(
-                pts.contiguous(), par.contiguous(), float(radius), int(k)
-            )
-            return index, torch.arange(k) < count[:, None]
-    # "sort" (and "fused" off the CPU): every pair from the radius search, then one sort.
-    nb = radius_search(pts, par, radius, backend="auto")
-    if len(nb) == 0:
-        return index, mask
-    qi, pj = nb.query_index, nb.point_index
-    d2 = (pts[qi] - par[pj]).square().sum(-1)
-    # Sort the pairs by (query, distance): within a query, distances are < radius^2 + 1.
-    key = qi.to(torch.float64) * (radius * radius + 1.0) + d2.to(torch.float64)
-    order = torch.argsort(key, stable=True)  # pairs come sorted by point: ties keep it
-    qi, pj = qi[order], pj[order]
-    rank = torch.arange(len(qi), device=dev) - nb.row_splits[qi]
-    keep = rank < k
-    index[qi[keep], rank[keep]] = pj[keep]
-    mask[qi[keep], rank[keep]] = True
-    return index, mask
 
 
 def particle_encoding(
