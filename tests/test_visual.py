@@ -535,6 +535,11 @@ def test_cli_video_renderer_initial_state_and_pictures(tmp_path):
     argv = ["show", str(video), "--renderer", str(fine), "--particles", str(est / "initial.h5")]
     assert main([*argv, "--out", str(grid)]) == 0
     assert grid.stat().st_size > 10_000
+    gif = tmp_path / "video.gif"
+    assert main(["show", str(video), "--out", str(gif)]) == 0
+    import imageio.v3 as iio
+
+    assert iio.imread(gif).shape[0] == 3  # one GIF frame per video frame
     assert main(["train", "renderer", "--resume", str(run), "--quiet"]) == 0  # already done
     assert main(["estimate-initial", str(tmp_path / "nowhere")]) == 2
 

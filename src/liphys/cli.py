@@ -343,7 +343,13 @@ def _show_video(args) -> int:
         x = torch.from_numpy(particles).float()
         bg = torch.from_numpy(video.background)
         renders = [render_view(model, fr, v, x, bg) for v in range(min(args.views, len(fr.views)))]
-    out = args.out or Path(args.path) / ".." / f"{Path(args.path).name}.png"
+    out = args.out or Path(args.path).with_name(Path(args.path).name + ".png")
+    if args.animate or Path(out).suffix.lower() == ".gif":
+        from liphys.viz import animate_video
+
+        out = Path(out).with_suffix(".gif")
+        print(f"wrote {animate_video(video, out, args.views).resolve()}")
+        return 0
     show_video(video, out, args.frame, args.views, renders, "PhysNeRF", particles, label)
     print(f"wrote {Path(out).resolve()}")
     return 0
@@ -527,7 +533,9 @@ def build_parser() -> argparse.ArgumentParser:
     sh.add_argument("--scene", action="append", help="scene name (repeatable)")
     sh.add_argument("--limit", type=int, default=4, help="scenes in the picture (default 4)")
     sh.add_argument("--columns", type=int, default=5, help="frames per scene (default 5)")
-    sh.add_argument("--animate", action="store_true", help="write a GIF of the first scene")
+    sh.add_argument(
+        "--animate", action="store_true", help="write a GIF (first scene, or a video's views)"
+    )
     sh.add_argument(
         "--truth",
         type=Path,

@@ -290,3 +290,20 @@ def show_video(
                 ax.set_title(view.path.name, fontsize=8)
     fig.suptitle(f"{v.path.name}, frame {frame}")
     return _save(fig, out)
+
+
+def animate_video(video, out: Path, n_views: int = 4, fps: float = 25.0) -> Path:
+    """A GIF of a video folder: its first ``n_views`` views side by side over time."""
+    import imageio.v3 as iio
+
+    from liphys.data.video import VideoFolder
+
+    v = video if isinstance(video, VideoFolder) else VideoFolder(video)
+    frames = []
+    for t in range(v.n_frames):
+        rgb = v.composite(t)[:n_views]
+        frames.append((np.concatenate(list(rgb), 1).clip(0, 1) * 255).astype(np.uint8))
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    iio.imwrite(out, np.stack(frames), duration=1000.0 / fps, loop=0)
+    return out
