@@ -486,6 +486,23 @@ def test_initial_state_of_a_rendered_cuboid_overlaps_the_truth(cuboid_video, tmp
     np.testing.assert_array_equal(back[0], est.positions)
 
 
+def test_relaxed_sampling_spreads_particles_inside_the_voxels():
+    from scipy.spatial import cKDTree
+
+    from liphys.stages.initial_state import _inside, sample_particles
+
+    occupied = np.zeros((12, 12, 12), bool)
+    occupied[2:10, 2:9, 3:10] = True
+    lo, h, r = np.zeros(3), 0.05, 0.04
+    rnd = sample_particles(occupied, lo, h, r, "random", 0)
+    rel = sample_particles(occupied, lo, h, r, "relaxed", 0)
+    assert len(rel) == len(rnd) == round(occupied.sum() * h**3 / (2 * r) ** 3)
+    assert _inside(occupied, lo, h, rel).all()
+    gap = [cKDTree(x).query(x, k=2)[0][:, 1] for x in (rnd, rel)]
+    assert gap[0].min() < 0.5 * r and gap[1].min() > 0.6 * r  # no near-coincident pairs
+    assert gap[1].mean() > 1.5 * gap[0].mean()
+
+
 def test_compare_to_truth_is_one_for_the_same_set():
     x = Cuboid((0.4, 0.4, 0.4)).sample(0.05)
     c = __import__("liphys.stages.initial_state", fromlist=["x"]).compare_to_truth(x, x, 0.05)
@@ -541,6 +558,9 @@ def test_cli_video_renderer_initial_state_and_pictures(tmp_path):
 
     assert iio.imread(gif).shape[0] == 3  # one GIF frame per video frame
     assert main(["train", "renderer", "--resume", str(run), "--quiet"]) == 0  # already done
+    argv = ["evaluate", "renderer", str(fine), "--video", str(video), "--view", "2"]
+    assert main([*argv, "--particles", str(est / "initial.h5")]) == 0
+    assert main([*argv, "--particles", str(est / "initial.h5"), "--view", "7"]) == 2
     assert main(["estimate-initial", str(tmp_path / "nowhere")]) == 2
 
 

@@ -207,6 +207,18 @@ def _evaluate(args) -> int:
     return 0
 
 
+def _evaluate_renderer(args) -> int:
+    from liphys.stages.renderer import evaluate_renderer
+
+    m = evaluate_renderer(args.run, args.video, args.particles, args.frame, args.view, args.device)
+    per = ", ".join(f"{p:.2f}" for p in m["per_view"])
+    print(
+        f"PSNR {m['psnr']:.2f} dB over views {m['views']} ({per}) from {m['n_particles']} "
+        f"particles of {args.particles}"
+    )
+    return 0
+
+
 def _visual_preset(args):
     from liphys.presets import get_visual_preset
 
@@ -488,7 +500,9 @@ def build_parser() -> argparse.ArgumentParser:
     es.add_argument("--out", type=Path, default=None, help="output folder (default VIDEO.initial)")
     es.add_argument("--preset", default="small", help="tiny | small | paper (default: small)")
     es.add_argument("--frame", type=int, default=0)
-    es.add_argument("--sampling", default="random", help="random (default) | lattice")
+    es.add_argument(
+        "--sampling", default="random", help="random (default, the paper's) | relaxed | lattice"
+    )
     es.add_argument(
         "--truth", type=Path, default=None, help="true particles to compare with (reporting only)"
     )
@@ -523,6 +537,14 @@ def build_parser() -> argparse.ArgumentParser:
     ep.add_argument("--device", default="cpu")
     ep.add_argument("--quiet", action="store_true")
     ep.set_defaults(func=_evaluate)
+    er = esub.add_parser("renderer", help="PSNR of a renderer on a video, from given particles")
+    er.add_argument("run", type=Path, help="renderer run folder (or checkpoint)")
+    er.add_argument("--video", type=Path, required=True)
+    er.add_argument("--particles", type=Path, required=True, help="particle file")
+    er.add_argument("--frame", type=int, default=0)
+    er.add_argument("--view", type=int, action="append", default=None, help="view (repeatable)")
+    er.add_argument("--device", default="cpu")
+    er.set_defaults(func=_evaluate_renderer)
 
     sh = sub.add_parser(
         "show", help="a picture (.png) or animation (.gif) of scenes, or of a video folder"

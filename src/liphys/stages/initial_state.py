@@ -12,7 +12,8 @@
    fluid stays occupied; enclosed holes are filled.
 4. **Particles** at the dataset's particle density, one per ``(2 r)^3`` of occupied
    volume (SPlisHSPlasH's sampling), drawn uniformly inside occupied voxels
-   (``sampling="random"``, the paper's) or on a ``2 r`` lattice clipped to them
+   (``sampling="random"``, the paper's), then optionally spread apart to an even
+   ``2 r`` spacing (``"relaxed"``), or on a ``2 r`` lattice clipped to them
    (``"lattice"``). Velocities are zero.
 """
 
@@ -33,7 +34,7 @@ from liphys.errors import ConfigError, DatasetError
 from liphys.presets import VisualPreset
 from liphys.render.cameras import camera_rays, project, ray_box
 
-SAMPLINGS = ("random", "lattice")
+SAMPLINGS = ("random", "relaxed", "lattice")
 
 
 @dataclass
@@ -125,25 +126,61 @@ class VoxelField(torch.nn.Module):
         return (w[..., None] * rgb).sum(1) + (1 - acc)[:, None] * background, acc
 
 
+def _inside(occupied: np.ndarray, lo, h: float, x: np.ndarray) -> np.ndarray:
+    cell = np.floor((x - lo) / h).astype(np.int64)
+    ok = np.all((cell >= 0) & (cell < np.asarray(occupied.shape)), axis=1)
+    c = np.clip(cell, 0, np.asarray(occupied.shape) - 1)
+    return ok & occupied[c[:, 0], c[:, 1], c[:, 2]]
+
+
+def relax(
+    x: np.ndarray, occupied: np.ndarray, lo, h: float, radius: float, iterations: int = 30
+) -> np.ndarray:
+    """Push particles closer than ``2 r`` apart (half the overlap each, per pair) for a
+    number of sweeps; a move that would leave the occupied voxels is not made. Random
+    points become evenly spaced, like fluid particles at rest, in the same volume."""
+    from scipy.spatial import cKDTree
+
+    x = x.astype(np.float64).copy()
+    d0 = 2 * radius
+    for _ in range(iterations):
+        pairs = cKDTree(x).query_pairs(d0, output_type="ndarray")
+        if len(pairs) == 0:
+            break
+        i, j = pairs[:, 0], pairs[:, 1]
+        v = x[i] - x[j]
+        dist = np.linalg.norm(v, axis=1, keepdims=True)
+        push = 0.5 * (d0 - dist) * v / np.maximum(dist, 1e-9)
+        step = np.zeros_like(x)
+        np.add.at(step, i, push)
+        np.add.at(step, j, -push)
+        step = np.clip(step, -0.5 * radius, 0.5 * radius)
+        cand = x + step
+        ok = _inside(occupied, lo, h, cand)
+        x[ok] = cand[ok]
+    return x.astype(np.float32)
+
+
 def sample_particles(
     occupied: np.ndarray, lo, h: float, radius: float, sampling: str, seed: int
 ) -> np.ndarray:
-    """Particles at one per ``(2 r)^3`` inside the occupied voxels."""
+    """Particles at one per ``(2 r)^3`` inside the occupied voxels: ``random`` (uniform,
+    the paper's), ``relaxed`` (random, then spread to an even ``2 r`` spacing) or
+    ``lattice`` (a ``2 r`` lattice clipped to the voxels)."""
     if sampling not in SAMPLINGS:
         raise ConfigError(f"unknown sampling {sampling!r}; choose {', '.join(SAMPLINGS)}")
     rng = np.random.default_rng(seed)
     idx = np.argwhere(occupied)
-    if sampling == "random":
+    if sampling in ("random", "relaxed"):
         n = int(round(len(idx) * h**3 / (2 * radius) ** 3))
         pick = idx[rng.integers(len(idx), size=n)]
-        return (lo + (pick + rng.random((n, 3))) * h).astype(np.float32)
+        x = (lo + (pick + rng.random((n, 3))) * h).astype(np.float32)
+        return relax(x, occupied, lo, h, radius) if sampling == "relaxed" else x
     spacing = 2 * radius
     hi = lo + np.asarray(occupied.shape) * h
     axes = [np.arange(a + radius, b, spacing) for a, b in zip(lo, hi, strict=True)]
     pts = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
-    cell = np.floor((pts - lo) / h).astype(np.int64)
-    cell = np.clip(cell, 0, np.asarray(occupied.shape) - 1)
-    return pts[occupied[cell[:, 0], cell[:, 1], cell[:, 2]]].astype(np.float32)
+    return pts[_inside(occupied, lo, h, pts)].astype(np.float32)
 
 
 def estimate_initial(

@@ -452,3 +452,30 @@ def make_renderer_config(
         init=str(init) if init else None,
         model=model,
     )
+
+
+def evaluate_renderer(run, video, particles, frame: int = 0, views=None, device="cpu") -> dict:
+    """PSNR of a renderer's images of ``views`` (default: all) of one frame of a video,
+    rendered from ``particles`` (a particle file whose frame ``frame`` is used, or its
+    only frame)."""
+    video = video if isinstance(video, VideoFolder) else VideoFolder(video)
+    if not 0 <= frame < video.n_frames:
+        raise ConfigError(f"{video.path}: no frame {frame} (it has {video.n_frames})")
+    x = read_particles(particles)
+    x = x[frame] if len(x) > frame else x[-1]
+    model = load_renderer(run, device)
+    fr = FrameRays(video, frame, device)
+    views = list(range(len(fr.views))) if views is None else list(views)
+    bad = [v for v in views if not 0 <= v < len(fr.views)]
+    if bad:
+        raise ConfigError(f"{video.path}: frame {frame} has no views {bad}")
+    pos = torch.from_numpy(x).float().to(device)
+    bg = torch.from_numpy(video.background).to(device)
+    scores = [psnr(render_view(model, fr, v, pos, bg), fr.target[v].numpy()) for v in views]
+    return {
+        "psnr": float(np.mean(scores)),
+        "per_view": scores,
+        "views": views,
+        "particles": str(particles),
+        "n_particles": int(len(x)),
+    }
