@@ -208,14 +208,11 @@ class RendererTrainer:
             if len(self._cache) >= 8:
                 self._cache.pop(next(iter(self._cache)))
             fr = FrameRays(self.videos[i], t, self.device)
-            if self.cfg.holdout_views:
-                keep = len(fr.views) - self.cfg.holdout_views
-                if keep < 1:
-                    raise ConfigError(
-                        f"--holdout-views {self.cfg.holdout_views} leaves no training view of "
-                        f"{self.videos[i].path} ({len(fr.views)} views)"
-                    )
-                fr.n_train_views = keep
+            if len(fr.views) - self.cfg.holdout_views < 1:
+                raise ConfigError(
+                    f"--holdout-views {self.cfg.holdout_views} leaves no training view of "
+                    f"{self.videos[i].path} ({len(fr.views)} views)"
+                )
             self._cache[(i, t)] = fr
         return self._cache[(i, t)]
 
@@ -252,7 +249,8 @@ class RendererTrainer:
     def train_step(self) -> dict:
         i, t = self.pairs[int(torch.randint(len(self.pairs), (1,), generator=self.gen))]
         fr = self.frame(i, t)
-        flat = fr.sample(self.rays_per_batch, self.gen, getattr(fr, "n_train_views", None))
+        n_train_views = len(fr.views) - self.cfg.holdout_views  # the held-out views are last
+        flat = fr.sample(self.rays_per_batch, self.gen, n_train_views)
         o, d, near, far, hit, target = fr.rays(flat)
         sel = torch.nonzero(hit).squeeze(1)
         if len(sel) == 0:
