@@ -71,11 +71,10 @@ def rig_for(bounds, preset: VisualPreset, seed: int) -> tuple[list[np.ndarray], 
     return hemisphere_rig(preset.n_views, centre, distance, seed=seed), intr
 
 
-def _init_worker(variant: str) -> None:
-    os.environ["OMP_NUM_THREADS"] = "1"
+def _init_worker(variant: str, threads: int) -> None:
     from liphys.render.pbr import set_variant
 
-    set_variant(variant, threads=1)
+    set_variant(variant, threads=threads)
 
 
 def _save_png(path: Path, img: np.ndarray) -> None:
@@ -150,7 +149,7 @@ def generate_video(
         unit="frame",
         disable=not progress,
     )
-    if workers <= 1:
+    if workers <= 1 or len(jobs) <= 1:
         from liphys.render.pbr import set_variant
 
         set_variant(variant)
@@ -158,8 +157,13 @@ def generate_video(
             render_frame(job)
             bar.update()
     else:
+        # Frames in parallel; the cores left over (fewer frames than workers) go to Mitsuba.
+        n_proc = min(workers, len(jobs))
+        threads = max(1, (os.cpu_count() or 1) // n_proc)
         ctx = mp.get_context("spawn")
-        with ProcessPoolExecutor(workers, ctx, initializer=_init_worker, initargs=(variant,)) as ex:
+        with ProcessPoolExecutor(
+            n_proc, ctx, initializer=_init_worker, initargs=(variant, threads)
+        ) as ex:
             for _ in ex.map(render_frame, jobs):
                 bar.update()
     bar.close()
