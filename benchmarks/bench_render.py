@@ -136,32 +136,31 @@ def bench_images(name: str, radius: float, repeats: int) -> list[tuple]:
     return rows
 
 
-def bench_initial(repeats: int) -> list[tuple]:
+def cuboid_file(path: Path, radius: float) -> Path:
+    """A one-frame particle file of the Cuboid (no solver needed for a first frame)."""
     from liphys.data.h5 import SceneRecord, write_scene_file
+
+    x = cuboid(radius)
+    n = len(x)
+    z3 = np.zeros((0, 3), np.float32)
+    rec = SceneRecord(
+        "cuboid", x[None], np.zeros((1, n, 3), np.float32), np.zeros(1), np.zeros(n, np.int16),
+        np.zeros(n, np.float32), np.zeros(n, np.float32), z3, z3,
+        {"particle_radius": radius, "container": "box", "fps": 50.0},
+    )  # fmt: skip
+    write_scene_file(path, "test", rec)
+    return path
+
+
+def bench_initial(repeats: int) -> list[tuple]:
     from liphys.render.video import generate_video
     from liphys.stages.initial_state import estimate_initial
 
     preset = get_visual_preset("small", n_frames=1)
-    x = cuboid(0.05)
     with tempfile.TemporaryDirectory() as tmp:
-        n = len(x)
-        rec = SceneRecord(
-            "cuboid",
-            x[None],
-            np.zeros((1, n, 3), np.float32),
-            np.zeros(1),
-            np.zeros(n, np.int16),
-            np.zeros(n, np.float32),
-            np.zeros(n, np.float32),
-            np.zeros((0, 3), np.float32),
-            np.zeros((0, 3), np.float32),
-            {"particle_radius": 0.05, "container": "box", "fps": 50.0},
-        )
-        write_scene_file(Path(tmp) / "c.h5", "test", rec)
+        data = cuboid_file(Path(tmp) / "c.h5", 0.05)
         t0 = time.perf_counter()
-        video = generate_video(
-            Path(tmp) / "c.h5", Path(tmp) / "v", preset, workers=1, progress=False
-        )
+        video = generate_video(data, Path(tmp) / "v", preset, workers=1, progress=False)
         t_video = time.perf_counter() - t0
         times = []
         for _ in range(max(1, repeats // 2)):
@@ -170,13 +169,9 @@ def bench_initial(repeats: int) -> list[tuple]:
             times.append(time.perf_counter() - t)
     return [
         (f"render 1 frame x {preset.n_views} views (small)", "", f"{t_video:.1f} s", ""),
-        (
-            f"initial state, small ({preset.grid_cells} cells, {preset.grid_iterations} it)",
-            "",
-            f"{statistics.median(times):.1f} s",
-            "",
-        ),
-    ]
+        (f"initial state, small ({preset.grid_cells} cells, {preset.grid_iterations} it)", "",
+         f"{statistics.median(times):.1f} s", ""),
+    ]  # fmt: skip
 
 
 def main() -> None:
