@@ -371,7 +371,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="liphys", description=__doc__)
     sub = ap.add_subparsers(dest="cmd", required=True)
 
-    gen = sub.add_parser("generate", help="generate ground-truth datasets with SPlisHSPlasH")
+    gen = sub.add_parser(
+        "generate", help="ground truth: SPlisHSPlasH datasets and Mitsuba multi-view videos"
+    )
     gsub = gen.add_subparsers(dest="what", required=True)
     gp = gsub.add_parser("particles", help="the particle dataset (train and test splits)")
     _add_common(gp)
@@ -435,7 +437,7 @@ def build_parser() -> argparse.ArgumentParser:
     gv.add_argument("--quiet", action="store_true")
     gv.set_defaults(func=_generate_video)
 
-    tr = sub.add_parser("train", help="train a model (Stage A: the particle simulator)")
+    tr = sub.add_parser("train", help="train a model (Stage A simulator, PhysNeRF renderer)")
     tsub = tr.add_subparsers(dest="what", required=True)
     ts = tsub.add_parser("simulator", help="Stage A on a particle dataset; resumable")
     ts.add_argument("--data", type=Path, default=None, help="particle dataset folder (train.h5)")
@@ -510,7 +512,7 @@ def build_parser() -> argparse.ArgumentParser:
     es.add_argument("--quiet", action="store_true")
     es.set_defaults(func=_estimate_initial)
 
-    ev = sub.add_parser("evaluate", help="evaluate trained models (Table 2)")
+    ev = sub.add_parser("evaluate", help="evaluate trained models (Table 2, renderer PSNR)")
     esub = ev.add_subparsers(dest="what", required=True)
     ep = esub.add_parser("particles", help="particle-space errors on the held-out test scenes")
     ep.add_argument("runs", type=Path, nargs="*", help="run folders of liphys train simulator")
