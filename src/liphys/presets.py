@@ -209,6 +209,9 @@ class VisualPreset:
     """Fine-tuning iterations on a new video's first frame (the paper: 100k)."""
     rays_per_batch: int = 1024
     renderer_lr: float = 5e-4
+    """Adam's rate for pretraining PhysNeRF (decays to a tenth over the run)..."""
+    finetune_lr: float = 3e-4
+    """...and for fine-tuning on a new video's first frame (the paper: 3e-4)."""
     renderer_checkpoint_every: int = 5000
     # initial state
     grid_cells: int = 128
@@ -234,6 +237,7 @@ VISUAL_PRESETS = {
         finetune_iterations=20,
         rays_per_batch=256,
         renderer_lr=2e-3,
+        finetune_lr=2e-3,
         renderer_checkpoint_every=30,
         grid_cells=24,
         grid_iterations=150,
@@ -253,6 +257,7 @@ VISUAL_PRESETS = {
         finetune_iterations=500,
         rays_per_batch=512,
         renderer_lr=1e-3,
+        finetune_lr=1e-3,
         renderer_checkpoint_every=250,
         grid_cells=64,
         grid_iterations=600,

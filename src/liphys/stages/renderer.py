@@ -444,7 +444,7 @@ def make_renderer_config(
         iterations=iters,
         frames=frames,
         holdout_views=holdout_views,
-        lr=lr or preset.renderer_lr,
+        lr=lr or (preset.finetune_lr if init else preset.renderer_lr),
         seed=seed,
         device=device or ("cuda" if torch.cuda.is_available() else "cpu"),
         init=str(init) if init else None,
