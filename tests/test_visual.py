@@ -638,3 +638,26 @@ def test_held_out_views_are_never_sampled(cuboid_video):
     flat = fr.sample(4000, torch.Generator().manual_seed(0), n_views=4)
     view = flat // (32 * 32)
     assert view.max() == 3 and len(torch.unique(view)) == 4
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_cuda_physnerf_matches_cpu(cuboid_video, tmp_path):
+    """On CUDA the ball query takes the grid search and a sort; images and particle
+    gradients must match the CPU's fused path, and a renderer trains there."""
+    from liphys.stages.renderer import train_renderer
+
+    model, particles, o, d, near, far = _tiny_scene(torch.float32, n_fine=16)
+    bg = torch.ones(3)
+    outs = []
+    for dev in ("cpu", "cuda"):
+        m = model.to(dev)
+        p = particles.float().to(dev).requires_grad_(True)
+        out = m(o.float().to(dev), d.float().to(dev), near.to(dev), far.to(dev), p, bg.to(dev))
+        out["rgb"].sum().backward()
+        outs.append((out["rgb"].detach().cpu(), p.grad.cpu()))
+    torch.testing.assert_close(outs[1][0], outs[0][0], atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(outs[1][1], outs[0][1], atol=1e-3, rtol=1e-3)
+    cfg, _ = _renderer_cfg(cuboid_video, tmp_path, iterations=4)
+    cfg.device = "cuda"
+    metrics = train_renderer(tmp_path / "gpu", cfg, 64, 4, progress=False)
+    assert math.isfinite(metrics["psnr"])
