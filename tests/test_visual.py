@@ -652,7 +652,8 @@ def test_cuda_physnerf_matches_cpu(cuboid_video, tmp_path):
     for dev in ("cpu", "cuda"):
         m = model.to(dev)
         p = particles.float().to(dev).requires_grad_(True)
-        out = m(o.float().to(dev), d.float().to(dev), near.to(dev), far.to(dev), p, bg.to(dev))
+        rays = [t.float().to(dev) for t in (o, d, near, far)]
+        out = m(*rays, p, bg.to(dev))
         out["rgb"].sum().backward()
         outs.append((out["rgb"].detach().cpu(), p.grad.cpu()))
     torch.testing.assert_close(outs[1][0], outs[0][0], atol=1e-4, rtol=1e-4)
