@@ -199,6 +199,23 @@ def test_dielectric_material_renders(tmp_path):
         render_views(v, f, n, [cam], Intrinsics(20.0, 20.0, 10.0, 12.0, 24, 24), 4)
 
 
+def test_video_images_dataset_and_info(cuboid_video, capsys):
+    from liphys.cli import main
+    from liphys.data import VideoImages
+
+    ds = VideoImages(cuboid_video.path)
+    assert len(ds) == 18
+    item = ds[7]
+    assert (item["frame"], item["view"], item["time"]) == (1, 1, 0.5)
+    assert item["rgba"].shape == (32, 32, 4)
+    np.testing.assert_array_equal(item["rgba"].numpy(), cuboid_video.images(1)[1])
+    np.testing.assert_allclose(item["c2w"].numpy(), cuboid_video.frames[1][1].c2w, atol=1e-6)
+    loader = torch.utils.data.DataLoader(ds, batch_size=6)
+    assert next(iter(loader))["rgba"].shape == (6, 32, 32, 4)
+    assert main(["info", str(cuboid_video.path)]) == 0
+    assert "3 frames x 6 views of 32x32" in capsys.readouterr().out
+
+
 def test_reads_a_nerf_synthetic_style_folder(cuboid_video, tmp_path):
     """Blender-style: file_path without .png, camera_angle_x only, 3x4 matrices."""
     dst = _copy(cuboid_video, tmp_path)

@@ -8,6 +8,8 @@ import sys
 import threading
 from pathlib import Path
 
+import numpy as np
+
 from liphys.errors import ConfigError, LiphysError
 
 
@@ -121,6 +123,18 @@ def _plot(args) -> int:
 def _info(args) -> int:
     from liphys.data import ParticleFile
     from liphys.viz import split_files
+
+    if (Path(args.path) / "transforms.json").is_file():
+        from liphys.data.video import VideoFolder
+
+        v = VideoFolder(args.path)
+        lo, hi = v.bounds
+        print(
+            f"{v.path.name}: video, {v.n_frames} frames x {len(v.frames[0])} views of "
+            f"{v.size[0]}x{v.size[1]}; particle radius {v.radius} m; bounds "
+            f"{np.round(lo, 3).tolist()} - {np.round(hi, 3).tolist()}; fps {v.fps}"
+        )
+        return 0
 
     for f in split_files(args.path):
         with ParticleFile(f) as pf:

@@ -1,6 +1,7 @@
 """On-disk formats and torch datasets.
 
-Particle datasets: one HDF5 file per split, one group per scene (see docs/FORMATS.md).
+Particle datasets: one HDF5 file per split, one group per scene; multi-view videos: a
+folder of PNGs with a NeRF/D-NeRF transforms.json (see docs/FORMATS.md).
 """
 
 from liphys.data.dataset import ParticleSequences, ParticleWindows, collate_scenes
@@ -12,6 +13,7 @@ from liphys.data.h5 import (
     assemble_split,
     write_scene_file,
 )
+from liphys.data.video import VideoFolder, VideoImages
 
 __all__ = [
     "FORMAT_NAME",
@@ -20,6 +22,8 @@ __all__ = [
     "ParticleSequences",
     "ParticleWindows",
     "SceneRecord",
+    "VideoFolder",
+    "VideoImages",
     "assemble_split",
     "collate_scenes",
     "write_scene_file",

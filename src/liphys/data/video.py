@@ -61,6 +61,21 @@ def _image_size(path: Path) -> tuple[int, int]:
         return im.size  # (w, h)
 
 
+def _to_rgba(raw: np.ndarray, path: Path) -> np.ndarray:
+    """An 8- or 16-bit grey, grey + alpha, RGB or RGBA image as RGBA float32 in [0, 1]."""
+    scale = 65535.0 if raw.dtype == np.uint16 else 255.0
+    im = raw.astype(np.float32) / scale
+    if im.ndim == 2:
+        im = im[..., None]
+    if im.ndim == 3 and im.shape[-1] in (1, 2):  # grey, grey + alpha
+        im = np.concatenate([np.repeat(im[..., :1], 3, -1), im[..., 1:]], -1)
+    if im.ndim == 3 and im.shape[-1] == 3:
+        im = np.concatenate([im, np.ones_like(im[..., :1])], -1)
+    if im.ndim != 3 or im.shape[-1] != 4:
+        raise DatasetError(f"{path}: {list(raw.shape)} is not a grey, RGB or RGBA image")
+    return im
+
+
 class VideoFolder:
     """A checked multi-view video. ``frames[t]`` lists the views at the t-th time.
 
@@ -185,21 +200,7 @@ class VideoFolder:
         """RGBA ``[V, h, w, 4]`` float32 in [0, 1] of frame ``t`` (alpha 1 when absent)."""
         import imageio.v3 as iio
 
-        out = []
-        for v in self.frames[t]:
-            raw = np.asarray(iio.imread(v.path))
-            scale = 65535.0 if raw.dtype == np.uint16 else 255.0
-            im = raw.astype(np.float32) / scale
-            if im.ndim == 2:
-                im = im[..., None]
-            if im.shape[-1] in (1, 2):  # grey, grey + alpha
-                im = np.concatenate([np.repeat(im[..., :1], 3, -1), im[..., 1:]], -1)
-            if im.shape[-1] == 3:
-                im = np.concatenate([im, np.ones_like(im[..., :1])], -1)
-            if im.ndim != 3 or im.shape[-1] != 4:
-                raise DatasetError(f"{v.path}: {list(raw.shape)} is not a grey, RGB or RGBA image")
-            out.append(im)
-        arr = np.stack(out)
+        arr = np.stack([_to_rgba(np.asarray(iio.imread(v.path)), v.path) for v in self.frames[t]])
         if not np.any(arr[..., 3] > 0.5):
             raise DatasetError(
                 f"{self.frames[t][0].path.parent}: no view of frame {t} shows the fluid (every "
@@ -235,3 +236,38 @@ def write_video_metadata(
     }
     write_json_atomic(folder / SCENE, scene)
     write_json_atomic(folder / TRANSFORMS, tf)
+
+
+class VideoImages:
+    """A torch ``Dataset`` of a video's images, one item per (frame, view), frame-major.
+
+    Items: ``rgba [h, w, 4]`` float32 in [0, 1], ``c2w [4, 4]``, ``intrinsics``
+    ``[fl_x, fl_y, cx, cy]``, ``time`` (D-NeRF), ``frame`` and ``view`` indices.
+    """
+
+    def __init__(self, video):
+        self.video = video if isinstance(video, VideoFolder) else VideoFolder(video)
+        self.index = [
+            (t, v) for t, views in enumerate(self.video.frames) for v in range(len(views))
+        ]
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def __getitem__(self, i: int) -> dict:
+        import imageio.v3 as iio
+        import torch
+
+        t, v = self.index[i]
+        view = self.video.frames[t][v]
+        raw = np.asarray(iio.imread(view.path))
+        im = _to_rgba(raw, view.path)
+        k = view.intr
+        return {
+            "rgba": torch.from_numpy(im),
+            "c2w": torch.from_numpy(view.c2w).float(),
+            "intrinsics": torch.tensor([k.fl_x, k.fl_y, k.cx, k.cy], dtype=torch.float32),
+            "time": float(self.video.times[t]),
+            "frame": t,
+            "view": v,
+        }
