@@ -34,6 +34,7 @@ from liphys.errors import DatasetError
 
 FORMAT_NAME = "liphys.particles"
 FORMAT_VERSION = 1
+JSON_ATTRS = ("spec", "bodies", "solver")
 
 
 @dataclass
@@ -75,7 +76,8 @@ def _write_group(g: h5py.Group, rec: SceneRecord) -> None:
     put("boundary/positions", rec.boundary_positions, np.float32, "m")
     put("boundary/normals", rec.boundary_normals, np.float32)
     for k, v in rec.attrs.items():
-        g.attrs[k] = v
+        # The JSON attributes that ``ParticleFile.attrs`` decodes go back as JSON text.
+        g.attrs[k] = json.dumps(v) if k in JSON_ATTRS and not isinstance(v, str) else v
 
 
 def _atomic_h5(path: Path):
@@ -204,7 +206,7 @@ class ParticleFile:
         out = {}
         for k, v in g.attrs.items():
             out[k] = v.item() if isinstance(v, np.generic) else v
-        for k in ("spec", "bodies", "solver"):
+        for k in JSON_ATTRS:
             if k in out:
                 out[k] = json.loads(out[k])
         return out

@@ -61,6 +61,13 @@ def _image_size(path: Path) -> tuple[int, int]:
         return im.size  # (w, h)
 
 
+def over_background(rgba, background):
+    """Straight-alpha RGBA ``[..., 4]`` composited over a plain RGB background (numpy
+    arrays or torch tensors, both of one kind)."""
+    a = rgba[..., 3:]
+    return rgba[..., :3] * a + background * (1 - a)
+
+
 def _to_rgba(raw: np.ndarray, path: Path) -> np.ndarray:
     """An 8- or 16-bit grey, grey + alpha, RGB or RGBA image as RGBA float32 in [0, 1]."""
     scale = 65535.0 if raw.dtype == np.uint16 else 255.0
@@ -210,8 +217,7 @@ class VideoFolder:
 
     def composite(self, t: int) -> np.ndarray:
         """RGB ``[V, h, w, 3]`` of frame ``t`` over the video's plain background."""
-        im = self.images(t)
-        return im[..., :3] * im[..., 3:] + self.background * (1.0 - im[..., 3:])
+        return over_background(self.images(t), self.background)
 
 
 def write_video_metadata(

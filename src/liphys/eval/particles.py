@@ -240,14 +240,7 @@ def write_rollouts(path: Path, truth_file: Path, rollouts: dict[str, np.ndarray]
             vel[0] = rec.velocities[0]
             rec.velocities = vel
             rec.frame_times = rec.frame_times[: len(pos)]
-            rec.attrs = {
-                **{
-                    k: json.dumps(v) if isinstance(v, (dict, list)) else v
-                    for k, v in rec.attrs.items()
-                },
-                "method": method,
-                "n_frames": len(pos),
-            }
+            rec.attrs = {**rec.attrs, "method": method, "n_frames": len(pos)}
             f = parts / f"{i:05d}.h5"
             write_scene_file(f, "rollout", rec)
             files.append(f)

@@ -55,6 +55,11 @@ class PhysNeRFConfig:
     def to_dict(self) -> dict:
         return asdict(self)
 
+    @classmethod
+    def from_dict(cls, d: dict) -> PhysNeRFConfig:
+        """The inverse of ``to_dict`` (JSON turns the centre into a list)."""
+        return cls(**{**d, "centre": tuple(d["centre"])})
+
 
 def positional_encoding(x: torch.Tensor, n_freq: int) -> torch.Tensor:
     """``[x, sin(2^k pi x), cos(2^k pi x)]`` for k < n_freq, along the last axis."""

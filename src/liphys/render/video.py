@@ -10,7 +10,6 @@ folder, never inside it.
 
 from __future__ import annotations
 
-import json
 import math
 import multiprocessing as mp
 import os
@@ -179,13 +178,7 @@ def generate_video(
         density=rec.density,
         boundary_positions=rec.boundary_positions,
         boundary_normals=rec.boundary_normals,
-        attrs={
-            **{
-                k: json.dumps(v) if isinstance(v, (dict, list)) else v for k, v in rec.attrs.items()
-            },
-            "n_frames": n_frames,
-            "source": str(path),
-        },
+        attrs={**rec.attrs, "n_frames": n_frames, "source": str(path)},
     )
     write_scene_file(truth_path(out), "video", truth)
     views = [

@@ -64,6 +64,17 @@ def latest_checkpoint(run: Path) -> Path | None:
     return found[-1] if found else None
 
 
+def resolve_checkpoint(path) -> Path:
+    """A run folder's newest checkpoint, or the checkpoint file given."""
+    path = Path(path)
+    if path.is_dir():
+        last = latest_checkpoint(path)
+        if last is None:
+            raise DatasetError(f"{path}: the run has no checkpoint yet")
+        return last
+    return path
+
+
 def read_run_config(run: Path) -> dict:
     """A run folder's ``config.json``, with a clear error when it is not a run folder."""
     p = Path(run) / "config.json"

@@ -29,7 +29,7 @@ import torch
 import torch.nn.functional as F
 from tqdm.auto import tqdm
 
-from liphys.data.video import VideoFolder
+from liphys.data.video import VideoFolder, over_background
 from liphys.errors import ConfigError, DatasetError
 from liphys.presets import VisualPreset
 from liphys.render.cameras import camera_rays, project, ray_box
@@ -227,7 +227,7 @@ def estimate_initial(
     rays_o, rays_d = torch.cat(rays_o), torch.cat(rays_d)
     rgba = torch.from_numpy(images).reshape(-1, 4)
     bg = torch.from_numpy(video.background)
-    target = rgba[:, :3] * rgba[:, 3:] + bg * (1 - rgba[:, 3:])
+    target = over_background(rgba, bg)
     n_samples = int(max(sub.shape))
     bar = tqdm(range(preset.grid_iterations), desc="initial state", unit="it", disable=not progress)
     for _ in bar:

@@ -29,7 +29,7 @@ from tqdm.auto import tqdm
 
 from liphys.data.files import write_json_atomic
 from liphys.data.h5 import ParticleFile
-from liphys.data.video import VideoFolder, View
+from liphys.data.video import VideoFolder, View, over_background
 from liphys.errors import ConfigError, DatasetError
 from liphys.models.physnerf import PhysNeRF, PhysNeRFConfig
 from liphys.presets import VisualPreset
@@ -39,6 +39,7 @@ from liphys.stages.checkpoint import (
     latest_checkpoint,
     load_checkpoint,
     read_run_config,
+    resolve_checkpoint,
     save_checkpoint,
 )
 
@@ -71,8 +72,7 @@ class FrameRays:
     def __init__(self, video: VideoFolder, t: int, device):
         self.views: list[View] = video.frames[t]
         rgba = torch.from_numpy(video.images(t))
-        bg = torch.from_numpy(video.background)
-        self.target = rgba[..., :3] * rgba[..., 3:] + bg * (1 - rgba[..., 3:])  # [V, h, w, 3]
+        self.target = over_background(rgba, torch.from_numpy(video.background))  # [V, h, w, 3]
         self.alpha = rgba[..., 3]
         self.h, self.w = self.alpha.shape[1:]
         self.fg = torch.nonzero(self.alpha.reshape(-1) > 0.01).squeeze(1)
@@ -179,7 +179,7 @@ class RendererTrainer:
         radii = {v.radius for v in self.videos}
         if len(radii) != 1:
             raise ConfigError(f"videos of several particle radii {sorted(radii)}; use one")
-        mc = PhysNeRFConfig(**{**cfg.model, "centre": tuple(cfg.model["centre"])})
+        mc = PhysNeRFConfig.from_dict(cfg.model)
         if abs(mc.particle_radius - radii.pop()) > 1e-9:
             raise ConfigError(
                 f"the renderer is for particle radius {mc.particle_radius}, the videos for "
@@ -318,8 +318,8 @@ def train_renderer(
     if ck is not None:
         trainer.load_state(load_checkpoint(ck, kind="renderer"))
     elif cfg.init:  # a new fine-tuning run, or one stopped before its first checkpoint
-        src = latest_checkpoint(Path(cfg.init)) or Path(cfg.init)
-        trainer.model.load_state_dict(load_checkpoint(src, kind="renderer")["model"])
+        ck_init = load_checkpoint(resolve_checkpoint(cfg.init), kind="renderer")
+        trainer.model.load_state_dict(ck_init["model"])
     if not resume:
         run.mkdir(parents=True, exist_ok=True)
         write_json_atomic(
@@ -380,16 +380,9 @@ def train_renderer(
 
 def load_renderer(run, device="cpu", query: str | None = None) -> PhysNeRF:
     """The renderer of a run folder's newest checkpoint (or of a checkpoint file)."""
-    p = Path(run)
-    ck_path = latest_checkpoint(p) if p.is_dir() else p
-    if ck_path is None:
-        raise DatasetError(f"{run}: no checkpoint yet")
-    ck = load_checkpoint(ck_path, kind="renderer")
-    mc = dict(ck["model_config"])
-    mc["centre"] = tuple(mc["centre"])
-    if query:
-        mc["query"] = query
-    model = PhysNeRF(PhysNeRFConfig(**mc)).to(device)
+    ck = load_checkpoint(resolve_checkpoint(run), kind="renderer")
+    mc = ck["model_config"] if not query else {**ck["model_config"], "query": query}
+    model = PhysNeRF(PhysNeRFConfig.from_dict(mc)).to(device)
     model.load_state_dict(ck["model"])
     model.eval()
     return model
@@ -426,7 +419,7 @@ def make_renderer_config(
         raise ConfigError(f"{len(videos)} videos but {len(particles)} particle files")
     radius = VideoFolder(videos[0]).radius
     if init:
-        init_ck = load_checkpoint(latest_checkpoint(Path(init)) or Path(init), kind="renderer")
+        init_ck = load_checkpoint(resolve_checkpoint(init), kind="renderer")
         model = dict(init_ck["model_config"])
         model["query"] = query
     else:

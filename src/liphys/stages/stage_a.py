@@ -40,6 +40,7 @@ from liphys.stages.checkpoint import (
     latest_checkpoint,
     load_checkpoint,
     read_run_config,
+    resolve_checkpoint,
     save_checkpoint,
 )
 
@@ -435,13 +436,7 @@ def resume(run, iterations: int | None = None, progress: bool = True) -> Path:
 def load_simulator(path, device="cpu") -> tuple[Simulator, dict]:
     """A trained simulator from a run folder (its newest checkpoint) or a checkpoint file,
     with the checkpoint's metadata."""
-    path = Path(path)
-    if path.is_dir():
-        last = latest_checkpoint(path)
-        if last is None:
-            raise DatasetError(f"{path}: the run has no checkpoint yet")
-        path = last
-    ck = load_checkpoint(path, kind="simulator")
+    ck = load_checkpoint(resolve_checkpoint(path), kind="simulator")
     model = build_simulator(SimulatorConfig.from_dict(ck["model_config"]))
     model.load_state_dict(ck["model"])
     model.to(device).eval()
