@@ -350,6 +350,12 @@ def _show_video(args) -> int:
     from liphys.viz import show_video
 
     video = VideoFolder(args.path)
+    out = args.out or Path(args.path).with_name(Path(args.path).name + ".png")
+    if args.animate or Path(out).suffix.lower() == ".gif":
+        from liphys.viz import animate_video
+
+        print(f"wrote {animate_video(video, Path(out).with_suffix('.gif'), args.views).resolve()}")
+        return 0
     particles = None
     label = "particles"
     if args.particles is not None:
@@ -369,13 +375,6 @@ def _show_video(args) -> int:
         x = torch.from_numpy(particles).float()
         bg = torch.from_numpy(video.background)
         renders = [render_view(model, fr, v, x, bg) for v in range(min(args.views, len(fr.views)))]
-    out = args.out or Path(args.path).with_name(Path(args.path).name + ".png")
-    if args.animate or Path(out).suffix.lower() == ".gif":
-        from liphys.viz import animate_video
-
-        out = Path(out).with_suffix(".gif")
-        print(f"wrote {animate_video(video, out, args.views).resolve()}")
-        return 0
     show_video(video, out, args.frame, args.views, renders, "PhysNeRF", particles, label)
     print(f"wrote {Path(out).resolve()}")
     return 0
