@@ -149,7 +149,12 @@ def composite(sigma, rgb, t, t_far, background):
     Returns the colour ``[R, 3]``, the opacity ``[R]`` and the sample weights ``[R, S]``.
     """
     delta = torch.cat([t[:, 1:] - t[:, :-1], (t_far[:, None] - t[:, -1:]).clamp(min=1e-4)], -1)
-    alpha = 1.0 - torch.exp(-sigma * delta)
+    return alpha_composite(1.0 - torch.exp(-sigma * delta), rgb, background)
+
+
+def alpha_composite(alpha, rgb, background):
+    """Front-to-back compositing of per-sample opacities ``alpha [R, S]`` and colours
+    ``rgb [R, S, 3]`` over a background: colour ``[R, 3]``, opacity ``[R]``, weights."""
     trans = torch.cumprod(torch.cat([torch.ones_like(alpha[:, :1]), 1.0 - alpha + 1e-10], -1), -1)
     w = alpha * trans[:, :-1]
     acc = w.sum(-1)

@@ -31,6 +31,7 @@ from tqdm.auto import tqdm
 
 from liphys.data.video import VideoFolder, over_background
 from liphys.errors import ConfigError, DatasetError
+from liphys.models.physnerf import alpha_composite
 from liphys.presets import VisualPreset
 from liphys.render.cameras import camera_rays, project, ray_box
 
@@ -120,10 +121,8 @@ class VoxelField(torch.nn.Module):
         step = ((far - near) / n_samples).repeat_interleave(n_samples)
         alpha = (self.alpha_of(x, step) * hit.repeat_interleave(n_samples)).view(len(o), -1)
         rgb = torch.sigmoid(self._sample(self.colour, x)).view(len(o), n_samples, 3)
-        trans = torch.cumprod(torch.cat([torch.ones_like(alpha[:, :1]), 1 - alpha + 1e-10], 1), 1)
-        w = alpha * trans[:, :-1]
-        acc = w.sum(1)
-        return (w[..., None] * rgb).sum(1) + (1 - acc)[:, None] * background, acc
+        colour, acc, _ = alpha_composite(alpha, rgb, background)
+        return colour, acc
 
 
 def _inside(occupied: np.ndarray, lo, h: float, x: np.ndarray) -> np.ndarray:
