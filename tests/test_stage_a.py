@@ -397,3 +397,78 @@ def test_bad_windows_and_evaluation_settings_are_refused(tiny_particles, tmp_pat
 
     _truncate_log(log, 2)
     assert log.read_text() == "step,total\n1,0.5\n2,0.4\n"
+
+
+def test_warm_started_run_begins_as_the_published_model(tmp_path, tiny_particles):
+    from liphys import pretrained
+
+    cfg = make_config(
+        tiny_particles,
+        "probabilistic",
+        "tiny",
+        iterations=1,
+        init="dlf",
+        channels=pretrained.DLF_CHANNELS,
+    )
+    from liphys.stages.stage_a import StageATrainer
+
+    tr = StageATrainer(tmp_path / "r", cfg)
+    ref = pretrained.dlf_state_dict(pretrained.dlf_weights_path(), extra_channels=8)
+    got = tr.model.transition.net.state_dict()
+    for k, v in ref.items():
+        assert torch.equal(got[k], v), k
+    # The latent's input weights start at zero: the model begins as the published one.
+    assert got["conv0_fluid.weight"][:, :, :, 4:].abs().max() == 0
+    with pytest.raises(ConfigError, match="needs transition widths"):
+        StageATrainer(tmp_path / "s", make_config(tiny_particles, "cconv", "tiny", init="dlf"))
+
+
+def test_noise_and_rotation_change_the_inputs_not_the_physics(tmp_path, tiny_particles):
+    from liphys.stages.stage_a import StageATrainer, rotate_window
+
+    plain = StageATrainer(tmp_path / "a", make_config(tiny_particles, "cconv", "tiny"))
+    noisy = StageATrainer(
+        tmp_path / "b", make_config(tiny_particles, "cconv", "tiny", noise=0.001, rotate=True)
+    )
+    again = StageATrainer(
+        tmp_path / "c", make_config(tiny_particles, "cconv", "tiny", noise=0.001, rotate=True)
+    )
+    a, b, c = plain.draw(), noisy.draw(), again.draw()
+    for x, y in zip(b, c, strict=True):  # the augmentation is seeded: runs repeat
+        assert torch.equal(x["pos_in"], y["pos_in"])
+    s = a[0]
+    r = rotate_window(s, 0.7)
+    # A rotation about y keeps heights, distances to the walls' particles and speeds.
+    assert torch.allclose(r["pos_in"][..., 1], s["pos_in"][..., 1])
+    assert torch.allclose(r["vel_out"].norm(dim=-1), s["vel_out"].norm(dim=-1), atol=1e-5)
+    assert torch.allclose(
+        torch.cdist(r["pos_in"][0], r["box"]), torch.cdist(s["pos_in"][0], s["box"]), atol=1e-4
+    )
+    # Noise reaches the given frames only; the targets stay the truth (heights are
+    # untouched by the rotation, so they compare directly).
+    assert (a[0]["scene"], a[0]["start"]) == (b[0]["scene"], b[0]["start"])
+    assert torch.allclose(b[0]["pos_out"][..., 1], a[0]["pos_out"][..., 1])
+    dy = b[0]["pos_in"][..., 1] - a[0]["pos_in"][..., 1]
+    assert 0.0007 < float(dy.std()) < 0.0013
+
+
+def test_no_position_grad_keeps_the_positions_path_but_not_the_geometry(windows):
+    batch = [windows[0], windows[3]]
+    grads = {}
+    for flag in (True, False):
+        torch.manual_seed(0)
+        model = build_simulator(_config("cconv", position_grad=flag))
+        model.loss(batch)["total"].backward()
+        grads[flag] = torch.cat([p.grad.flatten() for p in model.parameters()])
+    assert torch.isfinite(grads[False]).all() and grads[False].abs().sum() > 0
+    assert not torch.allclose(grads[True], grads[False])
+
+
+def test_a_run_checkpoints_on_wall_time_too(tmp_path, tiny_particles, monkeypatch):
+    from liphys.stages import stage_a
+
+    monkeypatch.setattr(stage_a, "CHECKPOINT_SECONDS", 0.0)  # every iteration is "late"
+    cfg = make_config(tiny_particles, "cconv", "tiny", iterations=3, checkpoint_every=100)
+    train_simulator(tmp_path / "r", cfg, progress=False)
+    names = [p.name for p in (tmp_path / "r" / "checkpoints").glob("*.pt")]
+    assert sorted(names) == ["step_0000001.pt", "step_0000002.pt", "step_0000003.pt"]

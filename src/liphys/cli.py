@@ -147,6 +147,36 @@ def _info(args) -> int:
     return 0
 
 
+def _models(args) -> int:
+    from liphys.pretrained import shipped_models
+
+    for name, e in shipped_models().items():
+        i = e.info
+        print(f"{name}: {e.kind}, particle radius {e.particle_radius:g} m ({e.file})")
+        print(f"    {e.description}")
+        if "source" in i:
+            print(f"    source: {i['source']}")
+        if "command" in i:
+            print(f"    trained by: {i['command']}")
+        ds = i.get("dataset")
+        if ds:
+            print(
+                f"    dataset: recipe {ds['recipe_hash']}, {ds['file']} {ds['bytes']} bytes, "
+                f"sha256 {ds['sha256'][:16]}..."
+            )
+        if "iterations" in i:
+            wall = i.get("wall_s")
+            w = f", {wall / 60:.0f} min of training" if wall else ""
+            print(f"    {i['iterations']} iterations{w}")
+        t = i.get("table2")
+        if t:
+            print(
+                f"    Table 2 ({t.get('scenes', '?')} test scenes): d_t+1 {t['d1']:.2f} mm, "
+                f"d_t+2 {t['d2']:.2f} mm, d-bar {t['dbar']:.1f} mm, escaped {t['escaped']:.1f} %"
+            )
+    return 0
+
+
 def _demo(args) -> int:
     from liphys.generate import generate, particle_dataset_specs
     from liphys.presets import get_preset
@@ -185,13 +215,18 @@ def _train(args) -> int:
             args.data,
             kind=args.model,
             preset=args.preset,
-            window=tuple(args.window),
+            window=None if args.window is None else tuple(args.window),
             seed=args.seed,
             device=args.device,
             iterations=args.iterations,
             batch_size=args.batch_size,
             lr=args.lr,
             beta=args.beta,
+            kl_floor=args.kl_floor,
+            init=None if args.init is None else ("" if args.init == "none" else args.init),
+            noise=args.noise,
+            rotate=args.rotate,
+            position_grad=args.position_grad,
         )
         last = train_simulator(args.out, config, progress=not args.quiet)
     print(f"wrote {last}")
@@ -218,6 +253,32 @@ def _evaluate(args) -> int:
     )
     print(md, end="")
     print(f"wrote {args.out / 'table2.md'}, table2.csv, table2.json and rollouts/")
+    return 0
+
+
+def _probe(args) -> int:
+    from liphys.data.files import write_json_atomic
+    from liphys.eval.probe import viscosity_probe
+    from liphys.stages import load_simulator
+
+    model, meta = load_simulator(args.run)
+    data = args.data
+    if data is None:
+        tc = meta.get("train_config") or {}
+        if not tc.get("data"):
+            raise ConfigError("give --data: the model does not say which dataset it saw")
+        data = Path(tc["data"][0]).parent
+    res = viscosity_probe(
+        model, data, args.train_scenes, args.test_scenes, args.frames, not args.quiet
+    )
+    res["model"] = str(args.run)
+    print(
+        f"viscosity probe of {args.run}: R^2 {res['r2']:.3f}, Spearman {res['spearman']:.3f} "
+        f"on {res['test_scenes']} test scenes (fit on {res['train_scenes']} training scenes, "
+        f"{res['frames']} frames each)"
+    )
+    if args.out is not None:
+        write_json_atomic(args.out, res)
     return 0
 
 
@@ -470,9 +531,33 @@ def build_parser() -> argparse.ArgumentParser:
         "--window",
         type=int,
         nargs=2,
-        default=(2, 2),
+        default=None,
         metavar=("GIVEN", "PREDICTED"),
-        help="frames given and predicted per window (default 2 2; 5 5 for visual stages)",
+        help="frames given and predicted per window (default: the preset's; the paper: 2 2)",
+    )
+    ts.add_argument(
+        "--kl-floor",
+        type=float,
+        default=None,
+        help="free bits: KL (nats per particle and step) not pushed below this (default 0)",
+    )
+    ts.add_argument(
+        "--init", default=None, help="warm start: dlf (published CConv) | none (default: preset)"
+    )
+    ts.add_argument(
+        "--noise", type=float, default=None, help="std of input position noise, m (preset)"
+    )
+    ts.add_argument(
+        "--rotate",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="random rotation of windows about the vertical (default: preset)",
+    )
+    ts.add_argument(
+        "--position-grad",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="gradients through the geometry of predicted positions (default: preset)",
     )
     ts.add_argument("--seed", type=int, default=0)
     ts.add_argument("--device", default=None, help="cpu or cuda (default: cuda when present)")
@@ -552,6 +637,16 @@ def build_parser() -> argparse.ArgumentParser:
     ep.add_argument("--device", default="cpu")
     ep.add_argument("--quiet", action="store_true")
     ep.set_defaults(func=_evaluate)
+    eq = esub.add_parser("probe", help="linear probe of viscosity from a latent model's latents")
+    eq.add_argument("run", type=Path, help="run folder, checkpoint or shipped model name")
+    eq.add_argument("--data", type=Path, default=None, help="dataset (default: the run's)")
+    eq.add_argument("--train-scenes", type=int, default=200, help="scenes the probe is fit on")
+    eq.add_argument("--test-scenes", type=int, default=None, help="test scenes (default all)")
+    eq.add_argument("--frames", type=int, default=50, help="frames the posterior reads")
+    eq.add_argument("--out", type=Path, default=None, help="write the result as JSON")
+    eq.add_argument("--quiet", action="store_true")
+    eq.set_defaults(func=_probe)
+
     er = esub.add_parser("renderer", help="PSNR of a renderer on a video, from given particles")
     er.add_argument("run", type=Path, help="renderer run folder (or checkpoint)")
     er.add_argument("--video", type=Path, required=True)
@@ -590,6 +685,9 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--out", type=Path, required=True, help="output .png")
     pl.add_argument("--smooth", type=int, default=50, help="running-mean window (default 50)")
     pl.set_defaults(func=_plot)
+
+    mo = sub.add_parser("models", help="the shipped pretrained simulators, usable by name")
+    mo.set_defaults(func=_models)
 
     inf = sub.add_parser("info", help="summarise a dataset folder or split file")
     inf.add_argument("path", type=Path)

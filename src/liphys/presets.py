@@ -134,6 +134,21 @@ class SimulatorPreset:
     """...and the frames predicted after them (the paper: 190)."""
     short_stride: int = 10
     """Start frames of the short-term (d_{t+1}, d_{t+2}) windows are this far apart."""
+    # -- the training recipe (docs/RESULTS.md's ablation says what each lever does) --
+    init: str = ""
+    """Warm start of the transition network: ``dlf`` (DeepLagrangianFluids' published
+    weights; needs widths 32, 64, 64, 3) or empty (random initial weights)."""
+    noise: float = 0.0
+    """Std of Gaussian noise on the given frames' positions, m (velocities get this
+    std divided by dt), so the model learns to correct its own drift (as GNS does)."""
+    rotate: bool = False
+    """Rotate every training window, container included, by a random angle about the
+    vertical axis (as DeepLagrangianFluids does)."""
+    position_grad: bool = True
+    """Gradients through the neighbourhood geometry of predicted positions from one
+    step to the next (DeepLagrangianFluids' Open3D layers have none)."""
+    window: tuple[int, int] = (2, 2)
+    """Given and predicted frames per training window (the paper: 2 and 2)."""
 
 
 SIMULATOR_PRESETS = {
@@ -151,13 +166,18 @@ SIMULATOR_PRESETS = {
         short_stride=5,
     ),
     "small": SimulatorPreset(
-        (16, 32, 32, 3),
+        (32, 64, 64, 3),
         (16, 32, 32),
         32,
-        iterations=2000,
+        iterations=2500,
         batch_size=4,
+        lr=5e-4,
         checkpoint_every=250,
         eval_scenes=12,
+        window=(2, 3),
+        init="dlf",
+        noise=0.0005,
+        rotate=True,
     ),
     "paper": SimulatorPreset((32, 64, 64, 3), (32, 64, 64), 64, iterations=50_000, batch_size=16),
 }

@@ -89,6 +89,11 @@ class ParticleWindows(Dataset):
     def __len__(self) -> int:
         return len(self.items)
 
+    def n_particles(self, i: int) -> int:
+        """Fluid particles of item ``i``'s scene, without reading its frames."""
+        fi, scene, _ = self.items[i]
+        return int(self.files.file(fi).group(scene)["positions"].shape[1])
+
     def __getitem__(self, i: int) -> dict:
         fi, scene, s = self.items[i]
         g = self.files.file(fi).group(scene)

@@ -123,8 +123,15 @@ def check_compatible(model: Simulator, seq: dict, source: str) -> None:
     if not model.config.fits_radius(r):
         raise DatasetError(
             f"{source} was trained for particle radius {mr:g} m, but scene {seq['scene']} has "
-            f"{r:g} m; evaluate on data of the model's radius"
+            f"{r:g} m; evaluate on data of the model's radius{_shipped_hint(r)}"
         )
+
+
+def _shipped_hint(r: float) -> str:
+    from liphys.pretrained import shipped_models
+
+    names = [n for n, e in shipped_models().items() if abs(e.particle_radius - r) <= 1e-6 * r]
+    return f", or use a shipped model built for {r:g} m: {', '.join(names)}" if names else ""
 
 
 def evaluate_method(
@@ -350,6 +357,10 @@ def evaluate_runs(
         tc = meta.get("train_config", {})
         first_cfg = first_cfg or tc
         label = METHOD_NAMES.get(meta["model_kind"], meta["model_kind"])
+        if meta.get("shipped"):
+            from liphys.pretrained import get_shipped
+
+            label = get_shipped(meta["shipped"]).info.get("label", label)
         src = f"{run} (step {meta['step']})"
         methods.append((label, src, model, True))
         if latent_means and model.probabilistic:

@@ -65,6 +65,10 @@ class SimulatorConfig:
     """Exponent of the position error (Eq. 2)."""
     beta: float = 0.1
     """Weight of the KL term (Eq. 2)."""
+    kl_floor: float = 0.0
+    """Free bits: the KL term (nats per particle and step, averaged over the batch) is
+    not pushed below this, so the posterior is not driven onto the prior before the
+    transition has learned to read the latent (0: Eq. 2 as written)."""
     neighbor_scale: float = 40.0
     """c of w_i = exp(-n_i / c): about the mean neighbour count at 4.5 radii."""
     viscosity_range: tuple[float, float] = (0.01, 0.4)
@@ -73,6 +77,10 @@ class SimulatorConfig:
     """Sys-ID: density is mapped from this range to [-1, 1]."""
     backend: str = "auto"
     """CConv backend (see ``liphys.ops.ContinuousConv``)."""
+    position_grad: bool = True
+    """Whether gradients flow through the neighbourhood geometry of the positions a
+    step starts from (off: as DeepLagrangianFluids trains; the correction still adds
+    to the positions, so the loss of step k reaches step k-1 through them)."""
 
     def __post_init__(self):
         if self.kind not in KINDS:
@@ -245,7 +253,8 @@ class _Transition(nn.Module):
         feats = [torch.ones_like(pos1[:, :1]), vel1]
         if extra is not None:
             feats.append(extra)
-        corr = self.net(torch.cat(feats, 1), pos1, batch, nbh) * self.config.correction_scale
+        at = pos1 if self.config.position_grad else pos1.detach()
+        corr = self.net(torch.cat(feats, 1), at, batch, nbh) * self.config.correction_scale
         pos2 = pos1 + corr
         return pos2, (pos2 - pos) / dt, nbh.fluid.counts()
 
@@ -459,7 +468,8 @@ class ProbabilisticSimulator(Simulator):
                     p_seq.append(self._chain_step(self.prior, mem, "prior", p, v, batch))
             kl = torch.stack([x.mean() for x in kls]).mean()
         pos_loss = torch.stack(pos_terms).mean()
-        return {"total": pos_loss + cfg.beta * kl, "position": pos_loss, "kl": kl}
+        kl_term = kl.clamp_min(cfg.kl_floor) if cfg.kl_floor > 0 else kl
+        return {"total": pos_loss + cfg.beta * kl_term, "position": pos_loss, "kl": kl}
 
 
 class GlobalLatentSimulator(ProbabilisticSimulator):

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import os
+import pickle
 from pathlib import Path
 
 import torch
@@ -36,7 +37,19 @@ def load_checkpoint(path: Path, kind: str | None = None) -> dict:
     if not path.is_file():
         raise DatasetError(f"{path}: no such checkpoint")
     try:
-        ck = torch.load(path, map_location="cpu", weights_only=False)
+        # The safe unpickler: tensors, numbers, strings and containers only, so a
+        # checkpoint from elsewhere can never run code while it is read.
+        # Earlier liphys wrote torch's version as ``TorchVersion`` (a ``str``): allowed.
+        with torch.serialization.safe_globals([torch.torch_version.TorchVersion]):
+            ck = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as e:
+        if "Unsupported global" not in str(e):  # torn or foreign bytes, no refused object
+            raise DatasetError(f"{path}: not a readable checkpoint (UnpicklingError: {e})") from e
+        raise DatasetError(
+            f"{path}: refused: the file holds objects other than tensors and plain data, "
+            "which liphys never writes, so loading it could run code. Use checkpoints "
+            "written by liphys (or shipped with it: liphys models)"
+        ) from e
     except Exception as e:  # noqa: BLE001 - torn or foreign file: say which
         raise DatasetError(f"{path}: not a readable checkpoint ({type(e).__name__}: {e})") from e
     if not isinstance(ck, dict) or ck.get("format") != CHECKPOINT_FORMAT:

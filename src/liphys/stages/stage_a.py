@@ -46,6 +46,8 @@ from liphys.stages.checkpoint import (
 
 LOG_FIELDS = ("step", "total", "position", "kl", "lr", "windows", "particles", "seconds")
 KEEP_CHECKPOINTS = 3
+CHECKPOINT_SECONDS = 300.0
+"""A single-process run also checkpoints when this much wall time passed since the last."""
 
 
 class TrainingError(LiphysError):
@@ -77,8 +79,9 @@ class TrainConfig:
     def from_dict(cls, d: dict) -> TrainConfig:
         d = dict(d)
         sizes = dict(d["sizes"])
-        for k in ("channels", "encoder_channels"):
-            sizes[k] = tuple(sizes[k])
+        for k in ("channels", "encoder_channels", "window"):
+            if k in sizes:
+                sizes[k] = tuple(sizes[k])
         d["sizes"] = SimulatorPreset(**sizes)
         d["model"] = SimulatorConfig.from_dict(d["model"])
         d["data"] = tuple(d["data"])
@@ -112,18 +115,22 @@ def make_config(
     data,
     kind: str = "probabilistic",
     preset: str = "small",
-    window: tuple[int, int] = (2, 2),
+    window: tuple[int, int] | None = None,
     seed: int = 0,
     device: str | None = None,
     beta: float | None = None,
+    kl_floor: float | None = None,
     **overrides,
 ) -> TrainConfig:
     """A run's config from a dataset and a preset; ``overrides`` change preset fields,
-    ``beta`` the weight of the KL term (the paper: 0.1)."""
+    ``beta`` the weight of the KL term (the paper: 0.1); ``window`` (given, predicted)
+    defaults to the preset's."""
+    sizes = get_simulator_preset(preset, **overrides)
+    window = tuple(sizes.window if window is None else window)
     if window[0] < 1 or window[1] < 1:
         raise ConfigError(f"--window needs at least 1 given and 1 predicted frame, got {window}")
     paths = _split_paths(data)
-    sizes = get_simulator_preset(preset, **overrides)
+    sizes = replace(sizes, window=window)
     ds = ParticleWindows(paths, k=window[0], m=window[1])
     g = ds.files.file(ds.files.index[0][0]).group(ds.files.index[0][1])
     model = SimulatorConfig(
@@ -133,7 +140,9 @@ def make_config(
         channels=sizes.channels,
         encoder_channels=sizes.encoder_channels,
         gru_hidden=sizes.gru_hidden,
+        position_grad=sizes.position_grad,
         **({} if beta is None else {"beta": beta}),
+        **({} if kl_floor is None else {"kl_floor": kl_floor}),
     )
     if device is None:
         device = "cuda" if torch.cuda.is_available() else "cpu"
@@ -168,7 +177,10 @@ class StageATrainer:
             )
         with torch.random.fork_rng(devices=[]):  # seeded initial weights, global RNG untouched
             torch.manual_seed(config.seed)
-            self.model: Simulator = build_simulator(config.model).to(self.device)
+            self.model: Simulator = build_simulator(config.model)
+            if config.sizes.init:
+                warm_start(self.model, config.sizes.init)
+            self.model.to(self.device)
         self.net = self.model
         if self.world > 1:
             from torch.nn.parallel import DistributedDataParallel
@@ -201,7 +213,7 @@ class StageATrainer:
             "batch_rng": self.batch_rng.get_state(),
             "latent_rng": self.latent_rng.get_state(),
             "latent_rng_by_rank": self._gather_latent_states(),
-            "versions": {"liphys": liphys.__version__, "torch": torch.__version__},
+            "versions": {"liphys": liphys.__version__, "torch": str(torch.__version__)},
         }
 
     def load_state(self, ck: dict) -> None:
@@ -250,7 +262,28 @@ class StageATrainer:
         """This process's share of the next batch (all ranks draw the same indices)."""
         b = self.config.sizes.batch_size
         idx = torch.randint(len(self.data), (b,), generator=self.batch_rng).tolist()
-        return [self.data[i] for i in idx[self.rank :: self.world]]
+        sizes, out = self.config.sizes, []
+        for j, i in enumerate(idx):
+            # Every rank draws every window's augmentation, so the stream stays shared.
+            angle = float(torch.rand((), generator=self.batch_rng)) * 2 * math.pi
+            noise = None
+            if sizes.noise > 0:
+                shape = (self.config.window_in, self.data.n_particles(i), 3)
+                noise = (
+                    torch.randn(shape, generator=self.batch_rng) * sizes.noise,
+                    torch.randn(shape, generator=self.batch_rng)
+                    * sizes.noise
+                    / self.config.model.dt,
+                )
+            if j % self.world != self.rank:
+                continue
+            s = self.data[i]
+            if sizes.rotate:
+                s = rotate_window(s, angle)
+            if noise is not None:
+                s = dict(s, pos_in=s["pos_in"] + noise[0], vel_in=s["vel_in"] + noise[1])
+            out.append(s)
+        return out
 
     def train_step(self) -> dict[str, float]:
         lr = self.lr_at(self.step)
@@ -316,6 +349,7 @@ class StageATrainer:
             disable=not progress or self.rank != 0,
             dynamic_ncols=True,
         )
+        saved = time.monotonic()
         with open(log if self.rank == 0 else os.devnull, "a", newline="") as fh:
             writer = csv.DictWriter(fh, fieldnames=LOG_FIELDS, extrasaction="ignore")
             if new_log and self.rank == 0:
@@ -329,13 +363,39 @@ class StageATrainer:
                         fh.flush()
                     bar.update(1)
                     bar.set_postfix(loss=f"{row['total']:.4f}", pos=f"{row['position']:.4f}")
-                    if self.step % sizes.checkpoint_every == 0:
+                    # Also every CHECKPOINT_SECONDS of wall time (one process only: the
+                    # ranks of a distributed run must take the same decision), so a kill
+                    # loses minutes, not the run.
+                    late = self.world == 1 and time.monotonic() - saved > CHECKPOINT_SECONDS
+                    if self.step % sizes.checkpoint_every == 0 or late:
                         self.save()
+                        saved = time.monotonic()
             finally:
                 bar.close()
         if self._saved_at != self.step:  # the same decision on every rank
             self.save()
         return latest_checkpoint(self.run)
+
+
+def rotate_window(s: dict, angle: float) -> dict:
+    """A training window rotated about the vertical (y) axis, container included."""
+    c, n = math.cos(angle), math.sin(angle)
+    rot = torch.tensor([[c, 0.0, n], [0.0, 1.0, 0.0], [-n, 0.0, c]])
+    out = dict(s)
+    for k in ("pos_in", "vel_in", "pos_out", "vel_out", "box", "box_normals"):
+        out[k] = s[k].float() @ rot.T
+    return out
+
+
+def warm_start(model: Simulator, init: str) -> None:
+    """Initial transition weights from a published model (``dlf``)."""
+    if init != "dlf":
+        raise ConfigError(f"unknown --init {init!r}; choose dlf (or none)")
+    if not hasattr(model, "transition"):
+        raise ConfigError(f"a {model.config.kind} model has no transition network to warm-start")
+    from liphys.pretrained import warm_start_from_dlf
+
+    warm_start_from_dlf(model)
 
 
 def _fmt(values: dict) -> str:
@@ -434,8 +494,15 @@ def resume(run, iterations: int | None = None, progress: bool = True) -> Path:
 
 
 def load_simulator(path, device="cpu") -> tuple[Simulator, dict]:
-    """A trained simulator from a run folder (its newest checkpoint) or a checkpoint file,
-    with the checkpoint's metadata."""
+    """A trained simulator from a run folder (its newest checkpoint), a checkpoint file or
+    the name of a shipped model (``liphys models``), with the checkpoint's metadata."""
+    from liphys import pretrained
+
+    if not Path(path).exists():
+        if pretrained.is_shipped_name(str(path)):
+            return pretrained.load_shipped(str(path), device)
+        if not Path(path).suffix and len(Path(path).parts) == 1:
+            pretrained.get_shipped(str(path))  # raises: names the shipped models
     ck = load_checkpoint(resolve_checkpoint(path), kind="simulator")
     model = build_simulator(SimulatorConfig.from_dict(ck["model_config"]))
     model.load_state_dict(ck["model"])

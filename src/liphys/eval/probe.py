@@ -1,0 +1,83 @@
+"""Does the latent carry the hidden physics? A linear probe of viscosity.
+
+For a latent model, each scene's posterior is run over its first ``frames`` frames (the
+posterior GRU reads the true states, as in training); the scene's feature is the mean,
+over its particles and those frames, of the posterior latent means. A least-squares fit
+(with intercept) of the true viscosity on the features of training scenes is scored on
+the test scenes: R^2 and Spearman's rank correlation. A latent that ignores viscosity
+scores R^2 near 0 or below; one that encodes it linearly scores near 1.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from scipy.stats import spearmanr
+from tqdm.auto import tqdm
+
+from liphys.data import ParticleSequences
+from liphys.data.files import split_path
+from liphys.errors import ConfigError
+from liphys.models import SceneBatch
+
+
+@torch.no_grad()
+def scene_latents(
+    model, data, split: str, scenes: int | None, frames: int, batch: int = 8, progress: bool = True
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(features [S, latent_dim], viscosity [S])`` of the first ``scenes`` scenes."""
+    if not getattr(model, "probabilistic", False):
+        raise ConfigError("the probe needs a latent model (probabilistic or global_latent)")
+    seqs = ParticleSequences(split_path(data, split))
+    n = len(seqs) if scenes is None else min(scenes, len(seqs))
+    feats, visc = [], []
+    bar = tqdm(total=n, desc=f"probe {split}", disable=not progress, unit="scene")
+    for a in range(0, n, batch):
+        items = [seqs[i] for i in range(a, min(n, a + batch))]
+        b = SceneBatch.from_samples(items, model.config.radius, model.device)
+        pos = torch.cat([s["pos"][:frames] for s in items], 1).float().to(model.device)
+        vel = torch.cat([s["vel"][:frames] for s in items], 1).float().to(model.device)
+        cfg = model.config
+        mem = {"post": (model._zeros(b, cfg.gru_hidden), model._zeros(b, cfg.latent_dim))}
+        acc = 0
+        for t in range(pos.shape[0]):
+            mu, _ = model._chain_step(model.posterior, mem, "post", pos[t], vel[t], b)
+            acc = acc + (mu if model.global_latent else b.scene_mean(mu))
+        feats.append((acc / pos.shape[0]).cpu().numpy())
+        visc += [float(s["viscosity"].float().mean()) for s in items]
+        bar.update(len(items))
+    bar.close()
+    return np.concatenate(feats), np.asarray(visc)
+
+
+def fit_probe(x_train, y_train, x_test, y_test) -> dict:
+    """Least squares with intercept on train; R^2 and Spearman's rho on test."""
+    a = np.c_[x_train, np.ones(len(x_train))]
+    coef, *_ = np.linalg.lstsq(a, y_train, rcond=None)
+    pred = np.c_[x_test, np.ones(len(x_test))] @ coef
+    ss_res = float(((y_test - pred) ** 2).sum())
+    ss_tot = float(((y_test - y_test.mean()) ** 2).sum())
+    rho = spearmanr(pred, y_test).statistic if len(y_test) > 2 else float("nan")
+    return {
+        "r2": 1.0 - ss_res / ss_tot if ss_tot > 0 else float("nan"),
+        "spearman": float(rho),
+        "train_scenes": len(y_train),
+        "test_scenes": len(y_test),
+    }
+
+
+def viscosity_probe(
+    model,
+    data,
+    train_scenes: int = 200,
+    test_scenes: int | None = None,
+    frames: int = 50,
+    progress: bool = True,
+) -> dict:
+    """The probe of the module docstring on a dataset folder (``train.h5``, ``test.h5``)."""
+    xtr, ytr = scene_latents(model, data, "train", train_scenes, frames, progress=progress)
+    xte, yte = scene_latents(model, data, "test", test_scenes, frames, progress=progress)
+    out = fit_probe(xtr, ytr, xte, yte)
+    out["frames"] = frames
+    out["latent_spread"] = float(xte.std(0).mean())
+    return out

@@ -1,0 +1,290 @@
+"""Shipped simulators, loadable by name wherever a run folder is accepted.
+
+``models.json`` beside this file is the registry: each name gives a file in this
+package, its sha256 (checked on every load, so a damaged or swapped file is refused),
+the model's kind and particle radius, and how it was made (the training command, the
+dataset's fingerprint, iterations, wall time and its Table 2 row).
+
+Two formats:
+
+* ``dlf``: DeepLagrangianFluids' published PyTorch weights, vendored unchanged under
+  their licence (``dlf/README.md``). Their parameter names map one to one onto
+  ``CConvNet``: ``conv0_obstacle`` -> ``conv0_box``, ``dense0_fluid`` -> ``dense0``,
+  ``convN``/``denseN`` -> ``convs.N-1``/``denses.N-1``, ``kernel`` -> ``weight``; the
+  ``offset`` tensors are zero and dropped. ``dlf`` is the published model at its own
+  radius (r = 0.025 m); ``dlf-r0.05`` is the same network at r = 0.05 m (every distance
+  doubles: the neighbourhood is 0.225 m), the starting point of the ``small`` models.
+* ``liphys``: a Stage A checkpoint stripped to the model and its metadata.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+
+import torch
+
+from liphys.errors import ConfigError, DatasetError
+
+DLF_CHANNELS = (32, 64, 64, 3)
+
+
+@dataclass(frozen=True)
+class ShippedModel:
+    """One entry of ``models.json``."""
+
+    name: str
+    file: str
+    sha256: str
+    format: str
+    kind: str
+    particle_radius: float
+    description: str
+    info: dict = field(default_factory=dict)
+    """Provenance: command, dataset fingerprint, iterations, wall time, Table 2 row."""
+
+    @property
+    def path(self) -> Path:
+        return package_dir() / self.file
+
+
+def package_dir() -> Path:
+    """Where the shipped files and ``models.json`` live (this package's folder)."""
+    return Path(str(resources.files(__package__)))
+
+
+def _registry() -> dict[str, ShippedModel]:
+    text = (package_dir() / "models.json").read_text()
+    out = {}
+    for name, d in json.loads(text).items():
+        d = dict(d)
+        known = {k: d.pop(k) for k in ("file", "sha256", "format", "kind", "particle_radius")}
+        out[name] = ShippedModel(name, description=d.pop("description", ""), info=d, **known)
+    return out
+
+
+def shipped_models() -> dict[str, ShippedModel]:
+    """Every shipped model, by name."""
+    return _registry()
+
+
+def is_shipped_name(name) -> bool:
+    return isinstance(name, str) and name in _registry()
+
+
+def get_shipped(name: str) -> ShippedModel:
+    reg = _registry()
+    if name not in reg:
+        raise ConfigError(
+            f"{name!r} is neither a run folder, a checkpoint file nor a shipped model; "
+            f"shipped models: {', '.join(reg)} (liphys models lists them)"
+        )
+    return reg[name]
+
+
+def sha256_of(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def verified_path(entry: ShippedModel) -> Path:
+    """The entry's file, after its checksum matched; a damaged file is refused."""
+    p = entry.path
+    if not p.is_file():
+        raise DatasetError(f"shipped model {entry.name}: {p} is missing; reinstall liphys")
+    got = sha256_of(p)
+    if got != entry.sha256:
+        raise DatasetError(
+            f"shipped model {entry.name}: {p} is damaged or was replaced (sha256 {got[:16]}..., "
+            f"expected {entry.sha256[:16]}...); reinstall liphys (pip install -e .) or restore "
+            "the file from git"
+        )
+    return p
+
+
+def dlf_state_dict(path: Path, extra_channels: int = 0) -> dict[str, torch.Tensor]:
+    """DeepLagrangianFluids' weights renamed for ``CConvNet``; ``extra_channels`` more
+    fluid input channels (latents, Sys-ID inputs) get zero weights, so a network that
+    has them starts as the published one."""
+    try:
+        src = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # noqa: BLE001 - say which file and why
+        raise DatasetError(f"{path}: not DeepLagrangianFluids weights ({e})") from e
+    if "model" in src and isinstance(src["model"], dict):
+        src = src["model"]
+    out = {}
+    for k, v in src.items():
+        if k == "gravity" or k.endswith(".offset"):
+            continue
+        layer, what = k.rsplit(".", 1)
+        what = "weight" if what == "kernel" else what
+        if layer == "conv0_obstacle":
+            layer = "conv0_box"
+        elif layer == "dense0_fluid":
+            layer = "dense0"
+        elif layer.startswith("conv") and layer != "conv0_fluid":
+            layer = f"convs.{int(layer[4:]) - 1}"
+        elif layer.startswith("dense"):
+            layer = f"denses.{int(layer[5:]) - 1}"
+        out[f"{layer}.{what}"] = v.float()
+    if extra_channels:
+        w = out["conv0_fluid.weight"]  # [z, y, x, c_in, c_out]
+        pad = w.new_zeros(*w.shape[:3], extra_channels, w.shape[4])
+        out["conv0_fluid.weight"] = torch.cat([w, pad], 3)
+        d = out["dense0.weight"]  # [c_out, c_in]
+        out["dense0.weight"] = torch.cat([d, d.new_zeros(d.shape[0], extra_channels)], 1)
+    return out
+
+
+def dlf_weights_path() -> Path:
+    return verified_path(get_shipped("dlf"))
+
+
+def warm_start_from_dlf(model) -> None:
+    """Load the published CConv into a simulator's transition network (full widths
+    32, 64, 64, 3); latent or Sys-ID inputs start at zero weight."""
+    net = model.transition.net
+    cfg = model.config
+    if tuple(cfg.channels) != DLF_CHANNELS or cfg.kernel_size != 4:
+        raise ConfigError(
+            f"a warm start from the DeepLagrangianFluids weights needs transition widths "
+            f"{DLF_CHANNELS} and kernel 4, the model has {tuple(cfg.channels)} and "
+            f"{cfg.kernel_size}"
+        )
+    extra = net.conv0_fluid.weight.shape[3] - 4
+    net.load_state_dict(dlf_state_dict(dlf_weights_path(), extra))
+
+
+def load_shipped(name: str, device="cpu"):
+    """``(model, metadata)`` of a shipped model, like ``load_simulator`` gives."""
+    from liphys.models import SimulatorConfig, build_simulator
+    from liphys.stages.checkpoint import load_checkpoint
+
+    entry = get_shipped(name)
+    path = verified_path(entry)
+    if entry.format == "dlf":
+        cfg = SimulatorConfig(
+            kind="cconv", particle_radius=entry.particle_radius, channels=DLF_CHANNELS
+        )
+        model = build_simulator(cfg)
+        model.transition.net.load_state_dict(dlf_state_dict(path))
+        meta = {"step": 50_000, "model_kind": "cconv", "train_config": {}}
+    elif entry.format == "liphys":
+        ck = load_checkpoint(path, kind="simulator")
+        model = build_simulator(SimulatorConfig.from_dict(ck["model_config"]))
+        model.load_state_dict(ck["model"])
+        meta = {k: ck[k] for k in ("step", "model_kind", "train_config") if k in ck}
+    else:
+        raise DatasetError(f"shipped model {name}: unknown format {entry.format!r}")
+    meta["shipped"] = name
+    model.to(device).eval()
+    return model, meta
+
+
+def _registry_file() -> Path:
+    return package_dir() / "models.json"
+
+
+def dataset_fingerprint(split_file) -> dict:
+    """What identifies a training set: its recipe hash (``dataset.json``), the split
+    file's size and sha256."""
+    p = Path(split_file)
+    manifest = p.parent / "dataset.json"
+    recipe = json.loads(manifest.read_text()).get("recipe_hash") if manifest.is_file() else None
+    return {
+        "recipe_hash": recipe,
+        "file": p.name,
+        "bytes": p.stat().st_size,
+        "sha256": sha256_of(p),
+    }
+
+
+def _run_wall_seconds(run: Path) -> float | None:
+    import csv
+
+    log = Path(run) / "log.csv"
+    if not log.is_file():
+        return None
+    with open(log, newline="") as fh:
+        return sum(float(r["seconds"]) for r in csv.DictReader(fh) if r.get("seconds"))
+
+
+def ship(run, name: str, command: str, wall_s: float | None = None, **info) -> ShippedModel:
+    """Copy a run's newest checkpoint into the package as shipped model ``name``: the
+    model's weights and config only (no optimiser), registered with its sha256 and
+    provenance (``command``, the dataset's fingerprint, iterations, wall time and any
+    ``info`` such as its Table 2 row). A maintainer's tool, not a user's."""
+    from liphys.stages.checkpoint import load_checkpoint, resolve_checkpoint, save_checkpoint
+
+    ck = load_checkpoint(resolve_checkpoint(run), kind="simulator")
+    keep = ("kind", "model_kind", "model_config", "train_config", "step", "model", "versions")
+    payload = {k: ck[k] for k in keep if k in ck}
+    payload["model"] = {k: v.detach().float().clone() for k, v in ck["model"].items()}
+    target = package_dir() / f"{name}.pt"
+    save_checkpoint(target, payload)
+    size = target.stat().st_size
+    if size > 10 * 2**20:
+        target.unlink()
+        raise ConfigError(
+            f"{name}: {size / 2**20:.1f} MiB is over the 10 MiB a shipped file may be"
+        )
+    tc = ck.get("train_config", {})
+    mc = ck["model_config"]
+    entry = {
+        "file": target.name,
+        "sha256": sha256_of(target),
+        "format": "liphys",
+        "kind": mc["kind"],
+        "particle_radius": mc["particle_radius"],
+        "description": info.pop("description", f"{mc['kind']} trained by liphys (Stage A)"),
+        "command": command,
+        "dataset": dataset_fingerprint(tc["data"][0]) if tc.get("data") else None,
+        "iterations": int(ck["step"]),
+        "wall_s": wall_s if wall_s is not None else _run_wall_seconds(run),
+        "bytes": size,
+        **info,
+    }
+    reg = json.loads(_registry_file().read_text())
+    reg[name] = entry
+    from liphys.data.files import write_json_atomic
+
+    write_json_atomic(_registry_file(), reg)
+    return get_shipped(name)
+
+
+def annotate(name: str, **info) -> ShippedModel:
+    """Add measured figures (``table2``, ``probe``) to a shipped model's entry; the
+    file and its checksum stay as they are."""
+    from liphys.data.files import write_json_atomic
+
+    get_shipped(name)
+    reg = json.loads(_registry_file().read_text())
+    reg[name].update(info)
+    write_json_atomic(_registry_file(), reg)
+    return get_shipped(name)
+
+
+def table2_row(table2_json, source: str) -> dict:
+    """A shipped model's Table 2 row from an evaluation's ``table2.json``: the first
+    method whose source starts with ``source``."""
+    d = json.loads(Path(table2_json).read_text())
+    for m in d["methods"]:
+        if m["source"].startswith(source):
+            return {
+                "scenes": d["settings"]["scenes"],
+                "samples": m["samples"],
+                "d1": round(m["d1_mm"], 3),
+                "d2": round(m["d2_mm"], 3),
+                "dbar": round(m["dbar_mm"], 2),
+                "dbar_std": round(m["dbar_std_mm"], 2),
+                "escaped": round(m["escaped_pct"], 2),
+                "worst_scene_escaped": round(max(s["escaped_pct"] for s in m["per_scene"]), 2),
+                "evaluation": str(table2_json),
+            }
+    raise ConfigError(f"{table2_json}: no method from {source!r}")

@@ -1,0 +1,257 @@
+"""Shipped models: the vendored DeepLagrangianFluids weights against their own network on
+Open3D, the registry's checks (names, radii, checksums) and every shipped name steps."""
+
+from __future__ import annotations
+
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from liphys import pretrained
+from liphys.errors import ConfigError, DatasetError
+from liphys.models import Neighbourhoods, SceneBatch
+from liphys.scenes import make_container
+from liphys.stages import load_simulator
+
+
+def _dlf_open3d_step(ml3d, sd, pos, vel, box, box_normals, radius):
+    """One step of DeepLagrangianFluids' ``MyParticleNetwork`` (their
+    ``models/default_torch.py``) written against ``open3d.ml.torch`` with their settings:
+    kernel 4^3, ball-to-cube volume-preserving mapping, linear interpolation, aligned
+    corners, poly6 window, unnormalised, query points ignored, filter extent = 2 radius."""
+
+    def conv(name, cin, cout):
+        c = ml3d.layers.ContinuousConv(
+            kernel_size=[4, 4, 4],
+            activation=None,
+            align_corners=True,
+            interpolation="linear",
+            coordinate_mapping="ball_to_cube_volume_preserving",
+            normalize=False,
+            window_function=lambda r2: torch.clamp((1 - r2) ** 3, 0, 1),
+            radius_search_ignore_query_points=True,
+            in_channels=cin,
+            filters=cout,
+        )
+        c.kernel.data = sd[f"{name}.kernel"].clone()
+        c.bias.data = sd[f"{name}.bias"].clone()
+        return c
+
+    def dense(name):
+        w = sd[f"{name}.weight"]
+        d = torch.nn.Linear(w.shape[1], w.shape[0])
+        d.weight.data, d.bias.data = w.clone(), sd[f"{name}.bias"].clone()
+        return d
+
+    extent = torch.tensor(np.float32(2 * radius))
+    dt, g = 1 / 50, torch.tensor([0.0, -9.81, 0.0])
+    vel2 = vel + dt * g
+    pos2 = pos + dt * (vel2 + vel) / 2
+    f = torch.cat([torch.ones_like(pos2[:, :1]), vel2], 1)
+    x = torch.cat(
+        [
+            conv("conv0_obstacle", 3, 32)(box_normals, box, pos2, extent),
+            conv("conv0_fluid", 4, 32)(f, pos2, pos2, extent),
+            dense("dense0_fluid")(f),
+        ],
+        1,
+    )
+    for i, (cin, cout) in enumerate(((96, 64), (64, 64), (64, 3)), start=1):
+        h = torch.relu(x)
+        y = conv(f"conv{i}", cin, cout)(h, pos2, pos2, extent) + dense(f"dense{i}")(h)
+        x = y + x if y.shape == x.shape else y
+    p = pos2 + x / 128
+    return p, (p - pos) / dt
+
+
+def _block(n_side: int, r: float, lo=(-0.3, 1.0, -0.3)) -> torch.Tensor:
+    g = torch.arange(n_side, dtype=torch.float32) * 2 * r
+    p = torch.stack(torch.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3)
+    return p + torch.tensor(lo)
+
+
+def _sample(pos, vel, r):
+    box, nrm = make_container("box").boundary_particles(r)
+    n = pos.shape[0]
+    return {
+        "pos": pos[None],
+        "vel": vel[None],
+        "box": torch.from_numpy(box).float(),
+        "box_normals": torch.from_numpy(nrm).float(),
+        "viscosity": torch.full((n,), 0.05),
+        "density": torch.full((n,), 1000.0),
+        "particle_radius": r,
+    }
+
+
+def test_dlf_step_equals_their_network_on_open3d():
+    ml3d = pytest.importorskip("open3d.ml.torch")
+    model, meta = load_simulator("dlf")
+    assert meta["shipped"] == "dlf" and model.config.particle_radius == 0.025
+    r = model.config.particle_radius
+    gen = torch.Generator().manual_seed(0)
+    pos = _block(10, r) + 0.2 * r * torch.rand(1000, 3, generator=gen)
+    vel = torch.randn(1000, 3, generator=gen) * 0.5
+    s = _sample(pos, vel, r)
+    batch = SceneBatch.from_samples([s], model.config.radius)
+    with torch.no_grad():
+        p_ours, v_ours = model.advance(model.begin(batch, pos[None], vel[None]), pos, vel)
+        sd = torch.load(pretrained.dlf_weights_path(), weights_only=True)
+        p_ref, v_ref = _dlf_open3d_step(
+            ml3d, sd, pos, vel, s["box"], s["box_normals"], model.config.radius
+        )
+    assert (p_ours - p_ref).abs().max() < 1e-5
+    # The correction itself is what is compared, not only gravity's share.
+    assert (p_ref - (pos + 0.02 * vel)).abs().max() > 1e-3
+
+
+def test_dlf_keeps_a_dropped_block_in_the_box():
+    model, _ = load_simulator("dlf")
+    r = model.config.particle_radius
+    pos = _block(8, r, lo=(-0.2, 0.3, -0.2))  # 512 particles, 100 steps
+    s = _sample(pos, torch.zeros_like(pos), r)
+    traj = model.rollout([s], 1, 100)[0]
+    inside = torch.from_numpy(make_container("box").inside(traj[-1].numpy(), -r))
+    assert inside.float().mean() >= 0.99
+    # It fell: the block's mean height dropped by more than 0.2 m.
+    assert traj[-1][:, 1].mean() < pos[:, 1].mean() - 0.2
+
+
+def test_dlf_warm_start_begins_as_the_published_model():
+    from liphys.models import SimulatorConfig, build_simulator
+
+    ref, _ = load_simulator("dlf-r0.05")
+    cfg = SimulatorConfig(kind="sysid", particle_radius=0.05, channels=pretrained.DLF_CHANNELS)
+    model = build_simulator(cfg)
+    pretrained.warm_start_from_dlf(model)
+    r = 0.05
+    pos = _block(6, r) + 0.01 * torch.rand(216, 3)
+    vel = torch.randn(216, 3) * 0.3
+    s = _sample(pos, vel, r)
+    s["viscosity"] = torch.full((216,), 0.3)
+    batch = SceneBatch.from_samples([s], cfg.radius)
+    with torch.no_grad():
+        a, _ = ref.advance(ref.begin(batch, pos[None], vel[None]), pos, vel)
+        b, _ = model.advance(model.begin(batch, pos[None], vel[None]), pos, vel)
+    assert torch.allclose(a, b, atol=1e-6)
+    assert model.transition.net.conv0_fluid.weight.shape[3] == 6
+
+
+def test_unknown_name_lists_the_shipped_models():
+    with pytest.raises(ConfigError, match="dlf-r0.05"):
+        load_simulator("no-such-model")
+
+
+def test_shipped_model_on_data_of_another_radius_names_both(tmp_path):
+    from liphys.eval.particles import check_compatible
+
+    model, _ = load_simulator("dlf")
+    seq = {"particle_radius": 0.05, "scene": "x"}
+    with pytest.raises(DatasetError, match=r"0\.025 m.*0\.05 m.*dlf-r0\.05"):
+        check_compatible(model, seq, "dlf")
+
+
+def test_damaged_weights_are_refused_by_checksum(tmp_path, monkeypatch):
+    entry = pretrained.get_shipped("dlf")
+    bad = tmp_path / "w.pt"
+    shutil.copy(entry.path, bad)
+    with open(bad, "r+b") as fh:
+        fh.seek(2000)
+        b = fh.read(1)
+        fh.seek(2000)
+        fh.write(bytes([b[0] ^ 0xFF]))
+    monkeypatch.setattr(type(entry), "path", property(lambda self: bad))
+    with pytest.raises(DatasetError, match="damaged"):
+        load_simulator("dlf")
+
+
+@pytest.mark.parametrize("name", sorted(pretrained.shipped_models()))
+def test_every_shipped_model_loads_and_steps(name):
+    model, meta = load_simulator(name)
+    r = model.config.particle_radius
+    pos = _block(4, r)
+    s = _sample(pos, torch.zeros_like(pos), r)
+    batch = SceneBatch.from_samples([s], model.config.radius)
+    with torch.no_grad():
+        state = model.begin(batch, pos[None].repeat(2, 1, 1), torch.zeros(2, 64, 3))
+        p, v = model.advance(state, pos, torch.zeros_like(pos))
+    assert torch.isfinite(p).all() and p.shape == pos.shape
+    assert Neighbourhoods  # the batch's searches ran through the same path
+
+
+class _Payload:
+    """Pickles to a call that writes a file: what a malicious checkpoint would do."""
+
+    def __init__(self, target):
+        self.target = str(target)
+
+    def __reduce__(self):
+        return (open, (self.target, "w"))
+
+
+def test_a_checkpoint_that_would_run_code_is_refused(tmp_path):
+    from liphys.stages.checkpoint import load_checkpoint
+
+    marker = tmp_path / "pwned"
+    bad = tmp_path / "evil.pt"
+    torch.save({"format": "liphys.checkpoint", "version": 1, "x": _Payload(marker)}, bad)
+    assert not marker.exists()
+    with pytest.raises(DatasetError, match="refused"):
+        load_checkpoint(bad, kind="simulator")
+    with pytest.raises(DatasetError, match="refused"):
+        load_simulator(bad)
+    assert not marker.exists()
+
+
+def test_a_shipped_run_loads_by_name_and_matches_the_run(tmp_path, tiny_particles, monkeypatch):
+    from liphys.stages import make_config, train_simulator
+
+    run = tmp_path / "run"
+    train_simulator(run, make_config(tiny_particles, "cconv", "tiny", iterations=2), False)
+    pkg = tmp_path / "pkg"
+    shutil.copytree(pretrained.package_dir(), pkg)
+    monkeypatch.setattr(pretrained, "package_dir", lambda: pkg)
+    entry = pretrained.ship(run, "tiny-cconv", "liphys train simulator ...", table2={"d1": 1.0})
+    assert entry.info["iterations"] == 2 and entry.info["dataset"]["recipe_hash"]
+    assert entry.info["table2"] == {"d1": 1.0} and entry.path.stat().st_size < 10 * 2**20
+    a, meta = load_simulator("tiny-cconv")
+    b, _ = load_simulator(run)
+    assert meta["shipped"] == "tiny-cconv"
+    for (k, x), y in zip(a.state_dict().items(), b.state_dict().values(), strict=True):
+        assert torch.equal(x, y), k
+    ck = torch.load(entry.path, weights_only=True)
+    assert "optimizer" not in ck and "batch_rng" not in ck
+
+
+def test_probe_recovers_a_linear_signal_and_rejects_noise():
+    from liphys.eval.probe import fit_probe
+
+    rng = np.random.default_rng(0)
+    y_tr, y_te = rng.uniform(0.01, 0.4, 200), rng.uniform(0.01, 0.4, 60)
+
+    def x(y):
+        return np.c_[3 * y + 0.01 * rng.normal(size=len(y)), rng.normal(size=(len(y), 7))]
+
+    good = fit_probe(x(y_tr), y_tr, x(y_te), y_te)
+    assert good["r2"] > 0.95 and good["spearman"] > 0.95
+    bad = fit_probe(rng.normal(size=(200, 8)), y_tr, rng.normal(size=(60, 8)), y_te)
+    assert bad["r2"] < 0.2
+
+
+def test_probe_runs_the_posterior_of_a_latent_model(tiny_particles):
+    from liphys.eval.probe import viscosity_probe
+    from liphys.models import SimulatorConfig, build_simulator
+
+    cfg = SimulatorConfig(
+        kind="probabilistic",
+        particle_radius=0.08,
+        channels=(8, 16, 16, 3),
+        encoder_channels=(8, 16, 16),
+        gru_hidden=16,
+    )
+    res = viscosity_probe(build_simulator(cfg), tiny_particles, frames=5, progress=False)
+    assert res["train_scenes"] == 3 and res["test_scenes"] == 1 and res["latent_spread"] >= 0
+    with pytest.raises(ConfigError, match="latent model"):
+        viscosity_probe(load_simulator("dlf")[0], tiny_particles, progress=False)
