@@ -223,6 +223,10 @@ def test_a_shipped_run_loads_by_name_and_matches_the_run(tmp_path, tiny_particle
         assert torch.equal(x, y), k
     ck = torch.load(entry.path, weights_only=True)
     assert "optimizer" not in ck and "batch_rng" not in ck
+    # Measured figures are added to the entry; the file and its checksum stay.
+    again = pretrained.annotate("tiny-cconv", probe={"r2": 0.5})
+    assert again.sha256 == entry.sha256 and again.info["probe"] == {"r2": 0.5}
+    load_simulator("tiny-cconv")
 
 
 def test_probe_recovers_a_linear_signal_and_rejects_noise():
@@ -255,3 +259,20 @@ def test_probe_runs_the_posterior_of_a_latent_model(tiny_particles):
     assert res["train_scenes"] == 3 and res["test_scenes"] == 1 and res["latent_spread"] >= 0
     with pytest.raises(ConfigError, match="latent model"):
         viscosity_probe(load_simulator("dlf")[0], tiny_particles, progress=False)
+
+
+def test_probe_command_and_its_untrained_control(tmp_path, tiny_particles, capsys):
+    import json
+
+    from liphys.cli import main
+    from liphys.stages import make_config, train_simulator
+
+    run = tmp_path / "p"
+    train_simulator(run, make_config(tiny_particles, "probabilistic", "tiny", iterations=1), False)
+    for extra in ([], ["--untrained"]):
+        out = tmp_path / f"probe{len(extra)}.json"
+        args = ["evaluate", "probe", str(run), "--frames", "4", "--quiet", "--out", str(out)]
+        assert main(args + extra) == 0
+        res = json.loads(out.read_text())
+        assert res["test_scenes"] == 1 and ("untrained" in res["model"]) == bool(extra)
+    assert "viscosity probe" in capsys.readouterr().out

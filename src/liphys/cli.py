@@ -174,6 +174,12 @@ def _models(args) -> int:
                 f"    Table 2 ({t.get('scenes', '?')} test scenes): d_t+1 {t['d1']:.2f} mm, "
                 f"d_t+2 {t['d2']:.2f} mm, d-bar {t['dbar']:.1f} mm, escaped {t['escaped']:.1f} %"
             )
+        pr = i.get("probe")
+        if pr:
+            print(
+                f"    viscosity probe: R^2 {pr['r2']:.3f}, Spearman {pr['spearman']:.3f} "
+                f"(untrained control: {pr['untrained_r2']:.3f}, {pr['untrained_spearman']:.3f})"
+            )
     return 0
 
 
@@ -262,6 +268,13 @@ def _probe(args) -> int:
     from liphys.stages import load_simulator
 
     model, meta = load_simulator(args.run)
+    if args.untrained:
+        import torch
+
+        from liphys.models import build_simulator
+
+        torch.manual_seed(args.seed)
+        model = build_simulator(model.config).eval()
     data = args.data
     if data is None:
         tc = meta.get("train_config") or {}
@@ -271,7 +284,7 @@ def _probe(args) -> int:
     res = viscosity_probe(
         model, data, args.train_scenes, args.test_scenes, args.frames, not args.quiet
     )
-    res["model"] = str(args.run)
+    res["model"] = str(args.run) + (" (untrained control)" if args.untrained else "")
     print(
         f"viscosity probe of {args.run}: R^2 {res['r2']:.3f}, Spearman {res['spearman']:.3f} "
         f"on {res['test_scenes']} test scenes (fit on {res['train_scenes']} training scenes, "
@@ -644,6 +657,12 @@ def build_parser() -> argparse.ArgumentParser:
     eq.add_argument("--test-scenes", type=int, default=None, help="test scenes (default all)")
     eq.add_argument("--frames", type=int, default=50, help="frames the posterior reads")
     eq.add_argument("--out", type=Path, default=None, help="write the result as JSON")
+    eq.add_argument(
+        "--untrained",
+        action="store_true",
+        help="control: probe the same architecture with fresh weights (seeded by --seed)",
+    )
+    eq.add_argument("--seed", type=int, default=0)
     eq.add_argument("--quiet", action="store_true")
     eq.set_defaults(func=_probe)
 
