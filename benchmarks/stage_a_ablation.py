@@ -127,8 +127,9 @@ def main() -> int:
         "|---|---|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
+        flags = f"`{r['flags']}`" if r["flags"] else "(none)"
         lines.append(
-            f"| {r['variant']} | `{r['flags']}` | {r['d1_mm']:.2f} | {r['d2_mm']:.2f} | "
+            f"| {r['variant']} | {flags} | {r['d1_mm']:.2f} | {r['d2_mm']:.2f} | "
             f"{r['dbar_mm']:.1f} | {r['escaped_pct']:.1f} | {r['worst_escaped_pct']:.1f} | "
             f"{r['train_s']:.0f} |"
         )
