@@ -21,6 +21,8 @@ import sys
 import time
 from pathlib import Path
 
+from liphys.pretrained import training_seconds
+
 LIPHYS = [sys.executable, "-m", "liphys.cli"]
 
 VARIANTS = [
@@ -105,8 +107,7 @@ def main() -> int:
         r = {k: r[k] for k in ("d1_mm", "d2_mm", "dbar_mm", "escaped_pct")} | {
             "worst_escaped_pct": max(s["escaped_pct"] for s in r["per_scene"])
         }
-        log = (run / "log.csv").read_text().splitlines()[1:]
-        wall = sum(float(x.split(",")[7]) for x in log)
+        wall = training_seconds(run)
         rows.append(
             {
                 "variant": label,

@@ -56,8 +56,12 @@ def package_dir() -> Path:
     return Path(str(resources.files(__package__)))
 
 
+def _registry_file() -> Path:
+    return package_dir() / "models.json"
+
+
 def _registry() -> dict[str, ShippedModel]:
-    text = (package_dir() / "models.json").read_text()
+    text = _registry_file().read_text()
     out = {}
     for name, d in json.loads(text).items():
         d = dict(d)
@@ -164,7 +168,6 @@ def warm_start_from_dlf(model) -> None:
 def load_shipped(name: str, device="cpu"):
     """``(model, metadata)`` of a shipped model, like ``load_simulator`` gives."""
     from liphys.models import SimulatorConfig, build_simulator
-    from liphys.stages.checkpoint import load_checkpoint
 
     entry = get_shipped(name)
     path = verified_path(entry)
@@ -176,19 +179,14 @@ def load_shipped(name: str, device="cpu"):
         model.transition.net.load_state_dict(dlf_state_dict(path))
         meta = {"step": 50_000, "model_kind": "cconv", "train_config": {}}
     elif entry.format == "liphys":
-        ck = load_checkpoint(path, kind="simulator")
-        model = build_simulator(SimulatorConfig.from_dict(ck["model_config"]))
-        model.load_state_dict(ck["model"])
-        meta = {k: ck[k] for k in ("step", "model_kind", "train_config") if k in ck}
+        from liphys.stages import load_simulator
+
+        model, meta = load_simulator(path)  # an existing file: never a name again
     else:
         raise DatasetError(f"shipped model {name}: unknown format {entry.format!r}")
     meta["shipped"] = name
     model.to(device).eval()
     return model, meta
-
-
-def _registry_file() -> Path:
-    return package_dir() / "models.json"
 
 
 def dataset_fingerprint(split_file) -> dict:
@@ -205,7 +203,8 @@ def dataset_fingerprint(split_file) -> dict:
     }
 
 
-def _run_wall_seconds(run: Path) -> float | None:
+def training_seconds(run) -> float | None:
+    """The seconds a run's iterations took, summed from its ``log.csv``."""
     import csv
 
     log = Path(run) / "log.csv"
@@ -246,7 +245,7 @@ def ship(run, name: str, command: str, wall_s: float | None = None, **info) -> S
         "command": command,
         "dataset": dataset_fingerprint(tc["data"][0]) if tc.get("data") else None,
         "iterations": int(ck["step"]),
-        "wall_s": wall_s if wall_s is not None else _run_wall_seconds(run),
+        "wall_s": wall_s if wall_s is not None else training_seconds(run),
         "bytes": size,
         **info,
     }
