@@ -458,8 +458,14 @@ def test_renderer_resume_is_bit_identical(cuboid_video, tmp_path):
     for (ka, va), (_, vb) in zip(a.state_dict().items(), b.state_dict().items(), strict=True):
         assert torch.equal(va, vb), ka
     assert len((tmp_path / "b" / "log.csv").read_text().splitlines()) == 13
-    with pytest.raises(ConfigError, match="already holds a run"):
-        train_renderer(tmp_path / "a", cfg, 64, 6, progress=False)
+    # The same config again resumes the finished run (nothing to do); another is refused.
+    before = sorted(p.name for p in (tmp_path / "a" / "checkpoints").iterdir())
+    train_renderer(tmp_path / "a", cfg, 64, 6, progress=False)
+    assert sorted(p.name for p in (tmp_path / "a" / "checkpoints").iterdir()) == before
+    from dataclasses import replace
+
+    with pytest.raises(ConfigError, match="holds another renderer run .*lr"):
+        train_renderer(tmp_path / "a", replace(cfg, lr=cfg.lr * 2), 64, 6, progress=False)
 
 
 def test_renderer_refuses_wrong_inputs(cuboid_video, tmp_path):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import errno
 import signal
 import sys
 import threading
@@ -210,7 +211,7 @@ def _demo(args) -> int:
 
 
 def _train(args) -> int:
-    from liphys.stages import make_config, resume, train_simulator
+    from liphys.stages import make_config, resume, start_or_resume
 
     if args.resume is not None:
         last = resume(args.resume, iterations=args.iterations, progress=not args.quiet)
@@ -234,7 +235,7 @@ def _train(args) -> int:
             rotate=args.rotate,
             position_grad=args.position_grad,
         )
-        last = train_simulator(args.out, config, progress=not args.quiet)
+        last = start_or_resume(args.out, config, progress=not args.quiet)
     print(f"wrote {last}")
     return 0
 
@@ -725,14 +726,66 @@ def _interrupt(signum, frame):
     raise KeyboardInterrupt  # SIGTERM ends a run as Ctrl-C does: workers killed, resumable
 
 
+def _output_folder(args) -> Path | None:
+    """The folder a long command writes, which it holds a lock on while it runs."""
+    if args.cmd == "generate" and args.what in ("particles", "eval-sets", "video"):
+        return args.out
+    if args.cmd == "train":  # a --resume folder that does not exist is not created
+        if args.resume is not None:
+            return args.resume if Path(args.resume).is_dir() else None
+        return args.out
+    if args.cmd == "estimate-initial":
+        if args.out is None:
+            args.out = Path(args.video).with_name(Path(args.video).name + ".initial")
+        return args.out
+    if args.cmd == "evaluate" and args.what == "particles":
+        return args.out
+    if args.cmd == "demo":
+        return args.out
+    return None
+
+
+_WRITE_ERRNOS = {
+    errno.ENOSPC: "the disk is full",
+    errno.EDQUOT: "the disk quota is used up",
+    errno.EROFS: "the file system is read-only",
+    errno.EACCES: "permission denied",
+    errno.EPERM: "permission denied",
+    errno.EFBIG: "the file is larger than this system allows",
+}
+
+
+def _run(args) -> int:
+    import os
+
+    folder = _output_folder(args)
+    if folder is None or int(os.environ.get("RANK", "0")) != 0:  # torchrun: rank 0 holds it
+        return args.func(args)
+    from liphys.procs import FolderLock
+
+    with FolderLock(folder):
+        return args.func(args)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGTERM, _interrupt)
     try:
-        return args.func(args)
+        return _run(args)
     except LiphysError as e:
         print(f"liphys: error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:
+        if e.errno not in _WRITE_ERRNOS:
+            raise
+        where = f" ({e.filename})" if e.filename else ""
+        print(
+            f"liphys: error: could not write{where}: {_WRITE_ERRNOS[e.errno]} ({e.strerror}). "
+            "Files finished before are kept, and a half-written one never replaces them; "
+            "free space or fix the folder's permissions, then run the same command again",
+            file=sys.stderr,
+        )
         return 2
     except KeyboardInterrupt:
         print("liphys: interrupted; run the same command again to resume", file=sys.stderr)

@@ -17,7 +17,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from liphys.data.h5 import ParticleFile
+from liphys.data.h5 import ParticleFile, finite_or_raise
 from liphys.errors import ConfigError, DatasetError
 
 
@@ -97,8 +97,13 @@ class ParticleWindows(Dataset):
     def __getitem__(self, i: int) -> dict:
         fi, scene, s = self.items[i]
         g = self.files.file(fi).group(scene)
-        pos = torch.from_numpy(g["positions"][s : s + self.k + self.m])
-        vel = torch.from_numpy(g["velocities"][s : s + self.k + self.m])
+        where = f"{self.files.paths[fi]}: scene {scene!r}"
+        try:
+            pos = finite_or_raise(g["positions"][s : s + self.k + self.m], f"{where} positions")
+            vel = finite_or_raise(g["velocities"][s : s + self.k + self.m], f"{where} velocities")
+        except OSError as e:
+            raise DatasetError(f"{where} cannot be read ({e}); regenerate") from e
+        pos, vel = torch.from_numpy(pos), torch.from_numpy(vel)
         return {
             "pos_in": pos[: self.k],
             "vel_in": vel[: self.k],
@@ -125,8 +130,8 @@ class ParticleSequences(Dataset):
         pf = self.files.file(fi)
         g = pf.group(scene)
         return {
-            "pos": torch.from_numpy(g["positions"][()]),
-            "vel": torch.from_numpy(g["velocities"][()]),
+            "pos": torch.from_numpy(finite_or_raise(g["positions"][()], f"{scene} positions")),
+            "vel": torch.from_numpy(finite_or_raise(g["velocities"][()], f"{scene} velocities")),
             "frame_times": torch.from_numpy(g["frame_times"][()]),
             **_static(g),
             "scene": scene,

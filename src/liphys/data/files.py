@@ -9,12 +9,30 @@ from pathlib import Path
 from liphys.errors import DatasetError
 
 
-def write_json_atomic(path: Path, obj) -> None:
-    """Write ``obj`` as indented, key-sorted JSON to a temporary name, then rename."""
+def write_bytes_atomic(path: Path, data: bytes, tmp: Path | None = None) -> None:
+    """Write ``data`` to a temporary name beside ``path``, flush it to disk, then rename.
+
+    A failed write (a full disk, a read-only folder) leaves the previous ``path`` as it
+    was, removes the temporary and raises ``OSError`` naming ``path``."""
     path = Path(path)
-    tmp = path.with_name(path.name + ".partial")
-    tmp.write_text(json.dumps(obj, indent=2, sort_keys=True))
-    os.replace(tmp, path)
+    tmp = tmp or path.with_name(path.name + ".partial")
+    try:
+        with open(tmp, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except OSError as e:
+        tmp.unlink(missing_ok=True)
+        raise OSError(e.errno, e.strerror, str(path)) from e
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def write_json_atomic(path: Path, obj) -> None:
+    """Write ``obj`` as indented, key-sorted JSON atomically (``write_bytes_atomic``)."""
+    write_bytes_atomic(path, json.dumps(obj, indent=2, sort_keys=True).encode())
 
 
 def split_path(data, split: str) -> Path:

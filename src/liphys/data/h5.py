@@ -21,7 +21,9 @@ half-written file.
 
 from __future__ import annotations
 
+import contextlib
 import json
+import math
 import os
 from collections.abc import Iterable
 from dataclasses import dataclass, field
@@ -86,11 +88,17 @@ def _atomic_h5(path: Path):
 
 
 def _finish(tmp: Path, f: h5py.File, path: Path) -> None:
-    f.flush()
-    f.close()
-    with open(tmp, "rb") as fh:
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
+    try:
+        f.flush()
+        f.close()
+        with open(tmp, "rb") as fh:
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:  # a full disk at the last moment: the previous file stays
+        with contextlib.suppress(Exception):
+            f.close()
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def _root_attrs(f: h5py.File, split: str) -> None:
@@ -148,6 +156,58 @@ def assemble_split(scene_files: Iterable[Path], path: Path, split: str) -> tuple
     return n_ok, n_failed
 
 
+_SCENE_ARRAYS = {  # name: (rank, which axes are (frames T, particles N, boundary M))
+    "positions": "TN3",
+    "velocities": "TN3",
+    "frame_times": "T",
+    "body_index": "N",
+    "viscosity": "N",
+    "density": "N",
+    "boundary/positions": "M3",
+    "boundary/normals": "M3",
+}
+
+
+def _scene_problem(g) -> str | None:
+    """What is structurally wrong with one scene group (metadata only, cheap), or None."""
+    if not isinstance(g, h5py.Group):
+        return "not a group"
+    sizes: dict[str, int] = {}
+    for name, axes in _SCENE_ARRAYS.items():
+        d = g.get(name)
+        if not isinstance(d, h5py.Dataset):
+            return f"no dataset {name!r}"
+        if d.dtype.kind not in "fiu":
+            return f"{name} holds {d.dtype}, not numbers"
+        if len(d.shape) != len(axes):
+            return f"{name} has shape {d.shape}, expected [{', '.join(axes)}]"
+        for n, a in zip(d.shape, axes, strict=True):
+            if a == "3":
+                if n != 3:
+                    return f"{name} has shape {d.shape}; its last axis must be 3 (x, y, z)"
+            elif sizes.setdefault(a, n) != n:
+                return f"{name} has shape {d.shape}, which disagrees with the other arrays"
+    if sizes["T"] < 1 or sizes["N"] < 1:
+        return f"{sizes['T']} frames of {sizes['N']} particles"
+    for key in ("particle_radius", "dt"):
+        v = g.attrs.get(key)
+        try:
+            v = float(v)
+        except (TypeError, ValueError):
+            return f"attribute {key} is {v!r}, not a number"
+        if not (math.isfinite(v) and v > 0):
+            return f"attribute {key} is {v}; it must be a positive number"
+    return None
+
+
+def finite_or_raise(arr: np.ndarray, what: str) -> np.ndarray:
+    """``arr`` unchanged if every value is finite, else a ``DatasetError`` naming ``what``."""
+    if arr.dtype.kind == "f" and not np.isfinite(arr).all():
+        bad = int((~np.isfinite(arr)).sum())
+        raise DatasetError(f"{what}: {bad} values are NaN or infinite; regenerate the data")
+    return arr
+
+
 class ParticleFile:
     """Read access to one split file, with checks that name what is wrong.
 
@@ -182,9 +242,25 @@ class ParticleFile:
                 f"{self.path}: format version {ver} is newer than this liphys reads "
                 f"({FORMAT_VERSION}); upgrade liphys"
             )
-        self.split = str(self.f.attrs.get("split", ""))
-        self.scenes = sorted(k for k in self.f.keys() if k != "failed")
-        self.failed = sorted(self.f["failed"].keys()) if "failed" in self.f else []
+        try:
+            self.split = str(self.f.attrs.get("split", ""))
+            self.scenes = sorted(k for k in self.f.keys() if k != "failed")
+            failed = self.f.get("failed")
+            self.failed = sorted(failed.keys()) if isinstance(failed, h5py.Group) else []
+            for name in self.scenes:
+                why = _scene_problem(self.f[name])
+                if why:
+                    raise DatasetError(
+                        f"{self.path}: scene {name!r} is damaged ({why}); regenerate"
+                    )
+        except DatasetError:
+            self.f.close()
+            raise
+        except (OSError, KeyError, TypeError, ValueError, RuntimeError) as e:
+            self.f.close()
+            raise DatasetError(
+                f"{self.path}: damaged split file ({type(e).__name__}: {e}); regenerate it"
+            ) from e
 
     def __enter__(self):
         return self
@@ -216,11 +292,12 @@ class ParticleFile:
 
     def read(self, name: str) -> SceneRecord:
         g = self.group(name)
+        where = f"{self.path}: scene {name!r}"
         try:
             return SceneRecord(
                 name=name,
-                positions=g["positions"][()],
-                velocities=g["velocities"][()],
+                positions=finite_or_raise(g["positions"][()], f"{where} positions"),
+                velocities=finite_or_raise(g["velocities"][()], f"{where} velocities"),
                 frame_times=g["frame_times"][()],
                 body_index=g["body_index"][()],
                 viscosity=g["viscosity"][()],
@@ -229,5 +306,5 @@ class ParticleFile:
                 boundary_normals=g["boundary/normals"][()],
                 attrs=self.attrs(name),
             )
-        except (KeyError, OSError) as e:
+        except (KeyError, OSError, TypeError, ValueError) as e:
             raise DatasetError(f"{self.path}: scene {name!r} is damaged ({e}); regenerate") from e

@@ -54,11 +54,55 @@ def _read_json(path: Path) -> dict:
     return obj
 
 
-def _image_size(path: Path) -> tuple[int, int]:
-    from PIL import Image
+MAX_PIXELS = 64_000_000
+"""Images larger than this (8k x 8k) are refused rather than read."""
 
-    with Image.open(path) as im:
-        return im.size  # (w, h)
+
+def _number(v, what: str, positive: bool = True) -> float:
+    """``v`` as a finite float (and > 0 when ``positive``), else a ``DatasetError``."""
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise DatasetError(f"{what} is {v!r}; expected a number")
+    x = float(v)
+    if not math.isfinite(x) or (positive and x <= 0):
+        raise DatasetError(f"{what} is {v!r}; expected a finite{' positive' * positive} number")
+    return x
+
+
+def _angle(v, what: str) -> float:
+    x = _number(v, what)
+    if x >= math.pi:
+        raise DatasetError(f"{what} is {v!r}; a field of view is in (0, pi) radians")
+    return x
+
+
+def _array(v, what: str) -> np.ndarray:
+    """A nested list of numbers as a finite float64 array, else a ``DatasetError``."""
+    try:
+        a = np.asarray(v, dtype=np.float64)
+    except (TypeError, ValueError, OverflowError) as e:
+        raise DatasetError(f"{what}: not an array of numbers ({e})") from e
+    if not np.isfinite(a).all():
+        raise DatasetError(f"{what}: holds NaN or infinite values")
+    return a
+
+
+def _read_image(path: Path) -> np.ndarray:
+    import imageio.v3 as iio
+
+    try:
+        return np.asarray(iio.imread(path))
+    except (OSError, ValueError, SyntaxError) as e:  # truncated or not an image
+        raise DatasetError(f"{path}: not a readable image ({e})") from e
+
+
+def _image_size(path: Path) -> tuple[int, int]:
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(path) as im:
+            return im.size  # (w, h)
+    except (OSError, UnidentifiedImageError, ValueError) as e:
+        raise DatasetError(f"{path}: not a readable image ({e})") from e
 
 
 def over_background(rgba, background):
@@ -95,19 +139,34 @@ class VideoFolder:
         self.path = Path(path)
         if not self.path.is_dir():
             raise DatasetError(f"{self.path}: no such video folder")
+        try:
+            self._load()
+        except (TypeError, ValueError, KeyError, AttributeError, IndexError, OverflowError) as e:
+            # A value of the wrong kind that no named check below caught: still say where.
+            raise DatasetError(
+                f"{self.path}: {TRANSFORMS} or {SCENE} holds a value of the wrong kind "
+                f"({type(e).__name__}: {e})"
+            ) from e
+
+    def _load(self) -> None:
         tf_path = self.path / TRANSFORMS
         tf = _read_json(tf_path)
-        self.scene = _read_json(self.path / SCENE)
+        scene_path = self.path / SCENE
+        self.scene = _read_json(scene_path)
         for key in ("particle_radius", "bounds"):
             if key not in self.scene:
-                raise DatasetError(f"{self.path / SCENE}: missing {key!r}")
-        self.radius = float(self.scene["particle_radius"])
-        lo, hi = (np.asarray(b, dtype=np.float64) for b in self.scene["bounds"])
-        if lo.shape != (3,) or hi.shape != (3,) or not np.all(hi > lo):
-            raise DatasetError(f"{self.path / SCENE}: bounds must be [[x,y,z], [x,y,z]], lo < hi")
+                raise DatasetError(f"{scene_path}: missing {key!r}")
+        self.radius = _number(self.scene["particle_radius"], f"{scene_path}: particle_radius")
+        b = _array(self.scene["bounds"], f"{scene_path}: bounds")
+        if b.shape != (2, 3) or not np.all(b[1] > b[0]):
+            raise DatasetError(f"{scene_path}: bounds must be [[x,y,z], [x,y,z]], lo < hi")
+        lo, hi = b[0], b[1]
         self.bounds = (lo, hi)
-        self.fps = float(self.scene.get("fps", 50.0))
-        self.background = np.asarray(self.scene.get("background", [1.0, 1.0, 1.0]), np.float32)
+        self.fps = _number(self.scene.get("fps", 50.0), f"{scene_path}: fps")
+        bg = _array(self.scene.get("background", [1.0, 1.0, 1.0]), f"{scene_path}: background")
+        if bg.shape != (3,) or bg.min() < 0 or bg.max() > 1:
+            raise DatasetError(f"{scene_path}: background must be [r, g, b] in [0, 1]")
+        self.background = bg.astype(np.float32)
 
         frames = tf.get("frames")
         if not isinstance(frames, list) or not frames:
@@ -115,8 +174,11 @@ class VideoFolder:
         by_time: dict[float, list[View]] = {}
         size = None
         missing = []
+        root = self.path.resolve()
         for i, fr in enumerate(frames):
             where = f"{tf_path}: frames[{i}]"
+            if not isinstance(fr, dict):
+                raise DatasetError(f"{where} is {type(fr).__name__}, not an object")
             if "time" not in fr:
                 raise DatasetError(
                     f"{where} ({fr.get('file_path', '?')}) has no 'time'; a video needs the "
@@ -124,13 +186,22 @@ class VideoFolder:
                 )
             if "file_path" not in fr or "transform_matrix" not in fr:
                 raise DatasetError(f"{where} needs 'file_path' and 'transform_matrix'")
-            img = self.path / fr["file_path"]
+            fp = fr["file_path"]
+            if not isinstance(fp, str) or not fp.strip() or "\0" in fp:
+                raise DatasetError(f"{where}: file_path {fp!r} is not a file name")
+            img = self.path / fp
+            if Path(fp).is_absolute() or not img.resolve().is_relative_to(root):
+                raise DatasetError(
+                    f"{where}: file_path {fp!r} leaves the video folder; images must be "
+                    "inside it, named relative to it"
+                )
+            t = _number(fr["time"], f"{where}: time", positive=False)
             if img.suffix.lower() != ".png" and not img.is_file():
                 img = img.with_name(img.name + ".png")
             if not img.is_file():
                 missing.append(str(img))
                 continue
-            c2w = np.asarray(fr["transform_matrix"], dtype=np.float64)
+            c2w = _array(fr["transform_matrix"], f"{where}: transform_matrix")
             why = check_rigid(c2w)
             if why:
                 raise DatasetError(
@@ -140,6 +211,8 @@ class VideoFolder:
             if c2w.shape == (3, 4):
                 c2w = np.vstack([c2w, [0, 0, 0, 1]])
             w, h = _image_size(img)
+            if size is None and (w * h > MAX_PIXELS):
+                raise DatasetError(f"{img}: {w}x{h} is larger than liphys reads")
             if size is None:
                 size = (w, h)
             elif (w, h) != size:
@@ -148,7 +221,7 @@ class VideoFolder:
                     "all views must have one size"
                 )
             intr = self._intrinsics(tf, fr, w, h, where)
-            by_time.setdefault(float(fr["time"]), []).append(View(img, c2w, intr))
+            by_time.setdefault(t, []).append(View(img, c2w, intr))
         if missing:
             more = f" and {len(missing) - 3} more" if len(missing) > 3 else ""
             raise DatasetError(
@@ -174,24 +247,26 @@ class VideoFolder:
         d = {k: v for k, v in tf.items() if not (own_fov and k in ("fl_x", "fl_y"))}
         d.update(fr)
         if "fl_x" in d:
-            fx = float(d["fl_x"])
-            fy = float(d.get("fl_y", fx))
+            fx = _number(d["fl_x"], f"{where}: fl_x")
+            fy = _number(d.get("fl_y", fx), f"{where}: fl_y")
         elif "camera_angle_x" in d:
-            fx = 0.5 * w / math.tan(0.5 * float(d["camera_angle_x"]))
+            fx = 0.5 * w / math.tan(0.5 * _angle(d["camera_angle_x"], f"{where}: camera_angle_x"))
             fy = (
-                0.5 * h / math.tan(0.5 * float(d.get("camera_angle_y", 0.0)))
+                0.5 * h / math.tan(0.5 * _angle(d["camera_angle_y"], f"{where}: camera_angle_y"))
                 if ("camera_angle_y" in d)
                 else fx
             )
         else:
             raise DatasetError(f"{where}: no intrinsics (camera_angle_x or fl_x)")
+        cx = _number(d.get("cx", 0.5 * w), f"{where}: cx", positive=False)
+        cy = _number(d.get("cy", 0.5 * h), f"{where}: cy", positive=False)
         for k, size in (("w", w), ("h", h)):
-            if k in d and int(d[k]) != size:
+            if k in d and _number(d[k], f"{where}: {k}") != size:
                 raise DatasetError(
                     f"{where}: {k} = {d[k]} in the file but the image is {w}x{h}; resize the "
                     "images or fix w/h"
                 )
-        return Intrinsics(fx, fy, float(d.get("cx", 0.5 * w)), float(d.get("cy", 0.5 * h)), w, h)
+        return Intrinsics(fx, fy, cx, cy, w, h)
 
     @staticmethod
     def _sees(v: View, point: np.ndarray) -> bool:
@@ -205,9 +280,8 @@ class VideoFolder:
 
     def images(self, t: int) -> np.ndarray:
         """RGBA ``[V, h, w, 4]`` float32 in [0, 1] of frame ``t`` (alpha 1 when absent)."""
-        import imageio.v3 as iio
 
-        arr = np.stack([_to_rgba(np.asarray(iio.imread(v.path)), v.path) for v in self.frames[t]])
+        arr = np.stack([_to_rgba(_read_image(v.path), v.path) for v in self.frames[t]])
         if not np.any(arr[..., 3] > 0.5):
             raise DatasetError(
                 f"{self.frames[t][0].path.parent}: no view of frame {t} shows the fluid (every "
@@ -261,13 +335,11 @@ class VideoImages:
         return len(self.index)
 
     def __getitem__(self, i: int) -> dict:
-        import imageio.v3 as iio
         import torch
 
         t, v = self.index[i]
         view = self.video.frames[t][v]
-        raw = np.asarray(iio.imread(view.path))
-        im = _to_rgba(raw, view.path)
+        im = _to_rgba(_read_image(view.path), view.path)
         k = view.intr
         return {
             "rgba": torch.from_numpy(im),

@@ -105,6 +105,8 @@ def check_rigid(c2w: np.ndarray, tol: float = 1e-3) -> str | None:
         return f"has shape {list(m.shape)}, expected 4x4 or 3x4"
     if not np.all(np.isfinite(m)):
         return "has non-finite entries"
+    if np.abs(m).max() > 1e9:
+        return f"has an entry of {np.abs(m).max():.3g}, far beyond any camera"
     if m.shape == (4, 4) and not np.allclose(m[3], [0, 0, 0, 1], atol=tol):
         return f"has last row {m[3].tolist()}, expected [0, 0, 0, 1]"
     r = m[:3, :3]

@@ -10,11 +10,13 @@ folder, never inside it.
 
 from __future__ import annotations
 
+import hashlib
+import json
 import math
 import multiprocessing as mp
 import os
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +27,7 @@ from liphys.data.h5 import ParticleFile, SceneRecord, write_scene_file
 from liphys.data.video import VideoFolder, write_video_metadata
 from liphys.errors import ConfigError
 from liphys.presets import VisualPreset
+from liphys.procs import pool_initializer
 from liphys.render.cameras import Intrinsics, hemisphere_rig
 from liphys.render.pbr import MATERIALS, reconstruct_surface, render_views, resolve_variant
 
@@ -103,6 +106,37 @@ def render_frame(job: VideoJob) -> int:
     return job.t
 
 
+RECIPE = ".video-recipe.json"
+
+
+def _claim_video_folder(out: Path, recipe: dict) -> None:
+    """Frames on disk are reused only by the same recipe: a folder holding another video
+    (or anything else) is refused rather than mixed."""
+    from liphys.data.files import write_json_atomic
+    from liphys.procs import LOCK_NAME
+
+    mine = json.loads(json.dumps(recipe))
+    rpath = out / RECIPE
+    if rpath.is_file():
+        try:
+            old = json.loads(rpath.read_text())
+        except ValueError:
+            old = None
+        if old != mine:
+            raise ConfigError(
+                f"{out} holds another video (scene, preset, material, variant or seed differ); "
+                "choose another --out, or repeat the command that made it to resume it"
+            )
+        return
+    if out.is_dir() and any(p.name != LOCK_NAME for p in out.iterdir()):
+        raise ConfigError(
+            f"{out} is not empty and was not made by liphys generate video; choose an empty "
+            "or new --out so nothing there is overwritten"
+        )
+    out.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(rpath, mine)
+
+
 def generate_video(
     data,
     out,
@@ -135,6 +169,18 @@ def generate_video(
     cameras, intr = rig_for(bounds, preset, seed)
 
     out = Path(out)
+    _claim_video_folder(
+        out,
+        {
+            "positions_sha256": hashlib.sha256(np.ascontiguousarray(pos).tobytes()).hexdigest(),
+            "particle_radius": radius,
+            "scene": name,
+            "preset": asdict(preset),
+            "material": material,
+            "variant": variant,
+            "seed": seed,
+        },
+    )
     (out / "images").mkdir(parents=True, exist_ok=True)
     jobs = [
         VideoJob(t, pos[t], radius, cameras, intr, preset.spp, material, variant, seed, out)
@@ -161,7 +207,11 @@ def generate_video(
         threads = max(1, (os.cpu_count() or 1) // n_proc)
         ctx = mp.get_context("spawn")
         with ProcessPoolExecutor(
-            n_proc, ctx, initializer=_init_worker, initargs=(variant, threads)
+            n_proc,
+            ctx,
+            # bound to this process first: a killed generate video takes its renderers along
+            initializer=pool_initializer,
+            initargs=(os.getpid(), "liphys.render.video:_init_worker", variant, threads),
         ) as ex:
             for _ in ex.map(render_frame, jobs):
                 bar.update()

@@ -30,7 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
-from liphys.errors import ConfigError
+from liphys.errors import ConfigError, SolverError
+from liphys.procs import worker_env
 from liphys.scenes import make_container
 from liphys.scenes.containers import write_obj
 from liphys.scenes.scene import BodyPlacement, SceneSpec
@@ -82,7 +83,8 @@ class SolverRunner:
         if workers < 1:
             raise ConfigError(f"--workers must be at least 1, got {workers}")
         self.settings = settings or SolverSettings()
-        self.cache_dir = Path(cache_dir) if cache_dir else default_cache_dir()
+        # Absolute: SPlisHSPlasH resolves a relative scene path against its own folder.
+        self.cache_dir = (Path(cache_dir) if cache_dir else default_cache_dir()).resolve()
         self.solver_dir = self.cache_dir / "sph"
         (self.solver_dir / "jobs").mkdir(parents=True, exist_ok=True)
         self.workers = workers
@@ -151,7 +153,7 @@ class SolverRunner:
             t0 = time.perf_counter()
             out = self.run(spec, warmup=True)
             if isinstance(out, SceneFailure):
-                raise RuntimeError(
+                raise SolverError(
                     f"building the volume map of {container!r} at radius {radius} failed: "
                     f"{out.error}\n{out.log}"
                 )
@@ -180,7 +182,7 @@ class SolverRunner:
         }
         job_file = jobs / f"{uid}.json"
         job_file.write_text(json.dumps(job))
-        env = {**os.environ, "OMP_NUM_THREADS": "1"}
+        env = worker_env(OMP_NUM_THREADS="1")  # the worker dies with this process
         t0 = time.perf_counter()
         with tempfile.TemporaryFile("w+") as log:
             proc = subprocess.Popen(

@@ -287,6 +287,9 @@ def _version() -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from liphys.procs import die_with_parent
+
+    die_with_parent()  # a killed generate takes its solver with it
     argv = sys.argv[1:] if argv is None else argv
     job = json.loads(Path(argv[0]).read_text())
     run_job(job)

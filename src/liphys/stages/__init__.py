@@ -8,6 +8,7 @@ from liphys.stages.stage_a import (
     load_simulator,
     make_config,
     resume,
+    start_or_resume,
     train_simulator,
 )
 
@@ -20,6 +21,7 @@ __all__ = [
     "load_simulator",
     "make_config",
     "resume",
+    "start_or_resume",
     "save_checkpoint",
     "train_simulator",
 ]

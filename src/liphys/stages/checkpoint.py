@@ -8,14 +8,17 @@ torn file; the newest checkpoint is the one with the highest step.
 
 from __future__ import annotations
 
+import io
 import json
+import math
 import os
 import pickle
 from pathlib import Path
 
 import torch
 
-from liphys.errors import ConfigError, DatasetError
+from liphys.data.files import write_bytes_atomic
+from liphys.errors import ConfigError, DatasetError, LiphysError
 
 CHECKPOINT_FORMAT = "liphys.checkpoint"
 CHECKPOINT_VERSION = 1
@@ -26,8 +29,9 @@ def save_checkpoint(path: Path, payload: dict) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    torch.save({"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, **payload}, tmp)
-    os.replace(tmp, path)
+    buf = io.BytesIO()  # serialised in memory: a failed write is then a plain OSError
+    torch.save({"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, **payload}, buf)
+    write_bytes_atomic(path, buf.getbuffer(), tmp)  # the previous checkpoints stay
     return path
 
 
@@ -94,3 +98,92 @@ def read_run_config(run: Path) -> dict:
     if not p.is_file():
         raise DatasetError(f"{run}: not a run folder (no config.json)")
     return json.loads(p.read_text())
+
+
+def config_differences(saved: dict, requested: dict, prefix: str = "") -> list[str]:
+    """The keys (dotted) whose values differ between two JSON-like configs."""
+    out = []
+    for k in sorted(set(saved) | set(requested)):
+        a, b = saved.get(k), requested.get(k)
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += config_differences(a, b, f"{prefix}{k}.")
+        elif (list(a) if isinstance(a, (list, tuple)) else a) != (
+            list(b) if isinstance(b, (list, tuple)) else b
+        ):
+            out.append(f"{prefix}{k}: {a!r} in the run, {b!r} asked")
+    return out
+
+
+MAX_SIZE = 100_000
+"""No integer of a model's config is larger than this (widths, latent size, ...)."""
+
+
+def _kind_problem(value, ref, key: str) -> str | None:
+    """Why ``value`` is not of the kind of the default ``ref`` (JSON kinds), or None."""
+    if isinstance(ref, bool) or isinstance(value, bool):
+        ok = isinstance(value, bool) and isinstance(ref, bool)
+    elif isinstance(ref, int):
+        ok = isinstance(value, int) and value >= 1  # every integer is a size or a count
+    elif isinstance(ref, float):
+        ok = isinstance(value, (int, float)) and math.isfinite(value)
+    elif isinstance(ref, str):
+        ok = isinstance(value, str)
+    elif isinstance(ref, (list, tuple)):
+        if not isinstance(value, (list, tuple)) or not value:
+            return f"{key} is {value!r}, expected a list like {list(ref)!r}"
+        r0 = ref[0] if ref else 1.0
+        return next((w for v in value if (w := _kind_problem(v, r0, key))), None)
+    else:
+        return None
+    return None if ok else f"{key} is {value!r}, expected a value like {ref!r}"
+
+
+def build_checked(path: Path, ck: dict, build, defaults: dict | None = None):
+    """``build(ck)`` -> a model with the checkpoint's weights, or a ``DatasetError`` that
+    names the file: config values of the wrong kind (against ``defaults``, the model's
+    default config), absurd sizes (refused before anything is allocated), weights that
+    do not fit the model, or NaN/inf weights."""
+    mc = ck.get("model_config")
+    if not isinstance(mc, dict):
+        raise DatasetError(f"{path}: damaged checkpoint (no model_config)")
+    for key, ref in (defaults or {}).items():
+        why = _kind_problem(mc[key], ref, key) if key in mc else None
+        if why:
+            raise DatasetError(f"{path}: damaged checkpoint (model_config: {why})")
+
+    def sizes(x):
+        if isinstance(x, dict):
+            for v in x.values():
+                yield from sizes(v)
+        elif isinstance(x, (list, tuple)):
+            for v in x:
+                yield from sizes(v)
+        elif isinstance(x, int) and not isinstance(x, bool):
+            yield x
+
+    big = [n for n in sizes(mc) if abs(n) > MAX_SIZE]
+    if big:
+        raise DatasetError(f"{path}: damaged checkpoint (a size of {big[0]} in model_config)")
+    state = ck.get("model")
+    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
+        raise DatasetError(f"{path}: damaged checkpoint (its weights are not tensors)")
+    bad = [k for k, v in state.items() if v.is_floating_point() and not torch.isfinite(v).all()]
+    if bad:
+        raise DatasetError(f"{path}: damaged checkpoint (NaN or infinite weights in {bad[0]})")
+    try:
+        return build(ck)
+    except LiphysError:
+        raise
+    except (
+        KeyError,
+        TypeError,
+        ValueError,
+        RuntimeError,
+        AttributeError,
+        OverflowError,
+        IndexError,
+    ) as e:
+        raise DatasetError(
+            f"{path}: damaged checkpoint: its model cannot be built from it "
+            f"({type(e).__name__}: {str(e)[:300]})"
+        ) from e

@@ -19,6 +19,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import os
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -35,7 +36,9 @@ from liphys.models.physnerf import PhysNeRF, PhysNeRFConfig
 from liphys.presets import VisualPreset
 from liphys.render.cameras import camera_rays, ray_box
 from liphys.stages.checkpoint import (
+    build_checked,
     checkpoints,
+    config_differences,
     latest_checkpoint,
     load_checkpoint,
     read_run_config,
@@ -149,6 +152,10 @@ class RendererRunConfig:
     device: str = "cpu"
     init: str | None = None
     model: dict = field(default_factory=dict)
+
+
+CHECKPOINT_SECONDS = 300.0
+"""A renderer run also checkpoints when this much wall time passed since the last."""
 
 
 def _sources(cfg: RendererRunConfig):
@@ -309,9 +316,21 @@ def train_renderer(
         checkpoint_every = saved.pop("checkpoint_every", checkpoint_every)
         cfg = RendererRunConfig(**saved)
         resume = True
+    elif (run / "config.json").exists():  # the same command again resumes; another refuses
+        saved = read_run_config(run)
+        asked = {
+            **asdict(cfg),
+            "rays_per_batch": rays_per_batch,
+            "checkpoint_every": checkpoint_every,
+        }
+        diff = config_differences(saved, json.loads(json.dumps(asked)))
+        if diff:
+            raise ConfigError(
+                f"{run} holds another renderer run ({'; '.join(diff[:4])}); choose another "
+                f"--out, or pass --resume {run} to continue that one"
+            )
+        resume = True
     else:
-        if (run / "config.json").exists():
-            raise ConfigError(f"{run} already holds a run; pass --resume {run} to continue it")
         resume = False
     trainer = RendererTrainer(run, cfg, rays_per_batch)
     ck = latest_checkpoint(run) if resume else None
@@ -334,10 +353,14 @@ def train_renderer(
     if trainer.step and log_path.exists():  # keep rows up to the checkpoint, drop the rest
         with log_path.open() as fh:
             rows = [r for r in csv.DictReader(fh) if int(r["step"]) <= trainer.step]
-    with log_path.open("w", newline="") as fh:
+    tmp = log_path.with_name(f".{log_path.name}.tmp")  # the kept rows survive a kill here
+    with tmp.open("w", newline="") as fh:
         wr = csv.DictWriter(fh, LOG_FIELDS)
         wr.writeheader()
         wr.writerows(rows)
+    os.replace(tmp, log_path)
+    with log_path.open("a", newline="") as fh:
+        wr = csv.DictWriter(fh, LOG_FIELDS)
         bar = tqdm(
             total=cfg.iterations,
             initial=trainer.step,
@@ -345,7 +368,7 @@ def train_renderer(
             unit="it",
             disable=not progress,
         )
-        t0 = time.perf_counter()
+        t0 = last_save = time.perf_counter()
         while trainer.step < cfg.iterations:
             m = trainer.train_step()
             if not math.isfinite(m["loss"]):
@@ -363,8 +386,10 @@ def train_renderer(
             )
             bar.update()
             bar.set_postfix(psnr=f"{m['psnr']:.1f}")
-            if trainer.step % checkpoint_every == 0 or trainer.step == cfg.iterations:
+            due = time.perf_counter() - last_save >= CHECKPOINT_SECONDS
+            if trainer.step % checkpoint_every == 0 or trainer.step == cfg.iterations or due:
                 fh.flush()
+                last_save = time.perf_counter()
                 save_checkpoint(
                     run / "checkpoints" / f"step_{trainer.step:07d}.pt", trainer.state()
                 )
@@ -380,10 +405,16 @@ def train_renderer(
 
 def load_renderer(run, device="cpu", query: str | None = None) -> PhysNeRF:
     """The renderer of a run folder's newest checkpoint (or of a checkpoint file)."""
-    ck = load_checkpoint(resolve_checkpoint(run), kind="renderer")
-    mc = ck["model_config"] if not query else {**ck["model_config"], "query": query}
-    model = PhysNeRF(PhysNeRFConfig.from_dict(mc)).to(device)
-    model.load_state_dict(ck["model"])
+    file = resolve_checkpoint(run)
+    ck = load_checkpoint(file, kind="renderer")
+
+    def build(ck):
+        mc = ck["model_config"] if not query else {**ck["model_config"], "query": query}
+        model = PhysNeRF(PhysNeRFConfig.from_dict(mc))
+        model.load_state_dict(ck["model"])
+        return model
+
+    model = build_checked(file, ck, build).to(device)
     model.eval()
     return model
 

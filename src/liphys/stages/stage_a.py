@@ -36,7 +36,9 @@ from liphys.errors import ConfigError, DatasetError, LiphysError
 from liphys.models import Simulator, SimulatorConfig, build_simulator
 from liphys.presets import SimulatorPreset, get_simulator_preset
 from liphys.stages.checkpoint import (
+    build_checked,
     checkpoints,
+    config_differences,
     latest_checkpoint,
     load_checkpoint,
     read_run_config,
@@ -442,6 +444,28 @@ def train_simulator(
             f"{run} already holds a run; resume it (liphys train simulator --resume {run}) "
             "or choose another --out"
         )
+    return _start(run, config, progress, until)
+
+
+def start_or_resume(run, config: TrainConfig, progress: bool = True) -> Path:
+    """What ``liphys train simulator --out RUN ...`` does: a new folder starts a run; a
+    folder holding a run with the same config goes on with it (so the same command
+    run again after a kill resumes); one with another config is refused, naming the
+    differences."""
+    run = Path(run)
+    if not (run / "config.json").exists():
+        return _start(run, config, progress, None)
+    saved = read_run_config(run).get("config", {})
+    diff = config_differences(saved, json.loads(json.dumps(config.to_dict())))
+    if diff:
+        raise ConfigError(
+            f"{run} holds another run ({'; '.join(diff[:4])}); choose another --out, or "
+            f"resume that run with liphys train simulator --resume {run}"
+        )
+    return resume(run, progress=progress)
+
+
+def _start(run: Path, config: TrainConfig, progress: bool, until: int | None) -> Path:
     rank, world = _dist()
     if world > 1:  # every rank has looked before rank 0 writes
         import torch.distributed as dist
@@ -503,8 +527,14 @@ def load_simulator(path, device="cpu") -> tuple[Simulator, dict]:
             return pretrained.load_shipped(str(path), device)
         if not Path(path).suffix and len(Path(path).parts) == 1:
             pretrained.get_shipped(str(path))  # raises: names the shipped models
-    ck = load_checkpoint(resolve_checkpoint(path), kind="simulator")
-    model = build_simulator(SimulatorConfig.from_dict(ck["model_config"]))
-    model.load_state_dict(ck["model"])
+    file = resolve_checkpoint(path)
+    ck = load_checkpoint(file, kind="simulator")
+
+    def build(ck):
+        model = build_simulator(SimulatorConfig.from_dict(ck["model_config"]))
+        model.load_state_dict(ck["model"])
+        return model
+
+    model = build_checked(file, ck, build, SimulatorConfig().to_dict())
     model.to(device).eval()
     return model, {k: ck[k] for k in ("step", "model_kind", "train_config") if k in ck}

@@ -1,0 +1,377 @@
+"""Kill a long command at random moments, rerun it, and check nothing changed.
+
+The harness behind ``tests/test_robustness.py`` and ``benchmarks/kill_rerun.py``. For
+one command it
+
+1. runs it once uninterrupted into a reference folder and times it;
+2. runs it into a second folder, SIGKILLs only the top process at random moments (the
+   workers must die with it: they are counted as orphans if they do not), and reruns
+   the same command until it finishes;
+3. compares the two folders file by file: HDF5 datasets and attributes, JSON, CSV
+   rows, checkpoints tensor by tensor, images pixel by pixel, anything else byte by
+   byte; wall-clock fields (``seconds``, ``wall_s``, ...) are left out. Bitwise with one
+   thread; ``rtol`` states the tolerance otherwise;
+4. checks that no temporary (``*.partial``, ``*.tmp``) is left and that nothing outside
+   the output folder and the solver cache changed.
+"""
+
+from __future__ import annotations
+
+import fnmatch
+import json
+import os
+import random
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from liphys.procs import LOCK_NAME
+
+VOLATILE_KEYS = frozenset(
+    {"seconds", "wall_s", "since", "started", "finished", "elapsed_s", "wall", "time_s"}
+)
+"""JSON keys and CSV columns that hold wall-clock times (never compared)."""
+IGNORED = (LOCK_NAME, "timings.jsonl", "*.log")
+"""Files never compared: the lock, per-scene solver timings, logs."""
+TEMPORARY = ("*.partial", "*.partial.*", "*.tmp", ".*.tmp")
+ORPHAN_S = 1.0
+"""A worker still alive this long after its parent was killed is an orphan (one bound
+to its parent is gone within milliseconds)."""
+
+
+@dataclass
+class KillReport:
+    """What happened to one command."""
+
+    name: str
+    reference_s: float
+    kills: list[float] = field(default_factory=list)
+    """Seconds after its start at which each killed attempt was killed."""
+    finished_early: int = 0
+    """Attempts that finished before their kill moment came."""
+    reruns: int = 0
+    orphans: int = 0
+    differences: list[str] = field(default_factory=list)
+    leftovers: list[str] = field(default_factory=list)
+    outside: list[str] = field(default_factory=list)
+
+    @property
+    def ok(self) -> bool:
+        return not (self.differences or self.leftovers or self.outside or self.orphans)
+
+    def line(self) -> str:
+        k = ", ".join(f"{t:.1f}" for t in self.kills)
+        verdict = "same result" if self.ok else "DIFFERS"
+        early = f" ({self.finished_early} attempt finished before its kill)" * bool(
+            self.finished_early
+        )
+        return (
+            f"{self.name}: reference {self.reference_s:.1f} s; killed at [{k}] s{early}; "
+            f"{self.reruns} reruns; {self.orphans} orphans; {verdict}"
+            + "".join(f"\n    {d}" for d in self.differences + self.leftovers + self.outside)
+        )
+
+
+def _children(pid: int) -> set[int]:
+    """Every live descendant of ``pid`` (from /proc)."""
+    parent = {}
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                stat = (d / "stat").read_text()
+            except OSError:
+                continue
+            fields = stat[stat.rindex(")") + 2 :].split()
+            parent[int(d.name)] = int(fields[1])
+    out, todo = set(), [pid]
+    while todo:
+        p = todo.pop()
+        for c, pp in parent.items():
+            if pp == p and c not in out:
+                out.add(c)
+                todo.append(c)
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    return stat[stat.rindex(")") + 2] != "Z"  # a zombie has died
+
+
+def _run(argv: list[str], env: dict, cwd: Path, kill_at: float | None, timeout: float):
+    """Run ``argv``; SIGKILL its top process ``kill_at`` s after the start. Returns
+    (return code or None when killed, orphans, seconds)."""
+    t0 = time.perf_counter()
+    with tempfile.TemporaryFile() as err:
+        proc = subprocess.Popen(argv, cwd=cwd, env=env, stdout=subprocess.DEVNULL, stderr=err)
+        try:
+            proc.wait(timeout=kill_at if kill_at is not None else timeout)
+            if proc.returncode != 0:
+                err.seek(0)
+                tail = err.read().decode(errors="replace")[-3000:]
+                raise RuntimeError(f"{' '.join(argv)} exited with {proc.returncode}:\n{tail}")
+            return proc.returncode, 0, time.perf_counter() - t0
+        except subprocess.TimeoutExpired:
+            if kill_at is None:
+                proc.kill()
+                raise
+        kids = _children(proc.pid)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    t_kill = time.time()
+    while time.time() < t_kill + ORPHAN_S and any(_alive(c) for c in kids):
+        time.sleep(0.01)
+    orphans = [c for c in kids if _alive(c)]
+    for c in orphans:  # counted, then cleaned up so the next attempt starts clean
+        try:
+            os.kill(c, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+    return None, len(orphans), time.perf_counter() - t0
+
+
+def snapshot(root: Path, skip: list[Path]) -> dict[str, tuple[int, int]]:
+    """(size, mtime) of every file under ``root`` outside the folders ``skip``."""
+    skip = {s.resolve() for s in skip}
+    out = {}
+    for dirpath, dirs, files in os.walk(root):
+        d = Path(dirpath).resolve()
+        dirs[:] = [x for x in dirs if (d / x) not in skip]
+        for f in files:
+            p = d / f
+            if p in skip:
+                continue
+            try:
+                st = p.stat()
+            except OSError:
+                continue
+            out[str(p)] = (st.st_size, st.st_mtime_ns)
+    return out
+
+
+def kill_and_rerun(
+    name: str,
+    argv_for,
+    work: Path,
+    kills: int = 3,
+    seed: int = 0,
+    threads: int = 1,
+    rtol: float = 0.0,
+    timeout: float = 1800.0,
+    beside: tuple[str, ...] = (),
+) -> KillReport:
+    """Run ``argv_for(out, cache)`` uninterrupted and killed ``kills`` times; compare.
+    ``beside`` names outputs the command writes next to its folder, as suffixes of the
+    folder's name (``generate video``: ``.particles.h5``).
+
+    Each run gets its own (empty) solver cache folder, so building the cache is killed
+    too. Every kill comes 10-60 % of the reference's time after its attempt started; an
+    attempt that finishes first ends the kills."""
+    work = Path(work).resolve()
+    ref, got = work / f"{name}.reference", work / f"{name}.killed"
+    caches = [work / f"{name}.reference.cache", work / f"{name}.killed.cache"]
+    env = {**os.environ, "OMP_NUM_THREADS": str(threads), "PYTHONUNBUFFERED": "1"}
+    _, _, t_ref = _run(argv_for(ref, caches[0]), env, work, None, timeout)
+    report = KillReport(name, t_ref)
+    rng = random.Random(seed)
+    own = [ref, got, *caches] + [Path(f"{o}{b}") for o in (ref, got) for b in beside]
+    before = snapshot(work, own)
+    finished = False
+    for _ in range(kills):
+        at = rng.uniform(0.1, 0.6) * t_ref
+        rc, orphans, _ = _run(argv_for(got, caches[1]), env, work, at, timeout)
+        report.orphans += orphans
+        if rc is None:
+            report.kills.append(at)
+        else:
+            report.finished_early += 1
+            finished = True
+            break
+    if not finished:
+        _run(argv_for(got, caches[1]), env, work, None, timeout)
+    report.reruns = len(report.kills)
+    after = snapshot(work, own)
+    report.outside = [f"changed outside the output folder: {p}" for p in _changed(before, after)]
+    report.differences = compare_trees(ref, got, rtol=rtol)
+    roots = (str(ref), str(got))
+    for b in beside:
+        ra, ga = Path(f"{ref}{b}"), Path(f"{got}{b}")
+        if ra.exists() != ga.exists():
+            report.differences.append(f"{got.name}{b}: exists only on one side")
+        elif ra.exists() and (d := compare_files(ra, ga, rtol, roots)):
+            report.differences.append(f"{got.name}{b}: {d}")
+    report.leftovers = [f"temporary file left: {p}" for p in leftovers(got)]
+    return report
+
+
+def _changed(a: dict, b: dict) -> list[str]:
+    return sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
+
+
+def leftovers(root: Path) -> list[str]:
+    return sorted(
+        str(p.relative_to(root))
+        for p in Path(root).rglob("*")
+        if p.is_file() and any(fnmatch.fnmatch(p.name, t) for t in TEMPORARY)
+    )
+
+
+def _files(root: Path) -> dict[str, Path]:
+    out = {}
+    for p in sorted(Path(root).rglob("*")):
+        if p.is_file() and not any(fnmatch.fnmatch(p.name, g) for g in IGNORED):
+            out[str(p.relative_to(root))] = p
+    # Of a run's checkpoints only the newest is compared: the set kept can differ by
+    # the checkpoints a resumed run wrote on the wall clock.
+    cks = sorted(k for k in out if "/checkpoints/" in f"/{k}" or k.startswith("checkpoints/"))
+    by_dir: dict[str, list[str]] = {}
+    for k in cks:
+        by_dir.setdefault(str(Path(k).parent), []).append(k)
+    for ks in by_dir.values():
+        for k in sorted(ks)[:-1]:
+            del out[k]
+    return out
+
+
+def compare_trees(ref: Path, got: Path, rtol: float = 0.0) -> list[str]:
+    """Differences between two output folders (empty: the same result). Each folder's
+    own path, where a file records it, reads as ``<out>``."""
+    a, b = _files(ref), _files(got)
+    diffs = [f"only in the reference: {k}" for k in sorted(set(a) - set(b))]
+    diffs += [f"only after the kills: {k}" for k in sorted(set(b) - set(a))]
+    for k in sorted(set(a) & set(b)):
+        d = compare_files(a[k], b[k], rtol, (str(Path(ref).resolve()), str(Path(got).resolve())))
+        if d:
+            diffs.append(f"{k}: {d}")
+    return diffs
+
+
+def compare_files(a: Path, b: Path, rtol: float = 0.0, roots=("", "")) -> str | None:
+    ext = a.suffix.lower()
+
+    def _strip(x):
+        return _strip_in(x, roots)
+
+    if ext == ".h5":
+        return _cmp(_strip(_h5(a)), _strip(_h5(b)), rtol)
+    if ext == ".json":
+        return _cmp(_strip(json.loads(a.read_text())), _strip(json.loads(b.read_text())), rtol)
+    if ext == ".csv":
+        return _cmp(_strip(_csv(a)), _strip(_csv(b)), rtol)
+    if ext == ".pt":
+        import torch
+
+        ka = torch.load(a, map_location="cpu", weights_only=True)
+        kb = torch.load(b, map_location="cpu", weights_only=True)
+        return _cmp(_strip(ka), _strip(kb), rtol)
+    if ext in (".npz", ".npy"):
+        za, zb = np.load(a), np.load(b)
+        if ext == ".npy":
+            return _cmp(za, zb, rtol)
+        return _cmp({k: za[k] for k in za.files}, {k: zb[k] for k in zb.files}, rtol)
+    if ext == ".png":
+        import imageio.v3 as iio
+
+        return _cmp(iio.imread(a), iio.imread(b), rtol)
+    return None if a.read_bytes() == b.read_bytes() else "bytes differ"
+
+
+def _csv(p: Path) -> list[dict]:
+    import csv
+
+    with open(p, newline="") as fh:
+        return [{k: v for k, v in r.items() if k not in VOLATILE_KEYS} for r in csv.DictReader(fh)]
+
+
+def _strip_in(x, roots=("", "")):
+    """``x`` without wall-clock keys, with the output folders' paths made the same."""
+    if isinstance(x, dict):
+        return {k: _strip_in(v, roots) for k, v in x.items() if k not in VOLATILE_KEYS}
+    if isinstance(x, (list, tuple)):
+        return [_strip_in(v, roots) for v in x]
+    if isinstance(x, str):
+        for r in roots:
+            if r:
+                x = x.replace(r, "<out>")
+    return x
+
+
+def _cmp(a, b, rtol: float, where: str = "") -> str | None:
+    import torch
+
+    if isinstance(a, torch.Tensor):
+        a = a.detach().cpu().numpy()
+    if isinstance(b, torch.Tensor):
+        b = b.detach().cpu().numpy()
+    if isinstance(a, dict) and isinstance(b, dict):
+        if set(a) != set(b):
+            return f"{where or 'keys'}: keys {sorted(set(a) ^ set(b))[:5]} differ"
+        for k in a:
+            d = _cmp(a[k], b[k], rtol, f"{where}.{k}" if where else str(k))
+            if d:
+                return d
+        return None
+    if isinstance(a, list) and isinstance(b, list):
+        if len(a) != len(b):
+            return f"{where}: {len(a)} vs {len(b)} items"
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
+            d = _cmp(x, y, rtol, f"{where}[{i}]")
+            if d:
+                return d
+        return None
+    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        a, b = np.asarray(a), np.asarray(b)
+        if a.shape != b.shape or a.dtype != b.dtype:
+            return f"{where}: shape/dtype {a.shape} {a.dtype} vs {b.shape} {b.dtype}"
+        if a.dtype.kind in "fc":
+            if rtol == 0.0:
+                same = np.array_equal(a, b, equal_nan=True)
+            else:
+                same = np.allclose(a, b, rtol=rtol, atol=rtol, equal_nan=True)
+            if not same:
+                err = float(np.nanmax(np.abs(a.astype(np.float64) - b.astype(np.float64))))
+                return f"{where}: differs by up to {err:.3g}"
+            return None
+        return None if np.array_equal(a, b) else f"{where}: values differ"
+    if isinstance(a, float) and isinstance(b, float) and rtol:
+        return None if abs(a - b) <= rtol * max(1.0, abs(a)) else f"{where}: {a} vs {b}"
+    return None if a == b else f"{where}: {a!r} vs {b!r}"
+
+
+def _h5(path: Path) -> dict:
+    """Every dataset and attribute of an HDF5 file, by name."""
+    import h5py
+
+    out = {}
+    with h5py.File(path, "r") as f:
+
+        def visit(name, obj):
+            out[f"{name}@"] = {k: _attr(v) for k, v in obj.attrs.items()}
+            if isinstance(obj, h5py.Dataset):
+                out[name] = obj[()]
+
+        out["/@"] = {k: _attr(v) for k, v in f.attrs.items()}
+        f.visititems(visit)
+    return out
+
+
+def _attr(v):
+    if isinstance(v, bytes):
+        return v.decode()
+    if isinstance(v, np.generic):
+        return v.item()
+    return v
+
+
+def liphys_argv(*args: str) -> list[str]:
+    """The command line of ``liphys ARGS`` run with this interpreter."""
+    return [sys.executable, "-m", "liphys.cli", *map(str, args)]

@@ -1,0 +1,227 @@
+"""Safe to kill: commands killed at random and rerun reach the same result, workers die
+with their parent, one writer per folder, failed writes keep the previous file."""
+
+import errno
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from liphys.cli import main
+from liphys.errors import ConfigError
+from liphys.killtest import compare_trees, kill_and_rerun, liphys_argv
+from liphys.procs import LOCK_NAME, FolderBusyError, FolderLock
+
+TINY = ("--preset", "tiny", "--quiet")
+
+
+def test_generate_and_train_killed_at_random_reach_the_uninterrupted_result(
+    tmp_path, tiny_particles
+):
+    gen = kill_and_rerun(
+        "particles",
+        lambda o, c: liphys_argv(
+            "generate",
+            "particles",
+            *TINY,
+            "--out",
+            o,
+            "--workers",
+            2,
+            "--cache",
+            c,
+            "--train",
+            2,
+            "--test",
+            1,
+        ),  # fmt: skip
+        tmp_path,
+        kills=2,
+        seed=3,
+    )
+    assert gen.ok, gen.line()
+    sim = kill_and_rerun(
+        "simulator",
+        lambda o, c: liphys_argv(
+            "train", "simulator", "--data", tiny_particles, "--out", o, "--model", "sysid", *TINY
+        ),
+        tmp_path,
+        kills=2,
+        seed=4,
+    )
+    assert sim.ok, sim.line()
+    assert len(gen.kills) + len(sim.kills) >= 3  # the kills happened, mid-run
+    assert (tmp_path / "simulator.killed" / "checkpoints").is_dir()
+
+
+def test_compare_trees_sees_a_changed_value(tmp_path, tiny_particles):
+    import shutil
+
+    import h5py
+
+    a, b = tmp_path / "a", tmp_path / "b"
+    shutil.copytree(tiny_particles, a)
+    shutil.copytree(tiny_particles, b)
+    assert compare_trees(a, b) == []
+    with h5py.File(b / "test.h5", "r+") as f:
+        g = f[next(iter(f))]
+        g["positions"][3, 0, 1] += 1e-6
+    (b / "extra.json").write_text("{}")
+    diffs = compare_trees(a, b)
+    assert any("test.h5" in d and "positions" in d for d in diffs)
+    assert any("extra.json" in d for d in diffs)
+
+
+def _solver_workers(cache) -> list[int]:
+    alive = []
+    for d in os.scandir("/proc"):
+        if not d.name.isdigit():
+            continue
+        try:
+            with open(f"/proc/{d.name}/cmdline", "rb") as fh:
+                cmd = fh.read().replace(b"\0", b" ").decode()
+            with open(f"/proc/{d.name}/stat") as fh:
+                state = fh.read().rsplit(")", 1)[1].split()[0]
+        except OSError:
+            continue
+        if "liphys.sph.worker" in cmd and str(cache) in cmd and state != "Z":
+            alive.append(int(d.name))
+    return alive
+
+
+def test_solver_workers_die_when_generate_is_sigkilled(tmp_path):
+    cache = tmp_path / "cache"
+    argv = liphys_argv(
+        "generate", "particles", *TINY, "--out", tmp_path / "ds", "--cache", cache,
+        "--train", "4", "--test", "0", "--frames", "200", "--workers", "2",
+    )  # fmt: skip
+    proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while time.time() < deadline and not _solver_workers(cache):
+        time.sleep(0.02)
+    workers = _solver_workers(cache)
+    assert workers, "no solver worker started"
+    proc.send_signal(signal.SIGKILL)  # no handler runs: only the kernel can clean up
+    proc.wait()
+    t0 = time.time()
+    while time.time() - t0 < 2.0 and _solver_workers(cache):
+        time.sleep(0.01)
+    assert not _solver_workers(cache), "solver workers outlived their parent"
+
+
+def test_one_writer_per_folder_and_a_killed_holder_frees_it(tmp_path, capsys):
+    out = tmp_path / "ds"
+    code = (
+        "import sys, time; from liphys.procs import FolderLock; "
+        f"FolderLock({str(out)!r}, 'holder').acquire(); print('held', flush=True); time.sleep(60)"
+    )
+    holder = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    assert holder.stdout.readline().strip() == "held"
+    with pytest.raises(
+        FolderBusyError, match=f"in use by another liphys command .pid {holder.pid}"
+    ):
+        FolderLock(out).acquire()
+    argv = ["generate", "particles", *TINY, "--out", str(out)]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert "in use by another liphys command" in err and "holder" in err
+    assert sorted(p.name for p in out.iterdir()) == [LOCK_NAME]  # nothing written
+    holder.kill()  # a stale lock: the kernel released it with its holder
+    holder.wait()
+    holder.stdout.close()
+    with FolderLock(out) as lock:
+        assert json.loads(lock.path.read_text())["pid"] == os.getpid()
+    with FolderLock(out), pytest.raises(FolderBusyError):
+        FolderLock(out).acquire()  # one process, two commands: still one writer
+
+
+def test_the_same_train_command_resumes_and_another_is_refused(tmp_path, tiny_particles, capsys):
+    run = tmp_path / "run"
+    argv = ["train", "simulator", "--data", str(tiny_particles), "--out", str(run)]
+    argv += ["--model", "cconv", "--iterations", "4", *TINY]
+    assert main(argv) == 0
+    first = (run / "checkpoints" / "step_0000004.pt").stat().st_mtime_ns
+    assert main(argv) == 0  # the same command again: resumes, nothing left to do
+    assert (run / "checkpoints" / "step_0000004.pt").stat().st_mtime_ns == first
+    assert main([*argv, "--lr", "0.01"]) == 2
+    err = capsys.readouterr().err
+    assert "holds another run" in err and "lr" in err and "--resume" in err
+
+
+def test_a_failed_write_keeps_the_previous_file(tmp_path, monkeypatch):
+    from liphys.data import files
+
+    target = tmp_path / "manifest.json"
+    files.write_json_atomic(target, {"version": 1})
+
+    class FullDisk:  # half the bytes reach the disk, then it is full
+        def __init__(self, path, mode):
+            self.fh = open(path, mode)  # noqa: SIM115
+
+        def write(self, data):
+            self.fh.write(data[: len(data) // 2])
+            raise OSError(errno.ENOSPC, "No space left on device")
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            self.fh.close()
+
+    monkeypatch.setattr(files, "open", FullDisk, raising=False)
+    with pytest.raises(OSError, match="No space left") as e:
+        files.write_json_atomic(target, {"version": 2})
+    assert e.value.filename == str(target)
+    monkeypatch.undo()
+    assert json.loads(target.read_text()) == {"version": 1}
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["manifest.json"]
+
+
+def test_a_full_disk_midway_through_training_says_so_and_loses_nothing(tmp_path, tiny_particles):
+    """A real failed write: a file-size limit makes the kernel refuse the checkpoint
+    midway (EFBIG, as ENOSPC would). The command says what happened, the previous
+    checkpoint stays, no temporary is left, and the same command then finishes."""
+    import resource
+
+    run = tmp_path / "run"
+    argv = liphys_argv("train", "simulator", "--data", tiny_particles, "--out", run)
+    argv += ["--model", "cconv", *TINY]
+    subprocess.run([*argv, "--iterations", "10"], check=True, capture_output=True)
+    first = run / "checkpoints" / "step_0000010.pt"
+    size = first.stat().st_size
+
+    def small_files():  # checkpoints need `size` bytes; allow a little more than half
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (size // 2 + 1000, size // 2 + 1000))
+
+    resume = liphys_argv("train", "simulator", "--resume", run, "--iterations", "20", "--quiet")
+    r = subprocess.run(resume, capture_output=True, text=True, preexec_fn=small_files)
+    assert r.returncode == 2, r.stderr
+    assert "could not write" in r.stderr and "Traceback" not in r.stderr, r.stderr
+    assert "run the same command again" in r.stderr
+    names = sorted(p.name for p in (run / "checkpoints").iterdir())
+    assert names == ["step_0000010.pt"]  # the good one is kept; no temporary left
+    again = subprocess.run(resume, capture_output=True, text=True)
+    assert again.returncode == 0, again.stderr
+    assert (run / "checkpoints" / "step_0000020.pt").is_file()
+
+
+def test_video_folder_of_another_recipe_is_refused(tmp_path, tiny_particles):
+    from liphys.presets import get_visual_preset
+    from liphys.render.video import RECIPE, generate_video
+
+    out = tmp_path / "video"
+    out.mkdir()
+    (out / RECIPE).write_text(json.dumps({"scene": "another"}))
+    preset = get_visual_preset("tiny")
+    with pytest.raises(ConfigError, match="holds another video"):
+        generate_video(tiny_particles, out, preset, progress=False)
+    (out / RECIPE).unlink()
+    (out / "notes.txt").write_text("mine")
+    with pytest.raises(ConfigError, match="not made by liphys generate video"):
+        generate_video(tiny_particles, out, preset, progress=False)
+    assert (out / "notes.txt").read_text() == "mine"
