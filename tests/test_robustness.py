@@ -12,7 +12,7 @@ import time
 import pytest
 
 from liphys.cli import main
-from liphys.errors import ConfigError
+from liphys.errors import ConfigError, LiphysError
 from liphys.killtest import compare_trees, kill_and_rerun, liphys_argv
 from liphys.procs import LOCK_NAME, FolderBusyError, FolderLock
 
@@ -225,3 +225,59 @@ def test_video_folder_of_another_recipe_is_refused(tmp_path, tiny_particles):
     with pytest.raises(ConfigError, match="not made by liphys generate video"):
         generate_video(tiny_particles, out, preset, progress=False)
     assert (out / "notes.txt").read_text() == "mine"
+
+
+def test_an_older_pickled_checkpoint_is_refused_with_how_to_convert_it(
+    tmp_path, tiny_particles, capsys
+):
+    """A checkpoint as an older liphys could have pickled it (numpy RNG state, a
+    TorchVersion, a config dataclass): refused with the command that converts it; the
+    converted file loads safely and gives the same model."""
+    import numpy as np
+    import torch
+
+    from liphys.models import SimulatorConfig
+    from liphys.stages import load_simulator, make_config, train_simulator
+    from liphys.stages.checkpoint import load_checkpoint
+
+    good = train_simulator(
+        tmp_path / "run", make_config(tiny_particles, "cconv", "tiny", iterations=2), False
+    )
+    ck = torch.load(good, weights_only=True)
+    old = {
+        **ck,
+        "numpy_rng": np.random.default_rng(0).bit_generator.state["state"]["state"],
+        "np_state": np.arange(4, dtype=np.uint32),
+        "torch_version": torch.torch_version.TorchVersion("2.3.0"),
+        "model_config_object": SimulatorConfig.from_dict(ck["model_config"]),
+    }
+    legacy = tmp_path / "legacy.pt"
+    torch.save(old, legacy)
+    with pytest.raises(LiphysError, match="liphys convert-checkpoint .* --trust"):
+        load_checkpoint(legacy)
+    new = tmp_path / "converted.pt"
+    assert main(["convert-checkpoint", str(legacy), "--out", str(new)]) == 2  # no --trust
+    assert "source you trust" in capsys.readouterr().err and not new.exists()
+    assert main(["convert-checkpoint", str(legacy), "--out", str(new), "--trust"]) == 0
+    a, _ = load_simulator(good)
+    b, _ = load_simulator(new)
+    for (k, va), vb in zip(a.state_dict().items(), b.state_dict().values(), strict=True):
+        assert torch.equal(va, vb), k
+    assert load_checkpoint(new)["np_state"].tolist() == [0, 1, 2, 3]
+
+
+def test_a_log_killed_before_its_header_reached_the_disk_is_started_again(tmp_path, tiny_particles):
+    """Found by the soak: a kill between creating log.csv and its first flush left an
+    empty log, and the resumed run appended rows without a header."""
+    import shutil
+
+    from liphys.stages import make_config, resume, train_simulator
+    from liphys.stages.stage_a import LOG_FIELDS
+
+    run = tmp_path / "run"
+    train_simulator(run, make_config(tiny_particles, "cconv", "tiny", iterations=6), False, 2)
+    (run / "log.csv").write_text("")  # as the kill left it: created, nothing flushed
+    shutil.rmtree(run / "checkpoints")
+    resume(run, progress=False)
+    lines = (run / "log.csv").read_text().splitlines()
+    assert lines[0] == ",".join(LOG_FIELDS) and len(lines) == 7

@@ -148,6 +148,13 @@ def _info(args) -> int:
     return 0
 
 
+def _convert_checkpoint(args) -> int:
+    from liphys.stages.checkpoint import convert_checkpoint
+
+    print(f"wrote {convert_checkpoint(args.checkpoint, args.out, trust=args.trust)}")
+    return 0
+
+
 def _models(args) -> int:
     from liphys.pretrained import shipped_models
 
@@ -705,6 +712,19 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--out", type=Path, required=True, help="output .png")
     pl.add_argument("--smooth", type=int, default=50, help="running-mean window (default 50)")
     pl.set_defaults(func=_plot)
+
+    cc = sub.add_parser(
+        "convert-checkpoint",
+        help="rewrite a checkpoint of an older liphys as plain data the safe loader reads",
+    )
+    cc.add_argument("checkpoint", type=Path)
+    cc.add_argument("--out", type=Path, required=True, help="the converted file (new)")
+    cc.add_argument(
+        "--trust",
+        action="store_true",
+        help="the file is from a source you trust (converting unpickles it unsafely)",
+    )
+    cc.set_defaults(func=_convert_checkpoint)
 
     mo = sub.add_parser("models", help="the shipped pretrained simulators, usable by name")
     mo.set_defaults(func=_models)

@@ -2,16 +2,26 @@
 
 from __future__ import annotations
 
+import io
 import json
 from pathlib import Path
 
 import numpy as np
 
+from liphys.data.files import write_bytes_atomic
 from liphys.data.h5 import ParticleFile, SceneRecord
 from liphys.errors import DatasetError
 from liphys.scenes import make_container
 
 _COLOURS = np.array([[0.12, 0.47, 0.71], [0.89, 0.47, 0.12], [0.17, 0.63, 0.17], [0.58, 0.4, 0.74]])
+
+
+def _write_gif(out: Path, frames: list, duration_ms: float) -> None:
+    """An animated GIF, written atomically (a killed command leaves no torn file)."""
+    import imageio.v3 as iio
+
+    data = iio.imwrite("<bytes>", np.stack(frames), extension=".gif", duration=duration_ms, loop=0)
+    write_bytes_atomic(out, data)
 
 
 def _save(fig, out: Path) -> Path:
@@ -20,8 +30,10 @@ def _save(fig, out: Path) -> Path:
     fig.tight_layout()
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
+    buf = io.BytesIO()
+    fig.savefig(buf, dpi=110, format=out.suffix.lstrip(".") or "png")
     plt.close(fig)
+    write_bytes_atomic(out, buf.getvalue())
     return out
 
 
@@ -125,7 +137,6 @@ def show_picture(records: list[SceneRecord], out: Path, n_cols: int = 5) -> Path
 
 def show_animation(rec: SceneRecord, out: Path, fps: float = 25.0, max_frames: int = 100) -> Path:
     """An animated GIF of one scene (every frame, or a subsample to ``max_frames``)."""
-    import imageio.v3 as iio
     import matplotlib
 
     matplotlib.use("Agg")
@@ -144,7 +155,7 @@ def show_animation(rec: SceneRecord, out: Path, fps: float = 25.0, max_frames: i
     plt.close(fig)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    iio.imwrite(out, np.stack(frames), duration=1000.0 / fps, loop=0)
+    _write_gif(out, frames, 1000.0 / fps)
     return out
 
 
@@ -183,7 +194,6 @@ def show_comparison(
 
 
 def _comparison_animation(truth: SceneRecord, pred: SceneRecord, out: Path) -> Path:
-    import imageio.v3 as iio
     import matplotlib.pyplot as plt
 
     frames = []
@@ -198,7 +208,7 @@ def _comparison_animation(truth: SceneRecord, pred: SceneRecord, out: Path) -> P
         frames.append(np.asarray(fig.canvas.buffer_rgba())[..., :3].copy())
     plt.close(fig)
     out.parent.mkdir(parents=True, exist_ok=True)
-    iio.imwrite(out, np.stack(frames), duration=40.0, loop=0)
+    _write_gif(out, frames, 40.0)
     return out
 
 
@@ -294,7 +304,6 @@ def show_video(
 
 def animate_video(video, out: Path, n_views: int = 4, fps: float = 25.0) -> Path:
     """A GIF of a video folder: its first ``n_views`` views side by side over time."""
-    import imageio.v3 as iio
 
     from liphys.data.video import VideoFolder
 
@@ -305,5 +314,5 @@ def animate_video(video, out: Path, n_views: int = 4, fps: float = 25.0) -> Path
         frames.append((np.concatenate(list(rgb), 1).clip(0, 1) * 255).astype(np.uint8))
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    iio.imwrite(out, np.stack(frames), duration=1000.0 / fps, loop=0)
+    _write_gif(out, frames, 1000.0 / fps)
     return out

@@ -25,6 +25,7 @@ import contextlib
 import json
 import math
 import os
+import re
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -87,6 +88,20 @@ def _atomic_h5(path: Path):
     return tmp, h5py.File(tmp, "w")
 
 
+def _abandon(tmp: Path, f: h5py.File, path: Path, e: BaseException):
+    """Drop a temporary whose write failed, keep the previous ``path``, and re-raise; a
+    write the OS refused (HDF5 reports it as a RuntimeError carrying the errno) becomes
+    the ``OSError`` it was, naming ``path``."""
+    with contextlib.suppress(Exception):
+        f.close()
+    tmp.unlink(missing_ok=True)
+    m = re.search(r"errno = (\d+)", str(e)) if isinstance(e, (RuntimeError, OSError)) else None
+    if m:
+        n = int(m.group(1))
+        raise OSError(n, os.strerror(n), str(path)) from e
+    raise e
+
+
 def _finish(tmp: Path, f: h5py.File, path: Path) -> None:
     try:
         f.flush()
@@ -94,11 +109,8 @@ def _finish(tmp: Path, f: h5py.File, path: Path) -> None:
         with open(tmp, "rb") as fh:
             os.fsync(fh.fileno())
         os.replace(tmp, path)
-    except BaseException:  # a full disk at the last moment: the previous file stays
-        with contextlib.suppress(Exception):
-            f.close()
-        tmp.unlink(missing_ok=True)
-        raise
+    except BaseException as e:  # a full disk at the last moment: the previous file stays
+        _abandon(tmp, f, path, e)
 
 
 def _root_attrs(f: h5py.File, split: str) -> None:
@@ -122,10 +134,8 @@ def write_scene_file(
             g = f.create_group(f"failed/{name}")
             for k, v in attrs.items():
                 g.attrs[k] = v
-    except BaseException:
-        f.close()
-        tmp.unlink(missing_ok=True)
-        raise
+    except BaseException as e:
+        _abandon(tmp, f, path, e)
     _finish(tmp, f, path)
 
 
@@ -148,10 +158,8 @@ def assemble_split(scene_files: Iterable[Path], path: Path, split: str) -> tuple
                         n_ok += 1
         f.attrs["n_scenes"] = n_ok
         f.attrs["n_failed"] = n_failed
-    except BaseException:
-        f.close()
-        tmp.unlink(missing_ok=True)
-        raise
+    except BaseException as e:
+        _abandon(tmp, f, path, e)
     _finish(tmp, f, path)
     return n_ok, n_failed
 

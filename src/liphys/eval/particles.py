@@ -16,6 +16,7 @@ over samples, as the paper does. All figures are millimetres.
 from __future__ import annotations
 
 import csv
+import io
 import json
 import time
 from dataclasses import dataclass, field
@@ -26,7 +27,7 @@ import torch
 from tqdm.auto import tqdm
 
 from liphys.data import ParticleFile, ParticleSequences, assemble_split, write_scene_file
-from liphys.data.files import split_path
+from liphys.data.files import split_path, write_bytes_atomic
 from liphys.errors import ConfigError, DatasetError
 from liphys.eval.metrics import mean_nearest_distance, one_to_one_distance
 from liphys.models import Simulator
@@ -271,11 +272,12 @@ def write_table(out: Path, rows: list[dict], results: list[MethodResult], settin
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     md = table_markdown(rows)
-    (out / "table2.md").write_text(md)
-    with open(out / "table2.csv", "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
+    write_bytes_atomic(out / "table2.md", md.encode())
+    fh = io.StringIO(newline="")
+    w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+    w.writeheader()
+    w.writerows(rows)
+    write_bytes_atomic(out / "table2.csv", fh.getvalue().encode())
     detail = {
         "settings": settings.__dict__,
         "methods": [
@@ -287,7 +289,7 @@ def write_table(out: Path, rows: list[dict], results: list[MethodResult], settin
             for r in results
         ],
     }
-    (out / "table2.json").write_text(json.dumps(detail, indent=2) + "\n")
+    write_bytes_atomic(out / "table2.json", (json.dumps(detail, indent=2) + "\n").encode())
     return md
 
 

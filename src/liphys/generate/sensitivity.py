@@ -9,12 +9,12 @@ run-to-run noise, on one scene per comparison.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from liphys.data.files import write_bytes_atomic, write_json_atomic
 from liphys.errors import LiphysError
 from liphys.presets import GeneratePreset
 from liphys.scenes import make_body
@@ -150,12 +150,10 @@ def sensitivity_report(
     if out is not None:
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
-        (out / "sensitivity.md").write_text(text + "\n")
-        (out / "sensitivity.json").write_text(
-            json.dumps(
-                [c.__dict__ for c in comps]
-                + [{"dense_height_m": float(h_dense), "light_height_m": float(h_light)}],
-                indent=2,
-            )
+        write_bytes_atomic(out / "sensitivity.md", (text + "\n").encode())
+        write_json_atomic(
+            out / "sensitivity.json",
+            [c.__dict__ for c in comps]
+            + [{"dense_height_m": float(h_dense), "light_height_m": float(h_light)}],
         )
     return comps, text

@@ -82,9 +82,12 @@ def _init_worker(variant: str, threads: int) -> None:
 def _save_png(path: Path, img: np.ndarray) -> None:
     import imageio.v3 as iio
 
-    tmp = path.with_name(path.stem + ".partial.png")
-    iio.imwrite(tmp, (np.clip(img, 0, 1) * 255 + 0.5).astype(np.uint8))
-    os.replace(tmp, path)
+    from liphys.data.files import write_bytes_atomic
+
+    data = iio.imwrite(
+        "<bytes>", (np.clip(img, 0, 1) * 255 + 0.5).astype(np.uint8), extension=".png"
+    )
+    write_bytes_atomic(path, data, path.with_name(path.stem + ".partial.png"))
 
 
 def render_frame(job: VideoJob) -> int:

@@ -52,7 +52,9 @@ def load_checkpoint(path: Path, kind: str | None = None) -> dict:
         raise DatasetError(
             f"{path}: refused: the file holds objects other than tensors and plain data, "
             "which liphys never writes, so loading it could run code. Use checkpoints "
-            "written by liphys (or shipped with it: liphys models)"
+            "written by liphys (or shipped with it: liphys models). If it is a checkpoint "
+            "of an older liphys from a source you trust, convert it once: liphys "
+            f"convert-checkpoint {path} --out NEW.pt --trust"
         ) from e
     except Exception as e:  # noqa: BLE001 - torn or foreign file: say which
         raise DatasetError(f"{path}: not a readable checkpoint ({type(e).__name__}: {e})") from e
@@ -187,3 +189,54 @@ def build_checked(path: Path, ck: dict, build, defaults: dict | None = None):
             f"{path}: damaged checkpoint: its model cannot be built from it "
             f"({type(e).__name__}: {str(e)[:300]})"
         ) from e
+
+
+def _plain(x):
+    """``x`` with every object the safe unpickler refuses turned into plain data: numpy
+    arrays into tensors, numpy scalars and ``str`` subclasses into Python values,
+    dataclasses into dicts. Anything else unknown is an error."""
+    import dataclasses
+
+    import numpy as np
+
+    if isinstance(x, torch.Tensor) or x is None or type(x) in (bool, int, float, str):
+        return x
+    if isinstance(x, dict):
+        return {_plain(k): _plain(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):  # named tuples become lists
+        items = [_plain(v) for v in x]
+        return tuple(items) if type(x) is tuple else items
+    if isinstance(x, np.ndarray):
+        return torch.from_numpy(np.ascontiguousarray(x))
+    if isinstance(x, np.generic):
+        return x.item()
+    for plain in (bool, int, float, str):  # subclasses such as TorchVersion
+        if isinstance(x, plain):
+            return plain(x)
+    if dataclasses.is_dataclass(x) and not isinstance(x, type):
+        return _plain(dataclasses.asdict(x))
+    raise DatasetError(f"cannot convert a {type(x).__module__}.{type(x).__name__} to plain data")
+
+
+def convert_checkpoint(src, dst, trust: bool = False) -> Path:
+    """Rewrite an older (or foreign-pickled) liphys checkpoint as plain data that the safe
+    loader reads. Unpickling the source can run code, so ``trust=True`` must say that the
+    file comes from a source the user trusts; the result is then checked safely."""
+    src, dst = Path(src), Path(dst)
+    if not trust:
+        raise ConfigError(
+            f"converting {src} unpickles it without the safe loader, which runs any code it "
+            "holds; pass --trust only for a file from a source you trust"
+        )
+    if dst.resolve() == src.resolve():
+        raise ConfigError("give --out another file; the original is kept")
+    try:
+        ck = torch.load(src, map_location="cpu", weights_only=False)
+    except Exception as e:  # noqa: BLE001 - whatever the pickle raised: name the file
+        raise DatasetError(f"{src}: not a readable checkpoint ({type(e).__name__}: {e})") from e
+    if not isinstance(ck, dict) or ck.get("format") != CHECKPOINT_FORMAT:
+        raise DatasetError(f"{src}: not a liphys checkpoint; nothing converted")
+    plain = _plain({k: v for k, v in ck.items() if k not in ("format", "version")})
+    save_checkpoint(dst, plain)
+    load_checkpoint(dst)  # the safe loader reads the result
+    return dst

@@ -292,7 +292,9 @@ def compare_to_truth(est: np.ndarray, truth: np.ndarray, radius: float) -> dict:
 def write_estimate(est: InitialEstimate, video: VideoFolder, out, truth=None) -> dict:
     """Write ``initial.h5`` (a particle file of one frame), ``estimate.json``,
     ``occupancy.npz`` and ``initial.png`` into ``out``; returns the report."""
-    from liphys.data.files import write_json_atomic
+    import io
+
+    from liphys.data.files import write_bytes_atomic, write_json_atomic
     from liphys.data.h5 import SceneRecord, write_scene_file
     from liphys.scenes.containers import make_container
     from liphys.viz import show_video
@@ -327,9 +329,9 @@ def write_estimate(est: InitialEstimate, video: VideoFolder, out, truth=None) ->
         },
     )
     write_scene_file(out / "initial.h5", "initial", rec)
-    np.savez_compressed(
-        out / "occupancy.npz", occupied=est.occupied, hull=est.hull, lo=est.lo, voxel=est.voxel
-    )
+    buf = io.BytesIO()
+    np.savez_compressed(buf, occupied=est.occupied, hull=est.hull, lo=est.lo, voxel=est.voxel)
+    write_bytes_atomic(out / "occupancy.npz", buf.getvalue())
     report = {"estimate": est.stats}
     if truth is not None:
         from liphys.stages.renderer import read_particles

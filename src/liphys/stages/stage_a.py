@@ -342,7 +342,12 @@ class StageATrainer:
         sizes = self.config.sizes
         end = sizes.iterations if until is None else min(until, sizes.iterations)
         log = self.run / "log.csv"
-        new_log = not log.exists()
+        header = ",".join(LOG_FIELDS)
+        # A kill just after the log was created can leave it without its header line: a
+        # log that does not start with the header has no rows worth keeping either.
+        new_log = not log.exists() or log.read_text()[: len(header)] != header
+        if new_log and self.rank == 0:
+            log.write_text("")
         bar = tqdm(
             total=sizes.iterations,
             initial=self.step,
@@ -356,6 +361,7 @@ class StageATrainer:
             writer = csv.DictWriter(fh, fieldnames=LOG_FIELDS, extrasaction="ignore")
             if new_log and self.rank == 0:
                 writer.writeheader()
+                fh.flush()
             try:
                 while self.step < end:
                     row = self.train_step()
