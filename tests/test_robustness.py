@@ -281,3 +281,49 @@ def test_a_log_killed_before_its_header_reached_the_disk_is_started_again(tmp_pa
     resume(run, progress=False)
     lines = (run / "log.csv").read_text().splitlines()
     assert lines[0] == ",".join(LOG_FIELDS) and len(lines) == 7
+
+
+def test_video_renderer_and_first_frame_killed_reach_the_uninterrupted_result(
+    tmp_path, tiny_particles
+):
+    """The visual side's long commands, one kill each (the soak,
+    benchmarks/kill_rerun.py, kills each several times)."""
+    small = ("--preset", "tiny", "--quiet", "--frames", "2", "--views", "3", "--size", "24")
+    video = kill_and_rerun(
+        "video",
+        lambda o, c: liphys_argv(
+            "generate",
+            "video",
+            "--data",
+            tiny_particles,
+            "--out",
+            o,
+            *small,
+            "--workers",
+            2,
+            "--variant",
+            "scalar_rgb",
+        ),  # fmt: skip
+        tmp_path,
+        kills=1,
+        seed=5,
+        beside=(".particles.h5",),
+    )
+    assert video.ok, video.line()
+    src = tmp_path / "video.reference"
+    renderer = kill_and_rerun(
+        "renderer",
+        lambda o, c: liphys_argv("train", "renderer", src, "--out", o, *TINY),
+        tmp_path,
+        kills=1,
+        seed=6,
+    )
+    assert renderer.ok, renderer.line()
+    first = kill_and_rerun(
+        "initial",
+        lambda o, c: liphys_argv("estimate-initial", src, "--out", o, *TINY),
+        tmp_path,
+        kills=1,
+        seed=7,
+    )
+    assert first.ok, first.line()
