@@ -472,3 +472,25 @@ def test_a_run_checkpoints_on_wall_time_too(tmp_path, tiny_particles, monkeypatc
     train_simulator(tmp_path / "r", cfg, progress=False)
     names = [p.name for p in (tmp_path / "r" / "checkpoints").glob("*.pt")]
     assert sorted(names) == ["step_0000001.pt", "step_0000002.pt", "step_0000003.pt"]
+
+
+def test_evaluation_with_two_workers_gives_the_same_numbers(tiny_particles, tmp_path):
+    """Scenes spread over two processes: each scene's samples come from a generator
+    seeded by its index, so the table is the one a single process makes (to float
+    rounding: the workers run one thread, this process may run more)."""
+    import shutil
+
+    from liphys.eval import evaluate_runs
+
+    data = tmp_path / "data"
+    data.mkdir()
+    shutil.copy(tiny_particles / "train.h5", data / "test.h5")  # 3 scenes to share
+    run = tmp_path / "run"
+    train_simulator(run, make_config(tiny_particles, "probabilistic", "tiny", iterations=2), False)
+    kw = dict(data=data, constant_velocity=False, progress=False, samples=2, scenes=3)
+    one, _ = evaluate_runs([run], out=tmp_path / "one", **kw)
+    two, _ = evaluate_runs([run], out=tmp_path / "two", workers=2, **kw)
+    for a, b in zip(one, two, strict=True):
+        a.pop("rollout_ms_per_frame"), b.pop("rollout_ms_per_frame")
+        for k in a:
+            assert a[k] == (pytest.approx(b[k], rel=1e-5) if isinstance(b[k], float) else b[k])

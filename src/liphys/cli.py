@@ -264,6 +264,7 @@ def _evaluate(args) -> int:
         scenes=args.scenes,
         samples=args.samples,
         rollout_steps=args.steps,
+        workers=args.workers,
     )
     print(md, end="")
     print(f"wrote {args.out / 'table2.md'}, table2.csv, table2.json and rollouts/")
@@ -656,6 +657,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="also rows whose rollouts are pushed back into the container (a diagnostic)",
     )
     ep.add_argument("--device", default="cpu")
+    ep.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        help="scenes evaluated in parallel, one process and thread each (CPU; same numbers)",
+    )
     ep.add_argument("--quiet", action="store_true")
     ep.set_defaults(func=_evaluate)
     eq = esub.add_parser("probe", help="linear probe of viscosity from a latent model's latents")

@@ -135,6 +135,84 @@ def _shipped_hint(r: float) -> str:
     return f", or use a shipped model built for {r:g} m: {', '.join(names)}" if names else ""
 
 
+def _evaluate_scene(model, seq, si, s: EvalSettings, n_samples, sample, clamp, source) -> dict:
+    """One scene's errors (one value per sample), its per-scene row, and its first
+    sample's long rollout. Its latent samples come from a generator seeded by the scene's
+    index, so a scene gives the same numbers whichever process evaluates it."""
+    check_compatible(model, seq, source)
+    T = int(seq["pos"].shape[0])
+    if T < s.n_given + 1 or T < 4:
+        raise DatasetError(f"scene {seq['scene']} has {T} frames, too few to evaluate")
+    steps = min(s.rollout_steps, T - s.n_given)
+    gen = torch.Generator(model.device).manual_seed(s.seed * 100_003 + si)
+    starts = list(range(0, T - 3, s.short_stride))
+    wins = [_scene_item(seq, a, 4) for a in starts for _ in range(n_samples)]
+    preds = _batched_rollout(model, wins, 2, 2, sample, gen)
+    e1 = np.zeros((n_samples, len(starts)))
+    e2 = np.zeros_like(e1)
+    for w, pred in enumerate(preds):
+        k, i = divmod(w, n_samples)
+        a = starts[k]
+        e1[i, k] = one_to_one_distance(pred[2], seq["pos"][a + 2])
+        e2[i, k] = one_to_one_distance(pred[3], seq["pos"][a + 3])
+    t0 = time.perf_counter()
+    longs = _batched_rollout(model, [seq] * n_samples, s.n_given, steps, sample, gen, clamp)
+    seconds = time.perf_counter() - t0
+    true = seq["pos"][s.n_given : s.n_given + steps]
+    dbs = np.array([mean_nearest_distance(p[s.n_given :], true) for p in longs])
+    esc = np.array([escaped_fraction(p[-1], seq) for p in longs])
+    return {
+        "cols": {"d1": e1.mean(1), "d2": e2.mean(1), "db": dbs, "es": esc},
+        "row": {
+            "scene": seq["scene"],
+            "particles": int(seq["pos"].shape[1]),
+            "d1_mm": 1000 * float(e1.mean()),
+            "d2_mm": 1000 * float(e2.mean()),
+            "dbar_mm": 1000 * float(dbs.mean()),
+            "dbar_std_mm": 1000 * float(dbs.std()),
+            "escaped_pct": 100 * float(esc.mean()),
+        },
+        "rollout": longs[0].numpy(),
+        "seconds": seconds,
+        "frames": steps * n_samples,
+    }
+
+
+_WORKER: dict = {}
+
+
+def _init_eval_worker(model, data, args) -> None:
+    torch.set_num_threads(1)
+    _WORKER.update(model=model, data=data, args=args)
+
+
+def _eval_in_worker(si: int) -> dict:
+    w = _WORKER
+    return _evaluate_scene(w["model"], w["data"][si], si, *w["args"])
+
+
+def _scene_results(model, data, n_scenes, args, workers: int):
+    """Each scene's result, in scene order; ``workers`` processes share the scenes."""
+    if workers <= 1 or n_scenes <= 1:
+        for si in range(n_scenes):
+            yield _evaluate_scene(model, data[si], si, *args)
+        return
+    import multiprocessing as mp
+    import os
+    from concurrent.futures import ProcessPoolExecutor
+
+    from liphys.procs import pool_initializer
+
+    target = "liphys.eval.particles:_init_eval_worker"
+    with ProcessPoolExecutor(
+        min(workers, n_scenes),
+        mp.get_context("spawn"),
+        initializer=pool_initializer,
+        initargs=(os.getpid(), target, model.cpu(), data, args),
+    ) as ex:
+        yield from ex.map(_eval_in_worker, range(n_scenes))
+
+
 def evaluate_method(
     model: Simulator,
     data: ParticleSequences,
@@ -145,60 +223,36 @@ def evaluate_method(
     progress: bool = True,
     sample: bool = True,
     clamp: bool = False,
+    workers: int = 1,
 ) -> tuple[MethodResult, dict[str, np.ndarray]]:
     """Evaluate one model; returns its row and the first sample's rollouts of the first
     ``keep_rollouts`` scenes (name -> positions [T, N, 3]). ``sample=False`` runs a
     probabilistic model once on its latent means instead of drawing samples; ``clamp``
-    keeps the long rollouts inside the container (see ``Simulator.rollout``)."""
+    keeps the long rollouts inside the container (see ``Simulator.rollout``).
+    ``workers`` > 1 spreads the scenes over that many processes (one thread each, CPU
+    models); the numbers are those of one process (bitwise when it runs one thread)."""
     s = settings
+    if workers < 1:
+        raise ConfigError(f"--workers must be at least 1, got {workers}")
     n_samples = s.samples if model.probabilistic and sample else 1
     res = MethodResult(name, model.config.kind, source)
     kept: dict[str, np.ndarray] = {}
     # Per scene, one value per sample: d_{t+1}, d_{t+2}, d̄ and the escaped fraction.
     cols: dict[str, list[np.ndarray]] = {"d1": [], "d2": [], "db": [], "es": []}
     n_scenes = min(s.scenes, len(data))
+    if model.device.type != "cpu":
+        workers = 1
     rollout_time = rollout_frames = 0
     bar = tqdm(total=n_scenes, desc=f"evaluate {name}", unit="scene", disable=not progress)
-    for si in range(n_scenes):
-        seq = data[si]
-        check_compatible(model, seq, source)
-        T = int(seq["pos"].shape[0])
-        if T < s.n_given + 1 or T < 4:
-            raise DatasetError(f"scene {seq['scene']} has {T} frames, too few to evaluate")
-        steps = min(s.rollout_steps, T - s.n_given)
-        gen = torch.Generator(model.device).manual_seed(s.seed * 100_003 + si)
-        starts = list(range(0, T - 3, s.short_stride))
-        wins = [_scene_item(seq, a, 4) for a in starts for _ in range(n_samples)]
-        preds = _batched_rollout(model, wins, 2, 2, sample, gen)
-        e1 = np.zeros((n_samples, len(starts)))
-        e2 = np.zeros_like(e1)
-        for w, pred in enumerate(preds):
-            k, i = divmod(w, n_samples)
-            a = starts[k]
-            e1[i, k] = one_to_one_distance(pred[2], seq["pos"][a + 2])
-            e2[i, k] = one_to_one_distance(pred[3], seq["pos"][a + 3])
-        t0 = time.perf_counter()
-        longs = _batched_rollout(model, [seq] * n_samples, s.n_given, steps, sample, gen, clamp)
-        rollout_time += time.perf_counter() - t0
-        rollout_frames += steps * n_samples
-        true = seq["pos"][s.n_given : s.n_given + steps]
-        dbs = np.array([mean_nearest_distance(p[s.n_given :], true) for p in longs])
-        esc = np.array([escaped_fraction(p[-1], seq) for p in longs])
-        for key, v in (("d1", e1.mean(1)), ("d2", e2.mean(1)), ("db", dbs), ("es", esc)):
+    args = (s, n_samples, sample, clamp, source)
+    for si, r in enumerate(_scene_results(model, data, n_scenes, args, workers)):
+        for key, v in r["cols"].items():
             cols[key].append(v)
-        res.per_scene.append(
-            {
-                "scene": seq["scene"],
-                "particles": int(seq["pos"].shape[1]),
-                "d1_mm": 1000 * float(e1.mean()),
-                "d2_mm": 1000 * float(e2.mean()),
-                "dbar_mm": 1000 * float(dbs.mean()),
-                "dbar_std_mm": 1000 * float(dbs.std()),
-                "escaped_pct": 100 * float(esc.mean()),
-            }
-        )
+        res.per_scene.append(r["row"])
+        rollout_time += r["seconds"]
+        rollout_frames += r["frames"]
         if si < keep_rollouts:
-            kept[seq["scene"]] = longs[0].numpy()
+            kept[r["row"]["scene"]] = r["rollout"]
         bar.update(1)
         bar.set_postfix(dbar_mm=f"{1000 * np.mean(cols['db']):.1f}")
     bar.close()
@@ -300,6 +354,7 @@ def evaluate_particles(
     out: Path | None = None,
     keep_rollouts: int = 2,
     progress: bool = True,
+    workers: int = 1,
 ) -> tuple[list[dict], str]:
     """Evaluate ``(name, source, model, sample[, clamp])`` on the test split of ``data``;
     writes
@@ -313,7 +368,7 @@ def evaluate_particles(
     for name, source, model, sample, *rest in methods:
         clamp = bool(rest and rest[0])
         res, kept = evaluate_method(
-            model, seqs, settings, name, source, keep_rollouts, progress, sample, clamp
+            model, seqs, settings, name, source, keep_rollouts, progress, sample, clamp, workers
         )
         results.append(res)
         rows.append(res.summary())
@@ -341,6 +396,7 @@ def evaluate_runs(
     device: str = "cpu",
     keep_rollouts: int = 2,
     progress: bool = True,
+    workers: int = 1,
     **overrides,
 ) -> tuple[list[dict], str]:
     """Table 2 for trained runs (their newest checkpoints) plus, by default, the
@@ -404,4 +460,4 @@ def evaluate_runs(
                 True,
             ),
         )
-    return evaluate_particles(methods, data, settings, out, keep_rollouts, progress)
+    return evaluate_particles(methods, data, settings, out, keep_rollouts, progress, workers)
