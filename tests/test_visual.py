@@ -685,3 +685,14 @@ def test_cuda_physnerf_matches_cpu(cuboid_video, tmp_path):
     cfg.device = "cuda"
     metrics = train_renderer(tmp_path / "gpu", cfg, 64, 4, progress=False)
     assert math.isfinite(metrics["psnr"])
+
+
+# -- Stage B ------------------------------------------------------------------------------
+def test_stage_b_refuses_a_simulator_without_per_particle_latents(cuboid_video, tiny_particles):
+    from liphys.models import build_simulator
+    from liphys.stages import make_config
+    from liphys.stages.stage_b import StageB, StageBConfig
+
+    sim = build_simulator(make_config(tiny_particles, "cconv", "tiny").model)
+    with pytest.raises(ConfigError, match="probabilistic simulator"):
+        StageB(sim, None, cuboid_video, np.zeros((4, 3)), StageBConfig())
