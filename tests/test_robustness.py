@@ -327,3 +327,22 @@ def test_video_renderer_and_first_frame_killed_reach_the_uninterrupted_result(
         seed=7,
     )
     assert first.ok, first.line()
+
+
+def test_progress_written_to_a_file_is_plain_lines(monkeypatch):
+    """A log (not a terminal) gets whole lines, no carriage-return flood."""
+    import io
+
+    from liphys import progress
+
+    monkeypatch.setattr(progress, "LINE_SECONDS", 0.0)
+    out = io.StringIO()
+    bar = progress.tqdm(total=5, desc="stage", unit="it", file=out)
+    for _ in range(5):
+        bar.update(1)
+    bar.close()
+    text = out.getvalue()
+    assert "\r" not in text and text.endswith("\n")
+    lines = text.splitlines()
+    assert any("5/5" in ln for ln in lines) and lines[0].startswith("stage:")
+    assert all(ln.strip() for ln in lines)

@@ -24,13 +24,13 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm.auto import tqdm
 
 from liphys.data import ParticleFile, ParticleSequences, assemble_split, write_scene_file
 from liphys.data.files import split_path, write_bytes_atomic
 from liphys.errors import ConfigError, DatasetError
 from liphys.eval.metrics import mean_nearest_distance, one_to_one_distance
 from liphys.models import Simulator
+from liphys.progress import tqdm
 
 METHOD_NAMES = {
     "constant_velocity": "Constant velocity + gravity",

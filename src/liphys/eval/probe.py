@@ -13,12 +13,12 @@ from __future__ import annotations
 import numpy as np
 import torch
 from scipy.stats import spearmanr
-from tqdm.auto import tqdm
 
 from liphys.data import ParticleSequences
 from liphys.data.files import split_path
 from liphys.errors import ConfigError
 from liphys.models import SceneBatch
+from liphys.progress import tqdm
 
 
 @torch.no_grad()

@@ -20,7 +20,6 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
-from tqdm.auto import tqdm
 
 from liphys import __version__
 from liphys.data.files import write_json_atomic
@@ -28,6 +27,7 @@ from liphys.data.h5 import FORMAT_NAME, SceneRecord, assemble_split, write_scene
 from liphys.errors import DatasetError
 from liphys.presets import GeneratePreset
 from liphys.procs import LOCK_NAME
+from liphys.progress import tqdm
 from liphys.scenes import make_container
 from liphys.scenes.scene import SceneSpec
 from liphys.sph.runner import SceneFailure, SceneResult, SolverRunner

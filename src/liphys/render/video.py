@@ -20,7 +20,6 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
-from tqdm.auto import tqdm
 
 from liphys.data.files import split_path
 from liphys.data.h5 import ParticleFile, SceneRecord, write_scene_file
@@ -28,6 +27,7 @@ from liphys.data.video import VideoFolder, write_video_metadata
 from liphys.errors import ConfigError
 from liphys.presets import VisualPreset
 from liphys.procs import pool_initializer
+from liphys.progress import tqdm
 from liphys.render.cameras import Intrinsics, hemisphere_rig
 from liphys.render.pbr import MATERIALS, reconstruct_surface, render_views, resolve_variant
 

@@ -26,7 +26,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm.auto import tqdm
 
 from liphys.data.files import write_json_atomic
 from liphys.data.h5 import ParticleFile
@@ -34,6 +33,7 @@ from liphys.data.video import VideoFolder, View, over_background
 from liphys.errors import ConfigError, DatasetError
 from liphys.models.physnerf import PhysNeRF, PhysNeRFConfig
 from liphys.presets import VisualPreset
+from liphys.progress import tqdm
 from liphys.render.cameras import camera_rays, ray_box
 from liphys.stages.checkpoint import (
     build_checked,

@@ -27,7 +27,6 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import torch
-from tqdm.auto import tqdm
 
 import liphys
 from liphys.data import ParticleWindows
@@ -35,6 +34,7 @@ from liphys.data.files import split_path, write_json_atomic
 from liphys.errors import ConfigError, DatasetError, LiphysError
 from liphys.models import Simulator, SimulatorConfig, build_simulator
 from liphys.presets import SimulatorPreset, get_simulator_preset
+from liphys.progress import tqdm
 from liphys.stages.checkpoint import (
     build_checked,
     checkpoints,

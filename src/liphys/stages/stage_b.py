@@ -207,7 +207,7 @@ class StageB:
         return float(self.photometric(pos, flats))
 
     def fit(self, progress: bool = False) -> dict:
-        from tqdm.auto import tqdm
+        from liphys.progress import tqdm
 
         before = self.evaluate()
         losses = []
