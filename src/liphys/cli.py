@@ -184,9 +184,13 @@ def _models(args) -> int:
             )
         pr = i.get("probe")
         if pr:
+            control = (
+                f" (untrained control: {pr['untrained_r2']:.3f}, {pr['untrained_spearman']:.3f})"
+                if "untrained_r2" in pr
+                else ""
+            )
             print(
-                f"    viscosity probe: R^2 {pr['r2']:.3f}, Spearman {pr['spearman']:.3f} "
-                f"(untrained control: {pr['untrained_r2']:.3f}, {pr['untrained_spearman']:.3f})"
+                f"    viscosity probe: R^2 {pr['r2']:.3f}, Spearman {pr['spearman']:.3f}{control}"
             )
     return 0
 
