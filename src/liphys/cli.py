@@ -401,7 +401,7 @@ def _estimate_initial(args) -> int:
     from liphys.stages.initial_state import estimate_initial, write_estimate
 
     video = VideoFolder(args.video)
-    out = args.out or Path(args.video).with_name(Path(args.video).name + ".initial")
+    out = args.out or _initial_out(args.video)
     est = estimate_initial(
         video,
         _visual_preset(args),
@@ -757,6 +757,11 @@ def _interrupt(signum, frame):
     raise KeyboardInterrupt  # SIGTERM ends a run as Ctrl-C does: workers killed, resumable
 
 
+def _initial_out(video) -> Path:
+    """``estimate-initial``'s default output folder: ``VIDEO.initial`` beside the video."""
+    return Path(video).with_name(Path(video).name + ".initial")
+
+
 def _output_folder(args) -> Path | None:
     """The folder a long command writes, which it holds a lock on while it runs."""
     if args.cmd == "generate" and args.what in ("particles", "eval-sets", "video"):
@@ -766,9 +771,7 @@ def _output_folder(args) -> Path | None:
             return args.resume if Path(args.resume).is_dir() else None
         return args.out
     if args.cmd == "estimate-initial":
-        if args.out is None:
-            args.out = Path(args.video).with_name(Path(args.video).name + ".initial")
-        return args.out
+        return args.out or _initial_out(args.video)
     if args.cmd == "evaluate" and args.what == "particles":
         return args.out
     if args.cmd == "demo":

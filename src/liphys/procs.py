@@ -67,6 +67,12 @@ def worker_env(**extra: str) -> dict[str, str]:
     return {**os.environ, PARENT_ENV: str(os.getpid()), **extra}
 
 
+def holds_files(folder: Path) -> bool:
+    """Whether ``folder`` holds anything besides a liphys lock file (which a command
+    writes into its output folder before anything else)."""
+    return any(p.name != LOCK_NAME for p in Path(folder).iterdir())
+
+
 class FolderLock:
     """Exclusive use of an output folder by one command (a context manager).
 

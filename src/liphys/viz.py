@@ -21,6 +21,7 @@ def _write_gif(out: Path, frames: list, duration_ms: float) -> None:
     import imageio.v3 as iio
 
     data = iio.imwrite("<bytes>", np.stack(frames), extension=".gif", duration=duration_ms, loop=0)
+    Path(out).parent.mkdir(parents=True, exist_ok=True)
     write_bytes_atomic(out, data)
 
 
@@ -154,7 +155,6 @@ def show_animation(rec: SceneRecord, out: Path, fps: float = 25.0, max_frames: i
         frames.append(np.asarray(fig.canvas.buffer_rgba())[..., :3].copy())
     plt.close(fig)
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
     _write_gif(out, frames, 1000.0 / fps)
     return out
 
@@ -207,7 +207,6 @@ def _comparison_animation(truth: SceneRecord, pred: SceneRecord, out: Path) -> P
         fig.canvas.draw()
         frames.append(np.asarray(fig.canvas.buffer_rgba())[..., :3].copy())
     plt.close(fig)
-    out.parent.mkdir(parents=True, exist_ok=True)
     _write_gif(out, frames, 40.0)
     return out
 
@@ -313,6 +312,5 @@ def animate_video(video, out: Path, n_views: int = 4, fps: float = 25.0) -> Path
         rgb = v.composite(t)[:n_views]
         frames.append((np.concatenate(list(rgb), 1).clip(0, 1) * 255).astype(np.uint8))
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
     _write_gif(out, frames, 1000.0 / fps)
     return out

@@ -164,7 +164,7 @@ def assemble_split(scene_files: Iterable[Path], path: Path, split: str) -> tuple
     return n_ok, n_failed
 
 
-_SCENE_ARRAYS = {  # name: (rank, which axes are (frames T, particles N, boundary M))
+_SCENE_ARRAYS = {  # name: its axes (T frames, N particles, M boundary particles, 3 = xyz)
     "positions": "TN3",
     "velocities": "TN3",
     "frame_times": "T",

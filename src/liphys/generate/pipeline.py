@@ -26,7 +26,7 @@ from liphys.data.files import write_json_atomic
 from liphys.data.h5 import FORMAT_NAME, SceneRecord, assemble_split, write_scene_file
 from liphys.errors import DatasetError
 from liphys.presets import GeneratePreset
-from liphys.procs import LOCK_NAME
+from liphys.procs import holds_files
 from liphys.progress import tqdm
 from liphys.scenes import make_container
 from liphys.scenes.scene import SceneSpec
@@ -112,7 +112,7 @@ def _claim_folder(out: Path, manifest: dict) -> dict | None:
                 "repeat the original command to resume it"
             )
         return old
-    if any(p.name != LOCK_NAME for p in out.iterdir()):
+    if holds_files(out):
         raise DatasetError(
             f"{out} is not empty and holds no liphys dataset ({MANIFEST} missing); "
             "choose an empty or new --out so nothing there is overwritten"

@@ -116,7 +116,7 @@ def _claim_video_folder(out: Path, recipe: dict) -> None:
     """Frames on disk are reused only by the same recipe: a folder holding another video
     (or anything else) is refused rather than mixed."""
     from liphys.data.files import write_json_atomic
-    from liphys.procs import LOCK_NAME
+    from liphys.procs import holds_files
 
     mine = json.loads(json.dumps(recipe))
     rpath = out / RECIPE
@@ -131,7 +131,7 @@ def _claim_video_folder(out: Path, recipe: dict) -> None:
                 "choose another --out, or repeat the command that made it to resume it"
             )
         return
-    if out.is_dir() and any(p.name != LOCK_NAME for p in out.iterdir()):
+    if out.is_dir() and holds_files(out):
         raise ConfigError(
             f"{out} is not empty and was not made by liphys generate video; choose an empty "
             "or new --out so nothing there is overwritten"

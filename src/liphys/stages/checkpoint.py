@@ -116,6 +116,17 @@ def config_differences(saved: dict, requested: dict, prefix: str = "") -> list[s
     return out
 
 
+def refuse_other_run(run: Path, saved: dict, asked: dict, what: str, resume: str) -> None:
+    """A ``ConfigError`` naming the differing keys when the run folder ``run`` holds a run
+    (``saved``) other than the one ``asked`` for; nothing when they are the same, so the
+    same command run again resumes. ``resume`` says how to go on with the saved run."""
+    diff = config_differences(saved, json.loads(json.dumps(asked)))
+    if diff:
+        raise ConfigError(
+            f"{run} holds another {what} ({'; '.join(diff[:4])}); choose another --out, or {resume}"
+        )
+
+
 MAX_SIZE = 100_000
 """No integer of a model's config is larger than this (widths, latent size, ...)."""
 

@@ -17,9 +17,9 @@ continues it.
 from __future__ import annotations
 
 import csv
+import io
 import json
 import math
-import os
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from liphys.data.files import write_json_atomic
+from liphys.data.files import write_bytes_atomic, write_json_atomic
 from liphys.data.h5 import ParticleFile
 from liphys.data.video import VideoFolder, View, over_background
 from liphys.errors import ConfigError, DatasetError
@@ -38,10 +38,10 @@ from liphys.render.cameras import camera_rays, ray_box
 from liphys.stages.checkpoint import (
     build_checked,
     checkpoints,
-    config_differences,
     latest_checkpoint,
     load_checkpoint,
     read_run_config,
+    refuse_other_run,
     resolve_checkpoint,
     save_checkpoint,
 )
@@ -317,18 +317,14 @@ def train_renderer(
         cfg = RendererRunConfig(**saved)
         resume = True
     elif (run / "config.json").exists():  # the same command again resumes; another refuses
-        saved = read_run_config(run)
         asked = {
             **asdict(cfg),
             "rays_per_batch": rays_per_batch,
             "checkpoint_every": checkpoint_every,
         }
-        diff = config_differences(saved, json.loads(json.dumps(asked)))
-        if diff:
-            raise ConfigError(
-                f"{run} holds another renderer run ({'; '.join(diff[:4])}); choose another "
-                f"--out, or pass --resume {run} to continue that one"
-            )
+        refuse_other_run(
+            run, read_run_config(run), asked, "renderer run", f"pass --resume {run} to continue it"
+        )
         resume = True
     else:
         resume = False
@@ -353,12 +349,11 @@ def train_renderer(
     if trainer.step and log_path.exists():  # keep rows up to the checkpoint, drop the rest
         with log_path.open() as fh:
             rows = [r for r in csv.DictReader(fh) if int(r["step"]) <= trainer.step]
-    tmp = log_path.with_name(f".{log_path.name}.tmp")  # the kept rows survive a kill here
-    with tmp.open("w", newline="") as fh:
-        wr = csv.DictWriter(fh, LOG_FIELDS)
-        wr.writeheader()
-        wr.writerows(rows)
-    os.replace(tmp, log_path)
+    kept = io.StringIO(newline="")  # replaced atomically: the kept rows survive a kill here
+    wr = csv.DictWriter(kept, LOG_FIELDS)
+    wr.writeheader()
+    wr.writerows(rows)
+    write_bytes_atomic(log_path, kept.getvalue().encode())
     with log_path.open("a", newline="") as fh:
         wr = csv.DictWriter(fh, LOG_FIELDS)
         bar = tqdm(

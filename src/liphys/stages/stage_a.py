@@ -30,7 +30,7 @@ import torch
 
 import liphys
 from liphys.data import ParticleWindows
-from liphys.data.files import split_path, write_json_atomic
+from liphys.data.files import split_path, write_bytes_atomic, write_json_atomic
 from liphys.errors import ConfigError, DatasetError, LiphysError
 from liphys.models import Simulator, SimulatorConfig, build_simulator
 from liphys.presets import SimulatorPreset, get_simulator_preset
@@ -38,10 +38,10 @@ from liphys.progress import tqdm
 from liphys.stages.checkpoint import (
     build_checked,
     checkpoints,
-    config_differences,
     latest_checkpoint,
     load_checkpoint,
     read_run_config,
+    refuse_other_run,
     resolve_checkpoint,
     save_checkpoint,
 )
@@ -345,7 +345,7 @@ class StageATrainer:
         header = ",".join(LOG_FIELDS)
         # A kill just after the log was created can leave it without its header line: a
         # log that does not start with the header has no rows worth keeping either.
-        new_log = not log.exists() or log.read_text()[: len(header)] != header
+        new_log = not log.exists() or _first_line(log) != header
         if new_log and self.rank == 0:
             log.write_text("")
         bar = tqdm(
@@ -461,13 +461,13 @@ def start_or_resume(run, config: TrainConfig, progress: bool = True) -> Path:
     run = Path(run)
     if not (run / "config.json").exists():
         return _start(run, config, progress, None)
-    saved = read_run_config(run).get("config", {})
-    diff = config_differences(saved, json.loads(json.dumps(config.to_dict())))
-    if diff:
-        raise ConfigError(
-            f"{run} holds another run ({'; '.join(diff[:4])}); choose another --out, or "
-            f"resume that run with liphys train simulator --resume {run}"
-        )
+    refuse_other_run(
+        run,
+        read_run_config(run).get("config", {}),
+        config.to_dict(),
+        "run",
+        f"resume that run with liphys train simulator --resume {run}",
+    )
     return resume(run, progress=progress)
 
 
@@ -486,6 +486,11 @@ def _start(run: Path, config: TrainConfig, progress: bool, until: int | None) ->
     return trainer.fit(progress, until)
 
 
+def _first_line(path: Path) -> str:
+    with path.open() as fh:
+        return fh.readline().rstrip("\r\n")
+
+
 def _truncate_log(log: Path, step: int) -> None:
     """Drop log rows after ``step``: iterations past the checkpoint are redone."""
     if not log.exists():
@@ -498,9 +503,7 @@ def _truncate_log(log: Path, step: int) -> None:
 
     keep = lines[:1] + [ln for ln in lines[1:] if kept(ln)]
     if len(keep) != len(lines):
-        tmp = log.with_name(f".{log.name}.tmp")
-        tmp.write_text("".join(keep))
-        os.replace(tmp, log)
+        write_bytes_atomic(log, "".join(keep).encode())
 
 
 def resume(run, iterations: int | None = None, progress: bool = True) -> Path:
