@@ -157,25 +157,40 @@ def main() -> None:
             f"| {t['ckdtree']:.1f} | {t['open3d']:.1f} | {t['fused'] / min(others):.2f} |"
         )
 
+    # The arithmetic floor: what this CPU's matmul does on the contraction's GEMM shape,
+    # blocks of 64 query rows of K^3 C_in against the [K^3 C_in, C_out] weights.
+    floor = {}
+    for c in args.channels:
+        a, b = torch.randn(64, 64 * c), torch.randn(64 * c, c)
+        ms = best_ms(lambda a=a, b=b: [a @ b for _ in range(50)], args.repeats) / 50
+        floor[c] = 2 * 64 * 64 * c * c / ms / 1e6
+    print(
+        "\nmatmul floor (2 threads, [64, 64 C] x [64 C, C]): "
+        + ", ".join(f"C={c}: {g:.0f} GFLOP/s" for c, g in floor.items())
+    )
     impls = ["fused", "plain"] + (["open3d"] if o3d_search is not None else [])
     print("\nContinuousConv, C in = C out, ms (incl. neighbour search) and peak MiB")
     print(
         "| N | C | impl | forward | forward+backward | peak MiB fwd (no grad) "
-        "| peak MiB fwd+bwd | fwd+bwd / Open3D | GFLOP/s of the kernel contraction (fwd) |"
+        "| peak MiB fwd+bwd | fwd+bwd / Open3D | peak fwd+bwd / Open3D "
+        "| contraction GFLOP/s fwd | fwd+bwd | fwd+bwd / matmul floor |"
     )
-    print("|---:|---:|---|---:|---:|---:|---:|---:|---:|")
+    print("|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     rows = []
     for n in args.sizes:
         for c in args.channels:
             res = {i: conv_case(i, n, c, args.repeats) for i in impls}
             for i in impls:
                 r = res[i]
-                ratio = (r["fwdbwd"] / res["open3d"]["fwdbwd"]) if "open3d" in res else float("nan")
-                flops = 2 * n * 64 * c * c
+                o3d = res.get("open3d")
+                ratio = r["fwdbwd"] / o3d["fwdbwd"] if o3d else float("nan")
+                mem = r["peak"] / max(o3d["peak"], 1.0) if o3d else float("nan")
+                flops = 2 * n * 64 * c * c  # one contraction; fwd+bwd does three
+                fb = 3 * flops / r["fwdbwd"] / 1e6
                 print(
                     f"| {n:,} | {c} | {i} | {r['fwd']:.1f} | {r['fwdbwd']:.1f} "
-                    f"| {r['peak_fwd']:.0f} | {r['peak']:.0f} | {ratio:.2f} "
-                    f"| {flops / r['fwd'] / 1e6:.1f} |"
+                    f"| {r['peak_fwd']:.0f} | {r['peak']:.0f} | {ratio:.2f} | {mem:.2f} "
+                    f"| {flops / r['fwd'] / 1e6:.1f} | {fb:.1f} | {fb / floor[c]:.2f} |"
                 )
                 rows.append({"n": n, "c": c, "impl": i, **r})
     print("\n" + json.dumps(rows))

@@ -9,8 +9,10 @@ Scenes: the Dam Break of ``bench_generate`` at the ``small`` radius (0.05 m) and
 for the small scene, ``paper`` for the paper scene) with untrained weights, which cost
 the same as trained ones. Training: one iteration (forward, backward, Adam) on
 ``--batch`` windows of 2 given and 2 predicted frames of the scene. Rollout: no
-gradient, after 2 warm-up steps. Ratio = model ms per frame / solver ms per frame
-(below 1: the learned simulator is cheaper than the solver).
+gradient, after a warm-up; ms per frame is the time of ``--steps`` predicted frames
+minus that of reading the 2 given frames alone, over ``--steps`` (the cost of one more
+frame of a long rollout), with the rollout's default Verlet lists. Ratio = model ms per
+frame / solver ms per frame (below 1: the learned simulator is cheaper than the solver).
 """
 
 from __future__ import annotations
@@ -116,10 +118,11 @@ def main() -> None:
                 step()  # warm-up
                 it_s = 1.0 / _timed(step, args.repeats)
             model.rollout([item], 2, 2)  # warm-up
-            ms = 1000 * _timed(
-                lambda m=model, it=item: m.rollout([it], 2, args.steps), args.repeats
-            )
-            ms /= args.steps
+            # Per frame: the time of `steps` more frames, without the setup (reading
+            # the given frames), which a long rollout pays once.
+            full = _timed(lambda m=model, it=item: m.rollout([it], 2, args.steps), args.repeats)
+            setup = _timed(lambda m=model, it=item: m.rollout([it], 2, 0), args.repeats)
+            ms = 1000 * (full - setup) / args.steps
             rows.append((name, n, kind, batch, it_s, ms, solver_ms))
             print(f"  {name} {kind}: {ms:.1f} ms/frame", flush=True)
 

@@ -327,3 +327,89 @@ def test_shared_geometry_equals_per_layer_geometry(backend):
     other = ContinuousConv(5, 6, radius=0.2, backend=backend).double()
     with pytest.raises(ConfigError, match="same kernel, radius"):
         other(f, p, p, geometry=a.geometry(p, p, nb))
+
+
+@pytest.mark.parametrize("contraction", ["scatter", "gather"])
+@pytest.mark.parametrize("mapping", ["ball_to_cube_volume_preserving", "ball_to_cube_radial"])
+@pytest.mark.parametrize("window,normalize,ignore", [(True, False, True), (False, True, False)])
+def test_fused_forms_gradcheck_and_equal_plain(contraction, mapping, window, normalize, ignore):
+    """Both fused contractions against float64 finite differences (features, weights,
+    both point sets) and against the plain torch path, forward and backward."""
+    inp, out, g = _points(3, n_in=16, n_out=10)
+    kw = dict(
+        radius=0.6,
+        kernel_size=(3, 4, 2),
+        window=window,
+        normalize=normalize,
+        ignore_query_points=ignore,
+        mapping=mapping,
+    )
+    conv = ContinuousConv(8, 2, backend="fused", **kw).double()
+    conv.contraction = contraction
+    plain = ContinuousConv(8, 2, backend="plain", **kw).double()
+    with torch.no_grad():
+        conv.weight.normal_(generator=g)
+    plain.load_state_dict(conv.state_dict())
+    feats = torch.randn(len(inp), 8, generator=g, dtype=torch.float64, requires_grad=True)
+    inp = inp.clone().requires_grad_(True)
+    out = (out + 1e-3 * torch.rand(out.shape, generator=g, dtype=out.dtype)).requires_grad_(True)
+    nb = radius_search(out.detach(), inp.detach(), 0.6)
+
+    def f(layer):
+        def call(feats, inp, out, weight):
+            params = {"weight": weight, "bias": layer.bias}
+            return torch.func.functional_call(layer, params, (feats, inp, out), {"neighbors": nb})
+
+        return call
+
+    w = conv.weight.detach().clone().requires_grad_(True)
+    assert torch.autograd.gradcheck(f(conv), (feats, inp, out, w), eps=1e-6, atol=1e-5)
+    ours = f(conv)(feats, inp, out, w)
+    ref = f(plain)(feats, inp, out, w)
+    torch.testing.assert_close(ours, ref, rtol=1e-10, atol=1e-10)
+    go = torch.randn(ref.shape, generator=g, dtype=torch.float64)
+    ga = torch.autograd.grad(ours, (feats, inp, out, w), go)
+    gb = torch.autograd.grad(ref, (feats, inp, out, w), go)
+    for a, b in zip(ga, gb, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-10)
+
+
+def test_fused_skips_gradients_nobody_asked_for():
+    """Frozen weights (Stages B and C) and positions without gradients: the other
+    gradients are unchanged, and the skipped ones are not computed."""
+    g = torch.Generator().manual_seed(12)
+    p = torch.rand(500, 3, generator=g, dtype=torch.float64) * 0.5
+    f = torch.randn(500, 6, generator=g, dtype=torch.float64)
+    conv = ContinuousConv(6, 5, radius=0.11, ignore_query_points=True, backend="fused").double()
+
+    def grads(weights: bool, positions: bool):
+        conv.weight.requires_grad_(weights)
+        x = p.clone().requires_grad_(positions)
+        y = f.clone().requires_grad_(True)
+        conv(y, x, x).square().sum().backward()
+        wg = conv.weight.grad
+        conv.weight.grad = None
+        return y.grad, x.grad, wg
+
+    full = grads(True, True)
+    frozen = grads(False, True)
+    fixed = grads(True, False)
+    torch.testing.assert_close(frozen[0], full[0])
+    torch.testing.assert_close(frozen[1], full[1])
+    assert frozen[2] is None
+    torch.testing.assert_close(fixed[0], full[0])
+    torch.testing.assert_close(fixed[2], full[2])
+    assert fixed[1] is None
+    conv.weight.requires_grad_(True)
+
+
+def test_fused_blocks_cover_many_queries_and_wide_kernels():
+    """More queries than one block holds, channels above the block budget's row."""
+    g = torch.Generator().manual_seed(13)
+    p = torch.rand(1500, 3, generator=g) * 0.6
+    f = torch.randn(1500, 96, generator=g)
+    a = ContinuousConv(96, 64, radius=0.1125, ignore_query_points=True, backend="fused")
+    b = ContinuousConv(96, 64, radius=0.1125, ignore_query_points=True, backend="plain")
+    b.load_state_dict(a.state_dict())
+    with torch.no_grad():
+        torch.testing.assert_close(a(f, p, p), b(f, p, p), rtol=1e-4, atol=1e-5)

@@ -112,3 +112,19 @@ def test_cuda_grid_equals_brute_force():
     b = radius_search_brute_force(q, p, 0.05)
     assert a.query_index.is_cuda
     _same(a, b)
+
+
+@pytest.mark.parametrize("spread", [1.0, 1e5])
+def test_fused_dense_and_sparse_cell_lists_equal_brute_force(spread):
+    """Clusters close together use the dense grid; clusters 1e5 radii apart would need
+    too many cells, so the search falls back to the list of occupied cells."""
+    g = torch.Generator().manual_seed(4)
+    centres = torch.tensor([[0.0, 0, 0], [1, 0, 0], [0, 0, 1]], dtype=torch.float64) * spread
+    p = torch.cat([c + torch.rand(400, 3, generator=g, dtype=torch.float64) for c in centres])
+    q = torch.cat([c + torch.rand(150, 3, generator=g, dtype=torch.float64) for c in centres])
+    for r in (0.1, 0.3):
+        _same(radius_search(q, p, r, backend="fused"), radius_search_brute_force(q, p, r))
+        _same(
+            radius_search(p, p, r, exclude_self=True, backend="fused"),
+            radius_search_brute_force(p, p, r, exclude_self=True),
+        )

@@ -494,3 +494,55 @@ def test_evaluation_with_two_workers_gives_the_same_numbers(tiny_particles, tmp_
         a.pop("rollout_ms_per_frame"), b.pop("rollout_ms_per_frame")
         for k in a:
             assert a[k] == (pytest.approx(b[k], rel=1e-5) if isinstance(b[k], float) else b[k])
+
+
+@pytest.mark.parametrize("kind", ["cconv", "probabilistic"])
+def test_verlet_lists_leave_a_rollout_unchanged_and_save_searches(sequences, kind, monkeypatch):
+    """A rollout's searches reuse lists searched at radius + skin; the trajectories are
+    bitwise those of a fresh search every time, and fewer searches were done."""
+    import liphys.models.simulator as sim_mod
+    from liphys.models.cconv_net import VerletNeighbourhoods
+
+    made = []
+
+    class Counted(VerletNeighbourhoods):
+        def __init__(self, *a, **kw):
+            super().__init__(*a, **kw)
+            made.append(self)
+
+    monkeypatch.setattr(sim_mod, "VerletNeighbourhoods", Counted)
+    torch.manual_seed(0)
+    model = build_simulator(_config(kind))
+    seq = sequences[0]
+    fresh = model.rollout([seq], 3, 15, generator=torch.Generator().manual_seed(1), skin=0)
+    assert not made
+    # This fluid moves 4-6 cm a step: a skin of 4 radii keeps lists for a few steps;
+    # the probabilistic model's second search (the prior's, after the correction) reuses
+    # the transition's at the default skin.
+    skin = 0.32 if kind == "cconv" else None
+    gen = torch.Generator().manual_seed(1)
+    reused = model.rollout([seq], 3, 15, generator=gen, skin=skin)
+    assert torch.equal(fresh[0], reused[0])
+    (v,) = made
+    assert v.calls == 15 * (2 if kind == "probabilistic" else 1)
+    assert v.searches < 0.6 * v.calls
+
+
+def test_refined_candidates_equal_a_fresh_search():
+    from liphys.ops import radius_search, refine
+
+    g = torch.Generator().manual_seed(3)
+    p = torch.rand(2000, 3, generator=g) * 0.8
+    box = torch.rand(500, 3, generator=g) * 0.8
+    cand = radius_search(p, p, 0.12, exclude_self=True)
+    cand_box = radius_search(p, box, 0.12)
+    moved = p + (torch.rand(p.shape, generator=g) - 0.5) * 0.01  # under half the skin
+    for c, pts in ((cand, moved), (cand_box, box)):
+        got = refine(c, moved, pts, 0.1)
+        want = radius_search(moved, pts, 0.1, exclude_self=pts is moved)
+        for a, b in zip(
+            (got.query_index, got.point_index, got.row_splits),
+            (want.query_index, want.point_index, want.row_splits),
+            strict=True,
+        ):
+            assert torch.equal(a, b)

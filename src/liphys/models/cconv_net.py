@@ -24,7 +24,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from liphys.errors import ConfigError
-from liphys.ops import ContinuousConv, Neighbors, radius_search
+from liphys.ops import ContinuousConv, Neighbors, radius_search, refine
 
 
 @dataclass
@@ -118,6 +118,71 @@ class Neighbourhoods:
         return cls(
             radius_search(q, q, radius, exclude_self=True),
             radius_search(q, batch.box, radius),
+        )
+
+
+class VerletNeighbourhoods:
+    """``Neighbourhoods.search`` for a rollout, from Verlet lists: both searches are
+    done at ``radius + skin`` and kept while no fluid particle has moved more than half
+    the skin since; every call refines them to ``radius`` (one pass over the kept
+    pairs). The result equals a fresh search pair for pair, so a rollout is unchanged.
+
+    It pays when the fluid moves less than the skin over several calls: a settling
+    fluid, or the two networks of the probabilistic model within one step (the prior's
+    search follows the transition's by one small correction). While the fluid moves
+    too fast for a list to outlive its call, it searches at ``radius`` alone, and goes
+    back to lists once a call's motion would have let one survive. ``searches`` and
+    ``calls`` count the work done."""
+
+    def __init__(self, batch: SceneBatch, radius: float, skin: float):
+        if not skin > 0:
+            raise ConfigError(f"the Verlet skin must be positive, got {skin}")
+        self.batch, self.radius, self.skin = batch, float(radius), float(skin)
+        self._ref: torch.Tensor | None = None  # positions the lists were searched at
+        self._lists: Neighbourhoods | None = None
+        self._skinned = False  # whether the lists have the skin
+        self._served = 0  # calls the current lists have answered
+        self.searches = self.calls = 0
+
+    def _moved(self, q: torch.Tensor) -> float:
+        """How far the farthest particle is from where the lists were searched, plus
+        the float rounding of distances at these coordinates."""
+        if self._ref is None or self._ref.shape != q.shape:
+            return float("inf")
+        if not q.numel():
+            return 0.0
+        moved = float(((q - self._ref) ** 2).sum(1).max()) ** 0.5
+        return moved + 8 * float(torch.finfo(q.dtype).eps) * (1.0 + float(q.abs().max()))
+
+    def search(self, positions: torch.Tensor) -> Neighbourhoods:
+        q = (positions + self.batch.offset).detach()
+        self.calls += 1
+        moved = self._moved(q)
+        if self._skinned and moved <= 0.5 * self.skin:
+            self._served += 1
+            return Neighbourhoods(
+                refine(self._lists.fluid, q, q, self.radius),
+                refine(self._lists.boundary, q, self.batch.box, self.radius),
+            )
+        # A new search: with the skin unless the last lists answered one call only.
+        if self._lists is None:
+            skinned = True
+        elif self._skinned:
+            skinned = self._served >= 2
+        else:
+            skinned = moved <= 0.5 * self.skin
+        reach = self.radius + (self.skin if skinned else 0.0)
+        lists = Neighbourhoods(
+            radius_search(q, q, reach, exclude_self=True),
+            radius_search(q, self.batch.box, reach),
+        )
+        self._ref, self._lists, self._skinned, self._served = q.clone(), lists, skinned, 1
+        self.searches += 1
+        if not skinned:
+            return lists
+        return Neighbourhoods(
+            refine(lists.fluid, q, q, self.radius),
+            refine(lists.boundary, q, self.batch.box, self.radius),
         )
 
 

@@ -30,7 +30,10 @@ import torch
 from torch import nn
 
 from liphys.errors import ConfigError
-from liphys.models.cconv_net import CConvNet, Neighbourhoods, SceneBatch
+from liphys.models.cconv_net import CConvNet, Neighbourhoods, SceneBatch, VerletNeighbourhoods
+
+ROLLOUT_SKIN = 1.0
+"""Default Verlet skin of a rollout's neighbour lists, in particle radii."""
 
 KINDS = ("probabilistic", "global_latent", "cconv", "sysid", "constant_velocity")
 
@@ -112,12 +115,19 @@ class SimulatorConfig:
 
 @dataclass
 class RolloutState:
-    """What a model carries from step to step: the batch, its recurrent parts and the
-    generator its latent samples come from (``None``: torch's default)."""
+    """What a model carries from step to step: the batch, its recurrent parts, the
+    generator its latent samples come from (``None``: torch's default) and the Verlet
+    lists its searches reuse (``None``: a fresh search every time)."""
 
     batch: SceneBatch
     memory: dict = field(default_factory=dict)
     generator: torch.Generator | None = None
+    neighbours: VerletNeighbourhoods | None = None
+
+    def search(self, positions: torch.Tensor, radius: float) -> Neighbourhoods:
+        if self.neighbours is not None:
+            return self.neighbours.search(positions)
+        return Neighbourhoods.search(positions, self.batch, radius)
 
 
 def _stack_frames(samples: list[dict], key: str, device) -> torch.Tensor:
@@ -163,12 +173,15 @@ class Simulator(nn.Module, abc.ABC):
         progress=None,
         generator: torch.Generator | None = None,
         clamp: bool = False,
+        skin: float | None = None,
     ) -> list[torch.Tensor]:
         """Continue each scene (items with ``pos, vel [T, N, 3]``) from its first
         ``n_given`` frames for ``n_steps``; per scene ``[n_given + n_steps, N, 3]``
         positions, the given frames copied. ``sample=False`` uses latent means.
         ``clamp`` pushes particles back into the container's bounding box after every
-        step (a diagnostic that takes boundary leaks out of the comparison)."""
+        step (a diagnostic that takes boundary leaks out of the comparison). ``skin``:
+        of the Verlet lists the searches reuse, m (default ``ROLLOUT_SKIN`` particle
+        radii; 0: search afresh every time). The result does not depend on it."""
         if n_given < 1:
             raise ConfigError("a rollout needs at least one given frame")
         batch = SceneBatch.from_samples(samples, self.config.radius, self.device)
@@ -176,6 +189,9 @@ class Simulator(nn.Module, abc.ABC):
         vel = _stack_frames(samples, "vel", self.device)[:n_given]
         state = self.begin(batch, pos, vel)
         state.generator = generator
+        skin = ROLLOUT_SKIN * self.config.particle_radius if skin is None else float(skin)
+        if skin > 0:
+            state.neighbours = VerletNeighbourhoods(batch, self.config.radius, skin)
         out = [p for p in pos]
         p, v = pos[-1], vel[-1]
         for _ in range(n_steps):
@@ -245,11 +261,15 @@ class _Transition(nn.Module):
             config.backend,
         )
 
-    def forward(self, pos, vel, extra, batch: SceneBatch, gravity):
+    def forward(self, pos, vel, extra, batch: SceneBatch, gravity, state=None):
+        """``state``: a ``RolloutState`` whose Verlet lists the search may reuse."""
         dt = self.config.dt
         vel1 = vel + dt * gravity
         pos1 = pos + dt * (vel + vel1) / 2
-        nbh = Neighbourhoods.search(pos1, batch, self.config.radius)
+        if state is not None:
+            nbh = state.search(pos1, self.config.radius)
+        else:
+            nbh = Neighbourhoods.search(pos1, batch, self.config.radius)
         feats = [torch.ones_like(pos1[:, :1]), vel1]
         if extra is not None:
             feats.append(extra)
@@ -284,7 +304,7 @@ class CConvSimulator(Simulator):
 
     def advance(self, state, pos, vel, sample=True):
         p, v, _ = self.transition(
-            pos, vel, self.physical_inputs(state.batch), state.batch, self.gravity
+            pos, vel, self.physical_inputs(state.batch), state.batch, self.gravity, state
         )
         return p, v
 
@@ -421,9 +441,10 @@ class ProbabilisticSimulator(Simulator):
             z = mem["z"]
         else:
             z = self._draw(*mem["next"], sample, state.generator)
-        p, v, _ = self.transition(pos, vel, self._latent_per_particle(z, b), b, self.gravity)
+        p, v, _ = self.transition(pos, vel, self._latent_per_particle(z, b), b, self.gravity, state)
         if not self.global_latent:
-            mem["next"] = self._chain_step(self.prior, mem, "prior", p, v, b)
+            nbh = state.search(p, self.config.radius)
+            mem["next"] = self._chain_step(self.prior, mem, "prior", p, v, b, nbh)
         return p, v
 
     def loss(self, samples, generator=None):

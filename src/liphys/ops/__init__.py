@@ -4,6 +4,7 @@ code runs on CPU and CUDA (fused C++ kernels on the CPU where built)."""
 
 from liphys.ops.cconv import (
     ContinuousConv,
+    FusedGeometry,
     PairGeometry,
     ball_to_cube_radial,
     ball_to_cube_volume_preserving,
@@ -14,16 +15,19 @@ from liphys.ops.neighbors import (
     ball_query,
     radius_search,
     radius_search_brute_force,
+    refine,
 )
 
 __all__ = [
     "ContinuousConv",
     "Neighbors",
+    "FusedGeometry",
     "PairGeometry",
     "ball_query",
     "ball_to_cube_radial",
     "ball_to_cube_volume_preserving",
     "radius_search",
     "radius_search_brute_force",
+    "refine",
     "window_poly6",
 ]

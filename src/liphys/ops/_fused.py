@@ -1,8 +1,19 @@
-"""The fused CPU path of ContinuousConv: a C++ (OpenMP) extension built with torch's
+"""The fused CPU path of liphys.ops: a C++ (OpenMP) extension built with torch's
 cpp_extension on first use (``make setup`` builds it once) and cached by torch.
 
-If it cannot be built (no compiler, no ninja), ``available()`` is False and
-ContinuousConv falls back to its plain torch path, which computes the same numbers.
+If it cannot be built (no compiler, no ninja), ``available()`` is False and the ops fall
+back to their plain torch paths, which compute the same numbers.
+
+ContinuousConv's fused path is two autograd functions:
+
+* ``Geometry``: positions and pairs to each pair's packed base cell, trilinear fractions
+  ``[M, 3]`` and window ``[M]`` (20 bytes a pair). Its backward applies the analytic
+  Jacobian of the mapping to the fractions' and window's gradients, giving both point
+  sets' gradients. Layers on the same pairs share one.
+* ``Contract``: features and weights through that geometry, in blocks of queries. Its
+  backward recomputes what it needs block by block and returns only the gradients asked
+  for (no ``grad_W`` for frozen weights, no geometry gradient without position
+  gradients).
 """
 
 from __future__ import annotations
@@ -19,12 +30,12 @@ import torch
 def module():
     from torch.utils.cpp_extension import load
 
-    src = resources.files("liphys.ops") / "_scatter_cells.cpp"
+    src = resources.files("liphys.ops") / "_kernels.cpp"
     with resources.as_file(src) as path:
         return load(
-            name="liphys_scatter_cells",
+            name="liphys_kernels",
             sources=[str(path)],
-            extra_cflags=["-O3", "-fopenmp"],
+            extra_cflags=["-O3", "-march=native", "-fopenmp"],
             extra_ldflags=["-fopenmp"],
             verbose=bool(os.environ.get("LIPHYS_VERBOSE_BUILD")),
         )
@@ -40,31 +51,74 @@ def available() -> bool:
         return True
     except Exception as e:  # noqa: BLE001 - any build failure means "use the plain path"
         warnings.warn(
-            f"liphys: fused CConv kernels unavailable ({e}); using plain torch",
+            f"liphys: fused kernels unavailable ({e}); using plain torch",
             RuntimeWarning,
             stacklevel=2,
         )
         return False
 
 
-class ScatterCells(torch.autograd.Function):
-    """``G [N_out, K3, C]`` with ``G[q, cell[p, c]] += w[p, c] * f[j[p]]``.
+MAPPINGS = {"ball_to_cube_volume_preserving": 0, "ball_to_cube_radial": 1}
 
-    Pairs ``p`` are sorted by query (``row_splits``); ``perm_j, splits_j`` group the
-    same pairs by input point for the feature gradient.
-    """
 
-    @staticmethod
-    def forward(ctx, f, w, cell, qi, j, splits, perm_j, splits_j, k3):
-        f, w = f.contiguous(), w.contiguous()
-        ctx.save_for_backward(f, w, cell, qi, j, perm_j, splits_j)
-        return module().scatter_cells(f, w, cell, j, splits, k3)
+class Geometry(torch.autograd.Function):
+    """``(cell [M] int32, frac [M, 3], imp [M])`` of the pairs ``j, splits`` (sorted by
+    query) between ``inp [N_in, 3]`` and ``out [N_out, 3]``; ``params`` =
+    ``(kernel (kx, ky, kz), radius, mapping code, window, ignore_query_points)``."""
 
     @staticmethod
-    def backward(ctx, grad_g):
-        f, w, cell, qi, j, perm_j, splits_j = ctx.saved_tensors
-        need_f, need_w = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
-        gf, gw = module().scatter_cells_backward(
-            grad_g.contiguous(), f, w, cell, qi, j, perm_j, splits_j, need_f, need_w
+    def forward(ctx, inp, out, j, splits, params):
+        inp, out = inp.contiguous(), out.contiguous()
+        cell, frac, imp = module().pair_geometry(inp, out, j, splits, *params)
+        ctx.save_for_backward(inp, out, j, splits)
+        ctx.params = params
+        ctx.mark_non_differentiable(cell)
+        return cell, frac, imp
+
+    @staticmethod
+    def backward(ctx, _g_cell, g_frac, g_imp):
+        inp, out, j, splits = ctx.saved_tensors
+        if g_frac is None:
+            g_frac = torch.zeros(j.shape[0], 3, dtype=inp.dtype)
+        if g_imp is None:
+            g_imp = torch.zeros(j.shape[0], dtype=inp.dtype)
+        g_in, g_out = module().pair_geometry_backward(
+            g_frac.contiguous(), g_imp.contiguous(), inp, out, j, splits, *ctx.params
         )
-        return (gf if need_f else None, gw if need_w else None) + (None,) * 7
+        return g_in, g_out, None, None, None
+
+
+class Contract(torch.autograd.Function):
+    """``[N_out, C_out]`` = per query, the sum over its pairs and their 8 corners of the
+    corner weight times ``f[j] @ W[cell]``. ``weight [K^3 C_in, C_out]``; ``gather``
+    picks the narrow-output form (same numbers, less pair work when C_out << C_in)."""
+
+    @staticmethod
+    def forward(ctx, f, weight, frac, imp, cell, j, splits, kernel, gather):
+        f, weight = f.contiguous(), weight.contiguous()
+        frac, imp = frac.contiguous(), imp.contiguous()
+        ctx.save_for_backward(f, weight, cell, frac, imp, j, splits)
+        ctx.kernel, ctx.gather = kernel, gather
+        return module().cconv_forward(f, weight, cell, frac, imp, j, splits, kernel, gather)
+
+    @staticmethod
+    def backward(ctx, g):
+        f, weight, cell, frac, imp, j, splits = ctx.saved_tensors
+        need_f, need_w = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
+        need_geo = ctx.needs_input_grad[2] or ctx.needs_input_grad[3]
+        gf, gw, gfrac, gimp = module().cconv_backward(
+            g.contiguous(),
+            f,
+            weight,
+            cell,
+            frac,
+            imp,
+            j,
+            splits,
+            ctx.kernel,
+            ctx.gather,
+            need_f,
+            need_w,
+            need_geo,
+        )
+        return gf, gw, gfrac, gimp, None, None, None, None, None

@@ -1,4 +1,5 @@
-"""Continuous convolution (Ummenhofer et al. 2020), in plain torch.
+"""Continuous convolution (Ummenhofer et al. 2020): a fused C++ path on the CPU and a
+plain torch path (any device, and the readable reference) that compute the same numbers.
 
 Semantics follow Open3D's ``ContinuousConv`` (the implementation used by
 DeepLagrangianFluids and NeuroFluid), so weights move between the two:
@@ -15,6 +16,12 @@ DeepLagrangianFluids and NeuroFluid), so weights move between the two:
 
 Unlike Open3D, every step is differentiable: features, weights **and both point sets'
 positions** get gradients (the neighbour set is held fixed, as it is almost everywhere).
+
+The fused path (``liphys.ops._fused``) keeps 20 bytes per pair between forward and
+backward (packed base cell, trilinear fractions, window) and forms the per-query cell
+features one block of queries at a time, so its memory is that of the neighbour lists;
+the position gradient comes from the mapping's analytic Jacobian in C++. The plain path
+materialises the per-pair geometry and ``G [N, K^3 C_in]`` in torch for autograd.
 """
 
 from __future__ import annotations
@@ -130,20 +137,32 @@ class ContinuousConv(nn.Module):
         self.ignore_query_points = ignore_query_points
         self.mapping = mapping
         self.inference_block_pairs = 1 << 17
-        """Pairs per block of queries when no gradient is needed (bounds memory)."""
+        """Plain path: pairs per block of queries when no gradient is needed (bounds
+        memory). The fused path always works in blocks."""
+        self.contraction = "auto"
+        """Fused path: ``scatter`` (cell features per query, then one GEMM per block),
+        ``gather`` (features times weights per input point, then a gather per pair: less
+        work when C_out is much below C_in) or ``auto`` (gather for narrow outputs)."""
         # Stored as Open3D stores it: [K_z, K_y, K_x, C_in, C_out].
         self.weight = nn.Parameter(torch.empty(k[2], k[1], k[0], in_channels, out_channels))
         self.bias = nn.Parameter(torch.zeros(out_channels)) if bias else None
         nn.init.uniform_(self.weight, -0.05, 0.05)
 
-    def _use_fused(self, features: torch.Tensor) -> bool:
-        if self.backend == "plain" or features.device.type != "cpu":
+    def _use_fused(self, x: torch.Tensor) -> bool:
+        if self.backend == "plain" or x.device.type != "cpu":
             return False
         from liphys.ops import _fused
 
         if self.backend == "fused" and not _fused.available():
             raise ConfigError("the fused CConv kernels could not be built; see the warning")
         return _fused.available()
+
+    def _gather(self, c_in: int) -> bool:
+        """Whether the fused contraction runs output-first (narrow outputs)."""
+        if self.contraction != "auto":
+            return self.contraction == "gather"
+        c_out = self.weight.shape[4]
+        return c_out <= 16 and 4 * c_out <= c_in
 
     def _forward_open3d(self, features, inp_positions, out_positions, q, j, rel):
         """Open3D's own kernel on liphys's neighbour lists (float32; no position gradient)."""
@@ -208,8 +227,27 @@ class ContinuousConv(nn.Module):
         one: a network computes it once instead of once per layer. Differentiable with
         respect to both point sets."""
         nb = neighbors if neighbors is not None else self.neighbors(inp_positions, out_positions)
+        if self._use_fused(out_positions):
+            return self._fused_geometry(inp_positions, out_positions, nb)
         q, j, rel = self._relative(inp_positions, out_positions, nb.query_index, nb.point_index)
         return self._pair_geometry(q, j, rel, out_positions.shape[0])
+
+    def _fused_geometry(self, inp_positions, out_positions, nb: Neighbors) -> FusedGeometry:
+        from liphys.ops import _fused
+
+        if inp_positions.dtype != out_positions.dtype:
+            raise ConfigError("input and output positions must have the same dtype")
+        params = (
+            list(self.kernel_size),
+            self.radius,
+            _fused.MAPPINGS[self.mapping],
+            self.window,
+            self.ignore_query_points,
+        )
+        cell, frac, imp = _fused.Geometry.apply(
+            inp_positions, out_positions, nb.point_index, nb.row_splits, params
+        )
+        return FusedGeometry(nb, cell, frac, imp, out_positions.shape[0], self.geometry_key())
 
     def _relative(self, inp_positions, out_positions, q, j):
         """The pairs (q, j) with their relative positions (neighbour minus query,
@@ -245,13 +283,24 @@ class ContinuousConv(nn.Module):
         if self.backend == "open3d":
             q, j, rel = self._relative(inp_positions, out_positions, nb.query_index, nb.point_index)
             return self._forward_open3d(features, inp_positions, out_positions, q, j, rel)
+        fused = self._use_fused(features)
         if geometry is not None:
             if geometry.key != self.geometry_key() or geometry.n_out != n_out:
                 raise ConfigError(
                     "a shared PairGeometry must come from a layer of the same "
                     "kernel, radius, mapping and window, on the same points"
                 )
+            if fused != isinstance(geometry, FusedGeometry):
+                raise ConfigError(
+                    "a shared geometry must come from a layer of the same backend, on "
+                    "the same device"
+                )
+            if fused:
+                return self._contract_fused(features, geometry)
             return self._contract_blocks(features, geometry)
+        if fused:
+            geo = self._fused_geometry(inp_positions, out_positions, nb)
+            return self._contract_fused(features, geo)
         tensors = (features, inp_positions, out_positions, self.weight)
         if torch.is_grad_enabled() and any(t.requires_grad for t in tensors):
             return self._contract(features, self.geometry(inp_positions, out_positions, nb))
@@ -302,6 +351,31 @@ class ContinuousConv(nn.Module):
             w = w * imp[:, None]
         return PairGeometry(q, j, cells, w, imp, n_out, self.geometry_key())
 
+    def _contract_fused(self, features, geo: FusedGeometry) -> torch.Tensor:
+        """The fused contraction (C++, blocks of queries) plus normalisation and bias."""
+        from liphys.ops import _fused
+
+        kx, ky, kz = self.kernel_size
+        c_in, c_out = features.shape[1], self.weight.shape[4]
+        weight = self.weight.reshape(kx * ky * kz * c_in, c_out).to(features.dtype)
+        out = _fused.Contract.apply(
+            features,
+            weight,
+            geo.frac.to(features.dtype),
+            geo.imp.to(features.dtype),
+            geo.cell,
+            geo.j,
+            geo.row_splits,
+            [kx, ky, kz],
+            self._gather(c_in),
+        )
+        if self.normalize:
+            norm = out.new_zeros(geo.n_out).index_add(0, geo.q, geo.imp.to(out.dtype))
+            out = out / torch.where(norm > 0, norm, torch.ones_like(norm))[:, None]
+        if self.bias is not None:
+            out = out + self.bias
+        return out
+
     def _contract(self, features, geo: PairGeometry) -> torch.Tensor:
         """``n_out`` output rows: scatter features into kernel cells, then one GEMM."""
         c_out = self.weight.shape[4]
@@ -310,22 +384,10 @@ class ContinuousConv(nn.Module):
         c_in = features.shape[1]
         q, j, cells, n_out = geo.q, geo.j, geo.cells, geo.n_out
         weight = self.weight.reshape(k3 * c_in, c_out)
-        if self._use_fused(features):
-            from liphys.ops import _fused
-
-            w = geo.w.to(features.dtype)
-            if features.requires_grad:  # pairs grouped by input point, for grad_f
-                perm_j, splits_j = geo.by_input(features.shape[0])
-            else:
-                perm_j = splits_j = torch.zeros(0, dtype=torch.long)
-            grid = _fused.ScatterCells.apply(
-                features, w, cells, q, j, geo.splits(), perm_j, splits_j, k3
-            ).view(n_out * k3, c_in)
-        else:
-            fj = features[j]
-            grid = features.new_zeros(n_out * k3, c_in)
-            for c in range(8):
-                grid = grid.index_add(0, q * k3 + cells[:, c], fj * geo.w[:, c, None])
+        fj = features[j]
+        grid = features.new_zeros(n_out * k3, c_in)
+        for c in range(8):
+            grid = grid.index_add(0, q * k3 + cells[:, c], fj * geo.w[:, c, None])
         out = grid.view(n_out, k3 * c_in) @ weight
         if self.normalize:
             norm = out.new_zeros(n_out).index_add(0, q, geo.imp)
@@ -356,19 +418,11 @@ class PairGeometry:
         self.q, self.j, self.cells, self.w, self.imp = q, j, cells, w, imp
         self.n_out, self.key = n_out, key
         self._splits = None
-        self._by_input: dict[int, tuple] = {}
 
     def splits(self) -> torch.Tensor:
         if self._splits is None:
             self._splits = _splits(self.q, self.n_out)
         return self._splits
-
-    def by_input(self, n_in: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """The pairs grouped by input point: a permutation and its row splits."""
-        if n_in not in self._by_input:
-            perm = torch.argsort(self.j, stable=True)
-            self._by_input[n_in] = (perm, _splits(self.j[perm], n_in))
-        return self._by_input[n_in]
 
     def block(self, s: int, e: int, a: int, b: int) -> PairGeometry:
         """Queries [s, e) whose pairs are [a, b), renumbered from 0."""
@@ -376,3 +430,15 @@ class PairGeometry:
         return PairGeometry(
             self.q[a:b] - s, self.j[a:b], self.cells[a:b], self.w[a:b], imp, e - s, self.key
         )
+
+
+class FusedGeometry:
+    """The fused path's pair geometry: the neighbour lists, each pair's packed base
+    ``cell [M] int32``, trilinear fractions ``frac [M, 3]`` and window ``imp [M]`` (0 for
+    a pair dropped by ``ignore_query_points``), for ``n_out`` queries; ``key`` names
+    the layers that may share it. Differentiable in the positions it came from."""
+
+    def __init__(self, nb: Neighbors, cell, frac, imp, n_out: int, key: tuple):
+        self.q, self.j, self.row_splits = nb.query_index, nb.point_index, nb.row_splits
+        self.cell, self.frac, self.imp = cell, frac, imp
+        self.n_out, self.key = n_out, key

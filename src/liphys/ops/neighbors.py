@@ -66,6 +66,42 @@ def _empty(n_q: int, device) -> Neighbors:
 
 
 @torch.no_grad()
+def refine(
+    candidates: Neighbors, queries: torch.Tensor, points: torch.Tensor, radius: float
+) -> Neighbors:
+    """The pairs of ``candidates`` (a search at a larger radius) within ``radius`` of
+    ``queries`` and ``points`` now, in the same order. When no query or point has moved
+    more than half the difference of the radii since the candidates were searched, this
+    is exactly ``radius_search(queries, points, radius)``: the Verlet-list shortcut of a
+    rollout. Distances are decided in the inputs' dtype, as in the search."""
+    _check(queries, points, radius)
+    n_q = queries.shape[0]
+    if candidates.row_splits.shape[0] != n_q + 1:
+        raise ConfigError(
+            f"the candidate list has {candidates.row_splits.shape[0] - 1} queries, not {n_q}"
+        )
+    if queries.device.type == "cpu":
+        from liphys.ops import _fused
+
+        if _fused.available():
+            qi, pj, splits = _fused.module().refine_pairs(
+                queries.detach().contiguous(),
+                points.detach().to(queries.dtype).contiguous(),
+                candidates.point_index,
+                candidates.row_splits,
+                float(radius),
+            )
+            return Neighbors(qi, pj, splits)
+    q, j = candidates.query_index, candidates.point_index
+    d = queries.detach()[q] - points.detach().to(queries.dtype)[j]
+    keep = (d * d).sum(1) <= float(radius) ** 2
+    q, j = q[keep], j[keep]
+    splits = torch.zeros(n_q + 1, dtype=torch.long, device=q.device)
+    splits[1:] = torch.cumsum(torch.bincount(q, minlength=n_q), 0)
+    return Neighbors(q, j, splits)
+
+
+@torch.no_grad()
 def radius_search(
     queries: torch.Tensor,
     points: torch.Tensor,

@@ -1,0 +1,931 @@
+// Fused CPU kernels of liphys.ops (C++/OpenMP, built by torch's cpp_extension):
+//
+// * the fixed-radius search, its refinement of a longer (Verlet) list, and the
+//   k-nearest ball query, on cell lists;
+// * ContinuousConv's per-pair geometry: each pair's relative position mapped from the
+//   ball to the cube, its trilinear base cell and fractions, and the window; and its
+//   backward, the analytic Jacobian (forward-mode dual numbers through the same code,
+//   so the branches and one-sided kinks are the forward's own) applied to the
+//   gradients of the fractions and the window, giving both point sets' gradients;
+// * the contraction out[q] = sum_p sum_c w[p,c] f[j[p]] W[cell[p,c]] and its backward,
+//   in blocks of queries: the per-query cell features G [B, K^3 C_in] exist for one
+//   block at a time, next to one GEMM with the weights, so nothing of size N K^3 C is
+//   kept between forward and backward. For narrow outputs (C_out much below C_in) it
+//   runs the other way round: H = f W per input point, then 8 corners gathered per pair.
+//
+// Pairs are sorted by query (row splits), so a thread owns whole output rows and needs
+// no atomics; sums into input points (feature and position gradients) go to one buffer
+// per thread, added at the end.
+#include <torch/extension.h>
+#include <omp.h>
+
+#include <algorithm>
+#include <array>
+#include <cmath>
+#include <vector>
+
+namespace {
+
+void check(const torch::Tensor& t, const char* name, int64_t dim) {
+  TORCH_CHECK(t.device().is_cpu(), name, " must be on the CPU");
+  TORCH_CHECK(t.is_contiguous(), name, " must be contiguous");
+  TORCH_CHECK(t.dim() == dim, name, " must have ", dim, " dimensions");
+}
+
+// ------------------------------------------------------------------ dual numbers
+// A value and its derivatives with respect to the three components of a pair's relative
+// position. The mapping below is written once for T and for Dual<T>.
+template <class T>
+struct Dual {
+  T v;
+  T d[3];
+  Dual(T c = T(0)) : v(c), d{T(0), T(0), T(0)} {}
+};
+template <class T> inline T value(T x) { return x; }
+template <class T> inline T value(const Dual<T>& x) { return x.v; }
+template <class T> inline Dual<T> operator+(const Dual<T>& a, const Dual<T>& b) {
+  Dual<T> r(a.v + b.v);
+  for (int k = 0; k < 3; ++k) r.d[k] = a.d[k] + b.d[k];
+  return r;
+}
+template <class T> inline Dual<T> operator-(const Dual<T>& a, const Dual<T>& b) {
+  Dual<T> r(a.v - b.v);
+  for (int k = 0; k < 3; ++k) r.d[k] = a.d[k] - b.d[k];
+  return r;
+}
+template <class T> inline Dual<T> operator*(const Dual<T>& a, const Dual<T>& b) {
+  Dual<T> r(a.v * b.v);
+  for (int k = 0; k < 3; ++k) r.d[k] = a.d[k] * b.v + a.v * b.d[k];
+  return r;
+}
+template <class T> inline Dual<T> operator/(const Dual<T>& a, const Dual<T>& b) {
+  Dual<T> r(a.v / b.v);
+  for (int k = 0; k < 3; ++k) r.d[k] = (a.d[k] - r.v * b.d[k]) / b.v;
+  return r;
+}
+template <class T> inline T f_sqrt(T x) { return std::sqrt(x); }
+template <class T> inline Dual<T> f_sqrt(const Dual<T>& x) {
+  Dual<T> r(std::sqrt(x.v));
+  const T s = T(0.5) / r.v;
+  for (int k = 0; k < 3; ++k) r.d[k] = x.d[k] * s;
+  return r;
+}
+template <class T> inline T f_atan(T x) { return std::atan(x); }
+template <class T> inline Dual<T> f_atan(const Dual<T>& x) {
+  Dual<T> r(std::atan(x.v));
+  const T s = T(1) / (T(1) + x.v * x.v);
+  for (int k = 0; k < 3; ++k) r.d[k] = x.d[k] * s;
+  return r;
+}
+template <class T> inline T f_abs(T x) { return std::abs(x); }
+template <class T> inline Dual<T> f_abs(const Dual<T>& x) {
+  Dual<T> r(std::abs(x.v));
+  const T s = x.v > 0 ? T(1) : (x.v < 0 ? T(-1) : T(0));  // torch's sign: 0 at 0
+  for (int k = 0; k < 3; ++k) r.d[k] = x.d[k] * s;
+  return r;
+}
+template <class T> inline T f_copysign(T a, T b) { return std::copysign(a, b); }
+template <class T> inline Dual<T> f_copysign(const Dual<T>& a, const Dual<T>& b) {
+  Dual<T> r(std::copysign(a.v, b.v));
+  const T s = std::signbit(a.v) == std::signbit(r.v) ? T(1) : T(-1);
+  for (int k = 0; k < 3; ++k) r.d[k] = a.d[k] * s;
+  return r;
+}
+// torch's clamp_min: the gradient passes where x >= m.
+template <class S, class T> inline S clamp_min(const S& x, T m) { return value(x) >= m ? x : S(m); }
+
+// ------------------------------------------------------------ ball-to-cube mappings
+// The same operations, in the same order, as cconv.ball_to_cube_volume_preserving and
+// cconv.ball_to_cube_radial (the readable torch reference).
+template <class S, class T>
+inline void map_volume_preserving(const S p[3], S u[3]) {
+  const T eps2 = T(1e-12);
+  const S x = p[0], y = p[1], z = p[2];
+  const S n2 = (x * x + y * y) + z * z;
+  const S n = f_sqrt(clamp_min(n2, eps2));
+  const S xy2 = x * x + y * y;
+  S x1, y1, z1;
+  if (value(S(T(1.25)) * z * z) > value(xy2)) {  // near the poles: onto the z faces
+    const S s = f_sqrt(S(T(3)) * n / clamp_min(n + f_abs(z), T(1e-30)));
+    x1 = x * s;
+    y1 = y * s;
+    z1 = f_copysign(n, z);
+  } else {
+    const S s = n / f_sqrt(clamp_min(xy2, eps2));
+    x1 = x * s;
+    y1 = y * s;
+    z1 = S(T(1.5)) * z;
+  }
+  if (value(n2) < eps2) x1 = y1 = z1 = S(T(0));
+  const S nxy2 = x1 * x1 + y1 * y1;
+  const S nxy = f_sqrt(clamp_min(nxy2, eps2));
+  const T four_pi = T(4.0 / M_PI);
+  S x2, y2;
+  if (std::abs(value(y1)) <= std::abs(value(x1))) {
+    const S safe_x = std::abs(value(x1)) > 0 ? x1 : S(T(1));
+    const S tx = f_copysign(nxy, x1);
+    x2 = tx;
+    y2 = tx * S(four_pi) * f_atan(y1 / safe_x);
+  } else {
+    const S safe_y = std::abs(value(y1)) > 0 ? y1 : S(T(1));
+    const S ty = f_copysign(nxy, y1);
+    x2 = ty * S(four_pi) * f_atan(x1 / safe_y);
+    y2 = ty;
+  }
+  if (value(nxy2) < eps2) x2 = y2 = S(T(0));
+  u[0] = S(T(0.5)) * x2;
+  u[1] = S(T(0.5)) * y2;
+  u[2] = S(T(0.5)) * z1;
+}
+
+template <class S, class T>
+inline void map_radial(const S p[3], S u[3]) {
+  int big = 0;
+  for (int a = 1; a < 3; ++a)
+    if (std::abs(value(p[a])) > std::abs(value(p[big]))) big = a;
+  const S m = f_abs(p[big]);
+  const S n = f_sqrt(clamp_min((p[0] * p[0] + p[1] * p[1]) + p[2] * p[2], T(1e-12)));
+  const bool zero = value(m) < T(1e-8);
+  const S mm = clamp_min(m, T(1e-8));
+  for (int a = 0; a < 3; ++a) u[a] = zero ? S(T(0)) : S(T(0.5)) * p[a] * n / mm;
+}
+
+// ------------------------------------------------------------------- pair geometry
+struct Geo {
+  int64_t k[3];  // kernel cells along x, y, z
+  double radius;
+  int mapping;  // 0: volume preserving, 1: radial
+  bool window, ignore_query_points;
+  int64_t k3() const { return k[0] * k[1] * k[2]; }
+};
+
+template <class S, class T>
+inline void map_point(const Geo& g, const S p[3], S u[3]) {
+  if (g.mapping == 0)
+    map_volume_preserving<S, T>(p, u);
+  else
+    map_radial<S, T>(p, u);
+}
+
+// One pair: its packed base cell (x | y << 8 | z << 16), fractions and window. A pair
+// dropped by ignore_query_points gets window 0, which every later step skips.
+template <class T>
+inline void pair_geometry_one(const Geo& g, const T* xi, const T* xq, int32_t* cell, T* frac,
+                              T* imp) {
+  const T rel[3] = {xi[0] - xq[0], xi[1] - xq[1], xi[2] - xq[2]};
+  if (g.ignore_query_points && rel[0] == 0 && rel[1] == 0 && rel[2] == 0) {
+    *cell = 0;
+    frac[0] = frac[1] = frac[2] = T(0);
+    *imp = T(0);
+    return;
+  }
+  const T radius = T(g.radius);
+  const T p[3] = {rel[0] / radius, rel[1] / radius, rel[2] / radius};
+  T u[3];
+  map_point<T, T>(g, p, u);
+  int32_t packed = 0;
+  for (int a = 0; a < 3; ++a) {
+    const T top = T(g.k[a] - 1);
+    const T ga = std::min(std::max((u[a] + T(0.5)) * top, T(0)), top);
+    const int64_t i0 = std::min<int64_t>((int64_t)std::floor(ga), g.k[a] - 1);
+    frac[a] = std::min(std::max(ga - T(i0), T(0)), T(1));
+    packed |= (int32_t)i0 << (8 * a);
+  }
+  *cell = packed;
+  T w = T(1);
+  if (g.window) {
+    const T r2 = ((rel[0] * rel[0] + rel[1] * rel[1]) + rel[2] * rel[2]) / T(g.radius * g.radius);
+    const T b = T(1) - r2;
+    w = std::min(std::max(b * b * b, T(0)), T(1));
+  }
+  *imp = w;
+}
+
+// The gradient of one pair's relative position from those of its fractions and window.
+template <class T>
+inline void pair_geometry_grad_one(const Geo& g, const T* xi, const T* xq, const T* gfrac, T gimp,
+                                   T grel[3]) {
+  grel[0] = grel[1] = grel[2] = T(0);
+  const T rel[3] = {xi[0] - xq[0], xi[1] - xq[1], xi[2] - xq[2]};
+  if (g.ignore_query_points && rel[0] == 0 && rel[1] == 0 && rel[2] == 0) return;
+  const T radius = T(g.radius);
+  Dual<T> p[3];
+  for (int a = 0; a < 3; ++a) {
+    p[a] = Dual<T>(rel[a] / radius);
+    p[a].d[a] = T(1) / radius;
+  }
+  Dual<T> u[3];
+  map_point<Dual<T>, T>(g, p, u);
+  for (int a = 0; a < 3; ++a) {
+    const T top = T(g.k[a] - 1);
+    const T ga = (u[a].v + T(0.5)) * top;
+    if (!(ga >= T(0) && ga <= top)) continue;  // clamped: no gradient (torch: inclusive)
+    for (int b = 0; b < 3; ++b) grel[b] += gfrac[a] * top * u[a].d[b];
+  }
+  if (g.window) {
+    const T r2s = T(g.radius * g.radius);
+    const T b = T(1) - ((rel[0] * rel[0] + rel[1] * rel[1]) + rel[2] * rel[2]) / r2s;
+    const T w = b * b * b;
+    if (w >= T(0) && w <= T(1))
+      for (int a = 0; a < 3; ++a) grel[a] += gimp * T(3) * b * b * (T(-2) * rel[a] / r2s);
+  }
+}
+
+// The 8 corners of a pair: cells and weights (trilinear x window), and the trilinear
+// factors per axis for the backward.
+template <class T>
+struct Corners {
+  int64_t cell[8];
+  T w[8];
+  T f[3][2];  // f[axis][corner side]: 1 - a, a
+};
+
+template <class T>
+inline void corners(const Geo& g, int32_t packed, const T* a, T imp, Corners<T>& c) {
+  const int64_t ix = packed & 255, iy = (packed >> 8) & 255, iz = (packed >> 16) & 255;
+  const int64_t kx = g.k[0], ky = g.k[1], kz = g.k[2];
+  const int64_t base = (iz * ky + iy) * kx + ix;
+  const int64_t sx = ix < kx - 1 ? 1 : 0, sy = iy < ky - 1 ? kx : 0;
+  const int64_t sz = iz < kz - 1 ? kx * ky : 0;
+  for (int d = 0; d < 3; ++d) {
+    c.f[d][0] = T(1) - a[d];
+    c.f[d][1] = a[d];
+  }
+  for (int cz = 0; cz < 2; ++cz)
+    for (int cy = 0; cy < 2; ++cy)
+      for (int cx = 0; cx < 2; ++cx) {
+        const int k = (cz * 2 + cy) * 2 + cx;
+        c.cell[k] = base + cx * sx + cy * sy + cz * sz;
+        c.w[k] = c.f[0][cx] * c.f[1][cy] * c.f[2][cz] * imp;
+      }
+}
+
+// G rows of one query: G[cell_k, :] += w_k f_j for the 8 corners, one pass over the
+// channels (each feature loaded once; corners at the kernel's upper edge may share a
+// cell, which the in-order updates of one channel handle).
+template <class T>
+inline void add_corners(const Corners<T>& c, const T* __restrict fj, int64_t n, T* G) {
+  T* d0 = G + c.cell[0] * n; T* d1 = G + c.cell[1] * n;
+  T* d2 = G + c.cell[2] * n; T* d3 = G + c.cell[3] * n;
+  T* d4 = G + c.cell[4] * n; T* d5 = G + c.cell[5] * n;
+  T* d6 = G + c.cell[6] * n; T* d7 = G + c.cell[7] * n;
+  const T w0 = c.w[0], w1 = c.w[1], w2 = c.w[2], w3 = c.w[3];
+  const T w4 = c.w[4], w5 = c.w[5], w6 = c.w[6], w7 = c.w[7];
+  _Pragma("omp simd")
+  for (int64_t ch = 0; ch < n; ++ch) {
+    const T v = fj[ch];
+    d0[ch] += w0 * v; d1[ch] += w1 * v; d2[ch] += w2 * v; d3[ch] += w3 * v;
+    d4[ch] += w4 * v; d5[ch] += w5 * v; d6[ch] += w6 * v; d7[ch] += w7 * v;
+  }
+}
+
+// The backward of add_corners for one pair: gw_k = <dG[cell_k], f_j> (when gw) and
+// g_j += sum_k w_k dG[cell_k] (when gj).
+template <class T>
+inline void corner_backward(const Corners<T>& c, const T* __restrict fj, int64_t n, const T* dG,
+                            T* gw, T* __restrict gj) {
+  const T* s0 = dG + c.cell[0] * n; const T* s1 = dG + c.cell[1] * n;
+  const T* s2 = dG + c.cell[2] * n; const T* s3 = dG + c.cell[3] * n;
+  const T* s4 = dG + c.cell[4] * n; const T* s5 = dG + c.cell[5] * n;
+  const T* s6 = dG + c.cell[6] * n; const T* s7 = dG + c.cell[7] * n;
+  if (gw) {
+    T a0 = 0, a1 = 0, a2 = 0, a3 = 0, a4 = 0, a5 = 0, a6 = 0, a7 = 0;
+    _Pragma("omp simd reduction(+ : a0, a1, a2, a3, a4, a5, a6, a7)")
+    for (int64_t ch = 0; ch < n; ++ch) {
+      const T v = fj[ch];
+      a0 += s0[ch] * v; a1 += s1[ch] * v; a2 += s2[ch] * v; a3 += s3[ch] * v;
+      a4 += s4[ch] * v; a5 += s5[ch] * v; a6 += s6[ch] * v; a7 += s7[ch] * v;
+    }
+    gw[0] = a0; gw[1] = a1; gw[2] = a2; gw[3] = a3;
+    gw[4] = a4; gw[5] = a5; gw[6] = a6; gw[7] = a7;
+  }
+  if (gj) {
+    const T w0 = c.w[0], w1 = c.w[1], w2 = c.w[2], w3 = c.w[3];
+    const T w4 = c.w[4], w5 = c.w[5], w6 = c.w[6], w7 = c.w[7];
+    _Pragma("omp simd")
+    for (int64_t ch = 0; ch < n; ++ch)
+      gj[ch] += ((w0 * s0[ch] + w1 * s1[ch]) + (w2 * s2[ch] + w3 * s3[ch])) +
+                ((w4 * s4[ch] + w5 * s5[ch]) + (w6 * s6[ch] + w7 * s7[ch]));
+  }
+}
+
+// Gradients of a pair's fractions and window from those of its 8 corner weights.
+template <class T>
+inline void corner_grads(const Corners<T>& c, const T gw[8], T imp, T* gfrac, T* gimp) {
+  T gx = 0, gy = 0, gz = 0, gi = 0;
+  for (int cz = 0; cz < 2; ++cz)
+    for (int cy = 0; cy < 2; ++cy)
+      for (int cx = 0; cx < 2; ++cx) {
+        const T v = gw[(cz * 2 + cy) * 2 + cx];
+        const T fx = c.f[0][cx], fy = c.f[1][cy], fz = c.f[2][cz];
+        gx += v * (cx ? T(1) : T(-1)) * fy * fz;
+        gy += v * fx * (cy ? T(1) : T(-1)) * fz;
+        gz += v * fx * fy * (cz ? T(1) : T(-1));
+        gi += v * fx * fy * fz;
+      }
+  gfrac[0] = gx * imp;
+  gfrac[1] = gy * imp;
+  gfrac[2] = gz * imp;
+  *gimp = gi;
+}
+
+Geo make_geo(std::vector<int64_t> k, double radius, int64_t mapping, bool window, bool ignore) {
+  TORCH_CHECK(k.size() == 3, "kernel size must have 3 entries");
+  for (int a = 0; a < 3; ++a) TORCH_CHECK(k[a] >= 1 && k[a] <= 255, "kernel size must be 1..255");
+  Geo g;
+  for (int a = 0; a < 3; ++a) g.k[a] = k[a];
+  g.radius = radius;
+  g.mapping = (int)mapping;
+  g.window = window;
+  g.ignore_query_points = ignore;
+  return g;
+}
+
+int64_t block_rows(int64_t row_floats, int64_t budget = 1 << 18) {
+  return std::max<int64_t>(8, budget / std::max<int64_t>(row_floats, 1));
+}
+
+// G rows [s, e) of the scatter: G[q - s, cell, :] += w f[j]. (Bucketing each query's
+// corners by cell, to write every row once, was slower: it reads each f[j] 8 times.)
+template <class T>
+void scatter_block(const Geo& g, const T* f, int64_t c_in, const int32_t* cell0, const T* frac,
+                   const T* imp, const int64_t* j, const int64_t* sp, int64_t s, int64_t e, T* G) {
+  const int64_t row = g.k3() * c_in;
+  _Pragma("omp parallel for schedule(dynamic, 4)")
+  for (int64_t q = s; q < e; ++q) {
+    T* gq = G + (q - s) * row;
+    std::fill(gq, gq + row, T(0));
+    Corners<T> c;
+    for (int64_t p = sp[q]; p < sp[q + 1]; ++p) {
+      if (imp[p] == T(0)) continue;
+      corners(g, cell0[p], frac + 3 * p, imp[p], c);
+      add_corners(c, f + j[p] * c_in, c_in, gq);
+    }
+  }
+}
+
+torch::Tensor weights_by_input(const torch::Tensor& w, int64_t k3, int64_t c_in, int64_t c_out) {
+  // [K3 * C_in, C_out] -> [C_in, K3 * C_out], for the gather form.
+  return w.view({k3, c_in, c_out}).permute({1, 0, 2}).reshape({c_in, k3 * c_out}).contiguous();
+}
+
+}  // namespace
+
+std::vector<torch::Tensor> pair_geometry(torch::Tensor inp, torch::Tensor outp, torch::Tensor j,
+                                         torch::Tensor splits, std::vector<int64_t> k,
+                                         double radius, int64_t mapping, bool window,
+                                         bool ignore) {
+  check(inp, "inp_positions", 2); check(outp, "out_positions", 2);
+  check(j, "point_index", 1); check(splits, "row_splits", 1);
+  TORCH_CHECK(inp.scalar_type() == outp.scalar_type(), "positions differ in dtype");
+  const Geo g = make_geo(k, radius, mapping, window, ignore);
+  const int64_t m = j.size(0), n_out = splits.size(0) - 1;
+  auto cell = torch::empty({m}, torch::kInt);
+  auto frac = torch::empty({m, 3}, inp.options());
+  auto imp = torch::empty({m}, inp.options());
+  AT_DISPATCH_FLOATING_TYPES(inp.scalar_type(), "pair_geometry", [&] {
+    const scalar_t* xi = inp.data_ptr<scalar_t>();
+    const scalar_t* xq = outp.data_ptr<scalar_t>();
+    const int64_t* jp = j.data_ptr<int64_t>();
+    const int64_t* sp = splits.data_ptr<int64_t>();
+    int32_t* cp = cell.data_ptr<int32_t>();
+    scalar_t* fp = frac.data_ptr<scalar_t>();
+    scalar_t* ip = imp.data_ptr<scalar_t>();
+_Pragma("omp parallel for schedule(dynamic, 64)")
+    for (int64_t q = 0; q < n_out; ++q)
+      for (int64_t p = sp[q]; p < sp[q + 1]; ++p)
+        pair_geometry_one(g, xi + 3 * jp[p], xq + 3 * q, cp + p, fp + 3 * p, ip + p);
+  });
+  return {cell, frac, imp};
+}
+
+std::vector<torch::Tensor> pair_geometry_backward(torch::Tensor gfrac, torch::Tensor gimp,
+                                                  torch::Tensor inp, torch::Tensor outp,
+                                                  torch::Tensor j, torch::Tensor splits,
+                                                  std::vector<int64_t> k, double radius,
+                                                  int64_t mapping, bool window, bool ignore) {
+  check(gfrac, "grad_frac", 2); check(gimp, "grad_imp", 1);
+  const Geo g = make_geo(k, radius, mapping, window, ignore);
+  const int64_t n_in = inp.size(0), n_out = splits.size(0) - 1;
+  const int nt = omp_get_max_threads();
+  auto g_out = torch::zeros_like(outp);
+  auto g_in = torch::zeros({nt, n_in, 3}, inp.options());
+  AT_DISPATCH_FLOATING_TYPES(inp.scalar_type(), "pair_geometry_backward", [&] {
+    const scalar_t* xi = inp.data_ptr<scalar_t>();
+    const scalar_t* xq = outp.data_ptr<scalar_t>();
+    const int64_t* jp = j.data_ptr<int64_t>();
+    const int64_t* sp = splits.data_ptr<int64_t>();
+    const scalar_t* gf = gfrac.data_ptr<scalar_t>();
+    const scalar_t* gi = gimp.data_ptr<scalar_t>();
+    scalar_t* go = g_out.data_ptr<scalar_t>();
+    scalar_t* gin = g_in.data_ptr<scalar_t>();
+_Pragma("omp parallel")
+    {
+      scalar_t* mine = gin + (int64_t)omp_get_thread_num() * n_in * 3;
+      // Static: each thread sums the same pairs in the same order every run.
+_Pragma("omp for schedule(static)")
+      for (int64_t q = 0; q < n_out; ++q)
+        for (int64_t p = sp[q]; p < sp[q + 1]; ++p) {
+          scalar_t grel[3];
+          pair_geometry_grad_one(g, xi + 3 * jp[p], xq + 3 * q, gf + 3 * p, gi[p], grel);
+          for (int a = 0; a < 3; ++a) {
+            mine[3 * jp[p] + a] += grel[a];
+            go[3 * q + a] -= grel[a];
+          }
+        }
+    }
+  });
+  return {g_in.sum(0), g_out};
+}
+
+// out [N_out, C_out] = sum over pairs and corners of w f[j] W[cell] (no bias).
+torch::Tensor cconv_forward(torch::Tensor f, torch::Tensor w, torch::Tensor cell,
+                            torch::Tensor frac, torch::Tensor imp, torch::Tensor j,
+                            torch::Tensor splits, std::vector<int64_t> k, bool gather) {
+  check(f, "features", 2); check(w, "weights", 2); check(cell, "cells", 1);
+  check(frac, "fractions", 2); check(imp, "window", 1); check(j, "point_index", 1);
+  check(splits, "row_splits", 1);
+  const Geo g = make_geo(k, 1.0, 0, true, false);
+  const int64_t k3 = g.k3(), c_in = f.size(1), c_out = w.size(1), n_out = splits.size(0) - 1;
+  TORCH_CHECK(w.size(0) == k3 * c_in, "weights must be [K^3 C_in, C_out]");
+  auto out = torch::empty({n_out, c_out}, f.options());
+  AT_DISPATCH_FLOATING_TYPES(f.scalar_type(), "cconv_forward", [&] {
+    const scalar_t* fp = f.data_ptr<scalar_t>();
+    const int32_t* cp = cell.data_ptr<int32_t>();
+    const scalar_t* ap = frac.data_ptr<scalar_t>();
+    const scalar_t* ip = imp.data_ptr<scalar_t>();
+    const int64_t* jp = j.data_ptr<int64_t>();
+    const int64_t* sp = splits.data_ptr<int64_t>();
+    if (gather) {
+      const auto h = torch::mm(f, weights_by_input(w, k3, c_in, c_out));  // [N_in, K3 C_out]
+      const scalar_t* hp = h.data_ptr<scalar_t>();
+      scalar_t* op = out.data_ptr<scalar_t>();
+_Pragma("omp parallel for schedule(dynamic, 16)")
+      for (int64_t q = 0; q < n_out; ++q) {
+        scalar_t* oq = op + q * c_out;
+        std::fill(oq, oq + c_out, scalar_t(0));
+        Corners<scalar_t> c;
+        for (int64_t p = sp[q]; p < sp[q + 1]; ++p) {
+          if (ip[p] == scalar_t(0)) continue;
+          corners(g, cp[p], ap + 3 * p, ip[p], c);
+          const scalar_t* hj = hp + jp[p] * k3 * c_out;
+          for (int kk = 0; kk < 8; ++kk) {
+            const scalar_t wk = c.w[kk];
+            const scalar_t* src = hj + c.cell[kk] * c_out;
+            for (int64_t ch = 0; ch < c_out; ++ch) oq[ch] += wk * src[ch];
+          }
+        }
+      }
+      return;
+    }
+    const int64_t rows = block_rows(k3 * c_in);
+    auto G = torch::empty({std::min(rows, std::max<int64_t>(n_out, 1)), k3 * c_in}, f.options());
+    for (int64_t s = 0; s < n_out; s += rows) {
+      const int64_t e = std::min(n_out, s + rows);
+      scatter_block(g, fp, c_in, cp, ap, ip, jp, sp, s, e, G.data_ptr<scalar_t>());
+      auto o = out.narrow(0, s, e - s);
+      torch::mm_out(o, G.narrow(0, 0, e - s), w);
+    }
+  });
+  return out;
+}
+
+// Gradients of cconv_forward: features [N_in, C_in], weights, fractions [M, 3] and
+// window [M] (each only when asked; empty tensors otherwise).
+std::vector<torch::Tensor> cconv_backward(torch::Tensor gout, torch::Tensor f, torch::Tensor w,
+                                          torch::Tensor cell, torch::Tensor frac,
+                                          torch::Tensor imp, torch::Tensor j,
+                                          torch::Tensor splits, std::vector<int64_t> k,
+                                          bool gather, bool need_f, bool need_w, bool need_geo) {
+  check(gout, "grad", 2);
+  const Geo g = make_geo(k, 1.0, 0, true, false);
+  const int64_t k3 = g.k3(), c_in = f.size(1), c_out = w.size(1), n_out = splits.size(0) - 1;
+  const int64_t n_in = f.size(0), m = j.size(0);
+  const int nt = omp_get_max_threads();
+  torch::Tensor gf, gw, gfrac, gimp;
+  if (need_geo) {
+    gfrac = torch::zeros({m, 3}, f.options());
+    gimp = torch::zeros({m}, f.options());
+  }
+  AT_DISPATCH_FLOATING_TYPES(f.scalar_type(), "cconv_backward", [&] {
+    const scalar_t* fp = f.data_ptr<scalar_t>();
+    const int32_t* cp = cell.data_ptr<int32_t>();
+    const scalar_t* ap = frac.data_ptr<scalar_t>();
+    const scalar_t* ip = imp.data_ptr<scalar_t>();
+    const int64_t* jp = j.data_ptr<int64_t>();
+    const int64_t* sp = splits.data_ptr<int64_t>();
+    const scalar_t* gop = gout.data_ptr<scalar_t>();
+    scalar_t* gfp = need_geo ? gfrac.data_ptr<scalar_t>() : nullptr;
+    scalar_t* gip = need_geo ? gimp.data_ptr<scalar_t>() : nullptr;
+    if (gather) {
+      const auto wi = weights_by_input(w, k3, c_in, c_out);  // [C_in, K3 C_out]
+      torch::Tensor h, dh;
+      if (need_geo) h = torch::mm(f, wi);
+      const bool need_dh = need_f || need_w;
+      if (need_dh) dh = torch::zeros({nt, n_in, k3 * c_out}, f.options());
+      const scalar_t* hp = need_geo ? h.data_ptr<scalar_t>() : nullptr;
+      scalar_t* dhp = need_dh ? dh.data_ptr<scalar_t>() : nullptr;
+_Pragma("omp parallel")
+      {
+        scalar_t* mine = need_dh ? dhp + (int64_t)omp_get_thread_num() * n_in * k3 * c_out : nullptr;
+        // Static: each thread sums the same pairs in the same order every run.
+_Pragma("omp for schedule(static)")
+        for (int64_t q = 0; q < n_out; ++q) {
+          const scalar_t* go = gop + q * c_out;
+          Corners<scalar_t> c;
+          for (int64_t p = sp[q]; p < sp[q + 1]; ++p) {
+            if (ip[p] == scalar_t(0)) continue;
+            corners(g, cp[p], ap + 3 * p, ip[p], c);
+            scalar_t gwk[8];
+            for (int kk = 0; kk < 8; ++kk) {
+              const int64_t off = (jp[p] * k3 + c.cell[kk]) * c_out;
+              if (need_geo) {
+                scalar_t acc = 0;
+                for (int64_t ch = 0; ch < c_out; ++ch) acc += go[ch] * hp[off + ch];
+                gwk[kk] = acc;
+              }
+              if (need_dh) {
+                const scalar_t wk = c.w[kk];
+                for (int64_t ch = 0; ch < c_out; ++ch) mine[off + ch] += wk * go[ch];
+              }
+            }
+            if (need_geo) corner_grads(c, gwk, ip[p], gfp + 3 * p, gip + p);
+          }
+        }
+      }
+      if (need_dh) {
+        const auto dhs = dh.sum(0);  // [N_in, K3 C_out]
+        if (need_f) gf = torch::mm(dhs, wi.t());
+        if (need_w)
+          gw = torch::mm(f.t(), dhs).view({c_in, k3, c_out}).permute({1, 0, 2}).reshape(
+              {k3 * c_in, c_out});
+      }
+      return;
+    }
+    const int64_t row = k3 * c_in;
+    const int64_t rows = block_rows(row);
+    const int64_t cap = std::min(rows, std::max<int64_t>(n_out, 1));
+    auto dG = torch::empty({cap, row}, f.options());
+    torch::Tensor G, gfb;
+    if (need_w) {
+      G = torch::empty({cap, row}, f.options());
+      gw = torch::zeros_like(w);
+    }
+    if (need_f) gfb = torch::zeros({nt, n_in, c_in}, f.options());
+    const auto wt = w.t();
+    for (int64_t s = 0; s < n_out; s += rows) {
+      const int64_t e = std::min(n_out, s + rows);
+      const auto go_blk = gout.narrow(0, s, e - s);
+      auto dgb = dG.narrow(0, 0, e - s);
+      torch::mm_out(dgb, go_blk, wt);
+      if (need_w) {
+        scatter_block(g, fp, c_in, cp, ap, ip, jp, sp, s, e, G.data_ptr<scalar_t>());
+        gw.addmm_(G.narrow(0, 0, e - s).t(), go_blk);
+      }
+      if (!(need_f || need_geo)) continue;
+      const scalar_t* dgp = dG.data_ptr<scalar_t>();
+      scalar_t* gfbp = need_f ? gfb.data_ptr<scalar_t>() : nullptr;
+_Pragma("omp parallel")
+      {
+        scalar_t* mine = need_f ? gfbp + (int64_t)omp_get_thread_num() * n_in * c_in : nullptr;
+        // Static: each thread sums the same pairs in the same order every run.
+_Pragma("omp for schedule(static)")
+        for (int64_t q = s; q < e; ++q) {
+          const scalar_t* dq = dgp + (q - s) * row;
+          Corners<scalar_t> c;
+          for (int64_t p = sp[q]; p < sp[q + 1]; ++p) {
+            if (ip[p] == scalar_t(0)) continue;
+            corners(g, cp[p], ap + 3 * p, ip[p], c);
+            scalar_t* gj = need_f ? mine + jp[p] * c_in : nullptr;
+            scalar_t gwk[8];
+            corner_backward(c, fp + jp[p] * c_in, c_in, dq, need_geo ? gwk : nullptr, gj);
+            if (need_geo) corner_grads(c, gwk, ip[p], gfp + 3 * p, gip + p);
+          }
+        }
+      }
+    }
+    if (need_f) gf = gfb.sum(0);
+  });
+  auto none = torch::Tensor();
+  return {need_f ? gf : none, need_w ? gw : none, need_geo ? gfrac : none, need_geo ? gimp : none};
+}
+
+// A cell list of points: points sorted by cell (cells of edge h), so that a query can
+// visit the 27 cells around its own. The grid's origin is the corner of the points'
+// and the queries' box, so cell coordinates are never negative.
+template <typename T>
+struct CellList {
+  using Cell = std::array<int64_t, 3>;
+  const T* p;
+  double lo[3] = {1e300, 1e300, 1e300};
+  double h;
+  std::vector<Cell> cells;
+  std::vector<int64_t> start, order;
+
+  CellList(const T* p_, int64_t np_, const T* q, int64_t nq, double h_) : p(p_), h(h_) {
+    for (int64_t i = 0; i < np_; ++i)
+      for (int a = 0; a < 3; ++a) lo[a] = std::min(lo[a], (double)p[i * 3 + a]);
+    for (int64_t i = 0; i < nq; ++i)
+      for (int a = 0; a < 3; ++a) lo[a] = std::min(lo[a], (double)q[i * 3 + a]);
+    std::vector<Cell> pc(np_);
+    order.resize(np_);
+    for (int64_t i = 0; i < np_; ++i) { pc[i] = cell_of(p + i * 3); order[i] = i; }
+    std::sort(order.begin(), order.end(), [&](int64_t a, int64_t b) {
+      return pc[a] != pc[b] ? pc[a] < pc[b] : a < b;
+    });
+    for (int64_t k = 0; k < np_; ++k) {
+      if (k == 0 || pc[order[k]] != cells.back()) { cells.push_back(pc[order[k]]); start.push_back(k); }
+    }
+    start.push_back(np_);
+  }
+
+  Cell cell_of(const T* x) const {
+    return Cell{(int64_t)std::floor(((double)x[0] - lo[0]) / h),
+                (int64_t)std::floor(((double)x[1] - lo[1]) / h),
+                (int64_t)std::floor(((double)x[2] - lo[2]) / h)};
+  }
+
+  // Calls emit(j, d2) for every point in the 27 cells around x (d2 in T, as the torch
+  // reference computes it: (dx*dx + dy*dy) + dz*dz).
+  template <typename F>
+  void visit(const T* x, F&& emit) const {
+    const Cell c = cell_of(x);
+    for (int64_t dx = -1; dx <= 1; ++dx)
+      for (int64_t dy = -1; dy <= 1; ++dy)
+        for (int64_t dz = -1; dz <= 1; ++dz) {
+          const Cell t{c[0] + dx, c[1] + dy, c[2] + dz};
+          auto it = std::lower_bound(cells.begin(), cells.end(), t);
+          if (it == cells.end() || *it != t) continue;
+          const int64_t ci = it - cells.begin();
+          for (int64_t k = start[ci]; k < start[ci + 1]; ++k) {
+            const int64_t jj = order[k];
+            const T* y = p + jj * 3;
+            const T ex = x[0] - y[0], ey = x[1] - y[1], ez = x[2] - y[2];
+            emit(jj, (ex * ex + ey * ey) + ez * ez);
+          }
+        }
+  }
+};
+
+// A dense cell list: points counting-sorted into the cells of a grid over the points'
+// and the queries' box, with one start offset per cell, so a query finds its 27 cells by
+// index (the x-y-z neighbours along z are one contiguous run). Stable, so each cell's
+// points are in index order. ``ok`` is false when the grid would be too large (points
+// far apart); CellList, which stores occupied cells only, is the fallback.
+template <typename T>
+struct DenseGrid {
+  const T* p;
+  double lo[3] = {1e300, 1e300, 1e300};
+  double h;
+  int64_t dims[3] = {1, 1, 1};
+  std::vector<int64_t> start, order;
+  bool ok = false;
+
+  DenseGrid(const T* p_, int64_t np_, const T* q, int64_t nq, double h_, int64_t max_cells)
+      : p(p_), h(h_) {
+    double hi[3] = {-1e300, -1e300, -1e300};
+    auto grow = [&](const T* x, int64_t n) {
+      for (int64_t i = 0; i < n; ++i)
+        for (int a = 0; a < 3; ++a) {
+          lo[a] = std::min(lo[a], (double)x[i * 3 + a]);
+          hi[a] = std::max(hi[a], (double)x[i * 3 + a]);
+        }
+    };
+    grow(p, np_);
+    grow(q, nq);
+    double cells = 1;
+    for (int a = 0; a < 3; ++a) {
+      dims[a] = (int64_t)std::floor((hi[a] - lo[a]) / h) + 1;
+      cells *= (double)dims[a];
+    }
+    if (cells > (double)max_cells) return;
+    ok = true;
+    const int64_t n_cells = dims[0] * dims[1] * dims[2];
+    std::vector<int64_t> id(np_);
+    start.assign(n_cells + 1, 0);
+    for (int64_t i = 0; i < np_; ++i) {
+      int64_t c[3];
+      coords(p + i * 3, c);
+      id[i] = (c[0] * dims[1] + c[1]) * dims[2] + c[2];
+      ++start[id[i] + 1];
+    }
+    for (int64_t c = 0; c < n_cells; ++c) start[c + 1] += start[c];
+    order.resize(np_);
+    std::vector<int64_t> fill(start.begin(), start.end() - 1);
+    for (int64_t i = 0; i < np_; ++i) order[fill[id[i]]++] = i;
+  }
+
+  void coords(const T* x, int64_t c[3]) const {
+    for (int a = 0; a < 3; ++a)
+      c[a] = std::min<int64_t>(dims[a] - 1, (int64_t)std::floor(((double)x[a] - lo[a]) / h));
+  }
+
+  template <typename F>
+  void visit(const T* x, F&& emit) const {
+    int64_t c[3];
+    coords(x, c);
+    const int64_t z0 = std::max<int64_t>(c[2] - 1, 0), z1 = std::min<int64_t>(c[2] + 1, dims[2] - 1);
+    for (int64_t ax = std::max<int64_t>(c[0] - 1, 0); ax <= std::min<int64_t>(c[0] + 1, dims[0] - 1); ++ax)
+      for (int64_t ay = std::max<int64_t>(c[1] - 1, 0); ay <= std::min<int64_t>(c[1] + 1, dims[1] - 1); ++ay) {
+        const int64_t row = (ax * dims[1] + ay) * dims[2];
+        for (int64_t k = start[row + z0]; k < start[row + z1 + 1]; ++k) {
+          const int64_t jj = order[k];
+          const T* y = p + jj * 3;
+          const T ex = x[0] - y[0], ey = x[1] - y[1], ez = x[2] - y[2];
+          emit(jj, (ex * ex + ey * ey) + ez * ez);
+        }
+      }
+  }
+};
+
+template <typename I>
+inline void sort_small(I* a, int64_t n) {
+  if (n > 64) {
+    std::sort(a, a + n);
+    return;
+  }
+  for (int64_t i = 1; i < n; ++i) {
+    const I v = a[i];
+    int64_t k = i;
+    while (k > 0 && a[k - 1] > v) { a[k] = a[k - 1]; --k; }
+    a[k] = v;
+  }
+}
+
+// Fixed-radius search in one parallel pass: each thread takes a contiguous range of
+// queries (static schedule, in thread order) and appends its pairs to its own list; the
+// lists are then laid end to end. Pairs come sorted by query and, within a query, by
+// point index.
+template <typename T, typename Grid>
+std::vector<torch::Tensor> radius_search_grid(const Grid& grid, const T* q, int64_t nq,
+                                              double radius, bool exclude_self) {
+  const T r2 = (T)(radius * radius);
+  const int nt = omp_get_max_threads();
+  std::vector<std::vector<int64_t>> found(nt);
+  auto splits = torch::zeros({nq + 1}, torch::kLong);
+  int64_t* sp = splits.data_ptr<int64_t>();
+  _Pragma("omp parallel")
+  {
+    std::vector<int64_t>& mine = found[omp_get_thread_num()];
+    mine.reserve(64 * (nq / nt + 1));
+    _Pragma("omp for schedule(static)")
+    for (int64_t i = 0; i < nq; ++i) {
+      const size_t before = mine.size();
+      grid.visit(q + i * 3, [&](int64_t jj, T d2) {
+        if (d2 <= r2 && !(exclude_self && jj == i)) mine.push_back(jj);
+      });
+      sort_small(mine.data() + before, (int64_t)(mine.size() - before));
+      sp[i + 1] = (int64_t)(mine.size() - before);
+    }
+  }
+  for (int64_t i = 0; i < nq; ++i) sp[i + 1] += sp[i];
+  auto qi = torch::empty({sp[nq]}, torch::kLong);
+  auto pj = torch::empty({sp[nq]}, torch::kLong);
+  int64_t* qo = qi.data_ptr<int64_t>();
+  int64_t* po = pj.data_ptr<int64_t>();
+  int64_t at = 0;
+  for (int t = 0; t < nt; ++t) {
+    std::copy(found[t].begin(), found[t].end(), po + at);
+    at += (int64_t)found[t].size();
+  }
+  _Pragma("omp parallel for schedule(static)")
+  for (int64_t i = 0; i < nq; ++i)
+    for (int64_t k = sp[i]; k < sp[i + 1]; ++k) qo[k] = i;
+  return {qi, pj, splits};
+}
+
+template <typename T>
+std::vector<torch::Tensor> radius_search_impl(const torch::Tensor& qt, const torch::Tensor& pt,
+                                              double radius, bool exclude_self) {
+  const int64_t nq = qt.size(0), np_ = pt.size(0);
+  const T* q = qt.data_ptr<T>();
+  const int64_t max_cells = std::max<int64_t>(1 << 22, 8 * (np_ + nq));
+  const DenseGrid<T> dense(pt.data_ptr<T>(), np_, q, nq, radius, max_cells);
+  if (dense.ok) return radius_search_grid<T>(dense, q, nq, radius, exclude_self);
+  const CellList<T> sparse(pt.data_ptr<T>(), np_, q, nq, radius);
+  return radius_search_grid<T>(sparse, q, nq, radius, exclude_self);
+}
+
+// The k nearest points within the radius of each query, nearest first (ties: lower
+// index first), by insertion into a per-query list of k: index [Q, k] (0 where there
+// are fewer) and count [Q].
+template <typename T>
+std::vector<torch::Tensor> knn_radius_impl(const torch::Tensor& qt, const torch::Tensor& pt,
+                                           double radius, int64_t k) {
+  const int64_t nq = qt.size(0), np_ = pt.size(0);
+  const T* q = qt.data_ptr<T>();
+  const CellList<T> grid(pt.data_ptr<T>(), np_, q, nq, radius);
+  const T r2 = (T)(radius * radius);
+  auto index = torch::zeros({nq, k}, torch::kLong);
+  auto count = torch::zeros({nq}, torch::kLong);
+  int64_t* io = index.data_ptr<int64_t>();
+  int64_t* co = count.data_ptr<int64_t>();
+_Pragma("omp parallel")
+  {
+    std::vector<T> bd(k);
+    std::vector<int64_t> bj(k);
+_Pragma("omp for schedule(dynamic, 256)")
+    for (int64_t i = 0; i < nq; ++i) {
+      int64_t n = 0;
+      grid.visit(q + i * 3, [&](int64_t jj, T d2) {
+        if (d2 > r2) return;
+        if (n == k && (d2 > bd[k - 1] || (d2 == bd[k - 1] && jj > bj[k - 1]))) return;
+        int64_t pos = n < k ? n++ : k - 1;
+        while (pos > 0 && (bd[pos - 1] > d2 || (bd[pos - 1] == d2 && bj[pos - 1] > jj))) {
+          bd[pos] = bd[pos - 1];
+          bj[pos] = bj[pos - 1];
+          --pos;
+        }
+        bd[pos] = d2;
+        bj[pos] = jj;
+      });
+      for (int64_t a = 0; a < n; ++a) io[i * k + a] = bj[a];
+      co[i] = n;
+    }
+  }
+  return {index, count};
+}
+
+std::vector<torch::Tensor> knn_radius(torch::Tensor queries, torch::Tensor points, double radius,
+                                      int64_t k) {
+  check(queries, "queries", 2); check(points, "points", 2);
+  TORCH_CHECK(queries.scalar_type() == points.scalar_type(), "queries and points differ in dtype");
+  TORCH_CHECK(k >= 1, "k must be >= 1");
+  TORCH_CHECK(radius > 0, "radius must be positive");
+  TORCH_CHECK(queries.size(1) == 3 && points.size(1) == 3, "queries and points must be [N, 3]");
+  std::vector<torch::Tensor> out;
+  AT_DISPATCH_FLOATING_TYPES(points.scalar_type(), "knn_radius", [&] {
+    out = knn_radius_impl<scalar_t>(queries, points, radius, k);
+  });
+  return out;
+}
+
+std::vector<torch::Tensor> radius_search(torch::Tensor queries, torch::Tensor points,
+                                         double radius, bool exclude_self) {
+  check(queries, "queries", 2); check(points, "points", 2);
+  TORCH_CHECK(queries.scalar_type() == points.scalar_type(), "queries and points differ in dtype");
+  std::vector<torch::Tensor> out;
+  AT_DISPATCH_FLOATING_TYPES(points.scalar_type(), "radius_search", [&] {
+    out = radius_search_impl<scalar_t>(queries, points, radius, exclude_self);
+  });
+  return out;
+}
+
+// The pairs of a longer candidate list (a Verlet list: a search at radius + skin) that
+// lie within the radius now, with the same distance arithmetic as radius_search, so the
+// result equals a fresh search pair for pair, in the same order.
+std::vector<torch::Tensor> refine_pairs(torch::Tensor queries, torch::Tensor points,
+                                        torch::Tensor cand_j, torch::Tensor cand_splits,
+                                        double radius) {
+  check(queries, "queries", 2); check(points, "points", 2);
+  check(cand_j, "point_index", 1); check(cand_splits, "row_splits", 1);
+  TORCH_CHECK(queries.scalar_type() == points.scalar_type(), "queries and points differ in dtype");
+  const int64_t nq = cand_splits.size(0) - 1;
+  TORCH_CHECK(queries.size(0) == nq, "the candidate list has ", nq, " queries, not ",
+              queries.size(0));
+  auto splits = torch::zeros({nq + 1}, torch::kLong);
+  torch::Tensor qi, pj;
+  AT_DISPATCH_FLOATING_TYPES(points.scalar_type(), "refine_pairs", [&] {
+    using T = scalar_t;
+    const T* q = queries.data_ptr<T>();
+    const T* p = points.data_ptr<T>();
+    const int64_t* cj = cand_j.data_ptr<int64_t>();
+    const int64_t* cs = cand_splits.data_ptr<int64_t>();
+    const T r2 = (T)(radius * radius);
+    auto keep = [&](int64_t i, int64_t jj) {
+      const T* x = q + i * 3;
+      const T* y = p + jj * 3;
+      const T ex = x[0] - y[0], ey = x[1] - y[1], ez = x[2] - y[2];
+      return (ex * ex + ey * ey) + ez * ez <= r2;
+    };
+    int64_t* sp = splits.data_ptr<int64_t>();
+_Pragma("omp parallel for schedule(dynamic, 256)")
+    for (int64_t i = 0; i < nq; ++i) {
+      int64_t n = 0;
+      for (int64_t k = cs[i]; k < cs[i + 1]; ++k) n += keep(i, cj[k]);
+      sp[i + 1] = n;
+    }
+    for (int64_t i = 0; i < nq; ++i) sp[i + 1] += sp[i];
+    qi = torch::empty({sp[nq]}, torch::kLong);
+    pj = torch::empty({sp[nq]}, torch::kLong);
+    int64_t* qo = qi.data_ptr<int64_t>();
+    int64_t* po = pj.data_ptr<int64_t>();
+_Pragma("omp parallel for schedule(dynamic, 256)")
+    for (int64_t i = 0; i < nq; ++i) {
+      int64_t n = sp[i];
+      for (int64_t k = cs[i]; k < cs[i + 1]; ++k)
+        if (keep(i, cj[k])) { qo[n] = i; po[n++] = cj[k]; }
+    }
+  });
+  return {qi, pj, splits};
+}
+
+PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+  m.def("radius_search", &radius_search, "fixed-radius neighbour search (cell list)");
+  m.def("knn_radius", &knn_radius, "the k nearest points within a radius (cell list)");
+  m.def("refine_pairs", &refine_pairs, "the pairs of a candidate list within a radius");
+  m.def("pair_geometry", &pair_geometry, "CConv per-pair cells, fractions and window");
+  m.def("pair_geometry_backward", &pair_geometry_backward, "positions' gradient of pair_geometry");
+  m.def("cconv_forward", &cconv_forward, "CConv contraction in blocks of queries");
+  m.def("cconv_backward", &cconv_backward, "gradients of cconv_forward");
+}
