@@ -413,3 +413,32 @@ def test_fused_blocks_cover_many_queries_and_wide_kernels():
     b.load_state_dict(a.state_dict())
     with torch.no_grad():
         torch.testing.assert_close(a(f, p, p), b(f, p, p), rtol=1e-4, atol=1e-5)
+
+
+def test_vectorised_float_geometry_matches_the_scalar_path():
+    """float32 geometry runs branch-free and vectorised (its own atan); it must give the
+    scalar path's cells and, to float rounding, its fractions, windows and outputs."""
+    from liphys.ops import _fused
+
+    g = torch.Generator().manual_seed(14)
+    p = torch.rand(3000, 3, generator=g) * 0.6
+    f = torch.randn(3000, 8, generator=g)
+    nb = radius_search(p, p, 0.1125)
+    conv = ContinuousConv(8, 4, radius=0.1125, ignore_query_points=True, backend="fused")
+    mod = _fused.module()
+    try:
+        outs = []
+        for simd in (True, False):
+            mod.set_simd_geometry(simd)
+            with torch.no_grad():
+                geo = conv.geometry(p, p, nb)
+                outs.append((geo, conv(f, p, p, nb)))
+    finally:
+        mod.set_simd_geometry(True)
+    (a, ya), (b, yb) = outs
+    assert (a.cell == b.cell).float().mean() > 0.999
+    same = a.cell == b.cell
+    torch.testing.assert_close(a.frac[same], b.frac[same], rtol=0, atol=2e-5)
+    torch.testing.assert_close(a.imp, b.imp, rtol=0, atol=1e-6)
+    torch.testing.assert_close(ya, yb, rtol=1e-4, atol=1e-5)
+    assert torch.equal(a.imp == 0, b.imp == 0)  # the same pairs dropped

@@ -528,8 +528,13 @@ def test_verlet_lists_leave_a_rollout_unchanged_and_save_searches(sequences, kin
     assert v.searches < 0.6 * v.calls
 
 
-def test_refined_candidates_equal_a_fresh_search():
-    from liphys.ops import radius_search, refine
+@pytest.mark.parametrize("fused", [True, False])
+def test_refined_candidates_equal_a_fresh_search(fused, monkeypatch):
+    """Both refinements (C++, and the torch one that CUDA uses)."""
+    from liphys.ops import _fused, radius_search, refine
+
+    if not fused:
+        monkeypatch.setattr(_fused, "available", lambda: False)
 
     g = torch.Generator().manual_seed(3)
     p = torch.rand(2000, 3, generator=g) * 0.8

@@ -32,7 +32,7 @@ from torch import nn
 from liphys.errors import ConfigError
 from liphys.models.cconv_net import CConvNet, Neighbourhoods, SceneBatch, VerletNeighbourhoods
 
-ROLLOUT_SKIN = 1.0
+ROLLOUT_SKIN = 0.5
 """Default Verlet skin of a rollout's neighbour lists, in particle radii."""
 
 KINDS = ("probabilistic", "global_latent", "cconv", "sysid", "constant_velocity")

@@ -19,11 +19,26 @@ ContinuousConv's fused path is two autograd functions:
 from __future__ import annotations
 
 import functools
+import hashlib
 import os
+import platform
 import warnings
 from importlib import resources
 
 import torch
+
+CFLAGS = ["-O3", "-march=native", "-fno-math-errno", "-fno-trapping-math", "-fopenmp"]
+"""Built for this CPU (``-march=native``): the build's name carries a digest of the CPU's
+feature flags, so a cache shared with another kind of CPU builds its own copy."""
+
+
+def _cpu_tag() -> str:
+    try:
+        with open("/proc/cpuinfo") as fh:
+            flags = next((ln for ln in fh if ln.startswith(("flags", "Features"))), "")
+    except OSError:
+        flags = ""
+    return hashlib.sha256((platform.machine() + flags).encode()).hexdigest()[:10]
 
 
 @functools.cache
@@ -33,9 +48,9 @@ def module():
     src = resources.files("liphys.ops") / "_kernels.cpp"
     with resources.as_file(src) as path:
         return load(
-            name="liphys_kernels",
+            name=f"liphys_kernels_{_cpu_tag()}",
             sources=[str(path)],
-            extra_cflags=["-O3", "-march=native", "-fopenmp"],
+            extra_cflags=CFLAGS,
             extra_ldflags=["-fopenmp"],
             verbose=bool(os.environ.get("LIPHYS_VERBOSE_BUILD")),
         )

@@ -201,6 +201,122 @@ inline void pair_geometry_one(const Geo& g, const T* xi, const T* xq, int32_t* c
   *imp = w;
 }
 
+// atan on [-1, 1] without branches (Cephes' atanf: one reduction, a degree-9 odd
+// polynomial; about 1e-7 relative), so the float geometry loop vectorises.
+inline float atan_unit(float x) {
+  const float ax = std::abs(x);
+  const bool big = ax > 0.41421356f;  // tan(pi / 8)
+  const float y = big ? (ax - 1.0f) / (ax + 1.0f) : ax;
+  const float z = y * y;
+  float r = (((8.05374449538e-2f * z - 1.38776856032e-1f) * z + 1.99777106478e-1f) * z -
+             3.33329491539e-1f) * z * y + y;
+  r = big ? r + 0.785398163f : r;
+  return std::copysign(r, x);
+}
+
+// pair_geometry_one for float and the volume-preserving mapping, branch-free (both
+// sides of every choice computed, then selected), for one query's pairs at a time
+// under omp simd. Same operations and order as the scalar path except atan.
+template <bool WINDOW, bool IGNORE>
+inline void pair_geometry_simd_t(const Geo& g, const float* xi, const float* xq, const int64_t* jp,
+                                 int64_t a, int64_t b, int32_t* cell, float* frac, float* imp) {
+  const float eps2 = 1e-12f, radius = (float)g.radius, r2s = (float)(g.radius * g.radius);
+  const float four_pi = (float)(4.0 / M_PI);
+  const float top0 = (float)(g.k[0] - 1), top1 = (float)(g.k[1] - 1), top2 = (float)(g.k[2] - 1);
+  const int32_t k0 = (int32_t)g.k[0] - 1, k1 = (int32_t)g.k[1] - 1, k2 = (int32_t)g.k[2] - 1;
+  const float qx = xq[0], qy = xq[1], qz = xq[2];
+  // The neighbours' coordinates first (a gather), so the arithmetic below is one
+  // vectorisable loop over plain float arrays.
+  thread_local std::vector<float> buf;
+  const int64_t n = b - a;
+  buf.resize(3 * n);
+  float* bx = buf.data();
+  float* by = bx + n;
+  float* bz = by + n;
+  for (int64_t i = 0; i < n; ++i) {
+    const float* y = xi + 3 * jp[a + i];
+    bx[i] = y[0] - qx;
+    by[i] = y[1] - qy;
+    bz[i] = y[2] - qz;
+  }
+  cell += a;
+  frac += 3 * a;
+  imp += a;
+  _Pragma("omp simd")
+  for (int64_t p = 0; p < n; ++p) {
+    const float rx = bx[p], ry = by[p], rz = bz[p];
+    const bool dropped = IGNORE & (rx == 0.0f) & (ry == 0.0f) & (rz == 0.0f);
+    const float x = rx / radius, yy = ry / radius, z = rz / radius;
+    const float n2 = (x * x + yy * yy) + z * z;
+    const float n = std::sqrt(std::max(n2, eps2));
+    const float xy2 = x * x + yy * yy;
+    const bool cap = 1.25f * z * z > xy2;
+    const float s_cap = std::sqrt(3.0f * n / std::max(n + std::abs(z), 1e-30f));
+    const float s_side = n / std::sqrt(std::max(xy2, eps2));
+    const float sc = cap ? s_cap : s_side;
+    const bool zero = n2 < eps2;
+    const float x1 = zero ? 0.0f : x * sc;
+    const float y1 = zero ? 0.0f : yy * sc;
+    const float z1 = zero ? 0.0f : (cap ? std::copysign(n, z) : 1.5f * z);
+    const float nxy2 = x1 * x1 + y1 * y1;
+    const float nxy = std::sqrt(std::max(nxy2, eps2));
+    const bool y_small = std::abs(y1) <= std::abs(x1);
+    const float num = y_small ? y1 : x1, den = y_small ? x1 : y1;
+    const float safe = std::abs(den) > 0.0f ? den : 1.0f;
+    const float t = std::copysign(nxy, den);
+    const float an = t * four_pi * atan_unit(num / safe);
+    const bool flat = nxy2 < eps2;
+    const float x2 = flat ? 0.0f : (y_small ? t : an);
+    const float y2 = flat ? 0.0f : (y_small ? an : t);
+    const float u0 = 0.5f * x2, u1 = 0.5f * y2, u2 = 0.5f * z1;
+    const float g0 = std::min(std::max((u0 + 0.5f) * top0, 0.0f), top0);
+    const float g1 = std::min(std::max((u1 + 0.5f) * top1, 0.0f), top1);
+    const float g2 = std::min(std::max((u2 + 0.5f) * top2, 0.0f), top2);
+    const int32_t i0 = std::min((int32_t)std::floor(g0), k0);
+    const int32_t i1 = std::min((int32_t)std::floor(g1), k1);
+    const int32_t i2 = std::min((int32_t)std::floor(g2), k2);
+    const float bw = 1.0f - ((rx * rx + ry * ry) + rz * rz) / r2s;
+    const float w = WINDOW ? std::min(std::max(bw * bw * bw, 0.0f), 1.0f) : 1.0f;
+    cell[p] = dropped ? 0 : (i0 | (i1 << 8) | (i2 << 16));
+    frac[3 * p] = dropped ? 0.0f : std::min(std::max(g0 - (float)i0, 0.0f), 1.0f);
+    frac[3 * p + 1] = dropped ? 0.0f : std::min(std::max(g1 - (float)i1, 0.0f), 1.0f);
+    frac[3 * p + 2] = dropped ? 0.0f : std::min(std::max(g2 - (float)i2, 0.0f), 1.0f);
+    imp[p] = dropped ? 0.0f : w;
+  }
+}
+
+inline void pair_geometry_simd(const Geo& g, const float* xi, const float* xq, const int64_t* jp,
+                               int64_t a, int64_t b, int32_t* cell, float* frac, float* imp) {
+  // Window and ignore as template constants: loop-invariant selects kept GCC from
+  // vectorising the loop.
+  if (g.window) {
+    if (g.ignore_query_points)
+      pair_geometry_simd_t<true, true>(g, xi, xq, jp, a, b, cell, frac, imp);
+    else
+      pair_geometry_simd_t<true, false>(g, xi, xq, jp, a, b, cell, frac, imp);
+  } else if (g.ignore_query_points) {
+    pair_geometry_simd_t<false, true>(g, xi, xq, jp, a, b, cell, frac, imp);
+  } else {
+    pair_geometry_simd_t<false, false>(g, xi, xq, jp, a, b, cell, frac, imp);
+  }
+}
+
+// All pairs through pair_geometry_simd: float32 only (false: use the scalar path).
+template <class T>
+inline bool pair_geometry_all_simd(const Geo&, const T*, const T*, const int64_t*, const int64_t*,
+                                   int64_t, int32_t*, T*, T*) {
+  return false;
+}
+template <>
+inline bool pair_geometry_all_simd<float>(const Geo& g, const float* xi, const float* xq,
+                                          const int64_t* jp, const int64_t* sp, int64_t n_out,
+                                          int32_t* cp, float* fp, float* ip) {
+  _Pragma("omp parallel for schedule(dynamic, 64)")
+  for (int64_t q = 0; q < n_out; ++q)
+    pair_geometry_simd(g, xi, xq + 3 * q, jp, sp[q], sp[q + 1], cp, fp, ip);
+  return true;
+}
+
 // The gradient of one pair's relative position from those of its fractions and window.
 template <class T>
 inline void pair_geometry_grad_one(const Geo& g, const T* xi, const T* xq, const T* gfrac, T gimp,
@@ -371,6 +487,11 @@ torch::Tensor weights_by_input(const torch::Tensor& w, int64_t k3, int64_t c_in,
 
 }  // namespace
 
+// Whether float32 geometry takes the vectorised path (set_simd_geometry: tests compare
+// the two).
+bool simd_geometry = true;
+void set_simd_geometry(bool on) { simd_geometry = on; }
+
 std::vector<torch::Tensor> pair_geometry(torch::Tensor inp, torch::Tensor outp, torch::Tensor j,
                                          torch::Tensor splits, std::vector<int64_t> k,
                                          double radius, int64_t mapping, bool window,
@@ -391,6 +512,9 @@ std::vector<torch::Tensor> pair_geometry(torch::Tensor inp, torch::Tensor outp, 
     int32_t* cp = cell.data_ptr<int32_t>();
     scalar_t* fp = frac.data_ptr<scalar_t>();
     scalar_t* ip = imp.data_ptr<scalar_t>();
+    if (g.mapping == 0 && simd_geometry &&
+        pair_geometry_all_simd(g, xi, xq, jp, sp, n_out, cp, fp, ip))
+      return;
 _Pragma("omp parallel for schedule(dynamic, 64)")
     for (int64_t q = 0; q < n_out; ++q)
       for (int64_t p = sp[q]; p < sp[q + 1]; ++p)
@@ -924,6 +1048,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("radius_search", &radius_search, "fixed-radius neighbour search (cell list)");
   m.def("knn_radius", &knn_radius, "the k nearest points within a radius (cell list)");
   m.def("refine_pairs", &refine_pairs, "the pairs of a candidate list within a radius");
+  m.def("set_simd_geometry", &set_simd_geometry, "float32 geometry: vectorised (True) or scalar");
   m.def("pair_geometry", &pair_geometry, "CConv per-pair cells, fractions and window");
   m.def("pair_geometry_backward", &pair_geometry_backward, "positions' gradient of pair_geometry");
   m.def("cconv_forward", &cconv_forward, "CConv contraction in blocks of queries");
