@@ -160,10 +160,7 @@ class VerletNeighbourhoods:
         moved = self._moved(q)
         if self._skinned and moved <= 0.5 * self.skin:
             self._served += 1
-            return Neighbourhoods(
-                refine(self._lists.fluid, q, q, self.radius),
-                refine(self._lists.boundary, q, self.batch.box, self.radius),
-            )
+            return self._refined(q)
         # A new search: with the skin unless the last lists answered one call only.
         if self._lists is None:
             skinned = True
@@ -178,11 +175,13 @@ class VerletNeighbourhoods:
         )
         self._ref, self._lists, self._skinned, self._served = q.clone(), lists, skinned, 1
         self.searches += 1
-        if not skinned:
-            return lists
+        return self._refined(q) if skinned else lists
+
+    def _refined(self, q: torch.Tensor) -> Neighbourhoods:
+        """The kept lists cut to the radius at positions ``q``."""
         return Neighbourhoods(
-            refine(lists.fluid, q, q, self.radius),
-            refine(lists.boundary, q, self.batch.box, self.radius),
+            refine(self._lists.fluid, q, q, self.radius),
+            refine(self._lists.boundary, q, self.batch.box, self.radius),
         )
 
 

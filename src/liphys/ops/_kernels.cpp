@@ -461,22 +461,48 @@ int64_t block_rows(int64_t row_floats, int64_t budget = 1 << 18) {
   return std::max<int64_t>(8, budget / std::max<int64_t>(row_floats, 1));
 }
 
+// What the contraction reads: features [N_in, C_in] and, per pair (sorted by query),
+// its packed base cell, fractions, window and input point.
+template <class T>
+struct Pairs {
+  const T* f;
+  int64_t c_in;
+  const int32_t* cell;
+  const T* frac;
+  const T* imp;
+  const int64_t* j;
+  const int64_t* sp;
+
+  Pairs(const torch::Tensor& f_, const torch::Tensor& cell_, const torch::Tensor& frac_,
+        const torch::Tensor& imp_, const torch::Tensor& j_, const torch::Tensor& splits_)
+      : f(f_.data_ptr<T>()), c_in(f_.size(1)), cell(cell_.data_ptr<int32_t>()),
+        frac(frac_.data_ptr<T>()), imp(imp_.data_ptr<T>()), j(j_.data_ptr<int64_t>()),
+        sp(splits_.data_ptr<int64_t>()) {}
+
+  // fn(p, corners) for each pair p of query q that carries weight (window > 0).
+  template <class F>
+  void each(const Geo& g, int64_t q, F&& fn) const {
+    Corners<T> c;
+    for (int64_t p = sp[q]; p < sp[q + 1]; ++p) {
+      if (imp[p] == T(0)) continue;
+      corners(g, cell[p], frac + 3 * p, imp[p], c);
+      fn(p, c);
+    }
+  }
+};
+
 // G rows [s, e) of the scatter: G[q - s, cell, :] += w f[j]. (Bucketing each query's
 // corners by cell, to write every row once, was slower: it reads each f[j] 8 times.)
 template <class T>
-void scatter_block(const Geo& g, const T* f, int64_t c_in, const int32_t* cell0, const T* frac,
-                   const T* imp, const int64_t* j, const int64_t* sp, int64_t s, int64_t e, T* G) {
-  const int64_t row = g.k3() * c_in;
+void scatter_block(const Geo& g, const Pairs<T>& P, int64_t s, int64_t e, T* G) {
+  const int64_t row = g.k3() * P.c_in;
   _Pragma("omp parallel for schedule(dynamic, 4)")
   for (int64_t q = s; q < e; ++q) {
     T* gq = G + (q - s) * row;
     std::fill(gq, gq + row, T(0));
-    Corners<T> c;
-    for (int64_t p = sp[q]; p < sp[q + 1]; ++p) {
-      if (imp[p] == T(0)) continue;
-      corners(g, cell0[p], frac + 3 * p, imp[p], c);
-      add_corners(c, f + j[p] * c_in, c_in, gq);
-    }
+    P.each(g, q, [&](int64_t p, const Corners<T>& c) {
+      add_corners(c, P.f + P.j[p] * P.c_in, P.c_in, gq);
+    });
   }
 }
 
@@ -574,12 +600,7 @@ torch::Tensor cconv_forward(torch::Tensor f, torch::Tensor w, torch::Tensor cell
   TORCH_CHECK(w.size(0) == k3 * c_in, "weights must be [K^3 C_in, C_out]");
   auto out = torch::empty({n_out, c_out}, f.options());
   AT_DISPATCH_FLOATING_TYPES(f.scalar_type(), "cconv_forward", [&] {
-    const scalar_t* fp = f.data_ptr<scalar_t>();
-    const int32_t* cp = cell.data_ptr<int32_t>();
-    const scalar_t* ap = frac.data_ptr<scalar_t>();
-    const scalar_t* ip = imp.data_ptr<scalar_t>();
-    const int64_t* jp = j.data_ptr<int64_t>();
-    const int64_t* sp = splits.data_ptr<int64_t>();
+    const Pairs<scalar_t> P(f, cell, frac, imp, j, splits);
     if (gather) {
       const auto h = torch::mm(f, weights_by_input(w, k3, c_in, c_out));  // [N_in, K3 C_out]
       const scalar_t* hp = h.data_ptr<scalar_t>();
@@ -588,17 +609,14 @@ _Pragma("omp parallel for schedule(dynamic, 16)")
       for (int64_t q = 0; q < n_out; ++q) {
         scalar_t* oq = op + q * c_out;
         std::fill(oq, oq + c_out, scalar_t(0));
-        Corners<scalar_t> c;
-        for (int64_t p = sp[q]; p < sp[q + 1]; ++p) {
-          if (ip[p] == scalar_t(0)) continue;
-          corners(g, cp[p], ap + 3 * p, ip[p], c);
-          const scalar_t* hj = hp + jp[p] * k3 * c_out;
+        P.each(g, q, [&](int64_t p, const Corners<scalar_t>& c) {
+          const scalar_t* hj = hp + P.j[p] * k3 * c_out;
           for (int kk = 0; kk < 8; ++kk) {
             const scalar_t wk = c.w[kk];
             const scalar_t* src = hj + c.cell[kk] * c_out;
             for (int64_t ch = 0; ch < c_out; ++ch) oq[ch] += wk * src[ch];
           }
-        }
+        });
       }
       return;
     }
@@ -606,7 +624,7 @@ _Pragma("omp parallel for schedule(dynamic, 16)")
     auto G = torch::empty({std::min(rows, std::max<int64_t>(n_out, 1)), k3 * c_in}, f.options());
     for (int64_t s = 0; s < n_out; s += rows) {
       const int64_t e = std::min(n_out, s + rows);
-      scatter_block(g, fp, c_in, cp, ap, ip, jp, sp, s, e, G.data_ptr<scalar_t>());
+      scatter_block(g, P, s, e, G.data_ptr<scalar_t>());
       auto o = out.narrow(0, s, e - s);
       torch::mm_out(o, G.narrow(0, 0, e - s), w);
     }
@@ -632,12 +650,7 @@ std::vector<torch::Tensor> cconv_backward(torch::Tensor gout, torch::Tensor f, t
     gimp = torch::zeros({m}, f.options());
   }
   AT_DISPATCH_FLOATING_TYPES(f.scalar_type(), "cconv_backward", [&] {
-    const scalar_t* fp = f.data_ptr<scalar_t>();
-    const int32_t* cp = cell.data_ptr<int32_t>();
-    const scalar_t* ap = frac.data_ptr<scalar_t>();
-    const scalar_t* ip = imp.data_ptr<scalar_t>();
-    const int64_t* jp = j.data_ptr<int64_t>();
-    const int64_t* sp = splits.data_ptr<int64_t>();
+    const Pairs<scalar_t> P(f, cell, frac, imp, j, splits);
     const scalar_t* gop = gout.data_ptr<scalar_t>();
     scalar_t* gfp = need_geo ? gfrac.data_ptr<scalar_t>() : nullptr;
     scalar_t* gip = need_geo ? gimp.data_ptr<scalar_t>() : nullptr;
@@ -656,13 +669,10 @@ _Pragma("omp parallel")
 _Pragma("omp for schedule(static)")
         for (int64_t q = 0; q < n_out; ++q) {
           const scalar_t* go = gop + q * c_out;
-          Corners<scalar_t> c;
-          for (int64_t p = sp[q]; p < sp[q + 1]; ++p) {
-            if (ip[p] == scalar_t(0)) continue;
-            corners(g, cp[p], ap + 3 * p, ip[p], c);
+          P.each(g, q, [&](int64_t p, const Corners<scalar_t>& c) {
             scalar_t gwk[8];
             for (int kk = 0; kk < 8; ++kk) {
-              const int64_t off = (jp[p] * k3 + c.cell[kk]) * c_out;
+              const int64_t off = (P.j[p] * k3 + c.cell[kk]) * c_out;
               if (need_geo) {
                 scalar_t acc = 0;
                 for (int64_t ch = 0; ch < c_out; ++ch) acc += go[ch] * hp[off + ch];
@@ -673,8 +683,8 @@ _Pragma("omp for schedule(static)")
                 for (int64_t ch = 0; ch < c_out; ++ch) mine[off + ch] += wk * go[ch];
               }
             }
-            if (need_geo) corner_grads(c, gwk, ip[p], gfp + 3 * p, gip + p);
-          }
+            if (need_geo) corner_grads(c, gwk, P.imp[p], gfp + 3 * p, gip + p);
+          });
         }
       }
       if (need_dh) {
@@ -703,7 +713,7 @@ _Pragma("omp for schedule(static)")
       auto dgb = dG.narrow(0, 0, e - s);
       torch::mm_out(dgb, go_blk, wt);
       if (need_w) {
-        scatter_block(g, fp, c_in, cp, ap, ip, jp, sp, s, e, G.data_ptr<scalar_t>());
+        scatter_block(g, P, s, e, G.data_ptr<scalar_t>());
         gw.addmm_(G.narrow(0, 0, e - s).t(), go_blk);
       }
       if (!(need_f || need_geo)) continue;
@@ -716,15 +726,12 @@ _Pragma("omp parallel")
 _Pragma("omp for schedule(static)")
         for (int64_t q = s; q < e; ++q) {
           const scalar_t* dq = dgp + (q - s) * row;
-          Corners<scalar_t> c;
-          for (int64_t p = sp[q]; p < sp[q + 1]; ++p) {
-            if (ip[p] == scalar_t(0)) continue;
-            corners(g, cp[p], ap + 3 * p, ip[p], c);
-            scalar_t* gj = need_f ? mine + jp[p] * c_in : nullptr;
+          P.each(g, q, [&](int64_t p, const Corners<scalar_t>& c) {
+            scalar_t* gj = need_f ? mine + P.j[p] * c_in : nullptr;
             scalar_t gwk[8];
-            corner_backward(c, fp + jp[p] * c_in, c_in, dq, need_geo ? gwk : nullptr, gj);
-            if (need_geo) corner_grads(c, gwk, ip[p], gfp + 3 * p, gip + p);
-          }
+            corner_backward(c, P.f + P.j[p] * c_in, c_in, dq, need_geo ? gwk : nullptr, gj);
+            if (need_geo) corner_grads(c, gwk, P.imp[p], gfp + 3 * p, gip + p);
+          });
         }
       }
     }

@@ -32,7 +32,7 @@ import torch
 from torch import nn
 
 from liphys.errors import ConfigError
-from liphys.ops.neighbors import Neighbors, radius_search
+from liphys.ops.neighbors import Neighbors, radius_search, row_splits
 
 _EPS2 = 1e-12
 
@@ -79,12 +79,6 @@ _MAPPINGS = {
     "ball_to_cube_volume_preserving": ball_to_cube_volume_preserving,
     "ball_to_cube_radial": ball_to_cube_radial,
 }
-
-
-def _splits(sorted_index: torch.Tensor, n: int) -> torch.Tensor:
-    out = torch.zeros(n + 1, dtype=torch.long, device=sorted_index.device)
-    out[1:] = torch.cumsum(torch.bincount(sorted_index, minlength=n), 0)
-    return out
 
 
 def window_poly6(r2: torch.Tensor) -> torch.Tensor:
@@ -187,7 +181,7 @@ class ContinuousConv(nn.Module):
             inp_importance=torch.zeros(0),
             neighbors_index=j.to(torch.int32),
             neighbors_importance=imp,
-            neighbors_row_splits=_splits(q, n_out),
+            neighbors_row_splits=row_splits(q, n_out),
             align_corners=True,
             coordinate_mapping=self.mapping,
             normalize=self.normalize,
@@ -307,7 +301,7 @@ class ContinuousConv(nn.Module):
         # Without autograd, blocks of queries keep the per-pair temporaries bounded.
         q, j = nb.query_index, nb.point_index
         out = features.new_empty(n_out, self.weight.shape[4])
-        for s, e, a, b in _blocks(_splits(q, n_out), self.inference_block_pairs):
+        for s, e, a, b in _blocks(row_splits(q, n_out), self.inference_block_pairs):
             qb, jb, rel = self._relative(inp_positions, out_positions, q[a:b], j[a:b])
             out[s:e] = self._contract(features, self._pair_geometry(qb - s, jb, rel, e - s))
         return out
@@ -421,7 +415,7 @@ class PairGeometry:
 
     def splits(self) -> torch.Tensor:
         if self._splits is None:
-            self._splits = _splits(self.q, self.n_out)
+            self._splits = row_splits(self.q, self.n_out)
         return self._splits
 
     def block(self, s: int, e: int, a: int, b: int) -> PairGeometry:

@@ -51,13 +51,17 @@ def _check(queries: torch.Tensor, points: torch.Tensor, radius: float) -> None:
         raise ConfigError(f"radius must be positive, got {radius}")
 
 
+def row_splits(sorted_index: torch.Tensor, n: int) -> torch.Tensor:
+    """CSR row splits ``[n + 1]`` of an index sorted ascending (values in [0, n))."""
+    out = torch.zeros(n + 1, dtype=torch.long, device=sorted_index.device)
+    out[1:] = torch.cumsum(torch.bincount(sorted_index, minlength=n), 0)
+    return out
+
+
 def _finish(qi: torch.Tensor, pj: torch.Tensor, n_q: int, n_p: int) -> Neighbors:
     order = torch.argsort(qi * max(n_p, 1) + pj)
     qi, pj = qi[order], pj[order]
-    counts = torch.bincount(qi, minlength=n_q)
-    splits = torch.zeros(n_q + 1, dtype=torch.long, device=qi.device)
-    splits[1:] = torch.cumsum(counts, 0)
-    return Neighbors(qi, pj, splits)
+    return Neighbors(qi, pj, row_splits(qi, n_q))
 
 
 def _empty(n_q: int, device) -> Neighbors:
@@ -96,9 +100,7 @@ def refine(
     d = queries.detach()[q] - points.detach().to(queries.dtype)[j]
     keep = (d * d).sum(1) <= float(radius) ** 2
     q, j = q[keep], j[keep]
-    splits = torch.zeros(n_q + 1, dtype=torch.long, device=q.device)
-    splits[1:] = torch.cumsum(torch.bincount(q, minlength=n_q), 0)
-    return Neighbors(q, j, splits)
+    return Neighbors(q, j, row_splits(q, n_q))
 
 
 @torch.no_grad()
