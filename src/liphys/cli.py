@@ -467,6 +467,63 @@ def _show_video(args) -> int:
     return 0
 
 
+def _learn(args) -> int:
+    from liphys.stages.learn import learn
+
+    fluid = learn(
+        args.video,
+        args.simulator,
+        args.renderer,
+        args.out,
+        preset=args.preset,
+        container=args.container,
+        frames=args.frames,
+        gradients=args.gradients,
+        recompute=args.recompute,
+        seed=args.seed,
+        progress=not args.quiet,
+    )
+    b, c = fluid["stage_b"], fluid["stage_c"]
+    print(
+        f"wrote {args.out}: {fluid['n_particles']} particles; Stage B photometric "
+        f"{b['photometric_before']:.5f} -> {b['photometric_after']:.5f}, Stage C "
+        f"photometric {c['photometric_before']:.5f} -> {c['photometric_after']:.5f}, KL "
+        f"{c['kl_before']:.4f} -> {c['kl_after']:.4f}; simulate it with liphys simulate "
+        f"{args.out} --body bunny --out OUT.h5"
+    )
+    return 0
+
+
+def _simulate(args) -> int:
+    from liphys.transfer import simulate
+
+    out = simulate(
+        args.model,
+        args.out,
+        body=args.body,
+        container=args.container,
+        frames=args.frames,
+        scene=args.scene,
+        scene_name=args.scene_name,
+        given=args.given,
+        seed=args.seed,
+        scale=args.scale,
+        viscosity=args.viscosity,
+        density=args.density,
+        sample=not args.latent_means,
+        progress=not args.quiet,
+    )
+    print(f"wrote {out}; look at it with liphys show {out} --out PICTURE.png (or .gif)")
+    if args.video is not None:
+        from liphys.render.video import generate_video
+
+        preset = _visual_preset(args)
+        generate_video(out, args.video, preset, split="rollout", workers=args.workers,
+                       seed=args.seed, progress=not args.quiet)  # fmt: skip
+        print(f"wrote {args.video}: the simulation rendered by the ground-truth renderer")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="liphys", description=__doc__)
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -737,6 +794,54 @@ def build_parser() -> argparse.ArgumentParser:
     )
     cc.set_defaults(func=_convert_checkpoint)
 
+    le = sub.add_parser(
+        "learn",
+        help="learn a fluid from its multi-view video: initial state, renderer warm-up, "
+        "Stage B, Stage C (resumable)",
+    )
+    le.add_argument("video", type=Path, help="video folder (transforms.json and images)")
+    le.add_argument(
+        "--simulator", required=True, help="probabilistic Stage A model: run, checkpoint or name"
+    )
+    le.add_argument("--renderer", required=True, help="pretrained renderer run folder")
+    le.add_argument("--out", type=Path, required=True, help="the fluid folder (created)")
+    le.add_argument("--container", default=None, help="box | pillar (default: scene.json's)")
+    le.add_argument("--preset", default="small", help="tiny | small | paper (default: small)")
+    le.add_argument("--frames", type=int, default=None, help="video frames to observe (preset: 50)")
+    le.add_argument(
+        "--gradients", choices=("full", "detached"), default=None,
+        help="Stage B: through the whole rollout (default) or one step (Algorithm 1)",
+    )  # fmt: skip
+    le.add_argument(
+        "--recompute", action=argparse.BooleanOptionalAction, default=None,
+        help="Stage B: recompute each step in the backward pass (less memory)",
+    )  # fmt: skip
+    le.add_argument("--seed", type=int, default=0)
+    le.add_argument("--quiet", action="store_true")
+    le.set_defaults(func=_learn)
+
+    si = sub.add_parser(
+        "simulate", help="simulate a fluid (learned, trained or shipped) in a new scene"
+    )
+    si.add_argument("model", help="learned fluid folder, Stage A run, checkpoint or shipped name")
+    si.add_argument("--body", default=None, help="bunny | sphere | dambreak | cuboid")
+    si.add_argument("--container", default="box", help="box | pillar (default box)")
+    si.add_argument("--scene", default=None, help="a particle file: start from its true frames")
+    si.add_argument("--scene-name", default=None, help="which scene of --scene (default: first)")
+    si.add_argument("--given", type=int, default=1, help="true frames given with --scene")
+    si.add_argument("--frames", type=int, default=60, help="frames in all (default 60)")
+    si.add_argument("--out", type=Path, required=True, help="output particle file (.h5)")
+    si.add_argument("--scale", type=float, default=None, help="body scale (default random)")
+    si.add_argument("--viscosity", type=float, default=float("nan"), help="for a Sys-ID model")
+    si.add_argument("--density", type=float, default=float("nan"), help="for a Sys-ID model")
+    si.add_argument("--latent-means", action="store_true", help="the prior's means, no sampling")
+    si.add_argument("--video", type=Path, default=None, help="also render it into this folder")
+    si.add_argument("--preset", default="small", help="the video's size (with --video)")
+    si.add_argument("--workers", type=int, default=2, help="render processes (with --video)")
+    si.add_argument("--seed", type=int, default=0)
+    si.add_argument("--quiet", action="store_true")
+    si.set_defaults(func=_simulate)
+
     mo = sub.add_parser("models", help="the shipped pretrained simulators, usable by name")
     mo.set_defaults(func=_models)
 
@@ -774,7 +879,7 @@ def _output_folder(args) -> Path | None:
         return args.out or _initial_out(args.video)
     if args.cmd == "evaluate" and args.what == "particles":
         return args.out
-    if args.cmd == "demo":
+    if args.cmd in ("demo", "learn"):
         return args.out
     return None
 

@@ -112,6 +112,14 @@ def _scatter(ax, rec: SceneRecord, k: int) -> None:
     ax.set_axis_off()
 
 
+def _properties(body: dict) -> str:
+    """``ρ=… ν=…`` of one body, or what is not known (a learned fluid's)."""
+    rho, nu = body.get("density", float("nan")), body.get("viscosity", float("nan"))
+    if not (np.isfinite(rho) and np.isfinite(nu)):
+        return "properties hidden"
+    return f"ρ={rho:.0f} ν={nu:.3f}"
+
+
 def show_picture(records: list[SceneRecord], out: Path, n_cols: int = 5) -> Path:
     """A grid: one row per scene, ``n_cols`` frames evenly spread over its duration."""
     import matplotlib
@@ -127,10 +135,10 @@ def show_picture(records: list[SceneRecord], out: Path, n_cols: int = 5) -> Path
             _scatter(ax, rec, int(k))
             title = f"t = {rec.frame_times[k]:.2f} s"
             if j == 0:
-                info = rec.attrs["bodies"]
+                info = rec.attrs.get("bodies") or []
                 info = json.loads(info) if isinstance(info, str) else info
-                bodies = "+".join(b["body"] for b in info)
-                props = ", ".join(f"ρ={b['density']:.0f} ν={b['viscosity']:.3f}" for b in info)
+                bodies = "+".join(str(b.get("body", "?")) for b in info) or "fluid"
+                props = ", ".join(_properties(b) for b in info)
                 title = f"{rec.name}: {bodies} ({rec.n_particles} p)\n{props}\n{title}"
             ax.set_title(title, fontsize=7)
     return _save(fig, out)

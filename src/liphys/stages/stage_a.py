@@ -527,8 +527,9 @@ def resume(run, iterations: int | None = None, progress: bool = True) -> Path:
 
 
 def load_simulator(path, device="cpu") -> tuple[Simulator, dict]:
-    """A trained simulator from a run folder (its newest checkpoint), a checkpoint file or
-    the name of a shipped model (``liphys models``), with the checkpoint's metadata."""
+    """A trained simulator from a run folder (its newest checkpoint), a checkpoint file, a
+    fluid learned from a video (``liphys learn``'s folder) or the name of a shipped model
+    (``liphys models``), with the checkpoint's metadata."""
     from liphys import pretrained
 
     if not Path(path).exists():
@@ -536,6 +537,13 @@ def load_simulator(path, device="cpu") -> tuple[Simulator, dict]:
             return pretrained.load_shipped(str(path), device)
         if not Path(path).suffix and len(Path(path).parts) == 1:
             pretrained.get_shipped(str(path))  # raises: names the shipped models
+    if (Path(path) / "fluid.json").is_file():  # a fluid learned from a video (liphys learn)
+        path = Path(path) / "simulator.pt"
+        if not path.is_file():
+            raise DatasetError(
+                f"{path.parent}: the learning run has not finished (no simulator.pt); run "
+                "the same liphys learn command again to finish it"
+            )
     file = resolve_checkpoint(path)
     ck = load_checkpoint(file, kind="simulator")
 

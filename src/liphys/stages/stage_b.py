@@ -1,58 +1,69 @@
-"""Stage B: visual posterior inference (Section 4.2, Algorithm 1), first slice.
-
-Experimental: the pieces run end to end, but on a synthetic check (a video drawn by the
-frozen renderer from a rollout with every latent at z* = 1.5) the photometric error on
-the posterior means is lowest at z* while Adam on the per-particle ``μ`` does not get
-there: at ``μ = 0`` the per-particle gradients point either way (half of them each
-sign). No command uses this module yet (issue 11).
+"""Stage B: visual posterior inference (Section 4.2, Algorithm 1).
 
 The simulator ``T_θ`` (a trained probabilistic Stage A model) and the renderer ``R_φ``
-(PhysNeRF) are frozen. Each particle of the estimated first frame gets a trainable
-Gaussian ``q(z_i) = N(μ_i, σ_i)`` over the latent space; a rollout draws ``z_i`` from it
-at every step and moves the particles with the transition alone, ``x_t = T_θ(x_{t-1},
-z)``; the photometric error of the rendered frames against the video's images, over
-rays of all training frames, is minimised over ``μ, σ`` with Adam.
+(PhysNeRF, warmed up on the video's first frame) are frozen. Each particle of the
+estimated first frame gets a trainable Gaussian ``q(z_i) = N(μ_i, σ_i)`` over the latent
+space; a rollout draws ``z_i`` from it at every step and moves the particles with the
+transition alone, ``x_t = T_θ(x_{t-1}, z)``; the photometric error of the rendered frames
+against the video's images, over rays of all observed frames, is minimised over ``μ, σ``
+with Adam under a cosine schedule.
 
 Gradients reach ``μ, σ`` through the rollout in one of two ways:
 
 - ``"full"``: backpropagation through time, through every step's positions (CConv gives
-  position gradients);
+  position gradients). With ``recompute`` each step's activations are dropped after the
+  forward pass and recomputed in the backward one (``torch.utils.checkpoint``), so
+  memory grows with the rollout's states, not with the network's activations.
 - ``"detached"``: Algorithm 1's update, each step's input state detached, so the error of
   frame ``t`` reaches only the latent drawn at step ``t``.
+
+A run folder holds ``config.json``, ``log.csv``, ``checkpoints/`` and, when done,
+``metrics.json``; the same call again resumes from the newest checkpoint with the same
+result as an uninterrupted run (the rays and latent draws come from saved generators).
 """
 
 from __future__ import annotations
 
+import csv
 import math
-from dataclasses import dataclass
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
 from torch import nn
 
+from liphys.data.files import write_json_atomic
 from liphys.data.video import VideoFolder
 from liphys.errors import ConfigError
 from liphys.models import SceneBatch, Simulator
+from liphys.stages.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
 
 GRADIENTS = ("full", "detached")
+KEEP_CHECKPOINTS = 2
 
 
 @dataclass(frozen=True)
 class StageBConfig:
-    """Sizes of visual posterior inference (Appendix D.2: Adam at 1e-4, cosine)."""
+    """Sizes of visual posterior inference (Appendix D.2: Adam at 1e-4, cosine, 100k)."""
 
     iterations: int = 200
     lr: float = 1e-4
     rays_per_frame: int = 512
     gradients: str = "full"
+    recompute: bool = False
     init_std: float = 1.0
     seed: int = 0
+    checkpoint_every: int = 50
 
     def __post_init__(self):
         if self.gradients not in GRADIENTS:
             raise ConfigError(f"gradients must be one of {GRADIENTS}, got {self.gradients!r}")
         if self.iterations < 1 or self.rays_per_frame < 1 or not self.lr > 0:
             raise ConfigError("Stage B needs iterations, rays per frame and lr above zero")
+        if self.checkpoint_every < 1 or not self.init_std > 0:
+            raise ConfigError("checkpoint_every and init_std must be positive")
 
 
 class VisualPosterior(nn.Module):
@@ -75,13 +86,36 @@ class VisualPosterior(nn.Module):
         return self.mu + self.std * eps
 
 
+def check_simulator(sim: Simulator, video: VideoFolder, stage: str) -> None:
+    """Refuse a simulator Stage B or C cannot use with this video, saying why."""
+    if not getattr(sim, "probabilistic", False) or getattr(sim, "global_latent", False):
+        need = "a latent to infer" if stage == "B" else "a prior learner to adapt"
+        raise ConfigError(
+            f"Stage {stage} needs a probabilistic simulator with per-particle latents "
+            f"({need}), got a {sim.config.kind!r} model; train one with liphys train "
+            "simulator --model probabilistic, or use the shipped small-probabilistic"
+        )
+    fps_dt = 1.0 / video.fps
+    if abs(fps_dt - sim.config.dt) > 1e-6 * sim.config.dt:
+        raise ConfigError(
+            f"the video runs at {video.fps:g} frames/s, the simulator steps "
+            f"{sim.config.dt:g} s; they must agree"
+        )
+    if not sim.config.fits_radius(video.radius):
+        raise ConfigError(
+            f"the video's particle radius is {video.radius:g} m, the simulator's "
+            f"{sim.config.particle_radius:g} m; use a simulator trained at the video's "
+            "radius (liphys models lists the shipped ones and their radii)"
+        )
+
+
 def video_batch(video: VideoFolder, n: int, sim: Simulator, device="cpu") -> SceneBatch:
     """The one-scene batch of a video's container (named in its ``scene.json``), with the
     container's boundary particles at the simulator's particle radius."""
     from liphys.scenes import make_container
 
     name = video.scene.get("container")
-    if not isinstance(name, str):
+    if not isinstance(name, str) or not name:
         raise ConfigError(
             f"{video.path / 'scene.json'} names no container; Stage B simulates the fluid in "
             "its container"
@@ -96,6 +130,18 @@ def video_batch(video: VideoFolder, n: int, sim: Simulator, device="cpu") -> Sce
     return SceneBatch.from_samples([item], sim.config.radius, device)
 
 
+def _step(sim: Simulator, batch: SceneBatch, p, v, z, recompute: bool):
+    def f(p, v, z):
+        q, w, _ = sim.transition(p, v, z, batch, sim.gravity)
+        return q, w
+
+    if recompute and torch.is_grad_enabled():
+        from torch.utils.checkpoint import checkpoint
+
+        return checkpoint(f, p, v, z, use_reentrant=False)
+    return f(p, v, z)
+
+
 def rollout_with_posterior(
     sim: Simulator,
     batch: SceneBatch,
@@ -106,6 +152,7 @@ def rollout_with_posterior(
     gradients: str = "full",
     generator: torch.Generator | None = None,
     sample: bool = True,
+    recompute: bool = False,
 ) -> list[torch.Tensor]:
     """Positions ``x_1 .. x_steps [N, 3]`` of the transition driven by latents drawn
     from ``posterior`` at every step (see the module docstring for ``gradients``)."""
@@ -115,34 +162,92 @@ def rollout_with_posterior(
         if gradients == "detached":
             p, v = p.detach(), v.detach()
         z = posterior.draw(generator, sample)
-        p, v, _ = sim.transition(p, v, z, batch, sim.gravity)
+        p, v = _step(sim, batch, p, v, z, recompute)
         out.append(p)
     return out
 
 
-class StageB:
-    """Fit a visual posterior to a video through the frozen simulator and renderer."""
+class Photometric:
+    """The photometric error of particle states against the video's frames."""
 
-    def __init__(self, sim, renderer, video, x0, config: StageBConfig, frames=None):
+    def __init__(self, renderer, video: VideoFolder, frames: list[int]):
         from liphys.stages.renderer import FrameRays
 
-        if not getattr(sim, "probabilistic", False) or getattr(sim, "global_latent", False):
-            raise ConfigError(
-                f"Stage B needs a probabilistic simulator with per-particle latents, got a "
-                f"{sim.config.kind!r} model"
+        self.renderer, self.frames = renderer, frames
+        self.rays = {t: FrameRays(video, t, "cpu") for t in frames}
+        self.background = torch.from_numpy(video.background)
+
+    def sample(self, n: int, gen: torch.Generator) -> dict:
+        return {t: self.rays[t].sample(n, gen) for t in self.frames}
+
+    def __call__(self, positions: list[torch.Tensor], flats: dict) -> torch.Tensor:
+        """Mean squared colour error over the given rays of every frame; ``positions[t-1]``
+        is frame ``t``."""
+        terms = []
+        for t in self.frames:
+            o, d, near, far, hit, target = self.rays[t].rays(flats[t])
+            sel = torch.nonzero(hit).squeeze(1)
+            out = self.renderer(
+                o[sel], d[sel], near[sel], far[sel], positions[t - 1], self.background
             )
+            terms.append(torch.mean((out["rgb"] - target[sel]) ** 2))
+        return torch.stack(terms).mean()
+
+
+def observed_frames(video: VideoFolder, frames: int | None) -> list[int]:
+    """Frames ``1 .. frames-1`` of the video (frame 0 is the initial state)."""
+    n = video.n_frames if frames is None else int(frames)
+    if n < 2:
+        raise ConfigError(f"inference needs at least 2 frames of the video, got {n}")
+    if n > video.n_frames:
+        raise ConfigError(
+            f"{video.path} has {video.n_frames} frames, fewer than the {n} asked for; "
+            "pass fewer (--frames) or render a longer video"
+        )
+    return list(range(1, n))
+
+
+class _Logged:
+    """A CSV log that survives a kill: rows are flushed, the header written once."""
+
+    def __init__(self, path: Path, fields: tuple[str, ...], step: int):
+        self.path, self.fields = path, fields
+        rows = []
+        if path.is_file():
+            with open(path, newline="") as fh:
+                rows = [r for r in csv.DictReader(fh) if int(r["step"]) <= step]
+        tmp = path.with_suffix(".tmp")
+        with open(tmp, "w", newline="") as fh:
+            w = csv.DictWriter(fh, fields)
+            w.writeheader()
+            w.writerows(rows)
+        tmp.replace(path)
+        self.fh = open(path, "a", newline="")  # noqa: SIM115 - closed in close()
+        self.w = csv.DictWriter(self.fh, fields)
+
+    def row(self, **kw) -> None:
+        self.w.writerow(kw)
+        self.fh.flush()
+
+    def close(self) -> None:
+        self.fh.close()
+
+
+class VisualFit:
+    """What Stages B and C share: frozen models, a photometric error over the observed
+    frames, Adam under a cosine schedule, checkpoints, a log and resumption.
+
+    A subclass names its ``KIND`` and ``LOG_FIELDS``, the module it trains
+    (``self.trained``), and implements ``train_step() -> dict`` (the logged values)
+    and ``evaluate() -> dict`` (fixed rays, no sampling)."""
+
+    KIND = ""
+    LOG_FIELDS: tuple[str, ...] = ()
+    DESC = ""
+
+    def _setup(self, sim, renderer, video, x0, config, frames, run, stage: str):
         self.video = video if isinstance(video, VideoFolder) else VideoFolder(video)
-        fps_dt = 1.0 / self.video.fps
-        if abs(fps_dt - sim.config.dt) > 1e-6 * sim.config.dt:
-            raise ConfigError(
-                f"the video runs at {self.video.fps:g} frames/s, the simulator steps "
-                f"{sim.config.dt:g} s; they must agree"
-            )
-        if not sim.config.fits_radius(self.video.radius):
-            raise ConfigError(
-                f"the video's particle radius is {self.video.radius:g} m, the simulator's "
-                f"{sim.config.particle_radius:g} m"
-            )
+        check_simulator(sim, self.video, stage)
         self.frames = list(range(1, self.video.n_frames)) if frames is None else list(frames)
         if not self.frames or min(self.frames) < 1 or max(self.frames) >= self.video.n_frames:
             raise ConfigError(
@@ -155,63 +260,153 @@ class StageB:
         self.x0 = torch.as_tensor(np.asarray(x0), dtype=torch.float32)
         self.v0 = torch.zeros_like(self.x0)
         self.batch = video_batch(self.video, len(self.x0), sim)
-        self.posterior = VisualPosterior(len(self.x0), sim.config.latent_dim, config.init_std)
-        self.opt = torch.optim.Adam(self.posterior.parameters(), lr=config.lr)
-        self.sched = torch.optim.lr_scheduler.CosineAnnealingLR(self.opt, config.iterations)
         self.gen = torch.Generator().manual_seed(config.seed)
-        self.rays = {t: FrameRays(self.video, t, "cpu") for t in self.frames}
-        self.background = torch.from_numpy(self.video.background)
+        self.photometric = Photometric(self.renderer, self.video, self.frames)
         self.step = 0
+        self.before: dict | None = None
+        self.run = None if run is None else Path(run)
 
-    def photometric(self, positions: list[torch.Tensor], flats: dict) -> torch.Tensor:
-        """Mean squared colour error over the given rays of every training frame."""
-        terms = []
-        for t in self.frames:
-            o, d, near, far, hit, target = self.rays[t].rays(flats[t])
-            sel = torch.nonzero(hit).squeeze(1)
-            out = self.renderer(
-                o[sel], d[sel], near[sel], far[sel], positions[t - 1], self.background
-            )
-            terms.append(torch.mean((out["rgb"] - target[sel]) ** 2))
-        return torch.stack(terms).mean()
+    def _optimiser(self, params) -> None:
+        self.opt = torch.optim.Adam(params, lr=self.config.lr)
+        self.sched = torch.optim.lr_scheduler.CosineAnnealingLR(self.opt, self.config.iterations)
 
-    def train_step(self) -> float:
-        flats = {t: self.rays[t].sample(self.config.rays_per_frame, self.gen) for t in self.frames}
-        pos = rollout_with_posterior(
-            self.sim,
-            self.batch,
-            self.x0,
-            self.v0,
-            self.posterior,
-            max(self.frames),
-            self.config.gradients,
-            self.gen,
-        )
-        loss = self.photometric(pos, flats)
+    # -- state ------------------------------------------------------------------
+    def state(self) -> dict:
+        return {
+            "kind": self.KIND,
+            "step": self.step,
+            "config": asdict(self.config),
+            "frames": self.frames,
+            "trained": self.trained.state_dict(),
+            "optimizer": self.opt.state_dict(),
+            "scheduler": self.sched.state_dict(),
+            "rng": self.gen.get_state(),
+            "before": self.before,
+        }
+
+    def load_state(self, ck: dict) -> None:
+        mine = self.trained.state_dict()
+        for k, v in ck["trained"].items():
+            if k not in mine or tuple(v.shape) != tuple(mine[k].shape):
+                raise ConfigError(
+                    f"the checkpoint's {k} does not fit this run (another first frame or "
+                    "model); start a new run folder"
+                )
+        self.trained.load_state_dict(ck["trained"])
+        self.opt.load_state_dict(ck["optimizer"])
+        self.sched.load_state_dict(ck["scheduler"])
+        self.gen.set_state(ck["rng"])
+        self.step = int(ck["step"])
+        self.before = ck.get("before")
+
+    def save(self) -> Path:
+        from liphys.stages.checkpoint import checkpoints
+
+        path = save_checkpoint(self.run / "checkpoints" / f"step_{self.step:07d}.pt", self.state())
+        for old in checkpoints(self.run)[:-KEEP_CHECKPOINTS]:
+            old.unlink()
+        return path
+
+    def extra_metrics(self) -> dict:
+        return {}
+
+    def fit(self, progress: bool = False) -> dict:
+        """Run (or resume, when ``run`` holds checkpoints) to the configured iterations;
+        the metrics: ``<name>_before`` and ``<name>_after`` of ``evaluate``."""
+        import json
+
+        from liphys.progress import tqdm
+
+        cfg = self.config
+        if self.run is not None:
+            self.run.mkdir(parents=True, exist_ok=True)
+            last = latest_checkpoint(self.run)
+            if last is not None:
+                self.load_state(load_checkpoint(last, kind=self.KIND))
+            done = self.run / "metrics.json"
+            if done.is_file() and self.step >= cfg.iterations:
+                return json.loads(done.read_text())
+            log = _Logged(self.run / "log.csv", self.LOG_FIELDS, self.step)
+        if self.before is None:
+            self.before = self.evaluate()
+        rows = []
+        bar = tqdm(total=cfg.iterations, initial=self.step, desc=self.DESC, disable=not progress)
+        try:
+            while self.step < cfg.iterations:
+                t0 = time.perf_counter()
+                lr = self.opt.param_groups[0]["lr"]
+                row = self.train_step()
+                self.sched.step()
+                self.step += 1
+                rows.append(row)
+                bar.update(1)
+                if self.run is not None:
+                    vals = {k: f"{v:.6g}" for k, v in row.items()}
+                    log.row(step=self.step, lr=f"{lr:.6g}", **vals,
+                            seconds=f"{time.perf_counter() - t0:.4f}")  # fmt: skip
+                    if self.step % cfg.checkpoint_every == 0 or self.step == cfg.iterations:
+                        self.save()
+        finally:
+            bar.close()
+            if self.run is not None:
+                log.close()
+        after = self.evaluate()
+        metrics = {f"{k}_before": v for k, v in self.before.items()}
+        metrics.update({f"{k}_after": v for k, v in after.items()})
+        metrics.update(iterations=self.step, **self.extra_metrics())
+        if self.run is None:
+            return {**metrics, "rows": rows}
+        write_json_atomic(self.run / "metrics.json", metrics)
+        return metrics
+
+
+class StageB(VisualFit):
+    """Fit a visual posterior to a video through the frozen simulator and renderer."""
+
+    KIND = "visual_posterior"
+    LOG_FIELDS = ("step", "photometric", "lr", "seconds")
+    DESC = "stage B"
+
+    def __init__(self, sim, renderer, video, x0, config: StageBConfig, frames=None, run=None):
+        self._setup(sim, renderer, video, x0, config, frames, run, "B")
+        self.posterior = VisualPosterior(len(self.x0), sim.config.latent_dim, config.init_std)
+        self.trained = self.posterior
+        self._optimiser(self.posterior.parameters())
+
+    def rollout(self, sample: bool = True) -> list[torch.Tensor]:
+        return rollout_with_posterior(
+            self.sim, self.batch, self.x0, self.v0, self.posterior, max(self.frames),
+            self.config.gradients, self.gen, sample, self.config.recompute,
+        )  # fmt: skip
+
+    def train_step(self) -> dict:
+        flats = self.photometric.sample(self.config.rays_per_frame, self.gen)
+        loss = self.photometric(self.rollout(), flats)
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         self.opt.step()
-        self.sched.step()
-        self.step += 1
-        return loss.item()
+        return {"photometric": loss.item()}
 
     @torch.no_grad()
-    def evaluate(self, rays_per_frame: int = 2048, seed: int = 1) -> float:
+    def evaluate(self, rays_per_frame: int = 2048, seed: int = 1) -> dict:
         """The photometric error of the rollout on the posterior means, on fixed rays."""
         gen = torch.Generator().manual_seed(seed)
-        flats = {t: self.rays[t].sample(rays_per_frame, gen) for t in self.frames}
-        pos = rollout_with_posterior(
-            self.sim, self.batch, self.x0, self.v0, self.posterior, max(self.frames),
-            sample=False,
-        )  # fmt: skip
-        return float(self.photometric(pos, flats))
+        flats = self.photometric.sample(rays_per_frame, gen)
+        return {"photometric": float(self.photometric(self.rollout(sample=False), flats))}
 
-    def fit(self, progress: bool = False) -> dict:
-        from liphys.progress import tqdm
+    def extra_metrics(self) -> dict:
+        return {
+            "latent_mean": self.posterior.mu.detach().mean(0).tolist(),
+            "latent_std": self.posterior.std.detach().mean(0).tolist(),
+        }
 
-        before = self.evaluate()
-        losses = []
-        for _ in tqdm(range(self.config.iterations), desc="stage B", disable=not progress):
-            losses.append(self.train_step())
-        return {"photometric_before": before, "photometric_after": self.evaluate(),
-                "losses": losses}  # fmt: skip
+
+def load_posterior(run) -> tuple[torch.Tensor, torch.Tensor]:
+    """``μ, σ [N, latent_dim]`` of a finished (or the newest checkpoint of a) Stage B run."""
+    last = latest_checkpoint(Path(run))
+    if last is None:
+        raise ConfigError(f"{run}: no Stage B checkpoint; run Stage B first")
+    ck = load_checkpoint(last, kind="visual_posterior")
+    post = VisualPosterior(*ck["trained"]["mu"].shape)
+    post.load_state_dict(ck["trained"])
+    return post.mu.detach().clone(), post.std.detach().clone()

@@ -1,0 +1,244 @@
+"""``liphys learn``: from a multi-view video of an unknown fluid to a simulator of it.
+
+Algorithm 1 end to end, one resumable stage after another, each in its own folder of
+``FLUID/``:
+
+1. ``initial/``: the first frame's particles, estimated from the images;
+2. ``renderer/``: the renderer fine-tuned on the first frame and those particles;
+3. ``stage_b/``: the visual posterior ``q(ẑ)`` through the frozen simulator and renderer;
+4. ``stage_c/``: the prior learner adapted to it;
+5. ``simulator.pt`` (the adapted simulator, a Stage A checkpoint that every command
+   taking a simulator reads, ``liphys simulate FLUID`` among them) and ``fluid.json``
+   (what was learned, each stage's figures, where everything came from).
+
+Each stage is skipped when its result is already there, and resumes from its newest
+checkpoint when it was interrupted, so running the same command again after a kill
+goes on where it stopped. Another command on the same folder is refused.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+import torch
+
+from liphys.data.files import write_json_atomic
+from liphys.data.video import VideoFolder
+from liphys.errors import ConfigError
+from liphys.stages.stage_b import StageBConfig
+from liphys.stages.stage_c import StageCConfig
+
+FLUID_FORMAT = "liphys.fluid"
+
+
+@dataclass(frozen=True)
+class LearnPreset:
+    """Sizes of Stages B and C, and how many video frames they observe."""
+
+    stage_b: StageBConfig
+    stage_c: StageCConfig
+    frames: int | None
+    """Observed frames (the paper: 50 of 60, the last 10 kept for future prediction)."""
+
+
+# The paper's rate (1e-4) moves a per-particle latent by about 1e-4 an iteration, which
+# needs its 100k iterations; the smaller presets take larger steps.
+LEARN_PRESETS = {
+    "tiny": LearnPreset(
+        StageBConfig(iterations=12, lr=0.2, rays_per_frame=64, checkpoint_every=4),
+        StageCConfig(iterations=6, lr=1e-2, rays_per_frame=64, checkpoint_every=3),
+        frames=None,
+    ),
+    "small": LearnPreset(
+        StageBConfig(iterations=100, lr=2e-2, rays_per_frame=32, checkpoint_every=10),
+        StageCConfig(iterations=60, lr=1e-3, rays_per_frame=32, checkpoint_every=10),
+        frames=50,
+    ),
+    "paper": LearnPreset(
+        StageBConfig(iterations=100_000, lr=1e-4, rays_per_frame=1024, checkpoint_every=1000),
+        StageCConfig(iterations=50_000, lr=1e-4, rays_per_frame=1024, checkpoint_every=1000),
+        frames=50,
+    ),
+}
+
+
+def learn_preset(name: str) -> LearnPreset:
+    try:
+        return LEARN_PRESETS[name]
+    except KeyError:
+        raise ConfigError(f"unknown preset {name!r}; choose {', '.join(LEARN_PRESETS)}") from None
+
+
+def _request(video, simulator, renderer, preset, container, b, c, frames) -> dict:
+    return {
+        "video": str(Path(video).resolve()),
+        "simulator": str(simulator),
+        "renderer": str(renderer),
+        "preset": preset,
+        "container": container,
+        "frames": frames,
+        "stage_b": asdict(b),
+        "stage_c": asdict(c),
+    }
+
+
+def _claim(out: Path, request: dict) -> None:
+    """Write ``request.json``, or refuse a folder that holds another learning run."""
+    from liphys.stages.checkpoint import config_differences
+
+    path = out / "request.json"
+    if path.is_file():
+        saved = json.loads(path.read_text())
+        diff = config_differences(saved, request)
+        if diff:
+            raise ConfigError(
+                f"{out} holds another learning run ({'; '.join(diff[:4])}); use another "
+                "--out, or the same arguments to resume it"
+            )
+        return
+    out.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(path, request)
+
+
+def _video(video, container: str | None, sim) -> VideoFolder:
+    v = VideoFolder(video)
+    if container is not None:
+        from liphys.scenes import make_container
+
+        make_container(container)  # a clear error for an unknown name
+        v.scene["container"] = container
+    elif not v.scene.get("container"):
+        raise ConfigError(f"{v.path}: the video names no container (scene.json); pass --container")
+    return v
+
+
+def learn(
+    video,
+    simulator,
+    renderer,
+    out,
+    preset: str = "small",
+    container: str | None = None,
+    frames: int | None = None,
+    gradients: str | None = None,
+    recompute: bool | None = None,
+    seed: int = 0,
+    progress: bool = True,
+) -> dict:
+    """Run (or resume) every stage; returns ``fluid.json``'s content."""
+    from liphys.presets import get_visual_preset
+    from liphys.stages.initial_state import estimate_initial, write_estimate
+    from liphys.stages.renderer import (
+        load_renderer,
+        make_renderer_config,
+        read_particles,
+        train_renderer,
+    )
+    from liphys.stages.stage_a import load_simulator
+    from liphys.stages.stage_b import StageB, check_simulator, load_posterior, observed_frames
+    from liphys.stages.stage_c import StageC
+
+    out = Path(out)
+    lp = learn_preset(preset)
+    b_cfg = replace(lp.stage_b, seed=seed)
+    if gradients is not None:
+        b_cfg = replace(b_cfg, gradients=gradients)
+    if recompute is not None:
+        b_cfg = replace(b_cfg, recompute=recompute)
+    c_cfg = replace(lp.stage_c, seed=seed)
+    sim, sim_meta = load_simulator(simulator)
+    v = _video(video, container, sim)
+    check_simulator(sim, v, "B")  # before any work: radius, frame rate, a prior learner
+    obs = observed_frames(v, frames if frames is not None else _default_frames(lp, v))
+    request = _request(video, simulator, renderer, preset, container, b_cfg, c_cfg, len(obs) + 1)
+    _claim(out, request)
+    times: dict[str, float] = {}
+
+    # 1. initial state
+    t0 = time.perf_counter()
+    init_dir = out / "initial"
+    if not (init_dir / "estimate.json").is_file():
+        vp = get_visual_preset(preset)
+        est = estimate_initial(v, vp, frame=0, seed=seed, progress=progress)
+        from liphys.render.video import truth_path
+
+        truth = truth_path(video) if truth_path(video).is_file() else None
+        write_estimate(est, v, init_dir, truth=truth)
+    x0 = read_particles(init_dir / "initial.h5")[0]
+    times["initial"] = time.perf_counter() - t0
+
+    # 2. renderer warm-up on the first frame
+    t0 = time.perf_counter()
+    vp = get_visual_preset(preset)
+    r_cfg = make_renderer_config(
+        [video], vp, preset, particles=[init_dir / "initial.h5"], frames=[0], init=renderer,
+        seed=seed, device="cpu",
+    )  # fmt: skip
+    warm = train_renderer(
+        out / "renderer", r_cfg, vp.rays_per_batch, vp.renderer_checkpoint_every, progress
+    )
+    rend = load_renderer(out / "renderer")
+    times["renderer"] = time.perf_counter() - t0
+
+    # 3. Stage B
+    t0 = time.perf_counter()
+    sb = StageB(sim, rend, v, x0, b_cfg, obs, run=out / "stage_b")
+    b_metrics = sb.fit(progress)
+    times["stage_b"] = time.perf_counter() - t0
+
+    # 4. Stage C (from the Stage A prior learner each time it starts afresh)
+    t0 = time.perf_counter()
+    sim_c, _ = load_simulator(simulator)
+    target = load_posterior(out / "stage_b")
+    sc = StageC(sim_c, rend, v, x0, target, c_cfg, obs, run=out / "stage_c")
+    c_metrics = sc.fit(progress)
+    times["stage_c"] = time.perf_counter() - t0
+
+    # 5. the adapted simulator and what was learned
+    write_adapted(out / "simulator.pt", sim_c, simulator, sim_meta)
+    fluid = {
+        "format": FLUID_FORMAT,
+        **request,
+        "particle_radius": sim.config.particle_radius,
+        "n_particles": int(len(x0)),
+        "observed_frames": [obs[0], obs[-1]],
+        "initial": json.loads((init_dir / "estimate.json").read_text()),
+        "renderer": {
+            **{k: warm[k] for k in ("psnr", "psnr_start") if k in warm},
+            "source": str(renderer),
+        },  # fmt: skip
+        "stage_b": b_metrics,
+        "stage_c": c_metrics,
+        "seconds_this_call": {k: round(t, 2) for k, t in times.items()},
+    }
+    write_json_atomic(out / "fluid.json", fluid)
+    return fluid
+
+
+def _default_frames(lp: LearnPreset, v: VideoFolder) -> int:
+    return v.n_frames if lp.frames is None else min(lp.frames, v.n_frames)
+
+
+def write_adapted(path: Path, sim, source, meta: dict) -> Path:
+    """The adapted simulator as a Stage A checkpoint (``load_simulator`` reads it)."""
+    from liphys.stages.checkpoint import save_checkpoint
+
+    return save_checkpoint(
+        path,
+        {
+            "kind": "simulator",
+            "model_kind": sim.config.kind,
+            "model_config": sim.config.to_dict(),
+            "model": {k: v.detach().clone() for k, v in sim.state_dict().items()},
+            "step": int(meta.get("step", 0)),
+            "adapted_from": str(source),
+            "versions": {"torch": str(torch.__version__)},
+        },
+    )
+
+
+def is_fluid_folder(path) -> bool:
+    return (Path(path) / "fluid.json").is_file() and (Path(path) / "simulator.pt").is_file()

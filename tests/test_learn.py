@@ -1,0 +1,210 @@
+"""Stages B and C, ``liphys learn`` and ``liphys simulate`` (issue 11), on tiny sizes."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from liphys.cli import main
+from liphys.data import ParticleFile
+from liphys.data.video import VideoFolder
+from liphys.errors import ConfigError
+from liphys.models import build_simulator
+from liphys.stages.learn import write_adapted
+from test_stage_a import _config
+from test_visual import _cuboid_file
+
+
+def _sim(kind="probabilistic", radius=0.08, seed=0):
+    torch.manual_seed(seed)
+    return build_simulator(_config(kind, radius))
+
+
+@pytest.fixture(scope="module")
+def visual(tmp_path_factory):
+    """A 3-frame tiny Cuboid video, a renderer trained on it and an untrained tiny
+    probabilistic simulator saved as a checkpoint."""
+    d = tmp_path_factory.mktemp("learn")
+    data = _cuboid_file(d / "cuboid.h5")
+    common = ["--preset", "tiny", "--quiet"]
+    argv = ["generate", "video", "--data", str(data), "--out", str(d / "video"), "--workers", "1"]
+    assert main([*argv, *common]) == 0
+    assert main(["train", "renderer", str(d / "video"), "--out", str(d / "renderer"), *common]) == 0
+    write_adapted(d / "sim.pt", _sim(), "untrained", {})
+    write_adapted(d / "cconv.pt", _sim("cconv"), "untrained", {})
+    write_adapted(d / "other_radius.pt", _sim(radius=0.05), "untrained", {})
+    return d
+
+
+def _written(folder):
+    from liphys.procs import LOCK_NAME
+
+    return [p for p in folder.rglob("*") if p.name != LOCK_NAME] if folder.exists() else []
+
+
+def _learn(visual, out, *extra, sim="sim.pt"):
+    argv = ["learn", str(visual / "video"), "--simulator", str(visual / sim)]
+    argv += ["--renderer", str(visual / "renderer"), "--out", str(out), "--preset", "tiny"]
+    return main([*argv, "--quiet", *extra])
+
+
+def test_video_to_learned_fluid_to_a_new_scene(visual, tmp_path):
+    fluid = tmp_path / "fluid"
+    assert _learn(visual, fluid) == 0
+    info = json.loads((fluid / "fluid.json").read_text())
+    b, c = info["stage_b"], info["stage_c"]
+    assert b["photometric_after"] < b["photometric_before"], b  # Stage B fits the video
+    assert c["kl_after"] < 0.75 * c["kl_before"], c  # Stage C moves the prior to q(ẑ)
+    assert info["n_particles"] > 10 and len(b["latent_mean"]) == 8
+    for stage in ("initial", "renderer", "stage_b", "stage_c"):
+        assert (fluid / stage).is_dir()
+    # The same command again finds every stage done and changes nothing.
+    before = (fluid / "simulator.pt").read_bytes()
+    assert _learn(visual, fluid) == 0
+    assert (fluid / "simulator.pt").read_bytes() == before
+    # The learned fluid in a scene it never saw: a Sphere in the pillar box.
+    out = tmp_path / "sphere.h5"
+    argv = ["simulate", str(fluid), "--body", "sphere", "--container", "pillar", "--frames", "8"]
+    assert main([*argv, "--out", str(out), "--quiet"]) == 0
+    with ParticleFile(out) as pf:
+        rec = pf.read(pf.scenes[0])
+    assert rec.positions.shape[0] == 8 and rec.attrs["container"] == "pillar"
+    assert np.isfinite(rec.positions).all()
+    assert not np.allclose(rec.positions[-1], rec.positions[0])
+    assert main(["show", str(out), "--out", str(tmp_path / "s.png")]) == 0
+    # Stage C changed the prior learner and nothing else.
+    from liphys.stages.stage_a import load_simulator
+
+    adapted, _ = load_simulator(fluid)
+    base = _sim()
+    for k, v in adapted.state_dict().items():
+        same = torch.equal(v, base.state_dict()[k])
+        assert same == (not k.startswith(("encoder.", "prior."))), k
+
+
+def test_interrupted_stages_resume_to_the_uninterrupted_result(visual, tmp_path):
+    from liphys.stages import stage_b as sb
+    from liphys.stages.stage_c import StageC
+
+    assert _learn(visual, tmp_path / "a") == 0
+    calls = {"n": 0}
+    orig_b, orig_c = sb.StageB.train_step, StageC.train_step
+
+    def flaky(orig):
+        def step(self):
+            calls["n"] += 1
+            if calls["n"] in (7, 16):  # in Stage B after a checkpoint, then in Stage C
+                raise KeyboardInterrupt
+            return orig(self)
+
+        return step
+
+    sb.StageB.train_step, StageC.train_step = flaky(orig_b), flaky(orig_c)
+    try:
+        assert _learn(visual, tmp_path / "b") == 130
+        assert not (tmp_path / "b" / "stage_c").exists()
+        assert _learn(visual, tmp_path / "b") == 130
+        assert (tmp_path / "b" / "stage_b" / "metrics.json").is_file()
+    finally:
+        sb.StageB.train_step, StageC.train_step = orig_b, orig_c
+    assert _learn(visual, tmp_path / "b") == 0
+    for name in ("stage_b", "stage_c"):
+        a = json.loads((tmp_path / "a" / name / "metrics.json").read_text())
+        b = json.loads((tmp_path / "b" / name / "metrics.json").read_text())
+        assert a == b, name
+    assert (tmp_path / "a" / "simulator.pt").read_bytes() != b""
+    from liphys.stages.stage_a import load_simulator
+
+    ma, _ = load_simulator(tmp_path / "a")
+    mb, _ = load_simulator(tmp_path / "b")
+    for (k, va), vb in zip(ma.state_dict().items(), mb.state_dict().values(), strict=True):
+        assert torch.equal(va, vb), k
+    logs = (tmp_path / "b" / "stage_b" / "log.csv").read_text().splitlines()
+    assert len(logs) == 1 + 12 and logs[0].startswith("step")
+
+
+def test_learn_refuses_what_it_cannot_use_before_any_work(visual, tmp_path):
+    cases = {
+        "cconv": (["--simulator", str(visual / "cconv.pt")], "prior learner|latent"),
+        "radius": (["--simulator", str(visual / "other_radius.pt")], "particle radius is 0.08"),
+        "frames": (["--frames", "9"], "has 3 frames, fewer than the 9"),
+        "container": (["--container", "teapot"], "unknown container"),
+    }
+    for name, (extra, _) in cases.items():
+        out = tmp_path / name
+        sim = extra[1].split("/")[-1] if extra[0] == "--simulator" else "sim.pt"
+        rest = [] if extra[0] == "--simulator" else extra
+        assert _learn(visual, out, *rest, sim=sim) == 2, name
+        assert _written(out) == [], name  # nothing but the folder's lock
+    from liphys.stages.learn import learn
+
+    for extra, pattern in cases.values():
+        kw = {"simulator": visual / "sim.pt"}
+        if extra[0] == "--simulator":
+            kw["simulator"] = extra[1]
+        elif extra[0] == "--frames":
+            kw["frames"] = 9
+        else:
+            kw["container"] = extra[1]
+        with pytest.raises(ConfigError, match=pattern):
+            learn(visual / "video", renderer=visual / "renderer", out=tmp_path / "x",
+                  preset="tiny", progress=False, **kw)  # fmt: skip
+    # A folder that holds another learning run is refused, not overwritten.
+    assert _learn(visual, tmp_path / "f") == 0
+    assert _learn(visual, tmp_path / "f", "--gradients", "detached") == 2
+
+
+def test_stage_b_recompute_gives_the_same_gradients(visual):
+    from liphys.stages.renderer import load_renderer, read_particles
+    from liphys.stages.stage_b import StageB, StageBConfig
+
+    video = VideoFolder(visual / "video")
+    x0 = read_particles(visual / "cuboid.h5")[0]
+    rend = load_renderer(visual / "renderer")
+    grads = {}
+    for mode, recompute in (("full", False), ("full", True), ("detached", False)):
+        cfg = StageBConfig(iterations=1, lr=0.1, rays_per_frame=32, gradients=mode,
+                           recompute=recompute)  # fmt: skip
+        b = StageB(_sim(), rend, video, x0, cfg)
+        with torch.no_grad():
+            b.posterior.mu.normal_(generator=torch.Generator().manual_seed(3))
+        loss = b.photometric(b.rollout(), b.photometric.sample(32, torch.Generator()))
+        loss.backward()
+        grads[mode, recompute] = b.posterior.mu.grad.clone()
+    full, again, detached = grads["full", False], grads["full", True], grads["detached", False]
+    assert full.abs().max() > 0
+    torch.testing.assert_close(again, full, rtol=1e-5, atol=1e-9)
+    assert not torch.allclose(detached, full)  # one step detached: another estimator
+
+
+def test_simulate_from_a_true_scene_and_bad_requests(tiny_particles, tmp_path):
+    sim = _sim(radius=0.08)
+    write_adapted(tmp_path / "sim.pt", sim, "untrained", {})
+    out = tmp_path / "s.h5"
+    argv = ["simulate", str(tmp_path / "sim.pt"), "--scene", str(tiny_particles / "test.h5")]
+    assert main([*argv, "--given", "2", "--frames", "6", "--out", str(out), "--quiet"]) == 0
+    with ParticleFile(tiny_particles / "test.h5") as pf:
+        truth = pf.read(pf.scenes[0])
+    with ParticleFile(out) as pf:
+        rec = pf.read(pf.scenes[0])
+    assert rec.positions.shape == (6, *truth.positions.shape[1:])
+    np.testing.assert_array_equal(rec.positions[:2], truth.positions[:2])
+    assert not np.allclose(rec.positions[2], truth.positions[2], atol=1e-7)
+    bad = {
+        "no scene or body": [],
+        "unknown body": ["--body", "teapot"],
+        "not h5": ["--body", "sphere", "--out", str(tmp_path / "x.txt")],
+        "too few frames": ["--scene", str(tiny_particles / "test.h5"), "--frames", "1"],
+        "no such scene": ["--scene", str(tiny_particles / "test.h5"), "--scene-name", "nope"],
+    }
+    for name, extra in bad.items():
+        if "--out" not in extra:
+            extra = [*extra, "--out", str(tmp_path / f"{name}.h5")]
+        assert main(["simulate", str(tmp_path / "sim.pt"), *extra, "--quiet"]) == 2, name
+        assert not (tmp_path / f"{name}.h5").exists(), name
+    write_adapted(tmp_path / "sysid.pt", _sim("sysid"), "untrained", {})
+    argv = ["simulate", str(tmp_path / "sysid.pt"), "--body", "sphere", "--frames", "4"]
+    assert main([*argv, "--out", str(tmp_path / "y.h5"), "--quiet"]) == 2
+    argv += ["--viscosity", "0.1", "--density", "1000"]
+    assert main([*argv, "--out", str(tmp_path / "y.h5"), "--quiet"]) == 0
