@@ -208,3 +208,39 @@ def test_simulate_from_a_true_scene_and_bad_requests(tiny_particles, tmp_path):
     assert main([*argv, "--out", str(tmp_path / "y.h5"), "--quiet"]) == 2
     argv += ["--viscosity", "0.1", "--density", "1000"]
     assert main([*argv, "--out", str(tmp_path / "y.h5"), "--quiet"]) == 0
+
+
+def test_a_particle_file_made_elsewhere_is_shown_and_simulated(tiny_particles, tmp_path):
+    """No liphys container name, no body list: its own boundary particles are enough."""
+    from liphys.data import write_scene_file
+
+    with ParticleFile(tiny_particles / "test.h5") as pf:
+        rec = pf.read(pf.scenes[0])
+    rec.attrs = {k: rec.attrs[k] for k in ("particle_radius", "dt")}
+    rec.name = "elsewhere"
+    write_scene_file(tmp_path / "foreign.h5", "test", rec)
+    for out in ("f.png", "f.gif"):
+        assert main(["show", str(tmp_path / "foreign.h5"), "--out", str(tmp_path / out)]) == 0
+    write_adapted(tmp_path / "sim.pt", _sim(), "untrained", {})
+    argv = ["simulate", str(tmp_path / "sim.pt"), "--scene", str(tmp_path / "foreign.h5")]
+    assert main([*argv, "--frames", "5", "--out", str(tmp_path / "s.h5"), "--quiet"]) == 0
+    assert main(["show", str(tmp_path / "s.h5"), "--out", str(tmp_path / "s.png")]) == 0
+
+
+def test_a_video_with_only_transforms_json_and_images_is_learned(visual, tmp_path):
+    """A NeRF-style folder: the radius comes from the simulator, walls from --container."""
+    import shutil
+
+    bare = tmp_path / "bare"
+    shutil.copytree(visual / "video", bare)
+    (bare / "scene.json").unlink()
+    argv = ["learn", str(bare), "--simulator", str(visual / "sim.pt"), "--renderer"]
+    argv += [str(visual / "renderer"), "--preset", "tiny", "--quiet", "--out"]
+    assert main([*argv, str(tmp_path / "f0")]) == 2  # no container known: refused
+    assert _written(tmp_path / "f0") == []
+    assert main([*argv, str(tmp_path / "f1"), "--container", "box"]) == 0
+    scene = json.loads((tmp_path / "f1" / "video" / "scene.json").read_text())
+    assert scene["particle_radius"] == 0.08 and scene["container"] == "box"
+    info = json.loads((tmp_path / "f1" / "fluid.json").read_text())
+    assert info["stage_c"]["kl_after"] < info["stage_c"]["kl_before"]
+    assert not (bare / "scene.json").exists()  # the user's folder is left as it was

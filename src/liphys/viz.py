@@ -12,6 +12,7 @@ from liphys.data.files import write_bytes_atomic
 from liphys.data.h5 import ParticleFile, SceneRecord
 from liphys.errors import DatasetError
 from liphys.scenes import make_container
+from liphys.scenes.containers import CONTAINER_NAMES
 
 _COLOURS = np.array([[0.12, 0.47, 0.71], [0.89, 0.47, 0.12], [0.17, 0.63, 0.17], [0.58, 0.4, 0.74]])
 
@@ -74,9 +75,7 @@ def load_scenes(
     return out
 
 
-def _draw_container(ax, container: str) -> None:
-    c = make_container(container)
-    lo, hi = np.asarray(c.lo), np.asarray(c.hi)
+def _draw_box(ax, lo, hi) -> None:
     for a in range(3):
         for u in (lo, hi):
             for v in (lo, hi):
@@ -86,6 +85,12 @@ def _draw_container(ax, container: str) -> None:
                 p1 = p0.copy()
                 p0[a], p1[a] = lo[a], hi[a]
                 ax.plot(*[[p0[i], p1[i]] for i in (0, 2, 1)], color="0.6", lw=0.6)
+
+
+def _draw_container(ax, container: str) -> None:
+    c = make_container(container)
+    lo, hi = np.asarray(c.lo), np.asarray(c.hi)
+    _draw_box(ax, lo, hi)
     if c.pillar_radius > 0:
         t = np.linspace(0, 2 * np.pi, 40)
         for y in (lo[1], hi[1]):
@@ -103,11 +108,18 @@ def _scatter(ax, rec: SceneRecord, k: int) -> None:
     col = _COLOURS[rec.body_index % len(_COLOURS)]
     size = max(0.5, 4000.0 / max(len(p), 1))
     ax.scatter(p[:, 0], p[:, 2], p[:, 1], s=min(size, 8.0), c=col, depthshade=True, linewidths=0)
-    _draw_container(ax, rec.attrs["container"])
-    ax.set_xlim(-1, 1)
-    ax.set_ylim(-1, 1)
-    ax.set_zlim(0, 2.5)
-    ax.set_box_aspect((2, 2, 2.5))
+    name = rec.attrs.get("container")
+    if isinstance(name, str) and name in CONTAINER_NAMES:
+        _draw_container(ax, name)
+        lo, hi = np.array([-1.0, 0.0, -1.0]), np.array([1.0, 2.5, 1.0])
+    else:  # a file made elsewhere: its own boundary particles' box, or the fluid's
+        walls = rec.boundary_positions if len(rec.boundary_positions) else rec.positions[k]
+        lo, hi = walls.min(0), walls.max(0)
+        _draw_box(ax, lo, hi)
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim(lo[2], hi[2])
+    ax.set_zlim(lo[1], hi[1])
+    ax.set_box_aspect(tuple(np.maximum(hi - lo, 1e-6)[[0, 2, 1]]))
     ax.view_init(elev=18, azim=-60)
     ax.set_axis_off()
 

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -174,7 +175,7 @@ class VideoFolder:
         by_time: dict[float, list[View]] = {}
         size = None
         missing = []
-        root = self.path.resolve()
+        root = Path(os.path.normpath(self.path))
         for i, fr in enumerate(frames):
             where = f"{tf_path}: frames[{i}]"
             if not isinstance(fr, dict):
@@ -190,7 +191,9 @@ class VideoFolder:
             if not isinstance(fp, str) or not fp.strip() or "\0" in fp:
                 raise DatasetError(f"{where}: file_path {fp!r} is not a file name")
             img = self.path / fp
-            if Path(fp).is_absolute() or not img.resolve().is_relative_to(root):
+            # Lexically: a name in the JSON may not climb out of the folder; links the
+            # folder itself holds (liphys learn's view of a bare NeRF folder) are followed.
+            if Path(fp).is_absolute() or not Path(os.path.normpath(img)).is_relative_to(root):
                 raise DatasetError(
                     f"{where}: file_path {fp!r} leaves the video folder; images must be "
                     "inside it, named relative to it"

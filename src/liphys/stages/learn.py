@@ -103,6 +103,46 @@ def _claim(out: Path, request: dict) -> None:
     write_json_atomic(path, request)
 
 
+def prepared_video(video, out: Path, sim, container: str | None) -> Path:
+    """The video folder the stages read. A folder with only ``transforms.json`` and
+    images (the NeRF / D-NeRF convention) gets a ``FLUID/video/`` beside the run: links
+    to its files and a ``scene.json`` derived from what the user gave, the particle
+    radius from the simulator, the bounds and walls from ``--container``, the frame rate
+    from the simulator's step (or ``transforms.json``'s ``fps``), a white background."""
+    import os
+
+    from liphys.data.files import write_json_atomic as write
+    from liphys.scenes import make_container
+
+    video = Path(video)
+    if (video / "scene.json").is_file() or not (video / "transforms.json").is_file():
+        return video  # VideoFolder names what is missing in a folder that is no video
+    if container is None:
+        raise ConfigError(
+            f"{video} has no scene.json, so it names no container; pass --container "
+            "(box or pillar) so the fluid's walls and the scene's bounds are known"
+        )
+    c = make_container(container)
+    tf = json.loads((video / "transforms.json").read_text())
+    fps = tf.get("fps", 1.0 / sim.config.dt) if isinstance(tf, dict) else 1.0 / sim.config.dt
+    dst = out / "video"
+    dst.mkdir(parents=True, exist_ok=True)
+    for entry in video.iterdir():
+        link = dst / entry.name
+        if entry.name != "scene.json" and not link.exists():
+            os.symlink(entry.resolve(), link)
+    scene = {
+        "particle_radius": sim.config.particle_radius,
+        "container": container,
+        "bounds": [list(map(float, c.lo)), list(map(float, c.hi))],
+        "fps": float(fps),
+        "background": [1.0, 1.0, 1.0],
+        "derived_by": "liphys learn: the video came without scene.json",
+    }
+    write(dst / "scene.json", scene)
+    return dst
+
+
 def _video(video, container: str | None, sim) -> VideoFolder:
     v = VideoFolder(video)
     if container is not None:
@@ -150,10 +190,17 @@ def learn(
         b_cfg = replace(b_cfg, recompute=recompute)
     c_cfg = replace(lp.stage_c, seed=seed)
     sim, sim_meta = load_simulator(simulator)
+    check_simulator(sim, None, "B")  # a model with a prior learner, before any work
+    given = Path(video)
+    if not (given / "scene.json").is_file() and container is None:
+        prepared_video(given, out, sim, container)  # raises: names what is missing
+    request = _request(video, simulator, renderer, preset, container, b_cfg, c_cfg, frames)
+    if not (given / "scene.json").is_file() and (given / "transforms.json").is_file():
+        _claim(out, request)
+        video = prepared_video(given, out, sim, container)
     v = _video(video, container, sim)
-    check_simulator(sim, v, "B")  # before any work: radius, frame rate, a prior learner
+    check_simulator(sim, v, "B")  # radius and frame rate
     obs = observed_frames(v, frames if frames is not None else _default_frames(lp, v))
-    request = _request(video, simulator, renderer, preset, container, b_cfg, c_cfg, len(obs) + 1)
     _claim(out, request)
     times: dict[str, float] = {}
 
@@ -165,7 +212,7 @@ def learn(
         est = estimate_initial(v, vp, frame=0, seed=seed, progress=progress)
         from liphys.render.video import truth_path
 
-        truth = truth_path(video) if truth_path(video).is_file() else None
+        truth = truth_path(given) if truth_path(given).is_file() else None
         write_estimate(est, v, init_dir, truth=truth)
     x0 = read_particles(init_dir / "initial.h5")[0]
     times["initial"] = time.perf_counter() - t0

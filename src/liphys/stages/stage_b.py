@@ -11,9 +11,10 @@ with Adam under a cosine schedule.
 Gradients reach ``μ, σ`` through the rollout in one of two ways:
 
 - ``"full"``: backpropagation through time, through every step's positions (CConv gives
-  position gradients). With ``recompute`` each step's activations are dropped after the
-  forward pass and recomputed in the backward one (``torch.utils.checkpoint``), so
-  memory grows with the rollout's states, not with the network's activations.
+  position gradients). With ``recompute`` each step's and each frame's activations
+  (transition and renderer) are dropped after the forward pass and recomputed in the
+  backward one (``torch.utils.checkpoint``), so memory grows with the rollout's states,
+  not with the networks' activations.
 - ``"detached"``: Algorithm 1's update, each step's input state detached, so the error of
   frame ``t`` reaches only the latent drawn at step ``t``.
 
@@ -86,8 +87,9 @@ class VisualPosterior(nn.Module):
         return self.mu + self.std * eps
 
 
-def check_simulator(sim: Simulator, video: VideoFolder, stage: str) -> None:
-    """Refuse a simulator Stage B or C cannot use with this video, saying why."""
+def check_simulator(sim: Simulator, video: VideoFolder | None, stage: str) -> None:
+    """Refuse a simulator Stage B or C cannot use with this video (``None``: any video),
+    saying why."""
     if not getattr(sim, "probabilistic", False) or getattr(sim, "global_latent", False):
         need = "a latent to infer" if stage == "B" else "a prior learner to adapt"
         raise ConfigError(
@@ -95,6 +97,8 @@ def check_simulator(sim: Simulator, video: VideoFolder, stage: str) -> None:
             f"({need}), got a {sim.config.kind!r} model; train one with liphys train "
             "simulator --model probabilistic, or use the shipped small-probabilistic"
         )
+    if video is None:
+        return
     fps_dt = 1.0 / video.fps
     if abs(fps_dt - sim.config.dt) > 1e-6 * sim.config.dt:
         raise ConfigError(
@@ -167,13 +171,32 @@ def rollout_with_posterior(
     return out
 
 
+def frame_error(renderer, rays, positions, background, recompute: bool = False):
+    """Mean squared colour error of one frame's rays ``(o, d, near, far, hit, target)``
+    rendered from ``positions``; with ``recompute`` the renderer's activations are
+    recomputed in the backward pass instead of kept."""
+    o, d, near, far, hit, target = rays
+    sel = torch.nonzero(hit).squeeze(1)
+
+    def rgb(p):
+        return renderer(o[sel], d[sel], near[sel], far[sel], p, background)["rgb"]
+
+    if recompute and torch.is_grad_enabled():
+        from torch.utils.checkpoint import checkpoint
+
+        out = checkpoint(rgb, positions, use_reentrant=False)
+    else:
+        out = rgb(positions)
+    return torch.mean((out - target[sel]) ** 2)
+
+
 class Photometric:
     """The photometric error of particle states against the video's frames."""
 
-    def __init__(self, renderer, video: VideoFolder, frames: list[int]):
+    def __init__(self, renderer, video: VideoFolder, frames: list[int], recompute=False):
         from liphys.stages.renderer import FrameRays
 
-        self.renderer, self.frames = renderer, frames
+        self.renderer, self.frames, self.recompute = renderer, frames, recompute
         self.rays = {t: FrameRays(video, t, "cpu") for t in frames}
         self.background = torch.from_numpy(video.background)
 
@@ -183,14 +206,11 @@ class Photometric:
     def __call__(self, positions: list[torch.Tensor], flats: dict) -> torch.Tensor:
         """Mean squared colour error over the given rays of every frame; ``positions[t-1]``
         is frame ``t``."""
-        terms = []
-        for t in self.frames:
-            o, d, near, far, hit, target = self.rays[t].rays(flats[t])
-            sel = torch.nonzero(hit).squeeze(1)
-            out = self.renderer(
-                o[sel], d[sel], near[sel], far[sel], positions[t - 1], self.background
-            )
-            terms.append(torch.mean((out["rgb"] - target[sel]) ** 2))
+        terms = [
+            frame_error(self.renderer, self.rays[t].rays(flats[t]), positions[t - 1],
+                        self.background, self.recompute)
+            for t in self.frames
+        ]  # fmt: skip
         return torch.stack(terms).mean()
 
 
@@ -261,7 +281,8 @@ class VisualFit:
         self.v0 = torch.zeros_like(self.x0)
         self.batch = video_batch(self.video, len(self.x0), sim)
         self.gen = torch.Generator().manual_seed(config.seed)
-        self.photometric = Photometric(self.renderer, self.video, self.frames)
+        recompute = bool(getattr(config, "recompute", False))
+        self.photometric = Photometric(self.renderer, self.video, self.frames, recompute)
         self.step = 0
         self.before: dict | None = None
         self.run = None if run is None else Path(run)

@@ -45,6 +45,20 @@ class StageCConfig:
             raise ConfigError("beta must be >= 0 and checkpoint_every positive")
 
 
+def rollout_with_prior(sim, batch, x0, v0, steps: int, generator=None, sample: bool = True):
+    """Positions ``x̂_1 .. x̂_steps`` of a rollout from one frame with latents drawn from
+    the prior learner (differentiable in ψ), and the prior's ``(μ, σ)`` before each step."""
+    state = sim.begin(batch, x0[None], v0[None])
+    state.generator = generator
+    p, v = x0, v0
+    pos, priors = [], []
+    for _ in range(steps):
+        priors.append(state.memory["next"])
+        p, v = sim.advance(state, p, v, sample=sample)
+        pos.append(p)
+    return pos, priors
+
+
 class PriorLearner(nn.Module):
     """ψ: the parts of a probabilistic simulator that Stage C trains."""
 
@@ -77,16 +91,9 @@ class StageC(VisualFit):
         self._optimiser(self.trained.parameters())
 
     def rollout(self, sample: bool = True):
-        """Positions ``x̂_1 ..`` and the prior's ``(μ, σ)`` before each step."""
-        state = self.sim.begin(self.batch, self.x0[None], self.v0[None])
-        state.generator = self.gen
-        p, v = self.x0, self.v0
-        pos, priors = [], []
-        for _ in range(max(self.frames)):
-            priors.append(state.memory["next"])
-            p, v = self.sim.advance(state, p, v, sample=sample)
-            pos.append(p)
-        return pos, priors
+        return rollout_with_prior(
+            self.sim, self.batch, self.x0, self.v0, max(self.frames), self.gen, sample
+        )
 
     def kl(self, priors) -> torch.Tensor:
         terms = [

@@ -1,0 +1,204 @@
+"""Stages B and C: seconds and peak memory of one iteration, at the `small` and `paper`
+sizes, and the memory of backpropagation through a whole rollout with and without
+per-step recomputation.
+
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_learn.py [--sizes small paper]
+        [--steps 49] [--rays 32] [--repeats 2]
+
+One iteration is what ``StageB.train_step`` / ``StageC.train_step`` do: a rollout of
+``--steps`` steps from the first frame (a Cuboid at the preset's particle radius in the
+default box), PhysNeRF on ``--rays`` rays of every frame, the photometric error and its
+backward pass (Stage C adds the KL to a fixed posterior). The models are untrained at
+the preset's sizes (the cost does not depend on the weights); the rays pass through
+the fluid's bounds from random directions, with random target colours. Each case runs in
+its own process; peak memory is the peak resident set size during the measured
+iterations minus the resident size before them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import time
+
+import numpy as np
+import torch
+
+MODES = ("B full", "B full, recompute", "B detached", "C")
+
+
+def _status_mib(key: str) -> float:
+    with open("/proc/self/status") as fh:
+        for line in fh:
+            if line.startswith(key + ":"):
+                return int(line.split()[1]) / 1024
+    raise KeyError(key)
+
+
+def _reset_peak() -> float:
+    with open("/proc/self/clear_refs", "w") as fh:
+        fh.write("5")
+    return _status_mib("VmRSS")
+
+
+def _models(size: str):
+    from liphys.models import SimulatorConfig, build_simulator
+    from liphys.models.physnerf import PhysNeRF
+    from liphys.presets import get_preset, get_simulator_preset, get_visual_preset
+    from liphys.stages.renderer import model_config
+
+    r = get_preset(size).particle_radius
+    sp = get_simulator_preset(size)
+    torch.manual_seed(0)
+    sim = build_simulator(
+        SimulatorConfig(
+            kind="probabilistic",
+            particle_radius=r,
+            channels=sp.channels,
+            encoder_channels=sp.encoder_channels,
+            gru_hidden=sp.gru_hidden,
+        )
+    ).eval()
+    vp = get_visual_preset(size)
+    rend = PhysNeRF(model_config(vp, r)).eval()
+    for p in [*sim.parameters(), *rend.parameters()]:
+        p.requires_grad_(False)
+    return sim, rend, r
+
+
+def _scene(sim, r: float, steps: int, rays: int):
+    from liphys.render.cameras import ray_box
+    from liphys.scenes import make_container
+    from liphys.scenes.bodies import Cuboid
+    from liphys.stages.stage_b import SceneBatch
+
+    x0 = Cuboid().sample(r) + np.array([0.0, 1.0, 0.0])
+    x0 = torch.from_numpy(x0.astype(np.float32))
+    bp, bn = make_container("box").boundary_particles(r)
+    item = {
+        "box": torch.from_numpy(np.asarray(bp, np.float32)),
+        "box_normals": torch.from_numpy(np.asarray(bn, np.float32)),
+        "viscosity": torch.zeros(len(x0)),
+        "density": torch.zeros(len(x0)),
+    }
+    batch = SceneBatch.from_samples([item], sim.config.radius)
+    g = torch.Generator().manual_seed(1)
+    lo, hi = torch.tensor([-1.0, 0.0, -1.0]), torch.tensor([1.0, 2.0, 1.0])
+    frames = []
+    for _ in range(steps):
+        d = torch.nn.functional.normalize(torch.randn(rays, 3, generator=g), dim=1)
+        aim = lo + (hi - lo) * torch.rand(rays, 3, generator=g)
+        o = aim - 4.0 * d
+        near, far, hit = ray_box(o, d, lo, hi)
+        frames.append((o, d, near, far, hit, torch.rand(rays, 3, generator=g)))
+    return x0, batch, frames
+
+
+def _photometric(rend, frames, positions, bg, recompute=False):
+    from liphys.stages.stage_b import frame_error
+
+    terms = [frame_error(rend, f, p, bg, recompute) for f, p in zip(frames, positions, strict=True)]
+    return torch.stack(terms).mean()
+
+
+def _case(size, mode, steps, rays, repeats, out) -> None:
+    from liphys.models.simulator import kl_diag_gaussians
+    from liphys.stages.stage_b import VisualPosterior, rollout_with_posterior
+    from liphys.stages.stage_c import PriorLearner, rollout_with_prior
+
+    torch.set_num_threads(1)
+    sim, rend, r = _models(size)
+    x0, batch, frames = _scene(sim, r, steps, rays)
+    v0 = torch.zeros_like(x0)
+    bg = torch.ones(3)
+    gen = torch.Generator().manual_seed(0)
+    if mode == "C":
+        psi = PriorLearner(sim)
+        for p in psi.parameters():
+            p.requires_grad_(True)
+        mu_hat = torch.zeros(len(x0), sim.config.latent_dim)
+        std_hat = torch.ones_like(mu_hat)
+
+        def iteration():
+            pos, priors = rollout_with_prior(sim, batch, x0, v0, len(frames), gen)
+            kl = torch.stack([kl_diag_gaussians(mu_hat, std_hat, m, s).mean() for m, s in priors])
+            loss = _photometric(rend, frames, pos, bg) + 0.01 * kl.mean()
+            psi.zero_grad()
+            loss.backward()
+    else:
+        post = VisualPosterior(len(x0), sim.config.latent_dim)
+        grads = "detached" if "detached" in mode else "full"
+
+        def iteration():
+            pos = rollout_with_posterior(
+                sim, batch, x0, v0, post, len(frames), grads, gen, recompute="recompute" in mode
+            )
+            post.zero_grad()
+            _photometric(rend, frames, pos, bg, "recompute" in mode).backward()
+
+    # Warm-up on a one-step rollout (kernels loaded), so that the measured iteration's
+    # memory is its own and not held over from a full iteration before it.
+    full = frames
+    frames = full[:1]
+    iteration()
+    frames = full
+    base = _reset_peak()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        iteration()
+        times.append(time.perf_counter() - t0)
+    out.put(
+        {
+            "size": size,
+            "mode": mode,
+            "particles": len(x0),
+            "s_per_iteration": min(times),
+            "peak_mib": _status_mib("VmHWM") - base,
+        }
+    )
+
+
+def run_case(*args) -> dict:
+    ctx = mp.get_context("spawn")
+    q = ctx.Queue()
+    proc = ctx.Process(target=_case, args=(*args, q))
+    proc.start()
+    res = q.get()
+    proc.join()
+    return res
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--sizes", nargs="+", default=["small", "paper"])
+    ap.add_argument(
+        "--steps", type=int, nargs="+", default=[49, 60], help="rollout steps (default 49 60)"
+    )
+    ap.add_argument("--rays", type=int, default=32, help="rays per frame")
+    ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--modes", nargs="+", default=list(MODES))
+    ap.add_argument("--json", default=None, help="also write the rows here")
+    args = ap.parse_args()
+    rows = []
+    print(f"{args.rays} rays per frame, one thread, best of {args.repeats}")
+    print("| size | particles | steps | mode | s / iteration | peak MiB |")
+    print("|---|---:|---:|---|---:|---:|")
+    for size in args.sizes:
+        for steps in args.steps:
+            for mode in args.modes:
+                r = run_case(size, mode, steps, args.rays, args.repeats)
+                rows.append({**r, "steps": steps})
+                print(
+                    f"| {size} | {r['particles']} | {steps} | {mode} "
+                    f"| {r['s_per_iteration']:.2f} | {r['peak_mib']:.0f} |",
+                    flush=True,
+                )
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(rows, fh, indent=2)
+
+
+if __name__ == "__main__":
+    main()
