@@ -244,3 +244,28 @@ def test_a_video_with_only_transforms_json_and_images_is_learned(visual, tmp_pat
     info = json.loads((tmp_path / "f1" / "fluid.json").read_text())
     assert info["stage_c"]["kl_after"] < info["stage_c"]["kl_before"]
     assert not (bare / "scene.json").exists()  # the user's folder is left as it was
+
+
+def test_transfer_tables_for_a_learned_fluid(visual, tmp_path, cache_dir):
+    """Tables 3 and 4 on the tiny evaluation sets: every method, set and metric present."""
+    ev = tmp_path / "eval"
+    argv = ["generate", "eval-sets", "--preset", "tiny", "--out", str(ev), "--no-two-fluids"]
+    assert main([*argv, "--workers", "2", "--cache", str(cache_dir), "--quiet"]) == 0
+    fluid = tmp_path / "fluid"
+    assert _learn(visual, fluid) == 0
+    out = tmp_path / "transfer"
+    argv = ["evaluate", "transfer", "--fluid", f"rho1000_nu0.08={fluid}", "--eval", str(ev)]
+    argv += ["--baseline", str(visual / "sim.pt"), "--samples", "2", "--future-given", "10"]
+    assert main([*argv, "--out", str(out), "--quiet"]) == 0
+    t3 = json.loads((out / "table3.json").read_text())
+    t4 = json.loads((out / "table4.json").read_text())
+    assert {r["set"] for r in t3} == {"geometry", "boundary"} and {r["set"] for r in t4} == {
+        "cuboid"
+    }
+    assert len({r["method"] for r in t3}) == 3  # baseline, unadapted, ours
+    assert all(np.isfinite(r["dbar_mm"]) and r["samples"] == 2 for r in t3 + t4)
+    md = (out / "table3.md").read_text()
+    assert "Ours (prior adapted to the video)" in md and "boundary rho1000_nu0.08" in md
+    assert (out / "geometry_rho1000_nu0.08" / "table2.json").is_file()
+    bad = ["evaluate", "transfer", "--fluid", "nothing", "--eval", str(ev), "--out"]
+    assert main([*bad, str(tmp_path / "x"), "--quiet"]) == 2

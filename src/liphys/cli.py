@@ -275,6 +275,33 @@ def _evaluate(args) -> int:
     return 0
 
 
+def _evaluate_transfer(args) -> int:
+    from liphys.eval.transfer import evaluate_transfer, table_markdown
+
+    fluids = {}
+    for item in args.fluid:
+        tag, sep, path = item.partition("=")
+        if not sep or not tag or not path:
+            raise ConfigError(f"--fluid {item!r}: write PROPS=FLUID, e.g. rho1000_nu0.08=FLUID")
+        fluids[tag] = Path(path)
+    tables = evaluate_transfer(
+        fluids,
+        args.eval,
+        args.out,
+        baselines=tuple(args.baseline or ["small-cconv"]),
+        samples=args.samples,
+        scenes=args.scenes,
+        future_given=args.future_given,
+        unadapted=not args.no_unadapted,
+        workers=args.workers,
+        progress=not args.quiet,
+    )
+    for name, rows in tables.items():
+        print(f"{name}:\n{table_markdown(rows)}")
+    print(f"wrote {args.out}/table3.md, table4.md (and .csv, .json), one folder per set")
+    return 0
+
+
 def _probe(args) -> int:
     from liphys.data.files import write_json_atomic
     from liphys.eval.probe import viscosity_probe
@@ -742,6 +769,29 @@ def build_parser() -> argparse.ArgumentParser:
     eq.add_argument("--quiet", action="store_true")
     eq.set_defaults(func=_probe)
 
+    et = esub.add_parser(
+        "transfer",
+        help="Tables 3 and 4: learned fluids on novel geometries, boundaries and the future",
+    )
+    et.add_argument(
+        "--fluid", action="append", required=True, metavar="PROPS=FLUID",
+        help="a learned fluid and the property set of its video, e.g. rho1000_nu0.08=FLUID "
+        "(repeat for each set)",
+    )  # fmt: skip
+    et.add_argument("--eval", type=Path, required=True, help="liphys generate eval-sets folder")
+    et.add_argument(
+        "--baseline", action="append", default=None,
+        help="a baseline run or shipped name (repeatable; default small-cconv)",
+    )  # fmt: skip
+    et.add_argument("--samples", type=int, default=10, help="samples of latent models")
+    et.add_argument("--scenes", type=int, default=None, help="scenes per set (default all)")
+    et.add_argument("--future-given", type=int, default=50, help="Table 4: true frames given")
+    et.add_argument("--no-unadapted", action="store_true", help="skip the unadapted Stage A row")
+    et.add_argument("--workers", type=int, default=1)
+    et.add_argument("--out", type=Path, required=True)
+    et.add_argument("--quiet", action="store_true")
+    et.set_defaults(func=_evaluate_transfer)
+
     er = esub.add_parser("renderer", help="PSNR of a renderer on a video, from given particles")
     er.add_argument("run", type=Path, help="renderer run folder (or checkpoint)")
     er.add_argument("--video", type=Path, required=True)
@@ -877,7 +927,7 @@ def _output_folder(args) -> Path | None:
         return args.out
     if args.cmd == "estimate-initial":
         return args.out or _initial_out(args.video)
-    if args.cmd == "evaluate" and args.what == "particles":
+    if args.cmd == "evaluate" and args.what in ("particles", "transfer"):
         return args.out
     if args.cmd in ("demo", "learn"):
         return args.out

@@ -1,0 +1,144 @@
+"""Tables 3, 4 and 6: learned fluids in scenes they never saw, against baselines.
+
+For each hidden property set (``rho2000_nu0.065``, ...) there is a fluid learned from
+that set's Cuboid video (``liphys learn``) and the evaluation sets of ``liphys generate
+eval-sets``:
+
+- **Table 3** (novel geometries and boundaries): ``geometry_<props>`` (Bunny, Sphere,
+  Dam Break in the default box) and ``boundary_<props>`` (Dam Break in the pillar box),
+  every method given the true first frame (positions and velocities) and rolled out to
+  the scene's end;
+- **Table 4** (future prediction on the observed scene): ``cuboid_<props>``, every
+  method given the true first ``future_given`` frames (the paper: 50) and predicting the
+  rest (the last 10 of 60).
+
+Rows: each baseline (a Stage A run or shipped name, the same model for every property
+set), the learned fluid's Stage A model without adaptation (Table 6's "w/o Stages B and
+C"), and the learned fluid itself. The metrics are Table 2's (d_{t+1}, d_{t+2} from true
+windows, d̄ over the rollout), each in its own folder (``<split>/table2.*``), gathered in
+``table3.*`` and ``table4.*``.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+from pathlib import Path
+
+from liphys.data import ParticleFile
+from liphys.data.files import write_bytes_atomic
+from liphys.errors import ConfigError, DatasetError
+from liphys.eval.particles import METHOD_NAMES, EvalSettings, evaluate_particles
+
+OURS = "Ours (prior adapted to the video)"
+UNADAPTED = "Ours without Stages B and C (the Stage A prior)"
+
+
+def _label(source: str, meta: dict) -> str:
+    if meta.get("shipped"):
+        from liphys.pretrained import get_shipped
+
+        return get_shipped(meta["shipped"]).info.get("label", source)
+    return f"{METHOD_NAMES.get(meta['model_kind'], meta['model_kind'])} ({source})"
+
+
+def _frames(split: Path) -> int:
+    with ParticleFile(split) as pf:
+        if not pf.scenes:
+            raise DatasetError(f"{split}: holds no scenes")
+        return int(pf.read(pf.scenes[0]).n_frames)
+
+
+def _fluid_source(fluid: Path) -> str:
+    path = Path(fluid) / "fluid.json"
+    if not path.is_file():
+        raise ConfigError(f"{fluid}: not a learned fluid (no fluid.json); run liphys learn")
+    return json.loads(path.read_text())["simulator"]
+
+
+def evaluate_transfer(
+    fluids: dict[str, Path],
+    eval_dir: Path,
+    out: Path,
+    baselines: tuple[str, ...] = ("small-cconv",),
+    samples: int = 10,
+    scenes: int | None = None,
+    future_given: int = 50,
+    unadapted: bool = True,
+    workers: int = 1,
+    progress: bool = True,
+) -> dict:
+    """Write Tables 3 and 4 (Markdown, CSV, JSON) under ``out``; returns their rows."""
+    from liphys.stages import load_simulator
+
+    if not fluids:
+        raise ConfigError("give at least one learned fluid: --fluid PROPS=FLUID")
+    eval_dir, out = Path(eval_dir), Path(out)
+    base = []
+    for b in baselines:
+        model, meta = load_simulator(b)
+        base.append((_label(b, meta), str(b), model))
+    tables: dict[str, list[dict]] = {"table3": [], "table4": []}
+    for tag, fluid in fluids.items():
+        ours, _ = load_simulator(fluid)
+        methods = [(name, src, m, True) for name, src, m in base]
+        if unadapted:
+            src = _fluid_source(fluid)
+            methods.append((UNADAPTED, src, load_simulator(src)[0], True))
+        methods.append((OURS, str(fluid), ours, True))
+        for table, kind in (("table3", "geometry"), ("table3", "boundary"), ("table4", "cuboid")):
+            split = eval_dir / f"{kind}_{tag}.h5"
+            if not split.is_file():
+                raise DatasetError(
+                    f"{split}: no such evaluation set; make them with liphys generate "
+                    f"eval-sets --out {eval_dir}"
+                )
+            n = _frames(split)
+            given = 1 if table == "table3" else future_given
+            if given >= n:
+                raise ConfigError(f"{split}: {n} frames, fewer than {given} given + 1")
+            settings = EvalSettings(
+                scenes=scenes or 10**9, samples=samples, n_given=given, rollout_steps=n - given,
+                short_stride=10,
+            )  # fmt: skip
+            rows, _ = evaluate_particles(
+                methods, split, settings, out / split.stem, 1, progress, workers
+            )
+            for r in rows:
+                tables[table].append({"set": kind, "properties": tag, **r})
+    for name, rows in tables.items():
+        _write(out, name, rows)
+    return tables
+
+
+def _cell(r: dict) -> str:
+    if r["samples"] > 1:
+        return f"{r['dbar_mm']:.2f} ± {r['dbar_std_mm']:.2f}"
+    return f"{r['dbar_mm']:.2f}"
+
+
+def table_markdown(rows: list[dict]) -> str:
+    """One row per method, one column per (set, properties): d̄ in mm."""
+    cols = list(dict.fromkeys((r["set"], r["properties"]) for r in rows))
+    methods = list(dict.fromkeys(r["method"] for r in rows))
+    cells = {(r["method"], r["set"], r["properties"]): _cell(r) for r in rows}
+    head = "| d̄ (mm) | " + " | ".join(f"{s} {p}" for s, p in cols) + " |"
+    lines = [head, "|---|" + "---:|" * len(cols)]
+    for m in methods:
+        vals = [cells.get((m, s, p), "") for s, p in cols]
+        lines.append(f"| {m} | " + " | ".join(vals) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _write(out: Path, name: str, rows: list[dict]) -> None:
+    if not rows:
+        return
+    out.mkdir(parents=True, exist_ok=True)
+    write_bytes_atomic(out / f"{name}.md", table_markdown(rows).encode())
+    fh = io.StringIO(newline="")
+    w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+    w.writeheader()
+    w.writerows(rows)
+    write_bytes_atomic(out / f"{name}.csv", fh.getvalue().encode())
+    write_bytes_atomic(out / f"{name}.json", (json.dumps(rows, indent=2) + "\n").encode())
