@@ -269,3 +269,40 @@ def test_transfer_tables_for_a_learned_fluid(visual, tmp_path, cache_dir):
     assert (out / "geometry_rho1000_nu0.08" / "table2.json").is_file()
     bad = ["evaluate", "transfer", "--fluid", "nothing", "--eval", str(ev), "--out"]
     assert main([*bad, str(tmp_path / "x"), "--quiet"]) == 2
+
+
+def test_baselines_fit_through_the_same_renderer(visual, tmp_path):
+    """NeuroFluid fine-tunes T_θ; Sys-ID fits ν, ρ, which then travel to a new scene."""
+    fluid = tmp_path / "ours"
+    assert _learn(visual, fluid) == 0
+    write_adapted(tmp_path / "sysid.pt", _sim("sysid"), "untrained", {})
+    write_adapted(tmp_path / "cconv.pt", _sim("cconv"), "untrained", {})
+    reuse = ["--reuse", str(fluid)]
+    argv = ["learn", str(visual / "video"), "--renderer", str(visual / "renderer")]
+    argv += ["--preset", "tiny", "--quiet", "--method"]
+    sysid = tmp_path / "sysid"
+    run = [*argv, "sysid", "--simulator", str(tmp_path / "sysid.pt"), "--out", str(sysid)]
+    assert main([*run, *reuse]) == 0
+    info = json.loads((sysid / "fluid.json").read_text())
+    nu, rho = info["properties"]["viscosity"], info["properties"]["density"]
+    assert 0.01 <= nu <= 0.4 and 500 <= rho <= 2000
+    assert nu != pytest.approx(0.02**0.5, rel=1e-4)  # moved from the start (geometric mean)
+    assert not (sysid / "initial").exists()  # the first frame and renderer were reused
+    from liphys.stages.stage_a import load_simulator
+
+    sim, _ = load_simulator(sysid)
+    assert sim.config.fixed_properties == pytest.approx((nu, rho))
+    out = tmp_path / "s.h5"
+    cmd = ["simulate", str(sysid), "--body", "sphere", "--frames", "4", "--out", str(out)]
+    assert main([*cmd, "--quiet"]) == 0  # no --viscosity needed: the fitted ones are used
+    nf = tmp_path / "nf"
+    run = [*argv, "neurofluid", "--simulator", str(tmp_path / "cconv.pt"), "--out", str(nf)]
+    assert main([*run, *reuse]) == 0
+    tuned, _ = load_simulator(nf)
+    base = _sim("cconv")
+    changed = [k for k, v in tuned.state_dict().items() if not torch.equal(v, base.state_dict()[k])]
+    assert changed and all(k.startswith("transition.") for k in changed)
+    # A model of the wrong kind for the method is refused before any work.
+    bad = [*argv, "sysid", "--simulator", str(tmp_path / "cconv.pt"), "--out", str(tmp_path / "b")]
+    assert main([*bad, *reuse]) == 2
+    assert _written(tmp_path / "b") == []

@@ -509,14 +509,25 @@ def _learn(args) -> int:
         recompute=args.recompute,
         seed=args.seed,
         progress=not args.quiet,
+        method=args.method,
+        reuse=args.reuse,
     )
-    b, c = fluid["stage_b"], fluid["stage_c"]
+    if args.method == "ours":
+        b, c = fluid["stage_b"], fluid["stage_c"]
+        what = (
+            f"Stage B photometric {b['photometric_before']:.5f} -> "
+            f"{b['photometric_after']:.5f}, Stage C photometric {c['photometric_before']:.5f}"
+            f" -> {c['photometric_after']:.5f}, KL {c['kl_before']:.4f} -> {c['kl_after']:.4f}"
+        )
+    else:
+        m = fluid[args.method]
+        what = f"photometric {m['photometric_before']:.5f} -> {m['photometric_after']:.5f}"
+        if "properties" in fluid:
+            p = fluid["properties"]
+            what += f"; fitted viscosity {p['viscosity']:.4f}, density {p['density']:.0f}"
     print(
-        f"wrote {args.out}: {fluid['n_particles']} particles; Stage B photometric "
-        f"{b['photometric_before']:.5f} -> {b['photometric_after']:.5f}, Stage C "
-        f"photometric {c['photometric_before']:.5f} -> {c['photometric_after']:.5f}, KL "
-        f"{c['kl_before']:.4f} -> {c['kl_after']:.4f}; simulate it with liphys simulate "
-        f"{args.out} --body bunny --out OUT.h5"
+        f"wrote {args.out}: {fluid['n_particles']} particles; {what}; simulate it with "
+        f"liphys simulate {args.out} --body bunny --out OUT.h5"
     )
     return 0
 
@@ -865,6 +876,15 @@ def build_parser() -> argparse.ArgumentParser:
     le.add_argument(
         "--recompute", action=argparse.BooleanOptionalAction, default=None,
         help="Stage B: recompute each step in the backward pass (less memory)",
+    )  # fmt: skip
+    le.add_argument(
+        "--method", choices=("ours", "neurofluid", "sysid"), default="ours",
+        help="ours (Stages B and C, default); baselines: neurofluid (fine-tune all of the "
+        "transition), sysid (fit a Sys-ID model's viscosity and density)",
+    )  # fmt: skip
+    le.add_argument(
+        "--reuse", type=Path, default=None,
+        help="take the first frame and warmed-up renderer of this fluid folder (same video)",
     )  # fmt: skip
     le.add_argument("--seed", type=int, default=0)
     le.add_argument("--quiet", action="store_true")

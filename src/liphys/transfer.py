@@ -149,7 +149,8 @@ def run_scene(
         raise ConfigError(f"--given {given}: the scene has {rec.n_frames} frames")
     if frames <= given:
         raise ConfigError(f"--frames {frames} must exceed the {given} given frame(s)")
-    if sim.config.kind == "sysid" and not np.isfinite(rec.viscosity).all():
+    fixed = getattr(sim.config, "fixed_properties", None)
+    if sim.config.kind == "sysid" and fixed is None and not np.isfinite(rec.viscosity).all():
         raise ConfigError(
             "a Sys-ID simulator needs the fluid's viscosity and density; give --viscosity "
             "and --density"

@@ -24,6 +24,7 @@ deterministic and the probabilistic models share the loop.
 from __future__ import annotations
 
 import abc
+import math
 from dataclasses import asdict, dataclass, field
 
 import torch
@@ -78,6 +79,10 @@ class SimulatorConfig:
     """Sys-ID: viscosity is mapped from this range to [-1, 1]."""
     density_range: tuple[float, float] = (500.0, 2000.0)
     """Sys-ID: density is mapped from this range to [-1, 1]."""
+    fixed_properties: tuple[float, float] | None = None
+    """Sys-ID: the viscosity and density every particle is given whatever the scene
+    says (fitted to a video by the Sys-ID baseline of ``liphys learn``); None: the
+    scene's own."""
     backend: str = "auto"
     """CConv backend (see ``liphys.ops.ContinuousConv``)."""
     position_grad: bool = True
@@ -92,6 +97,16 @@ class SimulatorConfig:
             raise ConfigError(f"particle radius must be positive, got {self.particle_radius}")
         if self.channels[-1] != 3:
             raise ConfigError(f"the transition's last block must have 3 channels: {self.channels}")
+        fp = self.fixed_properties
+        if fp is not None and (
+            self.kind != "sysid"
+            or len(fp) != 2
+            or not all(isinstance(x, (int, float)) and math.isfinite(x) and x > 0 for x in fp)
+        ):
+            raise ConfigError(
+                f"fixed_properties must be (viscosity, density), two positive numbers, on a "
+                f"sysid model; got {fp!r} on a {self.kind!r} one"
+            )
 
     @property
     def radius(self) -> float:
@@ -107,8 +122,11 @@ class SimulatorConfig:
     @classmethod
     def from_dict(cls, d: dict) -> SimulatorConfig:
         d = dict(d)
-        for k in ("gravity", "channels", "encoder_channels", "viscosity_range", "density_range"):
-            if k in d:
+        for k in (
+            "gravity", "channels", "encoder_channels", "viscosity_range", "density_range",
+            "fixed_properties",
+        ):  # fmt: skip
+            if d.get(k) is not None:
                 d[k] = tuple(d[k])
         return cls(**d)
 
@@ -297,10 +315,10 @@ class CConvSimulator(Simulator):
             lo, hi = lo_hi
             return (2 * (x - lo) / (hi - lo) - 1)[:, None]
 
-        return torch.cat(
-            [unit(batch.viscosity, cfg.viscosity_range), unit(batch.density, cfg.density_range)],
-            1,
-        )
+        nu, rho = batch.viscosity, batch.density
+        if cfg.fixed_properties is not None:
+            nu, rho = (torch.full_like(batch.viscosity, float(x)) for x in cfg.fixed_properties)
+        return torch.cat([unit(nu, cfg.viscosity_range), unit(rho, cfg.density_range)], 1)
 
     def advance(self, state, pos, vel, sample=True):
         p, v, _ = self.transition(

@@ -42,6 +42,10 @@ class LearnPreset:
     stage_c: StageCConfig
     frames: int | None
     """Observed frames (the paper: 50 of 60, the last 10 kept for future prediction)."""
+    neurofluid: StageBConfig = StageBConfig(iterations=100, lr=1e-4, rays_per_frame=32)
+    """The NeuroFluid baseline (all of T_θ through the renderer)."""
+    sysid: StageBConfig = StageBConfig(iterations=100, lr=0.05, rays_per_frame=32)
+    """The Sys-ID baseline (log ν and log ρ through the renderer)."""
 
 
 # The paper's rate (1e-4) moves a per-particle latent by about 1e-4 an iteration, which
@@ -51,6 +55,8 @@ LEARN_PRESETS = {
         StageBConfig(iterations=12, lr=0.2, rays_per_frame=64, checkpoint_every=4),
         StageCConfig(iterations=6, lr=1e-2, rays_per_frame=64, checkpoint_every=3),
         frames=None,
+        neurofluid=StageBConfig(iterations=6, lr=1e-3, rays_per_frame=64, checkpoint_every=3),
+        sysid=StageBConfig(iterations=6, lr=0.2, rays_per_frame=64, checkpoint_every=3),
     ),
     "small": LearnPreset(
         StageBConfig(iterations=100, lr=2e-2, rays_per_frame=32, checkpoint_every=10),
@@ -61,6 +67,10 @@ LEARN_PRESETS = {
         StageBConfig(iterations=100_000, lr=1e-4, rays_per_frame=1024, checkpoint_every=1000),
         StageCConfig(iterations=50_000, lr=1e-4, rays_per_frame=1024, checkpoint_every=1000),
         frames=50,
+        neurofluid=StageBConfig(
+            iterations=100_000, lr=1e-4, rays_per_frame=1024, checkpoint_every=1000
+        ),  # fmt: skip
+        sysid=StageBConfig(iterations=10_000, lr=1e-2, rays_per_frame=1024, checkpoint_every=1000),
     ),
 }
 
@@ -155,6 +165,12 @@ def _video(video, container: str | None, sim) -> VideoFolder:
     return v
 
 
+METHODS = ("ours", "neurofluid", "sysid")
+"""``ours``: Stages B and C; ``neurofluid``: all of T_θ fine-tuned through the renderer;
+``sysid``: a Sys-ID model's viscosity and density fitted through it."""
+_CHECK = {"ours": "B", "neurofluid": "neurofluid", "sysid": "sysid"}
+
+
 def learn(
     video,
     simulator,
@@ -167,20 +183,17 @@ def learn(
     recompute: bool | None = None,
     seed: int = 0,
     progress: bool = True,
+    method: str = "ours",
+    reuse=None,
 ) -> dict:
-    """Run (or resume) every stage; returns ``fluid.json``'s content."""
-    from liphys.presets import get_visual_preset
-    from liphys.stages.initial_state import estimate_initial, write_estimate
-    from liphys.stages.renderer import (
-        load_renderer,
-        make_renderer_config,
-        read_particles,
-        train_renderer,
-    )
+    """Run (or resume) every stage; returns ``fluid.json``'s content. ``reuse``: another
+    fluid folder of the same video whose first frame and warmed-up renderer are taken
+    as they are (a baseline then fits through exactly the renderer ours did)."""
     from liphys.stages.stage_a import load_simulator
-    from liphys.stages.stage_b import StageB, check_simulator, load_posterior, observed_frames
-    from liphys.stages.stage_c import StageC
+    from liphys.stages.stage_b import check_simulator, observed_frames
 
+    if method not in METHODS:
+        raise ConfigError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
     out = Path(out)
     lp = learn_preset(preset)
     b_cfg = replace(lp.stage_b, seed=seed)
@@ -190,36 +203,94 @@ def learn(
         b_cfg = replace(b_cfg, recompute=recompute)
     c_cfg = replace(lp.stage_c, seed=seed)
     sim, sim_meta = load_simulator(simulator)
-    check_simulator(sim, None, "B")  # a model with a prior learner, before any work
+    check_simulator(sim, None, _CHECK[method])  # the right kind of model, before any work
     given = Path(video)
     if not (given / "scene.json").is_file() and container is None:
         prepared_video(given, out, sim, container)  # raises: names what is missing
     request = _request(video, simulator, renderer, preset, container, b_cfg, c_cfg, frames)
+    request.update(method=method, reuse=None if reuse is None else str(Path(reuse).resolve()))
     if not (given / "scene.json").is_file() and (given / "transforms.json").is_file():
         _claim(out, request)
         video = prepared_video(given, out, sim, container)
     v = _video(video, container, sim)
-    check_simulator(sim, v, "B")  # radius and frame rate
+    check_simulator(sim, v, _CHECK[method])  # radius and frame rate
     obs = observed_frames(v, frames if frames is not None else _default_frames(lp, v))
+    if reuse is not None:
+        _check_reuse(Path(reuse), given)
     _claim(out, request)
     times: dict[str, float] = {}
 
-    # 1. initial state
     t0 = time.perf_counter()
-    init_dir = out / "initial"
-    if not (init_dir / "estimate.json").is_file():
-        vp = get_visual_preset(preset)
-        est = estimate_initial(v, vp, frame=0, seed=seed, progress=progress)
-        from liphys.render.video import truth_path
+    src = Path(reuse) if reuse is not None else out
+    if reuse is None:
+        x0, warm, rend = _first_frame_and_renderer(v, video, given, renderer, out, preset, seed,
+                                                   progress)  # fmt: skip
+    else:
+        from liphys.stages.renderer import load_renderer, read_particles
 
+        x0 = read_particles(src / "initial" / "initial.h5")[0]
+        warm = json.loads((src / "renderer" / "metrics.json").read_text())
+        rend = load_renderer(src / "renderer")
+    times["initial_and_renderer"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    if method == "ours":
+        learned, result = _ours(sim, simulator, rend, v, x0, b_cfg, c_cfg, obs, out, progress)
+    else:
+        learned, result = _baseline(method, sim, rend, v, x0, lp, seed, obs, out, progress)
+    times[method] = time.perf_counter() - t0
+
+    write_adapted(out / "simulator.pt", learned, simulator, sim_meta)
+    fluid = {
+        "format": FLUID_FORMAT,
+        **request,
+        "particle_radius": sim.config.particle_radius,
+        "n_particles": int(len(x0)),
+        "observed_frames": [obs[0], obs[-1]],
+        "initial": json.loads((src / "initial" / "estimate.json").read_text()),
+        "renderer": {
+            **{k: warm[k] for k in ("psnr", "psnr_start") if k in warm},
+            "source": str(renderer),
+        },  # fmt: skip
+        **result,
+        "seconds_this_call": {k: round(t, 2) for k, t in times.items()},
+    }
+    write_json_atomic(out / "fluid.json", fluid)
+    return fluid
+
+
+def _check_reuse(reuse: Path, video: Path) -> None:
+    path = reuse / "request.json"
+    done = (reuse / "renderer" / "metrics.json").is_file()
+    if not path.is_file() or not (reuse / "initial" / "estimate.json").is_file() or not done:
+        raise ConfigError(
+            f"--reuse {reuse}: not a fluid folder whose first frame and renderer are done; "
+            "run liphys learn there first"
+        )
+    theirs = json.loads(path.read_text())["video"]
+    if theirs != str(video.resolve()):
+        raise ConfigError(f"--reuse {reuse} learned from {theirs}, not from {video.resolve()}")
+
+
+def _first_frame_and_renderer(v, video, given, renderer, out, preset, seed, progress):
+    """Stages 1 and 2: the estimated first frame and the renderer warmed up on it."""
+    from liphys.presets import get_visual_preset
+    from liphys.render.video import truth_path
+    from liphys.stages.initial_state import estimate_initial, write_estimate
+    from liphys.stages.renderer import (
+        load_renderer,
+        make_renderer_config,
+        read_particles,
+        train_renderer,
+    )
+
+    init_dir = out / "initial"
+    vp = get_visual_preset(preset)
+    if not (init_dir / "estimate.json").is_file():
+        est = estimate_initial(v, vp, frame=0, seed=seed, progress=progress)
         truth = truth_path(given) if truth_path(given).is_file() else None
         write_estimate(est, v, init_dir, truth=truth)
     x0 = read_particles(init_dir / "initial.h5")[0]
-    times["initial"] = time.perf_counter() - t0
-
-    # 2. renderer warm-up on the first frame
-    t0 = time.perf_counter()
-    vp = get_visual_preset(preset)
     r_cfg = make_renderer_config(
         [video], vp, preset, particles=[init_dir / "initial.h5"], frames=[0], init=renderer,
         seed=seed, device="cpu",
@@ -227,42 +298,35 @@ def learn(
     warm = train_renderer(
         out / "renderer", r_cfg, vp.rays_per_batch, vp.renderer_checkpoint_every, progress
     )
-    rend = load_renderer(out / "renderer")
-    times["renderer"] = time.perf_counter() - t0
+    return x0, warm, load_renderer(out / "renderer")
 
-    # 3. Stage B
-    t0 = time.perf_counter()
-    sb = StageB(sim, rend, v, x0, b_cfg, obs, run=out / "stage_b")
-    b_metrics = sb.fit(progress)
-    times["stage_b"] = time.perf_counter() - t0
 
-    # 4. Stage C (from the Stage A prior learner each time it starts afresh)
-    t0 = time.perf_counter()
+def _ours(sim, simulator, rend, v, x0, b_cfg, c_cfg, obs, out, progress):
+    """Stage B, then Stage C from the Stage A prior learner each time it starts afresh."""
+    from liphys.stages.stage_a import load_simulator
+    from liphys.stages.stage_b import StageB, load_posterior
+    from liphys.stages.stage_c import StageC
+
+    b_metrics = StageB(sim, rend, v, x0, b_cfg, obs, run=out / "stage_b").fit(progress)
     sim_c, _ = load_simulator(simulator)
     target = load_posterior(out / "stage_b")
     sc = StageC(sim_c, rend, v, x0, target, c_cfg, obs, run=out / "stage_c")
-    c_metrics = sc.fit(progress)
-    times["stage_c"] = time.perf_counter() - t0
+    return sim_c, {"stage_b": b_metrics, "stage_c": sc.fit(progress)}
 
-    # 5. the adapted simulator and what was learned
-    write_adapted(out / "simulator.pt", sim_c, simulator, sim_meta)
-    fluid = {
-        "format": FLUID_FORMAT,
-        **request,
-        "particle_radius": sim.config.particle_radius,
-        "n_particles": int(len(x0)),
-        "observed_frames": [obs[0], obs[-1]],
-        "initial": json.loads((init_dir / "estimate.json").read_text()),
-        "renderer": {
-            **{k: warm[k] for k in ("psnr", "psnr_start") if k in warm},
-            "source": str(renderer),
-        },  # fmt: skip
-        "stage_b": b_metrics,
-        "stage_c": c_metrics,
-        "seconds_this_call": {k: round(t, 2) for k, t in times.items()},
-    }
-    write_json_atomic(out / "fluid.json", fluid)
-    return fluid
+
+def _baseline(method, sim, rend, v, x0, lp, seed, obs, out, progress):
+    from liphys.stages.baselines import NeuroFluidFit, SysIDFit
+
+    cfg = replace(lp.neurofluid if method == "neurofluid" else lp.sysid, seed=seed)
+    cls = NeuroFluidFit if method == "neurofluid" else SysIDFit
+    fit = cls(sim, rend, v, x0, cfg, obs, run=out / method)
+    metrics = fit.fit(progress)
+    if method == "neurofluid":
+        return fit.sim, {method: metrics}
+    props = (float(metrics["viscosity"]), float(metrics["density"]))
+    learned = type(sim)(replace(sim.config, fixed_properties=props))
+    learned.load_state_dict(sim.state_dict())
+    return learned, {method: metrics, "properties": {"viscosity": props[0], "density": props[1]}}
 
 
 def _default_frames(lp: LearnPreset, v: VideoFolder) -> int:

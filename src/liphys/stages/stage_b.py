@@ -90,11 +90,20 @@ class VisualPosterior(nn.Module):
 def check_simulator(sim: Simulator, video: VideoFolder | None, stage: str) -> None:
     """Refuse a simulator Stage B or C cannot use with this video (``None``: any video),
     saying why."""
-    if not getattr(sim, "probabilistic", False) or getattr(sim, "global_latent", False):
+    kind = sim.config.kind
+    if stage == "sysid" and kind != "sysid":
+        raise ConfigError(
+            f"the Sys-ID baseline fits the viscosity and density a Sys-ID simulator takes, "
+            f"got a {kind!r} model; use small-sysid or a run trained with --model sysid"
+        )
+    if stage == "neurofluid" and kind == "constant_velocity":
+        raise ConfigError("the NeuroFluid baseline fine-tunes a learned transition")
+    latent = getattr(sim, "probabilistic", False) and not getattr(sim, "global_latent", False)
+    if stage in ("B", "C") and not latent:
         need = "a latent to infer" if stage == "B" else "a prior learner to adapt"
         raise ConfigError(
             f"Stage {stage} needs a probabilistic simulator with per-particle latents "
-            f"({need}), got a {sim.config.kind!r} model; train one with liphys train "
+            f"({need}), got a {kind!r} model; train one with liphys train "
             "simulator --model probabilistic, or use the shipped small-probabilistic"
         )
     if video is None:
@@ -257,9 +266,10 @@ class VisualFit:
     """What Stages B and C share: frozen models, a photometric error over the observed
     frames, Adam under a cosine schedule, checkpoints, a log and resumption.
 
-    A subclass names its ``KIND`` and ``LOG_FIELDS``, the module it trains
-    (``self.trained``), and implements ``train_step() -> dict`` (the logged values)
-    and ``evaluate() -> dict`` (fixed rays, no sampling)."""
+    A subclass names its ``KIND`` and ``LOG_FIELDS`` and the module it trains
+    (``self.trained``), and implements ``rollout(sample=True)`` (the positions of frames
+    1, 2, ...); ``train_step() -> dict`` (the logged values) and ``evaluate() -> dict``
+    (fixed rays, no sampling) fit the photometric error unless it overrides them."""
 
     KIND = ""
     LOG_FIELDS: tuple[str, ...] = ()
@@ -331,6 +341,22 @@ class VisualFit:
     def extra_metrics(self) -> dict:
         return {}
 
+    def train_step(self) -> dict:
+        """One Adam step on the photometric error of a rollout (``self.rollout()``)."""
+        flats = self.photometric.sample(self.config.rays_per_frame, self.gen)
+        loss = self.photometric(self.rollout(), flats)
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        self.opt.step()
+        return {"photometric": loss.item()}
+
+    @torch.no_grad()
+    def evaluate(self, rays_per_frame: int = 2048, seed: int = 1) -> dict:
+        """The photometric error of the rollout without sampling, on fixed rays."""
+        gen = torch.Generator().manual_seed(seed)
+        flats = self.photometric.sample(rays_per_frame, gen)
+        return {"photometric": float(self.photometric(self.rollout(sample=False), flats))}
+
     def fit(self, progress: bool = False) -> dict:
         """Run (or resume, when ``run`` holds checkpoints) to the configured iterations;
         the metrics: ``<name>_before`` and ``<name>_after`` of ``evaluate``."""
@@ -399,21 +425,6 @@ class StageB(VisualFit):
             self.sim, self.batch, self.x0, self.v0, self.posterior, max(self.frames),
             self.config.gradients, self.gen, sample, self.config.recompute,
         )  # fmt: skip
-
-    def train_step(self) -> dict:
-        flats = self.photometric.sample(self.config.rays_per_frame, self.gen)
-        loss = self.photometric(self.rollout(), flats)
-        self.opt.zero_grad(set_to_none=True)
-        loss.backward()
-        self.opt.step()
-        return {"photometric": loss.item()}
-
-    @torch.no_grad()
-    def evaluate(self, rays_per_frame: int = 2048, seed: int = 1) -> dict:
-        """The photometric error of the rollout on the posterior means, on fixed rays."""
-        gen = torch.Generator().manual_seed(seed)
-        flats = self.photometric.sample(rays_per_frame, gen)
-        return {"photometric": float(self.photometric(self.rollout(sample=False), flats))}
 
     def extra_metrics(self) -> dict:
         return {

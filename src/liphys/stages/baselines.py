@@ -1,0 +1,100 @@
+"""The paper's baselines for learning a fluid from its video, through the same renderer.
+
+Both start where Stage B starts (the estimated first frame, the renderer warmed up on
+it, frozen) and fit to the same photometric error over the observed frames:
+
+- **NeuroFluid** (Guan et al. 2022, as the paper runs it): every weight of the
+  transition ``T_θ`` is fine-tuned through the renderer; the result is a new simulator
+  of the same kind.
+- **Sys-ID**: a Sys-ID CConv (trained in particle space given the true viscosity and
+  density) keeps its weights; the fluid's viscosity ν and density ρ are fitted (in log
+  space, inside the ranges the model was trained on). The result is the model and the
+  two numbers, which ``liphys simulate`` passes to it in a new scene.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import torch
+from torch import nn
+
+from liphys.stages.stage_b import VisualFit
+
+
+class _Rollout:
+    """A differentiable rollout of a simulator from the first frame (no latent draws:
+    a probabilistic model runs on its prior's means)."""
+
+    def rollout_states(self, batch, sample: bool = False) -> list[torch.Tensor]:
+        state = self.sim.begin(batch, self.x0[None], self.v0[None])
+        state.generator = self.gen
+        p, v = self.x0, self.v0
+        out = []
+        for _ in range(max(self.frames)):
+            p, v = self.sim.advance(state, p, v, sample=sample)
+            out.append(p)
+        return out
+
+
+class NeuroFluidFit(_Rollout, VisualFit):
+    """Fine-tune all of ``T_θ`` through the frozen renderer."""
+
+    KIND = "neurofluid_finetune"
+    LOG_FIELDS = ("step", "photometric", "lr", "seconds")
+    DESC = "NeuroFluid"
+
+    def __init__(self, sim, renderer, video, x0, config, frames=None, run=None):
+        self._setup(sim, renderer, video, x0, config, frames, run, "neurofluid")
+        self.trained = self.sim.transition
+        for p in self.trained.parameters():
+            p.requires_grad_(True)
+        self._optimiser(self.trained.parameters())
+
+    def rollout(self, sample: bool = False) -> list[torch.Tensor]:
+        return self.rollout_states(self.batch)
+
+
+class Properties(nn.Module):
+    """ν and ρ of one fluid, as log-parameters started at the middle of their ranges."""
+
+    def __init__(self, viscosity_range, density_range):
+        super().__init__()
+        self.nu_range, self.rho_range = viscosity_range, density_range
+        mid = [math.sqrt(lo * hi) for lo, hi in (viscosity_range, density_range)]
+        self.log_nu = nn.Parameter(torch.tensor(math.log(mid[0])))
+        self.log_rho = nn.Parameter(torch.tensor(math.log(mid[1])))
+
+    def values(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """ν, ρ clamped to the ranges the model was trained on (no extrapolation)."""
+        nu = self.log_nu.clamp(math.log(self.nu_range[0]), math.log(self.nu_range[1])).exp()
+        rho = self.log_rho.clamp(math.log(self.rho_range[0]), math.log(self.rho_range[1])).exp()
+        return nu, rho
+
+
+class SysIDFit(_Rollout, VisualFit):
+    """Fit the viscosity and density a frozen Sys-ID CConv is given."""
+
+    KIND = "sysid_fit"
+    LOG_FIELDS = ("step", "photometric", "viscosity", "density", "lr", "seconds")
+    DESC = "Sys-ID"
+
+    def __init__(self, sim, renderer, video, x0, config, frames=None, run=None):
+        self._setup(sim, renderer, video, x0, config, frames, run, "sysid")
+        self.trained = Properties(sim.config.viscosity_range, sim.config.density_range)
+        self._optimiser(self.trained.parameters())
+
+    def rollout(self, sample: bool = False) -> list[torch.Tensor]:
+        nu, rho = self.trained.values()
+        n = len(self.x0)
+        batch = replace(self.batch, viscosity=nu.expand(n), density=rho.expand(n))
+        return self.rollout_states(batch)
+
+    def train_step(self) -> dict:
+        return {**super().train_step(), **self.extra_metrics()}
+
+    @torch.no_grad()
+    def extra_metrics(self) -> dict:
+        nu, rho = self.trained.values()
+        return {"viscosity": float(nu), "density": float(rho)}
