@@ -66,7 +66,9 @@ def test_video_to_learned_fluid_to_a_new_scene(visual, tmp_path):
     # The learned fluid in a scene it never saw: a Sphere in the pillar box.
     out = tmp_path / "sphere.h5"
     argv = ["simulate", str(fluid), "--body", "sphere", "--container", "pillar", "--frames", "8"]
-    assert main([*argv, "--out", str(out), "--quiet"]) == 0
+    video = ["--video", str(tmp_path / "sv"), "--preset", "tiny", "--workers", "1"]
+    assert main([*argv, "--out", str(out), *video, "--quiet"]) == 0
+    assert VideoFolder(tmp_path / "sv").n_frames == 8  # every frame, by the ground-truth renderer
     with ParticleFile(out) as pf:
         rec = pf.read(pf.scenes[0])
     assert rec.positions.shape[0] == 8 and rec.attrs["container"] == "pillar"
