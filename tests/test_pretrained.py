@@ -167,7 +167,27 @@ def test_damaged_weights_are_refused_by_checksum(tmp_path, monkeypatch):
         load_simulator("dlf")
 
 
-@pytest.mark.parametrize("name", sorted(pretrained.shipped_models()))
+SIMULATORS = sorted(n for n, e in pretrained.shipped_models().items() if e.kind != "renderer")
+RENDERERS = sorted(n for n, e in pretrained.shipped_models().items() if e.kind == "renderer")
+
+
+@pytest.mark.parametrize("name", RENDERERS)
+def test_every_shipped_renderer_loads_and_renders(name):
+    from liphys.stages.renderer import load_renderer
+
+    rend = load_renderer(name)
+    r = pretrained.get_shipped(name).particle_radius
+    pos = _block(4, r)
+    o = torch.tensor([[0.0, 1.1, -3.0]]).repeat(4, 1)
+    d = torch.nn.functional.normalize(pos[:4] - o, dim=1)
+    with torch.no_grad():
+        out = rend(o, d, torch.full((4,), 1.0), torch.full((4,), 5.0), pos, torch.ones(3))
+    assert torch.isfinite(out["rgb"]).all() and out["acc"].max() > 0.1  # it sees the block
+    with pytest.raises(ConfigError, match="renderer, not a simulator"):
+        load_simulator(name)
+
+
+@pytest.mark.parametrize("name", SIMULATORS)
 def test_every_shipped_model_loads_and_steps(name):
     model, meta = load_simulator(name)
     r = model.config.particle_radius

@@ -176,6 +176,8 @@ def _models(args) -> int:
             wall = i.get("wall_s")
             w = f", {wall / 60:.0f} min of training" if wall else ""
             print(f"    {i['iterations']} iterations{w}")
+        if i.get("psnr") is not None:
+            print(f"    held-out PSNR {i['psnr']:.2f} dB on its training videos' last views")
         t = i.get("table2")
         if t:
             print(

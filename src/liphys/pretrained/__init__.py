@@ -170,6 +170,10 @@ def load_shipped(name: str, device="cpu"):
     from liphys.models import SimulatorConfig, build_simulator
 
     entry = get_shipped(name)
+    if entry.kind == "renderer":
+        raise ConfigError(
+            f"{name} is a shipped renderer, not a simulator; give it as --renderer {name}"
+        )
     path = verified_path(entry)
     if entry.format == "dlf":
         cfg = SimulatorConfig(
@@ -214,17 +218,10 @@ def training_seconds(run) -> float | None:
         return sum(float(r["seconds"]) for r in csv.DictReader(fh) if r.get("seconds"))
 
 
-def ship(run, name: str, command: str, wall_s: float | None = None, **info) -> ShippedModel:
-    """Copy a run's newest checkpoint into the package as shipped model ``name``: the
-    model's weights and config only (no optimiser), registered with its sha256 and
-    provenance (``command``, the dataset's fingerprint, iterations, wall time and any
-    ``info`` such as its Table 2 row). A maintainer's tool, not a user's."""
-    from liphys.stages.checkpoint import load_checkpoint, resolve_checkpoint, save_checkpoint
+def _write_shipped(name: str, payload: dict) -> tuple[Path, int]:
+    """``payload`` as the package's ``NAME.pt``, refused (and removed) over 10 MiB."""
+    from liphys.stages.checkpoint import save_checkpoint
 
-    ck = load_checkpoint(resolve_checkpoint(run), kind="simulator")
-    keep = ("kind", "model_kind", "model_config", "train_config", "step", "model", "versions")
-    payload = {k: ck[k] for k in keep if k in ck}
-    payload["model"] = {k: v.detach().float().clone() for k, v in ck["model"].items()}
     target = package_dir() / f"{name}.pt"
     save_checkpoint(target, payload)
     size = target.stat().st_size
@@ -233,6 +230,21 @@ def ship(run, name: str, command: str, wall_s: float | None = None, **info) -> S
         raise ConfigError(
             f"{name}: {size / 2**20:.1f} MiB is over the 10 MiB a shipped file may be"
         )
+    return target, size
+
+
+def ship(run, name: str, command: str, wall_s: float | None = None, **info) -> ShippedModel:
+    """Copy a run's newest checkpoint into the package as shipped model ``name``: the
+    model's weights and config only (no optimiser), registered with its sha256 and
+    provenance (``command``, the dataset's fingerprint, iterations, wall time and any
+    ``info`` such as its Table 2 row). A maintainer's tool, not a user's."""
+    from liphys.stages.checkpoint import load_checkpoint, resolve_checkpoint
+
+    ck = load_checkpoint(resolve_checkpoint(run), kind="simulator")
+    keep = ("kind", "model_kind", "model_config", "train_config", "step", "model", "versions")
+    payload = {k: ck[k] for k in keep if k in ck}
+    payload["model"] = {k: v.detach().float().clone() for k, v in ck["model"].items()}
+    target, size = _write_shipped(name, payload)
     tc = ck.get("train_config", {})
     mc = ck["model_config"]
     entry = {
@@ -253,6 +265,50 @@ def ship(run, name: str, command: str, wall_s: float | None = None, **info) -> S
     reg[name] = entry
     from liphys.data.files import write_json_atomic
 
+    write_json_atomic(_registry_file(), reg)
+    return get_shipped(name)
+
+
+def renderer_path(name: str) -> Path:
+    """The checked file of a shipped renderer."""
+    entry = get_shipped(name)
+    if entry.kind != "renderer":
+        raise ConfigError(f"{name} is a shipped {entry.kind} simulator, not a renderer")
+    return verified_path(entry)
+
+
+def ship_renderer(run, name: str, command: str, **info) -> ShippedModel:
+    """Copy a renderer run's newest checkpoint (weights and config only) into the
+    package as shipped renderer ``name``, with its provenance (the command, the videos
+    it was trained on, iterations, held-out PSNR). A maintainer's tool."""
+    from liphys.data.files import write_json_atomic
+    from liphys.stages.checkpoint import load_checkpoint, resolve_checkpoint
+
+    run = Path(run)
+    ck = load_checkpoint(resolve_checkpoint(run), kind="renderer")
+    payload = {k: ck[k] for k in ("kind", "model_kind", "model_config", "step") if k in ck}
+    payload["model"] = {k: v.detach().float().clone() for k, v in ck["model"].items()}
+    target, size = _write_shipped(name, payload)
+    cfg, metrics = (
+        json.loads((run / f).read_text()) if (run / f).is_file() else {}
+        for f in ("config.json", "metrics.json")
+    )
+    entry = {
+        "file": target.name,
+        "sha256": sha256_of(target),
+        "format": "liphys",
+        "kind": "renderer",
+        "particle_radius": ck["model_config"]["particle_radius"],
+        "description": info.pop("description", "PhysNeRF pretrained by liphys"),
+        "command": command,
+        "videos": cfg.get("videos", []),
+        "iterations": int(ck["step"]),
+        "psnr": metrics.get("psnr"),
+        "bytes": size,
+        **info,
+    }
+    reg = json.loads(_registry_file().read_text())
+    reg[name] = entry
     write_json_atomic(_registry_file(), reg)
     return get_shipped(name)
 

@@ -333,7 +333,7 @@ def train_renderer(
     if ck is not None:
         trainer.load_state(load_checkpoint(ck, kind="renderer"))
     elif cfg.init:  # a new fine-tuning run, or one stopped before its first checkpoint
-        ck_init = load_checkpoint(resolve_checkpoint(cfg.init), kind="renderer")
+        ck_init = load_checkpoint(renderer_file(cfg.init), kind="renderer")
         trainer.model.load_state_dict(ck_init["model"])
     if not resume:
         run.mkdir(parents=True, exist_ok=True)
@@ -398,9 +398,20 @@ def train_renderer(
     return metrics
 
 
+def renderer_file(run) -> Path:
+    """A renderer run folder's newest checkpoint, the checkpoint file given, or the file
+    of a shipped renderer named (``liphys models``)."""
+    from liphys import pretrained
+
+    if not Path(run).exists() and pretrained.is_shipped_name(str(run)):
+        return pretrained.renderer_path(str(run))
+    return resolve_checkpoint(run)
+
+
 def load_renderer(run, device="cpu", query: str | None = None) -> PhysNeRF:
-    """The renderer of a run folder's newest checkpoint (or of a checkpoint file)."""
-    file = resolve_checkpoint(run)
+    """The renderer of a run folder's newest checkpoint, a checkpoint file or a shipped
+    renderer's name."""
+    file = renderer_file(run)
     ck = load_checkpoint(file, kind="renderer")
 
     def build(ck):
@@ -445,7 +456,7 @@ def make_renderer_config(
         raise ConfigError(f"{len(videos)} videos but {len(particles)} particle files")
     radius = VideoFolder(videos[0]).radius
     if init:
-        init_ck = load_checkpoint(resolve_checkpoint(init), kind="renderer")
+        init_ck = load_checkpoint(renderer_file(init), kind="renderer")
         model = dict(init_ck["model_config"])
         model["query"] = query
     else:
