@@ -37,6 +37,13 @@ def visual(tmp_path_factory):
     return d
 
 
+@pytest.fixture(scope="module")
+def learned(visual):
+    """One fluid learned from the fixture's video (tiny sizes)."""
+    assert _learn(visual, visual / "fluid") == 0
+    return visual / "fluid"
+
+
 def _written(folder):
     from liphys.procs import LOCK_NAME
 
@@ -49,9 +56,8 @@ def _learn(visual, out, *extra, sim="sim.pt"):
     return main([*argv, "--quiet", *extra])
 
 
-def test_video_to_learned_fluid_to_a_new_scene(visual, tmp_path):
-    fluid = tmp_path / "fluid"
-    assert _learn(visual, fluid) == 0
+def test_video_to_learned_fluid_to_a_new_scene(visual, learned, tmp_path):
+    fluid = learned
     info = json.loads((fluid / "fluid.json").read_text())
     b, c = info["stage_b"], info["stage_c"]
     assert b["photometric_after"] < b["photometric_before"], b  # Stage B fits the video
@@ -85,11 +91,11 @@ def test_video_to_learned_fluid_to_a_new_scene(visual, tmp_path):
         assert same == (not k.startswith(("encoder.", "prior."))), k
 
 
-def test_interrupted_stages_resume_to_the_uninterrupted_result(visual, tmp_path):
+def test_interrupted_stages_resume_to_the_uninterrupted_result(visual, learned, tmp_path):
     from liphys.stages import stage_b as sb
     from liphys.stages.stage_c import StageC
 
-    assert _learn(visual, tmp_path / "a") == 0
+    (tmp_path / "a").symlink_to(learned)  # the uninterrupted run
     calls = {"n": 0}
     orig_b, orig_c = sb.StageB.train_step, StageC.train_step
 
@@ -152,9 +158,12 @@ def test_learn_refuses_what_it_cannot_use_before_any_work(visual, tmp_path):
         with pytest.raises(ConfigError, match=pattern):
             learn(visual / "video", renderer=visual / "renderer", out=tmp_path / "x",
                   preset="tiny", progress=False, **kw)  # fmt: skip
-    # A folder that holds another learning run is refused, not overwritten.
-    assert _learn(visual, tmp_path / "f") == 0
-    assert _learn(visual, tmp_path / "f", "--gradients", "detached") == 2
+
+
+def test_a_folder_of_another_learning_run_is_refused(visual, learned):
+    before = (learned / "simulator.pt").read_bytes()
+    assert _learn(visual, learned, "--gradients", "detached") == 2
+    assert (learned / "simulator.pt").read_bytes() == before
 
 
 def test_stage_b_recompute_gives_the_same_gradients(visual):
@@ -248,13 +257,16 @@ def test_a_video_with_only_transforms_json_and_images_is_learned(visual, tmp_pat
     assert not (bare / "scene.json").exists()  # the user's folder is left as it was
 
 
-def test_transfer_tables_for_a_learned_fluid(visual, tmp_path, cache_dir):
+def test_transfer_tables_for_a_learned_fluid(visual, learned, tmp_path, cache_dir):
     """Tables 3 and 4 on the tiny evaluation sets: every method, set and metric present."""
+    from liphys.generate import eval_set_specs, generate
+    from liphys.presets import get_preset
+
     ev = tmp_path / "eval"
-    argv = ["generate", "eval-sets", "--preset", "tiny", "--out", str(ev), "--no-two-fluids"]
-    assert main([*argv, "--workers", "2", "--cache", str(cache_dir), "--quiet"]) == 0
-    fluid = tmp_path / "fluid"
-    assert _learn(visual, fluid) == 0
+    preset = get_preset("tiny")
+    specs = {k: v for k, v in eval_set_specs(preset, 0, False).items() if "rho1000" in k}
+    generate(ev, "eval-sets", "tiny", preset, specs, 0, 2, cache_dir=cache_dir, progress=False)
+    fluid = learned
     out = tmp_path / "transfer"
     argv = ["evaluate", "transfer", "--fluid", f"rho1000_nu0.08={fluid}", "--eval", str(ev)]
     argv += ["--baseline", str(visual / "sim.pt"), "--samples", "2", "--future-given", "10"]
@@ -273,10 +285,9 @@ def test_transfer_tables_for_a_learned_fluid(visual, tmp_path, cache_dir):
     assert main([*bad, str(tmp_path / "x"), "--quiet"]) == 2
 
 
-def test_baselines_fit_through_the_same_renderer(visual, tmp_path):
+def test_baselines_fit_through_the_same_renderer(visual, learned, tmp_path):
     """NeuroFluid fine-tunes T_θ; Sys-ID fits ν, ρ, which then travel to a new scene."""
-    fluid = tmp_path / "ours"
-    assert _learn(visual, fluid) == 0
+    fluid = learned
     write_adapted(tmp_path / "sysid.pt", _sim("sysid"), "untrained", {})
     write_adapted(tmp_path / "cconv.pt", _sim("cconv"), "untrained", {})
     reuse = ["--reuse", str(fluid)]
@@ -308,3 +319,19 @@ def test_baselines_fit_through_the_same_renderer(visual, tmp_path):
     bad = [*argv, "sysid", "--simulator", str(tmp_path / "cconv.pt"), "--out", str(tmp_path / "b")]
     assert main([*bad, *reuse]) == 2
     assert _written(tmp_path / "b") == []
+
+
+def test_demo_runs_the_pipeline_on_tiny_sizes(visual, tmp_path, cache_dir):
+    """make demo's command at the tiny size: truth, video, learn, simulate, GIF, d̄."""
+    out = tmp_path / "demo"
+    argv = ["demo", "--preset", "tiny", "--out", str(out), "--workers", "1", "--quiet"]
+    argv += ["--simulator", str(visual / "sim.pt"), "--baseline", str(visual / "cconv.pt")]
+    argv += ["--renderer", str(visual / "renderer"), "--cache", str(cache_dir)]
+    assert main(argv) == 0
+    result = json.loads((out / "demo.json").read_text())
+    assert set(result["dbar_mm"]) == {"ours", "cconv"}
+    assert all(np.isfinite(v) and v > 0 for v in result["dbar_mm"].values())
+    import imageio.v3 as iio
+
+    assert iio.imread(out / "demo.gif").shape[0] == 15  # every frame of the novel scene
+    assert (out / "fluid" / "fluid.json").is_file()

@@ -198,28 +198,21 @@ def _models(args) -> int:
 
 
 def _demo(args) -> int:
-    from liphys.generate import generate, particle_dataset_specs
-    from liphys.presets import get_preset
-    from liphys.viz import load_scenes, show_animation, show_picture
+    from liphys.demo import run_demo, summary_lines
 
-    preset = get_preset("small", n_train=4, n_test=0, n_frames=100)
-    specs = particle_dataset_specs(preset, args.seed)
-    summary = generate(
+    result = run_demo(
         args.out,
-        "particles",
-        "demo",
-        preset,
-        specs,
-        args.seed,
+        preset=args.preset,
+        simulator=args.simulator,
+        baseline=args.baseline,
+        renderer=args.renderer,
+        seed=args.seed,
         workers=args.workers,
-        cache_dir=args.cache,
-        progress=True,
+        cache=args.cache,
+        progress=not args.quiet,
     )
-    print(summary.table())
-    recs = load_scenes(args.out, limit=4)
-    png = show_picture(recs, args.out / "preview.png")
-    gif = show_animation(recs[0], args.out / "preview.gif")
-    print(f"wrote {png} and {gif}")
+    for line in summary_lines(result):
+        print(line)
     return 0
 
 
@@ -921,11 +914,20 @@ def build_parser() -> argparse.ArgumentParser:
     inf.add_argument("path", type=Path)
     inf.set_defaults(func=_info)
 
-    de = sub.add_parser("demo", help="generate a few scenes and write pictures of them")
+    de = sub.add_parser(
+        "demo",
+        help="the whole method on one fluid: a Cuboid video, learn, simulate a Bunny in the "
+        "pillar box, compare with CConv and the truth (about 10 minutes)",
+    )
     de.add_argument("--out", type=Path, default=Path("runs/demo"))
+    de.add_argument("--preset", default="demo", help="demo (default) | tiny | small")
+    de.add_argument("--simulator", default="small-probabilistic")
+    de.add_argument("--baseline", default="small-cconv")
+    de.add_argument("--renderer", default="small-renderer")
     de.add_argument("--seed", type=int, default=0)
     de.add_argument("--workers", type=int, default=2)
     de.add_argument("--cache", type=Path, default=None)
+    de.add_argument("--quiet", action="store_true")
     de.set_defaults(func=_demo)
     return ap
 

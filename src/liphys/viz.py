@@ -214,16 +214,26 @@ def show_comparison(
 
 
 def _comparison_animation(truth: SceneRecord, pred: SceneRecord, out: Path) -> Path:
+    return side_by_side_animation([(truth, "truth"), (pred, pred.attrs.get("method"))], out)
+
+
+def side_by_side_animation(panels: list[tuple[SceneRecord, str]], out: Path) -> Path:
+    """An animated GIF of scenes side by side (e.g. the truth and two models), one panel
+    each, as many frames as the shortest."""
+    import matplotlib
+
+    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     frames = []
-    fig = plt.figure(figsize=(8, 4))
-    for k in range(pred.n_frames):
+    fig = plt.figure(figsize=(4 * len(panels), 4))
+    times = panels[0][0].frame_times
+    for k in range(min(rec.n_frames for rec, _ in panels)):
         fig.clf()
-        for c, (rec, label) in enumerate(((truth, "truth"), (pred, pred.attrs.get("method")))):
-            ax = fig.add_subplot(1, 2, c + 1, projection="3d")
+        for c, (rec, label) in enumerate(panels):
+            ax = fig.add_subplot(1, len(panels), c + 1, projection="3d")
             _scatter(ax, rec, k)
-            ax.set_title(f"{label}  t = {truth.frame_times[k]:.2f} s", fontsize=8)
+            ax.set_title(f"{label}  t = {times[k]:.2f} s", fontsize=8)
         fig.canvas.draw()
         frames.append(np.asarray(fig.canvas.buffer_rgba())[..., :3].copy())
     plt.close(fig)

@@ -63,6 +63,11 @@ LEARN_PRESETS = {
         StageCConfig(iterations=60, lr=1e-3, rays_per_frame=32, checkpoint_every=10),
         frames=50,
     ),
+    "demo": LearnPreset(  # make demo: the small models on a 30-frame, 8-view video
+        StageBConfig(iterations=40, lr=2e-2, rays_per_frame=32, checkpoint_every=10),
+        StageCConfig(iterations=25, lr=1e-3, rays_per_frame=32, checkpoint_every=10),
+        frames=30,
+    ),
     "paper": LearnPreset(
         StageBConfig(iterations=100_000, lr=1e-4, rays_per_frame=1024, checkpoint_every=1000),
         StageCConfig(iterations=50_000, lr=1e-4, rays_per_frame=1024, checkpoint_every=1000),

@@ -1,0 +1,136 @@
+"""``liphys demo`` (``make demo``): the whole method on one fluid, at a size for a laptop.
+
+1. Ground truth with SPlisHSPlasH: a Cuboid of a fluid with hidden properties falling
+   in the default box (the observed scene), and a Bunny of the same fluid dropped into
+   the pillar box (a geometry and a boundary the method never sees).
+2. A multi-view video of the Cuboid (Mitsuba).
+3. ``learn``: the first frame from the images, the shipped renderer warmed up on it,
+   Stage B and Stage C through the shipped probabilistic simulator.
+4. ``simulate``: the learned fluid from the Bunny's true first frame, and the shipped
+   CConv (no video, no latent) from the same frame.
+5. ``demo.gif`` (truth, ours, CConv side by side) and the d̄ of each against the truth.
+
+Every step is resumable; the same command again reuses what is done.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from liphys.data.files import write_json_atomic
+
+PROPERTIES = (1000.0, 0.08)
+"""(density kg/m^3, viscosity) of the hidden fluid: the paper's second property set."""
+
+
+def demo_specs(preset, seed: int) -> dict:
+    """The observed Cuboid and the novel Bunny-in-the-pillar-box scenes."""
+    from liphys.generate.recipes import eval_set_specs
+    from liphys.scenes.scene import SceneSpec
+    from liphys.transfer import _placed_body
+
+    density, viscosity = PROPERTIES
+    tag = f"rho{density:g}_nu{viscosity:g}"
+    cuboid = eval_set_specs(preset, seed, two_fluids=False)[f"cuboid_{tag}"]
+    bunny = _placed_body("bunny", "pillar", preset.particle_radius, seed, None, PROPERTIES)
+    novel = SceneSpec(
+        name="novel_0000",
+        container="pillar",
+        particle_radius=preset.particle_radius,
+        bodies=[bunny],
+        n_frames=preset.eval_frames,
+        fps=preset.fps,
+        seed=seed,
+        tags={"split": "novel", "density": density, "viscosity": viscosity, "body": "bunny"},
+    )
+    return {"observed": cuboid, "novel": [novel]}
+
+
+def run_demo(
+    out,
+    preset: str = "demo",
+    simulator: str = "small-probabilistic",
+    baseline: str = "small-cconv",
+    renderer: str = "small-renderer",
+    seed: int = 0,
+    workers: int = 2,
+    cache=None,
+    progress: bool = True,
+) -> dict:
+    """Run (or resume) the demo into ``out``; returns the figures it prints."""
+    from liphys.eval.metrics import mean_nearest_distance
+    from liphys.generate import generate
+    from liphys.presets import get_preset, get_visual_preset
+    from liphys.render.video import generate_video
+    from liphys.stages.learn import learn
+    from liphys.transfer import simulate
+    from liphys.viz import load_scenes, side_by_side_animation
+
+    out = Path(out)
+    gen_preset = get_preset("small" if preset == "demo" else preset)
+    truth = out / "truth"
+    summary = generate(
+        truth, "demo", preset, gen_preset, demo_specs(gen_preset, seed), seed,
+        workers=workers, cache_dir=cache, progress=progress,
+    )  # fmt: skip
+    if progress:
+        print(summary.table())
+    video = out / "cuboid_video"
+    if not (video / "transforms.json").is_file():
+        generate_video(truth / "observed.h5", video, get_visual_preset(preset), split="observed",
+                       workers=workers, seed=seed, progress=progress)  # fmt: skip
+    fluid = out / "fluid"
+    info = learn(video, simulator, renderer, fluid, preset=preset, seed=seed, progress=progress)
+    novel = truth / "novel.h5"
+    sims = {}
+    for name, model in (("ours", fluid), ("cconv", baseline)):
+        path = out / f"novel_{name}.h5"
+        simulate(model, path, scene=novel, frames=gen_preset.eval_frames, seed=seed,
+                 progress=progress)  # fmt: skip
+        sims[name] = load_scenes(path, limit=1)[0]
+    (true,) = load_scenes(novel, limit=1)
+    dbar = {
+        k: 1000 * float(mean_nearest_distance(_t(r.positions[1:]), _t(true.positions[1:])))
+        for k, r in sims.items()
+    }
+    gif = side_by_side_animation(
+        [(true, "DFSPH truth"), (sims["ours"], "ours (learned from the video)"),
+         (sims["cconv"], "CConv (no video)")],
+        out / "demo.gif",
+    )  # fmt: skip
+    result = {
+        "hidden_properties": {"density": PROPERTIES[0], "viscosity": PROPERTIES[1]},
+        "observed_frames": info["observed_frames"],
+        "particles_estimated": info["n_particles"],
+        "stage_b": {k: info["stage_b"][k] for k in ("photometric_before", "photometric_after")},
+        "stage_c": {k: info["stage_c"][k] for k in ("kl_before", "kl_after")},
+        "novel_scene": "Bunny in the pillar box",
+        "dbar_mm": dbar,
+        "gif": str(gif),
+    }
+    write_json_atomic(out / "demo.json", result)
+    return result
+
+
+def _t(a: np.ndarray):
+    import torch
+
+    return torch.from_numpy(np.asarray(a, np.float32))
+
+
+def summary_lines(result: dict) -> list[str]:
+    d = result["dbar_mm"]
+    b, c = result["stage_b"], result["stage_c"]
+    return [
+        f"learned from {result['particles_estimated']} estimated particles, video frames "
+        f"{result['observed_frames'][0]}..{result['observed_frames'][1]}: Stage B photometric "
+        f"{b['photometric_before']:.5f} -> {b['photometric_after']:.5f}, Stage C KL "
+        f"{c['kl_before']:.3f} -> {c['kl_after']:.3f}",
+        f"{result['novel_scene']}, d-bar against the DFSPH truth: ours {d['ours']:.1f} mm, "
+        f"CConv {d['cconv']:.1f} mm ({d['ours'] / d['cconv']:.2f}x)",
+        f"wrote {result['gif']} (truth | ours | CConv) and demo.json",
+        json.dumps(result["hidden_properties"]),
+    ]
