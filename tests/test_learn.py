@@ -335,3 +335,19 @@ def test_demo_runs_the_pipeline_on_tiny_sizes(visual, tmp_path, cache_dir):
 
     assert iio.imread(out / "demo.gif").shape[0] == 15  # every frame of the novel scene
     assert (out / "fluid" / "fluid.json").is_file()
+
+
+def test_ablations_without_stage_b_and_with_the_true_first_frame(visual, tmp_path):
+    """Table 6's rows: Stage C on the photometric error alone; Ours† (true x_1)."""
+    nob = tmp_path / "nob"
+    assert _learn(visual, nob, "--method", "no_stage_b") == 0
+    info = json.loads((nob / "fluid.json").read_text())
+    assert "stage_b" not in info and info["stage_c"]["iterations"] == 6
+    assert info["request"]["method"] == "no_stage_b"
+    assert not (nob / "stage_b").exists()
+    dagger = tmp_path / "dagger"
+    assert _learn(visual, dagger, "--initial", str(visual / "cuboid.h5")) == 0
+    info = json.loads((dagger / "fluid.json").read_text())
+    with ParticleFile(visual / "cuboid.h5") as pf:
+        n = pf.read(pf.scenes[0]).n_particles
+    assert info["n_particles"] == n and info["initial"]["estimate"]["given"]

@@ -506,8 +506,12 @@ def _learn(args) -> int:
         progress=not args.quiet,
         method=args.method,
         reuse=args.reuse,
+        initial=args.initial,
     )
-    if args.method == "ours":
+    if args.method == "no_stage_b":
+        c = fluid["stage_c"]
+        what = f"photometric {c['photometric_before']:.5f} -> {c['photometric_after']:.5f}"
+    elif args.method == "ours":
         b, c = fluid["stage_b"], fluid["stage_c"]
         what = (
             f"Stage B photometric {b['photometric_before']:.5f} -> "
@@ -873,9 +877,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="Stage B: recompute each step in the backward pass (less memory)",
     )  # fmt: skip
     le.add_argument(
-        "--method", choices=("ours", "neurofluid", "sysid"), default="ours",
-        help="ours (Stages B and C, default); baselines: neurofluid (fine-tune all of the "
-        "transition), sysid (fit a Sys-ID model's viscosity and density)",
+        "--method", choices=("ours", "no_stage_b", "neurofluid", "sysid"), default="ours",
+        help="ours (Stages B and C, default); no_stage_b (Stage C on the photometric error "
+        "alone); baselines: neurofluid (fine-tune all of the transition), sysid (fit a "
+        "Sys-ID model's viscosity and density)",
+    )  # fmt: skip
+    le.add_argument(
+        "--initial", type=Path, default=None,
+        help="a particle file whose first frame replaces the estimate (Ours†: the truth)",
     )  # fmt: skip
     le.add_argument(
         "--reuse", type=Path, default=None,

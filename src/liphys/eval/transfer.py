@@ -54,7 +54,8 @@ def _fluid_source(fluid: Path) -> str:
     path = Path(fluid) / "fluid.json"
     if not path.is_file():
         raise ConfigError(f"{fluid}: not a learned fluid (no fluid.json); run liphys learn")
-    return json.loads(path.read_text())["simulator"]
+    d = json.loads(path.read_text())
+    return d.get("request", d)["simulator"]  # liphys before 2026-12-16 kept it at the top
 
 
 def evaluate_transfer(

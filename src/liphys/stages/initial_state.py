@@ -289,27 +289,23 @@ def compare_to_truth(est: np.ndarray, truth: np.ndarray, radius: float) -> dict:
     }
 
 
-def write_estimate(est: InitialEstimate, video: VideoFolder, out, truth=None) -> dict:
-    """Write ``initial.h5`` (a particle file of one frame), ``estimate.json``,
-    ``occupancy.npz`` and ``initial.png`` into ``out``; returns the report."""
-    import io
-
-    from liphys.data.files import write_bytes_atomic, write_json_atomic
+def write_initial(positions, video: VideoFolder, out, radius: float, frame: int, source: str):
+    """``out/initial.h5``: one frame of particles at rest in the video's container."""
     from liphys.data.h5 import SceneRecord, write_scene_file
     from liphys.scenes.containers import make_container
-    from liphys.viz import show_video
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    n = len(est.positions)
+    positions = np.asarray(positions, np.float32)
+    n = len(positions)
     container = video.scene.get("container")
     if container:
-        bp, bn = make_container(container).boundary_particles(est.radius)
+        bp, bn = make_container(container).boundary_particles(radius)
     else:
         bp, bn = np.zeros((0, 3), np.float32), np.zeros((0, 3), np.float32)
     rec = SceneRecord(
         name="initial",
-        positions=est.positions[None],
+        positions=positions[None],
         velocities=np.zeros((1, n, 3), np.float32),
         frame_times=np.zeros(1),
         body_index=np.zeros(n, np.int16),
@@ -318,17 +314,29 @@ def write_estimate(est: InitialEstimate, video: VideoFolder, out, truth=None) ->
         boundary_positions=bp,
         boundary_normals=bn,
         attrs={
-            "particle_radius": est.radius,
+            "particle_radius": radius,
             "container": container or "",
             "n_frames": 1,
             "n_particles": n,
             "fps": video.fps,
             "dt": 1.0 / video.fps,
-            "estimated_from": str(video.path),
-            "frame": est.stats["frame"],
+            "estimated_from": source,
+            "frame": frame,
         },
     )
     write_scene_file(out / "initial.h5", "initial", rec)
+
+
+def write_estimate(est: InitialEstimate, video: VideoFolder, out, truth=None) -> dict:
+    """Write ``initial.h5`` (a particle file of one frame), ``estimate.json``,
+    ``occupancy.npz`` and ``initial.png`` into ``out``; returns the report."""
+    import io
+
+    from liphys.data.files import write_bytes_atomic, write_json_atomic
+    from liphys.viz import show_video
+
+    out = Path(out)
+    write_initial(est.positions, video, out, est.radius, est.stats["frame"], str(video.path))
     buf = io.BytesIO()
     np.savez_compressed(buf, occupied=est.occupied, hull=est.hull, lo=est.lo, voxel=est.voxel)
     write_bytes_atomic(out / "occupancy.npz", buf.getvalue())

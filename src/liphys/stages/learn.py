@@ -170,10 +170,12 @@ def _video(video, container: str | None, sim) -> VideoFolder:
     return v
 
 
-METHODS = ("ours", "neurofluid", "sysid")
-"""``ours``: Stages B and C; ``neurofluid``: all of T_θ fine-tuned through the renderer;
-``sysid``: a Sys-ID model's viscosity and density fitted through it."""
-_CHECK = {"ours": "B", "neurofluid": "neurofluid", "sysid": "sysid"}
+METHODS = ("ours", "no_stage_b", "neurofluid", "sysid")
+"""``ours``: Stages B and C; ``no_stage_b``: Table 6's "w/o Stage B", the prior learner
+fine-tuned on the photometric error alone (Stage C with β = 0, no visual posterior);
+``neurofluid``: all of T_θ fine-tuned through the renderer; ``sysid``: a Sys-ID model's
+viscosity and density fitted through it."""
+_CHECK = {"ours": "B", "no_stage_b": "C", "neurofluid": "neurofluid", "sysid": "sysid"}
 
 
 def learn(
@@ -190,10 +192,13 @@ def learn(
     progress: bool = True,
     method: str = "ours",
     reuse=None,
+    initial=None,
 ) -> dict:
     """Run (or resume) every stage; returns ``fluid.json``'s content. ``reuse``: another
     fluid folder of the same video whose first frame and warmed-up renderer are taken
-    as they are (a baseline then fits through exactly the renderer ours did)."""
+    as they are (a baseline then fits through exactly the renderer ours did).
+    ``initial``: a particle file whose first frame replaces the estimate (Table 6's
+    Ours†, the true initial state)."""
     from liphys.stages.stage_a import load_simulator
     from liphys.stages.stage_b import check_simulator, observed_frames
 
@@ -213,7 +218,11 @@ def learn(
     if not (given / "scene.json").is_file() and container is None:
         prepared_video(given, out, sim, container)  # raises: names what is missing
     request = _request(video, simulator, renderer, preset, container, b_cfg, c_cfg, frames)
+    if reuse is not None and initial is not None:
+        raise ConfigError("--reuse takes the other fluid's first frame; do not give --initial")
     request.update(method=method, reuse=None if reuse is None else str(Path(reuse).resolve()))
+    if initial is not None:
+        request["initial"] = str(Path(initial).resolve())
     if not (given / "scene.json").is_file() and (given / "transforms.json").is_file():
         _claim(out, request)
         video = prepared_video(given, out, sim, container)
@@ -229,7 +238,7 @@ def learn(
     src = Path(reuse) if reuse is not None else out
     if reuse is None:
         x0, warm, rend = _first_frame_and_renderer(v, video, given, renderer, out, preset, seed,
-                                                   progress)  # fmt: skip
+                                                   progress, initial)  # fmt: skip
     else:
         from liphys.stages.renderer import load_renderer, read_particles
 
@@ -241,6 +250,8 @@ def learn(
     t0 = time.perf_counter()
     if method == "ours":
         learned, result = _ours(sim, simulator, rend, v, x0, b_cfg, c_cfg, obs, out, progress)
+    elif method == "no_stage_b":
+        learned, result = _no_stage_b(sim, rend, v, x0, c_cfg, obs, out, progress)
     else:
         learned, result = _baseline(method, sim, rend, v, x0, lp, seed, obs, out, progress)
     times[method] = time.perf_counter() - t0
@@ -248,7 +259,7 @@ def learn(
     write_adapted(out / "simulator.pt", learned, simulator, sim_meta)
     fluid = {
         "format": FLUID_FORMAT,
-        **request,
+        "request": request,
         "particle_radius": sim.config.particle_radius,
         "n_particles": int(len(x0)),
         "observed_frames": [obs[0], obs[-1]],
@@ -277,8 +288,10 @@ def _check_reuse(reuse: Path, video: Path) -> None:
         raise ConfigError(f"--reuse {reuse} learned from {theirs}, not from {video.resolve()}")
 
 
-def _first_frame_and_renderer(v, video, given, renderer, out, preset, seed, progress):
-    """Stages 1 and 2: the estimated first frame and the renderer warmed up on it."""
+def _first_frame_and_renderer(v, video, given, renderer, out, preset, seed, progress,
+                              initial=None):  # fmt: skip
+    """Stages 1 and 2: the estimated (or given) first frame and the renderer warmed up on
+    it."""
     from liphys.presets import get_visual_preset
     from liphys.render.video import truth_path
     from liphys.stages.initial_state import estimate_initial, write_estimate
@@ -291,7 +304,15 @@ def _first_frame_and_renderer(v, video, given, renderer, out, preset, seed, prog
 
     init_dir = out / "initial"
     vp = get_visual_preset(preset)
-    if not (init_dir / "estimate.json").is_file():
+    if not (init_dir / "estimate.json").is_file() and initial is not None:
+        from liphys.data.files import write_json_atomic as write
+        from liphys.stages.initial_state import write_initial
+
+        x = read_particles(initial)[0]
+        write_initial(x, v, init_dir, v.radius, 0, str(initial))
+        report = {"estimate": {"given": str(initial), "n_particles": len(x)}}
+        write(init_dir / "estimate.json", report)
+    elif not (init_dir / "estimate.json").is_file():
         est = estimate_initial(v, vp, frame=0, seed=seed, progress=progress)
         truth = truth_path(given) if truth_path(given).is_file() else None
         write_estimate(est, v, init_dir, truth=truth)
@@ -317,6 +338,18 @@ def _ours(sim, simulator, rend, v, x0, b_cfg, c_cfg, obs, out, progress):
     target = load_posterior(out / "stage_b")
     sc = StageC(sim_c, rend, v, x0, target, c_cfg, obs, run=out / "stage_c")
     return sim_c, {"stage_b": b_metrics, "stage_c": sc.fit(progress)}
+
+
+def _no_stage_b(sim, rend, v, x0, c_cfg, obs, out, progress):
+    """Stage C without a visual posterior: β = 0 (the KL to N(0, I) is only logged)."""
+    import torch
+
+    from liphys.stages.stage_c import StageC
+
+    zeros = torch.zeros(len(x0), sim.config.latent_dim)
+    target = (zeros, torch.ones_like(zeros))
+    sc = StageC(sim, rend, v, x0, target, replace(c_cfg, beta=0.0), obs, run=out / "stage_c")
+    return sc.sim, {"stage_c": sc.fit(progress)}
 
 
 def _baseline(method, sim, rend, v, x0, lp, seed, obs, out, progress):
