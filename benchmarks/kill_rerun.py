@@ -5,7 +5,8 @@ short version in the suite).
     python benchmarks/kill_rerun.py [--kills 3] [--rounds 1] [--threads 1] [--out runs/soak]
 
 Commands (``tiny`` sizes): generate particles, generate eval-sets, generate video,
-train simulator (probabilistic), train renderer, estimate-initial. Each round draws new
+train simulator (probabilistic), train renderer, estimate-initial, learn (Stages B and C
+through the simulator and renderer trained before). Each round draws new
 kill moments (seeded by the round). With one thread the result must be bitwise equal;
 with two, within ``--rtol`` (default 1e-5). Writes ``OUT/kill_rerun.md`` and ``.json``.
 """
@@ -79,6 +80,20 @@ def commands(work: Path) -> list[tuple[str, object]]:
         (
             "estimate-initial",
             lambda o, c: liphys_argv("estimate-initial", video, "--out", o, *TINY),
+        ),
+        (
+            "learn",
+            lambda o, c: liphys_argv(
+                "learn",
+                video,
+                "--simulator",
+                work / "simulator.reference",
+                "--renderer",
+                work / "renderer.reference",
+                "--out",
+                o,
+                *TINY,
+            ),  # fmt: skip
         ),
     ]
 

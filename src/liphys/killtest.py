@@ -34,7 +34,17 @@ import numpy as np
 from liphys.procs import LOCK_NAME
 
 VOLATILE_KEYS = frozenset(
-    {"seconds", "wall_s", "since", "started", "finished", "elapsed_s", "wall", "time_s"}
+    {
+        "seconds",
+        "wall_s",
+        "since",
+        "started",
+        "finished",
+        "elapsed_s",
+        "wall",
+        "time_s",
+        "seconds_this_call",
+    }
 )
 """JSON keys and CSV columns that hold wall-clock times (never compared)."""
 IGNORED = (LOCK_NAME, "timings.jsonl", "*.log")
