@@ -308,6 +308,12 @@ def test_baselines_fit_through_the_same_renderer(visual, learned, tmp_path):
     out = tmp_path / "s.h5"
     cmd = ["simulate", str(sysid), "--body", "sphere", "--frames", "4", "--out", str(out)]
     assert main([*cmd, "--quiet"]) == 0  # no --viscosity needed: the fitted ones are used
+    sweep = ["evaluate", "sweep", str(fluid), "--simulator", str(tmp_path / "sysid.pt")]
+    sweep += ["--viscosity", "0.02", "0.2", "--rays", "64", "--out", str(tmp_path / "w.json")]
+    assert main([*sweep, "--quiet"]) == 0
+    curve = json.loads((tmp_path / "w.json").read_text())
+    assert [r["viscosity"] for r in curve["rows"]] == [0.02, 0.2]
+    assert curve["rows"][0]["photometric"] != curve["rows"][1]["photometric"]
     nf = tmp_path / "nf"
     run = [*argv, "neurofluid", "--simulator", str(tmp_path / "cconv.pt"), "--out", str(nf)]
     assert main([*run, *reuse]) == 0

@@ -297,6 +297,21 @@ def _evaluate_transfer(args) -> int:
     return 0
 
 
+def _sweep(args) -> int:
+    from liphys.data.files import write_json_atomic
+    from liphys.stages.baselines import sysid_sweep
+
+    res = sysid_sweep(
+        args.fluid, args.simulator, args.viscosity, args.density, args.rays, not args.quiet
+    )
+    for r in res["rows"]:
+        print(f"viscosity {r['viscosity']:.4g}: photometric {r['photometric']:.6f}")
+    print(f"best: viscosity {res['best_viscosity']:.4g}")
+    if args.out:
+        write_json_atomic(args.out, res)
+    return 0
+
+
 def _probe(args) -> int:
     from liphys.data.files import write_json_atomic
     from liphys.eval.probe import viscosity_probe
@@ -801,6 +816,21 @@ def build_parser() -> argparse.ArgumentParser:
     et.add_argument("--out", type=Path, required=True)
     et.add_argument("--quiet", action="store_true")
     et.set_defaults(func=_evaluate_transfer)
+
+    ew = esub.add_parser(
+        "sweep", help="which viscosity of a Sys-ID model best explains a learned fluid's video"
+    )
+    ew.add_argument("fluid", type=Path, help="a liphys learn folder (its first frame, renderer)")
+    ew.add_argument("--simulator", default="small-sysid", help="Sys-ID model (default small-sysid)")
+    ew.add_argument(
+        "--viscosity", type=float, nargs="+",
+        default=[0.02, 0.04, 0.065, 0.08, 0.12, 0.2, 0.3],
+    )  # fmt: skip
+    ew.add_argument("--density", type=float, default=1000.0)
+    ew.add_argument("--rays", type=int, default=2048, help="fixed rays per frame")
+    ew.add_argument("--out", type=Path, default=None, help="write the curve as JSON")
+    ew.add_argument("--quiet", action="store_true")
+    ew.set_defaults(func=_sweep)
 
     er = esub.add_parser("renderer", help="PSNR of a renderer on a video, from given particles")
     er.add_argument("run", type=Path, help="renderer run folder (or checkpoint)")
