@@ -270,13 +270,14 @@ def test_transfer_tables_for_a_learned_fluid(visual, learned, tmp_path, cache_di
     out = tmp_path / "transfer"
     argv = ["evaluate", "transfer", "--fluid", f"rho1000_nu0.08={fluid}", "--eval", str(ev)]
     argv += ["--baseline", str(visual / "sim.pt"), "--samples", "2", "--future-given", "10"]
+    argv += ["--also", f"again:rho1000_nu0.08={fluid}"]
     assert main([*argv, "--out", str(out), "--quiet"]) == 0
     t3 = json.loads((out / "table3.json").read_text())
     t4 = json.loads((out / "table4.json").read_text())
     assert {r["set"] for r in t3} == {"geometry", "boundary"} and {r["set"] for r in t4} == {
         "cuboid"
     }
-    assert len({r["method"] for r in t3}) == 3  # baseline, unadapted, ours
+    assert len({r["method"] for r in t3}) == 4  # baseline, unadapted, the --also row, ours
     assert all(np.isfinite(r["dbar_mm"]) and r["samples"] == 2 for r in t3 + t4)
     md = (out / "table3.md").read_text()
     assert "Ours (prior adapted to the video)" in md and "boundary rho1000_nu0.08" in md

@@ -279,6 +279,13 @@ def _evaluate_transfer(args) -> int:
         if not sep or not tag or not path:
             raise ConfigError(f"--fluid {item!r}: write PROPS=FLUID, e.g. rho1000_nu0.08=FLUID")
         fluids[tag] = Path(path)
+    also: dict[str, dict[str, Path]] = {}
+    for item in args.also or []:
+        label, sep, rest = item.rpartition(":")
+        tag, sep2, path = rest.partition("=")
+        if not (sep and sep2 and label and tag and path):
+            raise ConfigError(f"--also {item!r}: write LABEL:PROPS=FLUID")
+        also.setdefault(label, {})[tag] = Path(path)
     tables = evaluate_transfer(
         fluids,
         args.eval,
@@ -290,6 +297,7 @@ def _evaluate_transfer(args) -> int:
         unadapted=not args.no_unadapted,
         workers=args.workers,
         progress=not args.quiet,
+        also=also,
     )
     for name, rows in tables.items():
         print(f"{name}:\n{table_markdown(rows)}")
@@ -807,6 +815,11 @@ def build_parser() -> argparse.ArgumentParser:
     et.add_argument(
         "--baseline", action="append", default=None,
         help="a baseline run or shipped name (repeatable; default small-cconv)",
+    )  # fmt: skip
+    et.add_argument(
+        "--also", action="append", default=None, metavar="LABEL:PROPS=FLUID",
+        help="a row that differs by property set, e.g. 'Sys-ID:rho1000_nu0.08=FLUID' "
+        "(repeat for each set)",
     )  # fmt: skip
     et.add_argument("--samples", type=int, default=10, help="samples of latent models")
     et.add_argument("--scenes", type=int, default=None, help="scenes per set (default all)")

@@ -69,8 +69,11 @@ def evaluate_transfer(
     unadapted: bool = True,
     workers: int = 1,
     progress: bool = True,
+    also: dict[str, dict[str, Path]] | None = None,
 ) -> dict:
-    """Write Tables 3 and 4 (Markdown, CSV, JSON) under ``out``; returns their rows."""
+    """Write Tables 3 and 4 (Markdown, CSV, JSON) under ``out``; returns their rows.
+    ``also``: more rows that differ by property set, label -> {props: fluid folder}
+    (e.g. the Sys-ID baseline fitted to each video)."""
     from liphys.stages import load_simulator
 
     if not fluids:
@@ -87,6 +90,9 @@ def evaluate_transfer(
         if unadapted:
             src = _fluid_source(fluid)
             methods.append((UNADAPTED, src, load_simulator(src)[0], True))
+        for label, per_set in (also or {}).items():
+            if tag in per_set:
+                methods.append((label, str(per_set[tag]), load_simulator(per_set[tag])[0], True))
         methods.append((OURS, str(fluid), ours, True))
         for table, kind in (("table3", "geometry"), ("table3", "boundary"), ("table4", "cuboid")):
             split = eval_dir / f"{kind}_{tag}.h5"
