@@ -20,6 +20,7 @@ bench:
 	$(PY) benchmarks/bench_ops.py
 	$(PY) benchmarks/bench_simulator.py
 	$(PY) benchmarks/bench_render.py
+	OMP_NUM_THREADS=1 $(PY) benchmarks/bench_learn.py --sizes small
 
 clean:
 	rm -rf runs .pytest_cache .ruff_cache

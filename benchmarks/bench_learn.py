@@ -3,7 +3,7 @@ sizes, and the memory of backpropagation through a whole rollout with and withou
 per-step recomputation.
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_learn.py [--sizes small paper]
-        [--steps 49] [--rays 32] [--repeats 2]
+        [--steps 49 60] [--rays 32] [--repeats 2] [--modes "B full" ...]
 
 One iteration is what ``StageB.train_step`` / ``StageC.train_step`` do: a rollout of
 ``--steps`` steps from the first frame (a Cuboid at the preset's particle radius in the
@@ -11,8 +11,11 @@ default box), PhysNeRF on ``--rays`` rays of every frame, the photometric error 
 backward pass (Stage C adds the KL to a fixed posterior). The models are untrained at
 the preset's sizes (the cost does not depend on the weights); the rays pass through
 the fluid's bounds from random directions, with random target colours. Each case runs in
-its own process; peak memory is the peak resident set size during the measured
-iterations minus the resident size before them.
+its own process, after a one-step warm-up (kernels loaded); peak memory is the peak
+resident set size during the measured iterations minus the resident size before them.
+Modes: Stage B with full backpropagation through time, the same with per-step
+recomputation of the transition and the renderer, Stage B detached (Algorithm 1), and
+Stage C.
 """
 
 from __future__ import annotations
