@@ -358,3 +358,14 @@ def test_ablations_without_stage_b_and_with_the_true_first_frame(visual, tmp_pat
     with ParticleFile(visual / "cuboid.h5") as pf:
         n = pf.read(pf.scenes[0]).n_particles
     assert info["n_particles"] == n and info["initial"]["estimate"]["given"]
+
+
+def test_the_probe_reads_a_learned_fluids_viscosity(learned):
+    from liphys.eval.probe import fluid_viscosities, predict
+
+    coef = [0.1, 0, 0, 0, 0, 0, 0, 0, 0.2]  # ν = 0.1 z_1 + 0.2
+    assert predict(coef, [1.0] + [5.0] * 7) == pytest.approx(0.3)
+    (row,) = fluid_viscosities(coef, [learned])
+    info = json.loads((learned / "fluid.json").read_text())
+    assert row["stage_b"] == pytest.approx(0.2 + 0.1 * info["stage_b"]["latent_mean"][0])
+    assert row["stage_c"] == pytest.approx(0.2 + 0.1 * info["stage_c"]["prior_latent_mean"][0])

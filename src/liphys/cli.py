@@ -348,6 +348,13 @@ def _probe(args) -> int:
         f"on {res['test_scenes']} test scenes (fit on {res['train_scenes']} training scenes, "
         f"{res['frames']} frames each)"
     )
+    if args.fluid:
+        from liphys.eval.probe import fluid_viscosities
+
+        res["fluids"] = fluid_viscosities(res["coef"], args.fluid)
+        for r in res["fluids"]:
+            got = ", ".join(f"{k} {r[k]:.4f}" for k in ("stage_b", "stage_c") if k in r)
+            print(f"  {r['fluid']}: probe viscosity {got}")
     if args.out is not None:
         write_json_atomic(args.out, res)
     return 0
@@ -798,6 +805,10 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="control: probe the same architecture with fresh weights (seeded by --seed)",
     )
+    eq.add_argument(
+        "--fluid", type=Path, action="append", default=None,
+        help="also read the viscosity of a learned fluid (liphys learn folder; repeatable)",
+    )  # fmt: skip
     eq.add_argument("--seed", type=int, default=0)
     eq.add_argument("--quiet", action="store_true")
     eq.set_defaults(func=_probe)

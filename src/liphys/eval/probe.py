@@ -63,7 +63,31 @@ def fit_probe(x_train, y_train, x_test, y_test) -> dict:
         "spearman": float(rho),
         "train_scenes": len(y_train),
         "test_scenes": len(y_test),
+        "coef": coef.tolist(),
     }
+
+
+def predict(coef, latent_mean) -> float:
+    """The probe's viscosity for one feature vector (a mean latent)."""
+    return float(np.dot(np.r_[np.asarray(latent_mean, float), 1.0], np.asarray(coef)))
+
+
+def fluid_viscosities(coef, fluids) -> list[dict]:
+    """What the probe reads from learned fluids: from Stage B's mean posterior latent and
+    from the adapted prior's mean latent over the observed rollout (``fluid.json``)."""
+    import json
+    from pathlib import Path
+
+    rows = []
+    for f in fluids:
+        d = json.loads((Path(f) / "fluid.json").read_text())
+        row = {"fluid": str(f)}
+        if "stage_b" in d and "latent_mean" in d["stage_b"]:
+            row["stage_b"] = predict(coef, d["stage_b"]["latent_mean"])
+        if "stage_c" in d and "prior_latent_mean" in d["stage_c"]:
+            row["stage_c"] = predict(coef, d["stage_c"]["prior_latent_mean"])
+        rows.append(row)
+    return rows
 
 
 def viscosity_probe(
