@@ -346,3 +346,14 @@ def test_progress_written_to_a_file_is_plain_lines(monkeypatch):
     lines = text.splitlines()
     assert any("5/5" in ln for ln in lines) and lines[0].startswith("stage:")
     assert all(ln.strip() for ln in lines)
+    # A postfix set at every step does not force a line per step (the renderer's and
+    # Stage A's bars do that), once lines are LINE_SECONDS apart.
+    monkeypatch.setattr(progress, "LINE_SECONDS", 3600.0)
+    out = io.StringIO()
+    bar = progress.tqdm(total=200, desc="stage", file=out)
+    for i in range(200):
+        bar.update(1)
+        bar.set_postfix(loss=f"{i:.1f}")
+        bar.set_description(f"stage {i}")
+    bar.close()
+    assert len(out.getvalue().splitlines()) <= 3, out.getvalue()

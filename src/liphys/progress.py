@@ -49,4 +49,17 @@ def tqdm(iterable=None, *args, **kw):
         dynamic_ncols=False,
         ncols=kw.get("ncols") or 100,
     )
-    return _tqdm(iterable, *args, **kw)
+    bar = _tqdm(iterable, *args, **kw)
+    # tqdm redraws on every set_postfix / set_description; in a log that is a line per
+    # iteration. Let the update interval alone decide when a line is written.
+    for name in ("set_postfix", "set_description"):
+        setattr(bar, name, _no_refresh(getattr(bar, name)))
+    return bar
+
+
+def _no_refresh(method):
+    def call(*args, **kw):
+        kw["refresh"] = False
+        return method(*args, **kw)
+
+    return call
