@@ -21,6 +21,17 @@ def _sim(kind="probabilistic", radius=0.08, seed=0):
     return build_simulator(_config(kind, radius))
 
 
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    """Stage B's backward through the renderer is not bitwise reproducible with two
+    threads (the fit drifts by 1e-3 in 12 steps), so the resume comparisons run on one
+    thread, as benchmarks/kill_rerun.py does."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 @pytest.fixture(scope="module")
 def visual(tmp_path_factory):
     """A 3-frame tiny Cuboid video, a renderer trained on it and an untrained tiny

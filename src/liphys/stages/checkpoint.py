@@ -60,7 +60,10 @@ def load_checkpoint(path: Path, kind: str | None = None) -> dict:
         raise DatasetError(f"{path}: not a readable checkpoint ({type(e).__name__}: {e})") from e
     if not isinstance(ck, dict) or ck.get("format") != CHECKPOINT_FORMAT:
         raise DatasetError(f"{path}: not a liphys checkpoint")
-    if ck.get("version", 0) > CHECKPOINT_VERSION:
+    version = ck.get("version", 0)
+    if isinstance(version, bool) or not isinstance(version, int):
+        raise DatasetError(f"{path}: damaged checkpoint (version {version!r} is not a number)")
+    if version > CHECKPOINT_VERSION:
         raise DatasetError(
             f"{path}: checkpoint version {ck['version']} is newer than this liphys "
             f"({CHECKPOINT_VERSION}); update liphys"
