@@ -22,6 +22,7 @@ import functools
 import hashlib
 import os
 import platform
+import sys
 import warnings
 from importlib import resources
 
@@ -29,7 +30,9 @@ import torch
 
 CFLAGS = ["-O3", "-march=native", "-fno-math-errno", "-fno-trapping-math", "-fopenmp"]
 """Built for this CPU (``-march=native``): the build's name carries a digest of the CPU's
-feature flags, so a cache shared with another kind of CPU builds its own copy."""
+feature flags and of the Python environment (its prefix and torch version), so a cache
+shared with another kind of CPU, or with another virtual environment, builds its own copy
+instead of rebuilding the other's in turn."""
 
 
 def _cpu_tag() -> str:
@@ -38,7 +41,8 @@ def _cpu_tag() -> str:
             flags = next((ln for ln in fh if ln.startswith(("flags", "Features"))), "")
     except OSError:
         flags = ""
-    return hashlib.sha256((platform.machine() + flags).encode()).hexdigest()[:10]
+    where = f"{platform.machine()}{flags}{sys.prefix}{torch.__version__}"
+    return hashlib.sha256(where.encode()).hexdigest()[:10]
 
 
 @functools.cache
