@@ -28,21 +28,9 @@ import time
 import numpy as np
 import torch
 
+from bench_ops import _reset_peak, _status_mib
+
 MODES = ("B full", "B full, recompute", "B detached", "C")
-
-
-def _status_mib(key: str) -> float:
-    with open("/proc/self/status") as fh:
-        for line in fh:
-            if line.startswith(key + ":"):
-                return int(line.split()[1]) / 1024
-    raise KeyError(key)
-
-
-def _reset_peak() -> float:
-    with open("/proc/self/clear_refs", "w") as fh:
-        fh.write("5")
-    return _status_mib("VmRSS")
 
 
 def _models(size: str):
@@ -72,20 +60,12 @@ def _models(size: str):
 
 def _scene(sim, r: float, steps: int, rays: int):
     from liphys.render.cameras import ray_box
-    from liphys.scenes import make_container
     from liphys.scenes.bodies import Cuboid
-    from liphys.stages.stage_b import SceneBatch
+    from liphys.stages.stage_b import container_batch
 
     x0 = Cuboid().sample(r) + np.array([0.0, 1.0, 0.0])
     x0 = torch.from_numpy(x0.astype(np.float32))
-    bp, bn = make_container("box").boundary_particles(r)
-    item = {
-        "box": torch.from_numpy(np.asarray(bp, np.float32)),
-        "box_normals": torch.from_numpy(np.asarray(bn, np.float32)),
-        "viscosity": torch.zeros(len(x0)),
-        "density": torch.zeros(len(x0)),
-    }
-    batch = SceneBatch.from_samples([item], sim.config.radius)
+    batch = container_batch("box", len(x0), sim)
     g = torch.Generator().manual_seed(1)
     lo, hi = torch.tensor([-1.0, 0.0, -1.0]), torch.tensor([1.0, 2.0, 1.0])
     frames = []

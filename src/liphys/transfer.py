@@ -221,8 +221,7 @@ def simulate(
     else:
         from liphys.data.files import split_path
 
-        path = split_path(scene, "test") if Path(scene).is_dir() else Path(scene)
-        rec = scene_record(path, scene_name)
+        rec = scene_record(split_path(scene, "test"), scene_name)
     res = run_scene(sim, rec, frames, given, sample, seed, progress)
     res.attrs["method"] = str(model)
     res.attrs["model_kind"] = sim.config.kind

@@ -385,6 +385,16 @@ def evaluate_particles(
     return rows, md
 
 
+def method_label(meta: dict) -> str:
+    """A model's row label: a shipped model's own, else its kind's (``METHOD_NAMES``)."""
+    label = METHOD_NAMES.get(meta["model_kind"], meta["model_kind"])
+    if meta.get("shipped"):
+        from liphys.pretrained import get_shipped
+
+        label = get_shipped(meta["shipped"]).info.get("label", label)
+    return label
+
+
 def evaluate_runs(
     runs: list[Path],
     data: Path | None = None,
@@ -414,11 +424,7 @@ def evaluate_runs(
         model, meta = load_simulator(run, device)
         tc = meta.get("train_config", {})
         first_cfg = first_cfg or tc
-        label = METHOD_NAMES.get(meta["model_kind"], meta["model_kind"])
-        if meta.get("shipped"):
-            from liphys.pretrained import get_shipped
-
-            label = get_shipped(meta["shipped"]).info.get("label", label)
+        label = method_label(meta)
         src = f"{run} (step {meta['step']})"
         methods.append((label, src, model, True))
         if latent_means and model.probabilistic:

@@ -29,18 +29,16 @@ from pathlib import Path
 from liphys.data import ParticleFile
 from liphys.data.files import write_bytes_atomic
 from liphys.errors import ConfigError, DatasetError
-from liphys.eval.particles import METHOD_NAMES, EvalSettings, evaluate_particles
+from liphys.eval.particles import EvalSettings, evaluate_particles, method_label
 
 OURS = "Ours (prior adapted to the video)"
 UNADAPTED = "Ours without Stages B and C (the Stage A prior)"
 
 
 def _label(source: str, meta: dict) -> str:
-    if meta.get("shipped"):
-        from liphys.pretrained import get_shipped
-
-        return get_shipped(meta["shipped"]).info.get("label", source)
-    return f"{METHOD_NAMES.get(meta['model_kind'], meta['model_kind'])} ({source})"
+    """The row label; a run or checkpoint also names its source."""
+    label = method_label(meta)
+    return label if meta.get("shipped") else f"{label} ({source})"
 
 
 def _frames(split: Path) -> int:

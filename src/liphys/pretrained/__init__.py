@@ -218,6 +218,20 @@ def training_seconds(run) -> float | None:
         return sum(float(r["seconds"]) for r in csv.DictReader(fh) if r.get("seconds"))
 
 
+def _register(name: str, entry: dict, update: bool = False) -> ShippedModel:
+    """Write ``entry`` as model ``name`` of ``models.json`` (or merge it into the entry
+    there, with ``update``), atomically."""
+    from liphys.data.files import write_json_atomic
+
+    reg = json.loads(_registry_file().read_text())
+    if update:
+        reg[name].update(entry)
+    else:
+        reg[name] = entry
+    write_json_atomic(_registry_file(), reg)
+    return get_shipped(name)
+
+
 def _write_shipped(name: str, payload: dict) -> tuple[Path, int]:
     """``payload`` as the package's ``NAME.pt``, refused (and removed) over 10 MiB."""
     from liphys.stages.checkpoint import save_checkpoint
@@ -261,12 +275,7 @@ def ship(run, name: str, command: str, wall_s: float | None = None, **info) -> S
         "bytes": size,
         **info,
     }
-    reg = json.loads(_registry_file().read_text())
-    reg[name] = entry
-    from liphys.data.files import write_json_atomic
-
-    write_json_atomic(_registry_file(), reg)
-    return get_shipped(name)
+    return _register(name, entry)
 
 
 def renderer_path(name: str) -> Path:
@@ -281,7 +290,6 @@ def ship_renderer(run, name: str, command: str, **info) -> ShippedModel:
     """Copy a renderer run's newest checkpoint (weights and config only) into the
     package as shipped renderer ``name``, with its provenance (the command, the videos
     it was trained on, iterations, held-out PSNR). A maintainer's tool."""
-    from liphys.data.files import write_json_atomic
     from liphys.stages.checkpoint import load_checkpoint, resolve_checkpoint
 
     run = Path(run)
@@ -307,22 +315,14 @@ def ship_renderer(run, name: str, command: str, **info) -> ShippedModel:
         "bytes": size,
         **info,
     }
-    reg = json.loads(_registry_file().read_text())
-    reg[name] = entry
-    write_json_atomic(_registry_file(), reg)
-    return get_shipped(name)
+    return _register(name, entry)
 
 
 def annotate(name: str, **info) -> ShippedModel:
     """Add measured figures (``table2``, ``probe``) to a shipped model's entry; the
     file and its checksum stay as they are."""
-    from liphys.data.files import write_json_atomic
-
     get_shipped(name)
-    reg = json.loads(_registry_file().read_text())
-    reg[name].update(info)
-    write_json_atomic(_registry_file(), reg)
-    return get_shipped(name)
+    return _register(name, info, update=True)
 
 
 def table2_row(table2_json, source: str) -> dict:

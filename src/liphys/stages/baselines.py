@@ -21,6 +21,7 @@ import torch
 from torch import nn
 
 from liphys.stages.stage_b import VisualFit
+from liphys.stages.stage_c import rollout_with_prior
 
 
 class _Rollout:
@@ -28,14 +29,8 @@ class _Rollout:
     a probabilistic model runs on its prior's means)."""
 
     def rollout_states(self, batch, sample: bool = False) -> list[torch.Tensor]:
-        state = self.sim.begin(batch, self.x0[None], self.v0[None])
-        state.generator = self.gen
-        p, v = self.x0, self.v0
-        out = []
-        for _ in range(max(self.frames)):
-            p, v = self.sim.advance(state, p, v, sample=sample)
-            out.append(p)
-        return out
+        steps = max(self.frames)
+        return rollout_with_prior(self.sim, batch, self.x0, self.v0, steps, self.gen, sample)[0]
 
 
 class NeuroFluidFit(_Rollout, VisualFit):

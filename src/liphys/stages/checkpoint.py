@@ -76,6 +76,36 @@ def load_checkpoint(path: Path, kind: str | None = None) -> dict:
     return ck
 
 
+def save_step(run: Path, step: int, state: dict, keep: int) -> Path:
+    """``run/checkpoints/step_NNNNNNN.pt`` written atomically; only the newest ``keep``
+    checkpoints are kept."""
+    path = save_checkpoint(Path(run) / "checkpoints" / f"step_{step:07d}.pt", state)
+    for old in checkpoints(run)[:-keep]:
+        old.unlink()
+    return path
+
+
+def reopen_log(path: Path, fields, step: int):
+    """A run's ``log.csv`` opened for appending after a resume from ``step``: rows up to
+    ``step`` kept, later ones (redone from the checkpoint) dropped, the header written.
+    The file is replaced atomically, so a kill here keeps the kept rows. Returns the
+    open file and a ``csv.DictWriter`` on it."""
+    import csv
+
+    path = Path(path)
+    rows = []
+    if step and path.exists():
+        with path.open(newline="") as fh:
+            rows = [r for r in csv.DictReader(fh) if int(r["step"]) <= step]
+    kept = io.StringIO(newline="")
+    wr = csv.DictWriter(kept, fields)
+    wr.writeheader()
+    wr.writerows(rows)
+    write_bytes_atomic(path, kept.getvalue().encode())
+    fh = path.open("a", newline="")  # noqa: SIM115 - the caller closes it
+    return fh, csv.DictWriter(fh, fields)
+
+
 def checkpoints(run: Path) -> list[Path]:
     """A run's checkpoints, oldest first."""
     return sorted((Path(run) / "checkpoints").glob("step_*.pt"))

@@ -118,25 +118,21 @@ def _claim(out: Path, request: dict) -> None:
     write_json_atomic(path, request)
 
 
-def prepared_video(video, out: Path, sim, container: str | None) -> Path:
-    """The video folder the stages read. A folder with only ``transforms.json`` and
-    images (the NeRF / D-NeRF convention) gets a ``FLUID/video/`` beside the run: links
+def _bare(video: Path) -> bool:
+    """A NeRF / D-NeRF folder: ``transforms.json`` and images, no ``scene.json``."""
+    return not (video / "scene.json").is_file() and (video / "transforms.json").is_file()
+
+
+def prepared_video(video, out: Path, sim, container: str) -> Path:
+    """The video folder the stages read for a bare one (``_bare``): ``FLUID/video/``, links
     to its files and a ``scene.json`` derived from what the user gave, the particle
     radius from the simulator, the bounds and walls from ``--container``, the frame rate
     from the simulator's step (or ``transforms.json``'s ``fps``), a white background."""
     import os
 
-    from liphys.data.files import write_json_atomic as write
     from liphys.scenes import make_container
 
     video = Path(video)
-    if (video / "scene.json").is_file() or not (video / "transforms.json").is_file():
-        return video  # VideoFolder names what is missing in a folder that is no video
-    if container is None:
-        raise ConfigError(
-            f"{video} has no scene.json, so it names no container; pass --container "
-            "(box or pillar) so the fluid's walls and the scene's bounds are known"
-        )
     c = make_container(container)
     tf = json.loads((video / "transforms.json").read_text())
     fps = tf.get("fps", 1.0 / sim.config.dt) if isinstance(tf, dict) else 1.0 / sim.config.dt
@@ -154,7 +150,7 @@ def prepared_video(video, out: Path, sim, container: str | None) -> Path:
         "background": [1.0, 1.0, 1.0],
         "derived_by": "liphys learn: the video came without scene.json",
     }
-    write(dst / "scene.json", scene)
+    write_json_atomic(dst / "scene.json", scene)
     return dst
 
 
@@ -215,15 +211,18 @@ def learn(
     sim, sim_meta = load_simulator(simulator)
     check_simulator(sim, None, _CHECK[method])  # the right kind of model, before any work
     given = Path(video)
-    if not (given / "scene.json").is_file() and container is None:
-        prepared_video(given, out, sim, container)  # raises: names what is missing
+    if _bare(given) and container is None:
+        raise ConfigError(
+            f"{given} has no scene.json, so it names no container; pass --container "
+            "(box or pillar) so the fluid's walls and the scene's bounds are known"
+        )
     request = _request(video, simulator, renderer, preset, container, b_cfg, c_cfg, frames)
     if reuse is not None and initial is not None:
         raise ConfigError("--reuse takes the other fluid's first frame; do not give --initial")
     request.update(method=method, reuse=None if reuse is None else str(Path(reuse).resolve()))
     if initial is not None:
         request["initial"] = str(Path(initial).resolve())
-    if not (given / "scene.json").is_file() and (given / "transforms.json").is_file():
+    if _bare(given):  # the derived view is written into FLUID: claim it first
         _claim(out, request)
         video = prepared_video(given, out, sim, container)
     v = _video(video, container, sim)
@@ -305,13 +304,12 @@ def _first_frame_and_renderer(v, video, given, renderer, out, preset, seed, prog
     init_dir = out / "initial"
     vp = get_visual_preset(preset)
     if not (init_dir / "estimate.json").is_file() and initial is not None:
-        from liphys.data.files import write_json_atomic as write
         from liphys.stages.initial_state import write_initial
 
         x = read_particles(initial)[0]
         write_initial(x, v, init_dir, v.radius, 0, str(initial))
         report = {"estimate": {"given": str(initial), "n_particles": len(x)}}
-        write(init_dir / "estimate.json", report)
+        write_json_atomic(init_dir / "estimate.json", report)
     elif not (init_dir / "estimate.json").is_file():
         est = estimate_initial(v, vp, frame=0, seed=seed, progress=progress)
         truth = truth_path(given) if truth_path(given).is_file() else None
@@ -342,8 +340,6 @@ def _ours(sim, simulator, rend, v, x0, b_cfg, c_cfg, obs, out, progress):
 
 def _no_stage_b(sim, rend, v, x0, c_cfg, obs, out, progress):
     """Stage C without a visual posterior: β = 0 (the KL to N(0, I) is only logged)."""
-    import torch
-
     from liphys.stages.stage_c import StageC
 
     zeros = torch.zeros(len(x0), sim.config.latent_dim)
@@ -387,7 +383,3 @@ def write_adapted(path: Path, sim, source, meta: dict) -> Path:
             "versions": {"torch": str(torch.__version__)},
         },
     )
-
-
-def is_fluid_folder(path) -> bool:
-    return (Path(path) / "fluid.json").is_file() and (Path(path) / "simulator.pt").is_file()

@@ -16,8 +16,6 @@ continues it.
 
 from __future__ import annotations
 
-import csv
-import io
 import json
 import math
 import time
@@ -27,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from liphys.data.files import write_bytes_atomic, write_json_atomic
+from liphys.data.files import write_json_atomic
 from liphys.data.h5 import ParticleFile
 from liphys.data.video import VideoFolder, View, over_background
 from liphys.errors import ConfigError, DatasetError
@@ -37,13 +35,13 @@ from liphys.progress import tqdm
 from liphys.render.cameras import camera_rays, ray_box
 from liphys.stages.checkpoint import (
     build_checked,
-    checkpoints,
     latest_checkpoint,
     load_checkpoint,
     read_run_config,
     refuse_other_run,
+    reopen_log,
     resolve_checkpoint,
-    save_checkpoint,
+    save_step,
 )
 
 
@@ -344,18 +342,8 @@ def train_renderer(
     start_path = run / "metrics_start.json"
     if not start_path.exists() and trainer.step == 0:  # the same views before training
         write_json_atomic(start_path, trainer.evaluate())
-    log_path = run / "log.csv"
-    rows = []
-    if trainer.step and log_path.exists():  # keep rows up to the checkpoint, drop the rest
-        with log_path.open() as fh:
-            rows = [r for r in csv.DictReader(fh) if int(r["step"]) <= trainer.step]
-    kept = io.StringIO(newline="")  # replaced atomically: the kept rows survive a kill here
-    wr = csv.DictWriter(kept, LOG_FIELDS)
-    wr.writeheader()
-    wr.writerows(rows)
-    write_bytes_atomic(log_path, kept.getvalue().encode())
-    with log_path.open("a", newline="") as fh:
-        wr = csv.DictWriter(fh, LOG_FIELDS)
+    fh, wr = reopen_log(run / "log.csv", LOG_FIELDS, trainer.step)
+    with fh:
         bar = tqdm(
             total=cfg.iterations,
             initial=trainer.step,
@@ -385,11 +373,7 @@ def train_renderer(
             if trainer.step % checkpoint_every == 0 or trainer.step == cfg.iterations or due:
                 fh.flush()
                 last_save = time.perf_counter()
-                save_checkpoint(
-                    run / "checkpoints" / f"step_{trainer.step:07d}.pt", trainer.state()
-                )
-                for old in checkpoints(run)[:-3]:
-                    old.unlink()
+                save_step(run, trainer.step, trainer.state(), keep=3)
         bar.close()
     metrics = trainer.evaluate()
     if start_path.exists():

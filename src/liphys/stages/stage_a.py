@@ -37,13 +37,12 @@ from liphys.presets import SimulatorPreset, get_simulator_preset
 from liphys.progress import tqdm
 from liphys.stages.checkpoint import (
     build_checked,
-    checkpoints,
     latest_checkpoint,
     load_checkpoint,
     read_run_config,
     refuse_other_run,
     resolve_checkpoint,
-    save_checkpoint,
+    save_step,
 )
 
 LOG_FIELDS = ("step", "total", "position", "kl", "lr", "windows", "particles", "seconds")
@@ -254,10 +253,7 @@ class StageATrainer:
         self._saved_at = self.step
         if self.rank != 0:
             return None
-        path = save_checkpoint(self.run / "checkpoints" / f"step_{self.step:07d}.pt", state)
-        for old in checkpoints(self.run)[:-KEEP_CHECKPOINTS]:
-            old.unlink()
-        return path
+        return save_step(self.run, self.step, state, KEEP_CHECKPOINTS)
 
     # -- one iteration ----------------------------------------------------------------
     def draw(self) -> list[dict]:

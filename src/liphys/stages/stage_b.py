@@ -18,14 +18,13 @@ Gradients reach ``μ, σ`` through the rollout in one of two ways:
 - ``"detached"``: Algorithm 1's update, each step's input state detached, so the error of
   frame ``t`` reaches only the latent drawn at step ``t``.
 
-A run folder holds ``config.json``, ``log.csv``, ``checkpoints/`` and, when done,
-``metrics.json``; the same call again resumes from the newest checkpoint with the same
-result as an uninterrupted run (the rays and latent draws come from saved generators).
+A run folder holds ``log.csv``, ``checkpoints/`` and, when done, ``metrics.json``; the
+same call again resumes from the newest checkpoint with the same result as an
+uninterrupted run (the rays and latent draws come from saved generators).
 """
 
 from __future__ import annotations
 
-import csv
 import math
 import time
 from dataclasses import asdict, dataclass
@@ -39,7 +38,7 @@ from liphys.data.files import write_json_atomic
 from liphys.data.video import VideoFolder
 from liphys.errors import ConfigError
 from liphys.models import SceneBatch, Simulator
-from liphys.stages.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
+from liphys.stages.checkpoint import latest_checkpoint, load_checkpoint, reopen_log, save_step
 
 GRADIENTS = ("full", "detached")
 KEEP_CHECKPOINTS = 2
@@ -123,16 +122,21 @@ def check_simulator(sim: Simulator, video: VideoFolder | None, stage: str) -> No
 
 
 def video_batch(video: VideoFolder, n: int, sim: Simulator, device="cpu") -> SceneBatch:
-    """The one-scene batch of a video's container (named in its ``scene.json``), with the
-    container's boundary particles at the simulator's particle radius."""
-    from liphys.scenes import make_container
-
+    """The one-scene batch of a video's container (named in its ``scene.json``)."""
     name = video.scene.get("container")
     if not isinstance(name, str) or not name:
         raise ConfigError(
             f"{video.path / 'scene.json'} names no container; Stage B simulates the fluid in "
             "its container"
         )
+    return container_batch(name, n, sim, device)
+
+
+def container_batch(name: str, n: int, sim: Simulator, device="cpu") -> SceneBatch:
+    """The one-scene batch of ``n`` fluid particles of unknown properties in container
+    ``name``, its boundary particles at the simulator's particle radius."""
+    from liphys.scenes import make_container
+
     bp, bn = make_container(name).boundary_particles(sim.config.particle_radius)
     item = {
         "box": torch.from_numpy(np.asarray(bp, np.float32)),
@@ -143,16 +147,22 @@ def video_batch(video: VideoFolder, n: int, sim: Simulator, device="cpu") -> Sce
     return SceneBatch.from_samples([item], sim.config.radius, device)
 
 
+def _recomputed(f, *args, recompute: bool):
+    """``f(*args)``; with ``recompute`` (and autograd on) its activations are not kept
+    but recomputed in the backward pass (``torch.utils.checkpoint``)."""
+    if recompute and torch.is_grad_enabled():
+        from torch.utils.checkpoint import checkpoint
+
+        return checkpoint(f, *args, use_reentrant=False)
+    return f(*args)
+
+
 def _step(sim: Simulator, batch: SceneBatch, p, v, z, recompute: bool):
     def f(p, v, z):
         q, w, _ = sim.transition(p, v, z, batch, sim.gravity)
         return q, w
 
-    if recompute and torch.is_grad_enabled():
-        from torch.utils.checkpoint import checkpoint
-
-        return checkpoint(f, p, v, z, use_reentrant=False)
-    return f(p, v, z)
+    return _recomputed(f, p, v, z, recompute=recompute)
 
 
 def rollout_with_posterior(
@@ -190,12 +200,7 @@ def frame_error(renderer, rays, positions, background, recompute: bool = False):
     def rgb(p):
         return renderer(o[sel], d[sel], near[sel], far[sel], p, background)["rgb"]
 
-    if recompute and torch.is_grad_enabled():
-        from torch.utils.checkpoint import checkpoint
-
-        out = checkpoint(rgb, positions, use_reentrant=False)
-    else:
-        out = rgb(positions)
+    out = _recomputed(rgb, positions, recompute=recompute)
     return torch.mean((out - target[sel]) ** 2)
 
 
@@ -234,32 +239,6 @@ def observed_frames(video: VideoFolder, frames: int | None) -> list[int]:
             "pass fewer (--frames) or render a longer video"
         )
     return list(range(1, n))
-
-
-class _Logged:
-    """A CSV log that survives a kill: rows are flushed, the header written once."""
-
-    def __init__(self, path: Path, fields: tuple[str, ...], step: int):
-        self.path, self.fields = path, fields
-        rows = []
-        if path.is_file():
-            with open(path, newline="") as fh:
-                rows = [r for r in csv.DictReader(fh) if int(r["step"]) <= step]
-        tmp = path.with_suffix(".tmp")
-        with open(tmp, "w", newline="") as fh:
-            w = csv.DictWriter(fh, fields)
-            w.writeheader()
-            w.writerows(rows)
-        tmp.replace(path)
-        self.fh = open(path, "a", newline="")  # noqa: SIM115 - closed in close()
-        self.w = csv.DictWriter(self.fh, fields)
-
-    def row(self, **kw) -> None:
-        self.w.writerow(kw)
-        self.fh.flush()
-
-    def close(self) -> None:
-        self.fh.close()
 
 
 class VisualFit:
@@ -331,12 +310,7 @@ class VisualFit:
         self.before = ck.get("before")
 
     def save(self) -> Path:
-        from liphys.stages.checkpoint import checkpoints
-
-        path = save_checkpoint(self.run / "checkpoints" / f"step_{self.step:07d}.pt", self.state())
-        for old in checkpoints(self.run)[:-KEEP_CHECKPOINTS]:
-            old.unlink()
-        return path
+        return save_step(self.run, self.step, self.state(), KEEP_CHECKPOINTS)
 
     def extra_metrics(self) -> dict:
         return {}
@@ -373,7 +347,7 @@ class VisualFit:
             done = self.run / "metrics.json"
             if done.is_file() and self.step >= cfg.iterations:
                 return json.loads(done.read_text())
-            log = _Logged(self.run / "log.csv", self.LOG_FIELDS, self.step)
+            log_fh, log = reopen_log(self.run / "log.csv", self.LOG_FIELDS, self.step)
         if self.before is None:
             self.before = self.evaluate()
         rows = []
@@ -389,14 +363,15 @@ class VisualFit:
                 bar.update(1)
                 if self.run is not None:
                     vals = {k: f"{v:.6g}" for k, v in row.items()}
-                    log.row(step=self.step, lr=f"{lr:.6g}", **vals,
-                            seconds=f"{time.perf_counter() - t0:.4f}")  # fmt: skip
+                    log.writerow({"step": self.step, "lr": f"{lr:.6g}", **vals,
+                                  "seconds": f"{time.perf_counter() - t0:.4f}"})  # fmt: skip
+                    log_fh.flush()
                     if self.step % cfg.checkpoint_every == 0 or self.step == cfg.iterations:
                         self.save()
         finally:
             bar.close()
             if self.run is not None:
-                log.close()
+                log_fh.close()
         after = self.evaluate()
         metrics = {f"{k}_before": v for k, v in self.before.items()}
         metrics.update({f"{k}_after": v for k, v in after.items()})
