@@ -260,9 +260,14 @@ def test_a_video_with_only_transforms_json_and_images_is_learned(visual, tmp_pat
     argv += [str(visual / "renderer"), "--preset", "tiny", "--quiet", "--out"]
     assert main([*argv, str(tmp_path / "f0")]) == 2  # no container known: refused
     assert _written(tmp_path / "f0") == []
-    assert main([*argv, str(tmp_path / "f1"), "--container", "box"]) == 0
+    # The walls as a closed mesh of the user's own (here the default box's shape).
+    from liphys.scenes.containers import _box_mesh, write_obj
+
+    write_obj(tmp_path / "walls.obj", *_box_mesh((-1, 0, -1), (1, 4, 1)))
+    walls = str(tmp_path / "walls.obj")
+    assert main([*argv, str(tmp_path / "f1"), "--container", walls]) == 0
     scene = json.loads((tmp_path / "f1" / "video" / "scene.json").read_text())
-    assert scene["particle_radius"] == 0.08 and scene["container"] == "box"
+    assert scene["particle_radius"] == 0.08 and scene["container"] == walls
     info = json.loads((tmp_path / "f1" / "fluid.json").read_text())
     assert info["stage_c"]["kl_after"] < info["stage_c"]["kl_before"]
     assert not (bare / "scene.json").exists()  # the user's folder is left as it was

@@ -1,5 +1,6 @@
 """The visual side: cameras, video folders, ground-truth renders, PhysNeRF, initial state."""
 
+import dataclasses
 import json
 import math
 import shutil
@@ -496,6 +497,18 @@ def test_initial_state_of_a_rendered_cuboid_overlaps_the_truth(cuboid_video, tmp
     # The dataset's particle density; at 24 voxels across, the tiny grid loses the edges.
     assert 0.6 < len(est.positions) / len(truth) < 1.4
     assert est.occupied.sum() <= est.hull.sum()
+    # Occupancy is the fitted field's opacity over the preset's threshold, inside the
+    # cache; a stricter threshold carves more (the 0.5 of earlier versions lost 13-29 %
+    # of the volume on the small preset's videos).
+    from scipy import ndimage
+
+    fluid = (est.alpha > preset.grid_threshold) & est.hull
+    np.testing.assert_array_equal(est.occupied, ndimage.binary_fill_holes(fluid))
+    strict = estimate_initial(
+        cuboid_video, dataclasses.replace(preset, grid_threshold=0.5), progress=False
+    )
+    assert strict.occupied.sum() < est.occupied.sum()
+    assert not (strict.occupied & ~est.occupied).any()
     lattice = estimate_initial(cuboid_video, preset, sampling="lattice", progress=False)
     spacing = np.diff(np.unique(lattice.positions[:, 0].round(5)))
     np.testing.assert_allclose(spacing, 2 * R, atol=1e-5)

@@ -919,7 +919,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     le.add_argument("--renderer", required=True, help="pretrained renderer run folder")
     le.add_argument("--out", type=Path, required=True, help="the fluid folder (created)")
-    le.add_argument("--container", default=None, help="box | pillar (default: scene.json's)")
+    le.add_argument(
+        "--container", default=None, help="box | pillar | MESH.obj (default: scene.json's)"
+    )
     le.add_argument("--preset", default="small", help="tiny | small | paper (default: small)")
     le.add_argument("--frames", type=int, default=None, help="video frames to observe (preset: 50)")
     le.add_argument(
@@ -953,7 +955,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     si.add_argument("model", help="learned fluid folder, Stage A run, checkpoint or shipped name")
     si.add_argument("--body", default=None, help="bunny | sphere | dambreak | cuboid")
-    si.add_argument("--container", default="box", help="box | pillar (default box)")
+    si.add_argument(
+        "--container",
+        default="box",
+        help="box | pillar | MESH.obj: a closed mesh the fluid lives inside (default box)",
+    )
     si.add_argument("--scene", default=None, help="a particle file: start from its true frames")
     si.add_argument("--scene-name", default=None, help="which scene of --scene (default: first)")
     si.add_argument("--given", type=int, default=1, help="true frames given with --scene")

@@ -240,6 +240,11 @@ class VisualPreset:
     """Optimisation steps of the voxel radiance field."""
     grid_rays: int = 4096
     """Rays per step of the voxel radiance field."""
+    grid_threshold: float = 0.05
+    """A voxel of the fitted field is fluid where a voxel-long step through it is at
+    least this opaque. Calibrated on the ``small`` renderer's three training videos,
+    whose true particles are known (docs/RESULTS.md): 0.5 left 17-29 % of their volume
+    out; 0.05 leaves 4-7 % out, with the best volume overlap."""
 
 
 VISUAL_PRESETS = {
@@ -315,4 +320,6 @@ def get_visual_preset(name: str, **overrides) -> VisualPreset:
             raise ConfigError(f"{k} must be >= 1, got {getattr(p, k)}")
     if p.n_fine < 0:
         raise ConfigError(f"n_fine must be >= 0, got {p.n_fine}")
+    if not 0 <= p.grid_threshold < 1:
+        raise ConfigError(f"grid_threshold is an opacity in [0, 1), got {p.grid_threshold}")
     return p

@@ -27,6 +27,17 @@ from liphys.progress import tqdm
 BODIES = ("bunny", "sphere", "dambreak", "cuboid")
 
 
+def container_label(container: str) -> str:
+    """A container's name in scene names and seeds: a mesh by its file's stem and content
+    (so a copied mesh places bodies alike), a built-in one by its name."""
+    from liphys.scenes import make_container
+    from liphys.scenes.mesh_container import is_mesh_path
+
+    if is_mesh_path(container):
+        return f"{Path(container).stem}-{make_container(container).fingerprint()}"
+    return container
+
+
 def _placed_body(body: str, container: str, radius: float, seed: int, scale, props):
     """One body placed as the evaluation sets place theirs (Appendix C.3): random
     rotation (a dam only about the vertical), scale and horizontal velocity."""
@@ -35,7 +46,7 @@ def _placed_body(body: str, container: str, radius: float, seed: int, scale, pro
     if body not in BODIES:
         raise ConfigError(f"unknown body {body!r}; choose one of {', '.join(BODIES)}")
     density, viscosity = props
-    rng = _rng(seed, f"simulate_{body}_{container}", 0)
+    rng = _rng(seed, f"simulate_{body}_{container_label(container)}", 0)
     mode = "wall" if body == "dambreak" else "air"
     # The evaluation sets' scales first; smaller ones where the body does not fit (the
     # Bunny beside the pillar).
@@ -77,7 +88,7 @@ def body_record(
     v0 = np.zeros_like(x0) if still else np.broadcast_to(np.float32(b.velocity), x0.shape)
     bp, bn = make_container(container).boundary_particles(radius)
     return SceneRecord(
-        name=f"{body}_{container}",
+        name=f"{body}_{container_label(container)}",
         positions=x0[None],
         velocities=np.array(v0, np.float32)[None],
         frame_times=np.zeros(1),

@@ -167,12 +167,37 @@ _CONTAINERS = {
 CONTAINER_NAMES = tuple(_CONTAINERS)
 
 
-def make_container(name: str) -> Container:
-    """``box`` (the default box) or ``pillar`` (the unseen boundary: the same box with a
-    0.1 m radius cylinder in its centre)."""
+def make_container(name: str):
+    """``box`` (the default box), ``pillar`` (the unseen boundary: the same box with a
+    0.1 m radius cylinder in its centre), or the path of a closed ``.obj`` mesh that the
+    fluid lives inside (:class:`liphys.scenes.mesh_container.MeshContainer`)."""
+    from liphys.scenes.mesh_container import is_mesh_path
+
+    if is_mesh_path(name):
+        return _mesh_container(str(name))
     try:
         return _CONTAINERS[name]
     except KeyError:
         raise ConfigError(
-            f"unknown container {name!r}; choose one of {', '.join(CONTAINER_NAMES)}"
+            f"unknown container {name!r}; choose one of {', '.join(CONTAINER_NAMES)} "
+            "or give a closed mesh as MESH.obj"
         ) from None
+
+
+def _mesh_container(path: str):
+    import os
+
+    from liphys.scenes.mesh_container import MeshContainer
+
+    try:
+        stamp = os.stat(path).st_mtime_ns
+    except OSError:
+        raise ConfigError(f"container {path}: no such mesh file") from None
+    key = (os.path.abspath(path), stamp)
+    if key not in _MESHES:
+        _MESHES.clear()  # one at a time is what a run uses
+        _MESHES[key] = MeshContainer.from_obj(path)
+    return _MESHES[key]
+
+
+_MESHES: dict = {}

@@ -7,9 +7,11 @@
    trilinearly interpolated and volume rendered, fitted to the first frame's views
    (colour over the known background, plus opacity against the images' alpha). Density
    outside the occupancy cache is fixed at zero.
-3. **Occupied voxels**: those whose density makes a voxel-long step at least half
-   opaque. Density starts opaque inside the cache, so the never-seen inside of the
-   fluid stays occupied; enclosed holes are filled.
+3. **Occupied voxels**: those whose density makes a voxel-long step at least
+   ``grid_threshold`` opaque (0.05: calibrated on training videos, where the truth is
+   known; at 0.5 the estimate fell 13-29 % short of the true volume). Density starts
+   opaque inside the cache, so the never-seen inside of the fluid stays occupied;
+   enclosed holes are filled.
 4. **Particles** at the dataset's particle density, one per ``(2 r)^3`` of occupied
    volume (SPlisHSPlasH's sampling), drawn uniformly inside occupied voxels
    (``sampling="random"``, the paper's), then optionally spread apart to an even
@@ -51,6 +53,9 @@ class InitialEstimate:
     """Grid origin (corner) and voxel edge, m."""
     radius: float
     stats: dict
+    alpha: np.ndarray | None = None
+    """The fitted field's voxel-long opacity at every voxel centre ``[X, Y, Z]`` (zero
+    outside the occupancy cache's box): ``occupied`` is ``alpha > threshold``, filled."""
 
 
 def voxel_grid(lo, hi, cells: int) -> tuple[np.ndarray, float, tuple[int, int, int]]:
@@ -240,8 +245,12 @@ def estimate_initial(
     with torch.no_grad():
         c = torch.from_numpy(centres(lo + a * h, h, sub.shape)).float()
         alpha = field.alpha_of(c, h).numpy().reshape(sub.shape)
+    full_alpha = np.zeros(shape, np.float32)
+    full_alpha[a[0] : b[0], a[1] : b[1], a[2] : b[2]] = alpha * sub
     occupied = np.zeros(shape, bool)
-    occupied[a[0] : b[0], a[1] : b[1], a[2] : b[2]] = ndimage.binary_fill_holes((alpha > 0.5) & sub)
+    occupied[a[0] : b[0], a[1] : b[1], a[2] : b[2]] = ndimage.binary_fill_holes(
+        (alpha > preset.grid_threshold) & sub
+    )
     if not occupied.any():
         raise DatasetError(
             f"{video.path}: the radiance field of frame {frame} is empty after fitting; "
@@ -260,7 +269,7 @@ def estimate_initial(
         "final_loss": float(loss.item()),
         "seconds": round(time.perf_counter() - t0, 3),
     }
-    return InitialEstimate(positions, occupied, hull, lo, h, video.radius, stats)
+    return InitialEstimate(positions, occupied, hull, lo, h, video.radius, stats, full_alpha)
 
 
 def compare_to_truth(est: np.ndarray, truth: np.ndarray, radius: float) -> dict:
