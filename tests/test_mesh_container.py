@@ -32,6 +32,13 @@ def test_a_box_mesh_is_the_built_in_box(meshes):
             np.testing.assert_array_equal(m.inside(p, margin), box.inside(p, margin))
 
 
+def test_a_drawing_shows_a_meshs_sharp_edges(meshes):
+    box = make_container(str(meshes / "box.obj")).feature_edges()
+    assert box.shape == (12, 2, 3)  # a box's 12 edges, not its face diagonals
+    np.testing.assert_allclose(np.linalg.norm(box[:, 1] - box[:, 0], axis=1).sum(), 4 * (2 + 4 + 2))
+    assert len(make_container(str(meshes / "tank.obj")).feature_edges()) == 2 * 32  # the rims
+
+
 def test_mesh_walls_carry_particles_like_the_built_in_ones(meshes):
     from scipy.spatial import cKDTree
 

@@ -191,6 +191,25 @@ class MeshContainer:
         ok[idx] = inner
         return ok
 
+    def feature_edges(self, angle_deg: float = 30.0) -> np.ndarray:
+        """Edges ``[E, 2, 3]`` whose two triangles' normals differ by more than
+        ``angle_deg`` (what a drawing of the container shows: a box's 12 edges, a
+        cylinder's rims)."""
+        tri = self.triangles
+        n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-30)
+        f = self.faces
+        e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+        owner = np.tile(np.arange(len(f)), 3)
+        key = np.sort(e, axis=1)
+        order = np.lexsort((key[:, 1], key[:, 0]))
+        key, owner = key[order], owner[order]
+        # In a closed mesh every edge appears twice, next to each other once sorted.
+        first, second = key[0::2], owner[1::2]
+        cos = np.einsum("ij,ij->i", n[owner[0::2]], n[second])
+        sharp = first[cos < np.cos(np.radians(angle_deg))]
+        return self.vertices[sharp]
+
     def fingerprint(self) -> str:
         h = hashlib.sha1(np.ascontiguousarray(self.vertices, np.float64).tobytes())
         h.update(np.ascontiguousarray(self.faces, np.int64).tobytes())
