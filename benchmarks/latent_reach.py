@@ -30,7 +30,11 @@ def main() -> None:
     ap.add_argument("fluid")
     ap.add_argument("--simulator", required=True)
     ap.add_argument("--probe", required=True)
-    ap.add_argument("--viscosity", type=float, nargs="+", default=[0.02, 0.08, 0.2, 0.3])
+    ap.add_argument("--viscosity", type=float, nargs="*", default=[0.02, 0.08, 0.2, 0.3])
+    ap.add_argument(
+        "--shift", type=float, nargs="*", default=[-1.0, 1.0],
+        help="also: latent means moved this far along the probe's unit direction",
+    )  # fmt: skip
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     fluid = Path(args.fluid)
@@ -61,6 +65,14 @@ def main() -> None:
                 f"photometric {rows[-1]['photometric']:.6f}",
                 flush=True,
             )
+        u = w / np.linalg.norm(w)
+        for d in args.shift:  # the prior's own scale (its sigma is about 0.7)
+            fit.posterior.mu.copy_(mu + torch.as_tensor(d * u, dtype=mu.dtype))
+            rows.append({"viscosity_read": float(w @ (m0 + d * u) + c0), "shift": d,
+                         "photometric": fit.evaluate()["photometric"]})  # fmt: skip
+            print(f"latent shifted {d:+g} along the probe (it reads "
+                  f"{rows[-1]['viscosity_read']:.2f}): photometric {rows[-1]['photometric']:.6f}",
+                  flush=True)  # fmt: skip
     print(f"Stage B posterior (probe reads {rows[0]['viscosity_read']:.3f}): "
           f"photometric {rows[0]['photometric']:.6f}")  # fmt: skip
     if args.out:
