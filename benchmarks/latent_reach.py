@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from liphys.stages.renderer import load_renderer, read_particles
+from liphys.stages.learn import fluid_inputs
 from liphys.stages.stage_a import load_simulator
 from liphys.stages.stage_b import StageB, StageBConfig, load_posterior
 
@@ -38,15 +38,10 @@ def main() -> None:
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     fluid = Path(args.fluid)
-    info = json.loads((fluid / "fluid.json").read_text())
-    req = info["request"]
-    video = fluid / "video" if (fluid / "video" / "scene.json").is_file() else req["video"]
-    src = Path(req["reuse"]) if req.get("reuse") else fluid
-    x0 = read_particles(src / "initial" / "initial.h5")[0]
+    info, video, x0, renderer = fluid_inputs(fluid)
     sim, _ = load_simulator(args.simulator)
     a, b = info["observed_frames"]
-    fit = StageB(sim, load_renderer(src / "renderer"), video, x0, StageBConfig(iterations=1),
-                 list(range(a, b + 1)))  # fmt: skip
+    fit = StageB(sim, renderer, video, x0, StageBConfig(iterations=1), list(range(a, b + 1)))
     mu, _ = load_posterior(fluid / "stage_b")
     coef = np.asarray(json.loads(Path(args.probe).read_text())["coef"], float)
     w, c0 = coef[:-1], coef[-1]

@@ -103,20 +103,21 @@ def _draw_container(ax, container: str) -> None:
             )
 
 
-def _mesh_drawn(ax, name) -> bool:
-    """Draw a mesh container's feature edges; False when ``name`` is no readable mesh."""
+def _draw_mesh(ax, name):
+    """Draw a mesh container's feature edges and return it; None when ``name`` is no
+    readable mesh."""
     from liphys.errors import ConfigError
     from liphys.scenes.mesh_container import is_mesh_path
 
     if not is_mesh_path(name):
-        return False
+        return None
     try:
-        edges = make_container(name).feature_edges()
+        mesh = make_container(name)
     except ConfigError:
-        return False
-    for a, b in edges:
+        return None
+    for a, b in mesh.feature_edges():
         ax.plot(*[[a[i], b[i]] for i in (0, 2, 1)], color="0.6", lw=0.6)
-    return True
+    return mesh
 
 
 def _scatter(ax, rec: SceneRecord, k: int) -> None:
@@ -128,8 +129,8 @@ def _scatter(ax, rec: SceneRecord, k: int) -> None:
     if isinstance(name, str) and name in CONTAINER_NAMES:
         _draw_container(ax, name)
         lo, hi = np.array([-1.0, 0.0, -1.0]), np.array([1.0, 2.5, 1.0])
-    elif _mesh_drawn(ax, name):  # a container mesh of the user's own, where it still is
-        lo, hi = np.asarray(make_container(name).lo), np.asarray(make_container(name).hi)
+    elif (mesh := _draw_mesh(ax, name)) is not None:  # a user's mesh, where it still is
+        lo, hi = np.asarray(mesh.lo), np.asarray(mesh.hi)
     else:  # a file made elsewhere: its own boundary particles' box, or the fluid's
         walls = rec.boundary_positions if len(rec.boundary_positions) else rec.positions[k]
         lo, hi = walls.min(0), walls.max(0)

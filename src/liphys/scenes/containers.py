@@ -11,6 +11,7 @@ The default box is DeepLagrangianFluids' ``Box.obj`` (x, z in [-1, 1] m, y in [0
 
 from __future__ import annotations
 
+import functools
 import hashlib
 from dataclasses import dataclass
 
@@ -187,17 +188,16 @@ def make_container(name: str):
 def _mesh_container(path: str):
     import os
 
-    from liphys.scenes.mesh_container import MeshContainer
-
     try:
         stamp = os.stat(path).st_mtime_ns
     except OSError:
         raise ConfigError(f"container {path}: no such mesh file") from None
-    key = (os.path.abspath(path), stamp)
-    if key not in _MESHES:
-        _MESHES.clear()  # one at a time is what a run uses
-        _MESHES[key] = MeshContainer.from_obj(path)
-    return _MESHES[key]
+    return _read_mesh(path, os.path.abspath(path), stamp)
 
 
-_MESHES: dict = {}
+@functools.lru_cache(maxsize=1)  # one mesh at a time is what a run uses
+def _read_mesh(path: str, _where: str, _stamp: int):
+    """The mesh of ``path``, read again when its absolute path or mtime changes."""
+    from liphys.scenes.mesh_container import MeshContainer
+
+    return MeshContainer.from_obj(path)

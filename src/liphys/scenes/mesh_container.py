@@ -11,8 +11,7 @@ about ``2 r`` spacing with unit normals pointing into the fluid. Plain numpy and
 * **Boundary particles**: area-weighted random points on the triangles, thinned by dart
   throwing (12 candidates per point wanted) to a minimum spacing of ``1.5 r``, which
   leaves about one point per ``(2 r)^2`` of wall, the density of the built-in boxes'
-  face grids (tested). Normals are the
-  triangles' own, turned inwards.
+  face grids (tested). Normals are the triangles' own, turned inwards.
 """
 
 from __future__ import annotations
@@ -59,9 +58,15 @@ def read_obj(path) -> tuple[np.ndarray, np.ndarray]:
     return v, f
 
 
+def _edges(f: np.ndarray) -> np.ndarray:
+    """The directed edges ``[3F, 2]`` of triangles ``[F, 3]``, edge k of every triangle
+    after edge k - 1 of all of them (so edge ``i`` belongs to triangle ``i % F``)."""
+    return np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+
+
 def _closed(f: np.ndarray) -> bool:
     """Every edge shared by exactly two triangles, in opposite directions."""
-    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    e = _edges(f)
     fwd = {tuple(x) for x in e.tolist()}
     return len(fwd) == len(e) and all((b, a) in fwd for a, b in fwd)
 
@@ -198,10 +203,8 @@ class MeshContainer:
         tri = self.triangles
         n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
         n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-30)
-        f = self.faces
-        e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
-        owner = np.tile(np.arange(len(f)), 3)
-        key = np.sort(e, axis=1)
+        owner = np.tile(np.arange(len(self.faces)), 3)
+        key = np.sort(_edges(self.faces), axis=1)
         order = np.lexsort((key[:, 1], key[:, 0]))
         key, owner = key[order], owner[order]
         # In a closed mesh every edge appears twice, next to each other once sorted.

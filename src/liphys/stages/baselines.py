@@ -102,21 +102,12 @@ def sysid_sweep(
     rays of every observed frame, of a Sys-ID model's rollout from the fluid's first
     frame through its warmed-up renderer, for each given viscosity (no fitting, so no
     gradient noise: the error curve itself)."""
-    import json
-    from pathlib import Path
-
     from liphys.progress import tqdm
-    from liphys.stages.renderer import load_renderer, read_particles
+    from liphys.stages.learn import fluid_inputs
     from liphys.stages.stage_a import load_simulator
     from liphys.stages.stage_b import StageBConfig
 
-    fluid = Path(fluid)
-    info = json.loads((fluid / "fluid.json").read_text())
-    req = info.get("request", info)
-    video = fluid / "video" if (fluid / "video" / "scene.json").is_file() else req["video"]
-    src = Path(req["reuse"]) if req.get("reuse") else fluid
-    x0 = read_particles(src / "initial" / "initial.h5")[0]
-    rend = load_renderer(src / "renderer")
+    info, video, x0, rend = fluid_inputs(fluid)
     sim, _ = load_simulator(simulator)
     a, b = info["observed_frames"]
     fit = SysIDFit(sim, rend, video, x0, StageBConfig(iterations=1), list(range(a, b + 1)))

@@ -246,11 +246,8 @@ def estimate_initial(
         c = torch.from_numpy(centres(lo + a * h, h, sub.shape)).float()
         alpha = field.alpha_of(c, h).numpy().reshape(sub.shape)
     full_alpha = np.zeros(shape, np.float32)
-    full_alpha[a[0] : b[0], a[1] : b[1], a[2] : b[2]] = alpha * sub
-    occupied = np.zeros(shape, bool)
-    occupied[a[0] : b[0], a[1] : b[1], a[2] : b[2]] = ndimage.binary_fill_holes(
-        (alpha > preset.grid_threshold) & sub
-    )
+    full_alpha[a[0] : b[0], a[1] : b[1], a[2] : b[2]] = alpha * sub  # zero off the cache
+    occupied = ndimage.binary_fill_holes(full_alpha > preset.grid_threshold)
     if not occupied.any():
         raise DatasetError(
             f"{video.path}: the radiance field of frame {frame} is empty after fitting; "

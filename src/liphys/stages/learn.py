@@ -274,6 +274,22 @@ def learn(
     return fluid
 
 
+def fluid_inputs(fluid) -> tuple[dict, Path, object, object]:
+    """What a finished fluid folder was learned from: ``fluid.json``'s content, the
+    video it observed (its derived ``video/`` for a folder without ``scene.json``), the
+    first frame's particles and the warmed-up renderer (both from ``--reuse``'s folder
+    when it took them from there)."""
+    from liphys.stages.renderer import load_renderer, read_particles
+
+    fluid = Path(fluid)
+    info = json.loads((fluid / "fluid.json").read_text())
+    req = info.get("request", info)
+    video = fluid / "video" if (fluid / "video" / "scene.json").is_file() else Path(req["video"])
+    src = Path(req["reuse"]) if req.get("reuse") else fluid
+    x0 = read_particles(src / "initial" / "initial.h5")[0]
+    return info, video, x0, load_renderer(src / "renderer")
+
+
 def _check_reuse(reuse: Path, video: Path) -> None:
     path = reuse / "request.json"
     done = (reuse / "renderer" / "metrics.json").is_file()
