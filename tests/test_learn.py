@@ -385,3 +385,38 @@ def test_the_probe_reads_a_learned_fluids_viscosity(learned):
     info = json.loads((learned / "fluid.json").read_text())
     assert row["stage_b"] == pytest.approx(0.2 + 0.1 * info["stage_b"]["latent_mean"][0])
     assert row["stage_c"] == pytest.approx(0.2 + 0.1 * info["stage_c"]["prior_latent_mean"][0])
+
+
+def test_stop_after_prepares_the_first_stages_for_reuse(visual, tmp_path):
+    """--stop-after ends after the first frame or the renderer; the same command goes on
+    from there, and --reuse takes the prepared stages into another fluid folder."""
+    from liphys.errors import DatasetError
+    from liphys.stages.learn import fluid_inputs
+
+    pre = tmp_path / "pre"
+    assert _learn(visual, pre, "--stop-after", "initial") == 0
+    assert (pre / "initial" / "initial.h5").is_file()
+    with pytest.raises(DatasetError, match="before the renderer"):
+        fluid_inputs(pre)
+    assert not (pre / "renderer").exists() and not (pre / "fluid.json").exists()
+    assert _learn(visual, pre, "--stop-after", "renderer") == 0
+    assert (pre / "renderer" / "metrics.json").is_file() and not (pre / "stage_b").exists()
+    prepared = json.loads((pre / "prepared.json").read_text())
+    assert prepared["stopped_after"] == "renderer" and len(prepared["observed_frames"]) == 2
+    # The Sys-ID sweep reads a prepared folder: it needs only the first frame and renderer.
+    write_adapted(tmp_path / "sysid.pt", _sim("sysid"), "untrained", {})
+    sweep = ["evaluate", "sweep", str(pre), "--simulator", str(tmp_path / "sysid.pt")]
+    sweep += ["--viscosity", "0.02", "0.2", "--rays", "32", "--out", str(tmp_path / "w.json")]
+    assert main([*sweep, "--quiet"]) == 0
+    first = (pre / "initial" / "initial.h5").read_bytes()
+    ours = tmp_path / "ours"
+    assert _learn(visual, ours, "--reuse", str(pre)) == 0
+    info = json.loads((ours / "fluid.json").read_text())
+    assert info["stage_c"]["kl_after"] < info["stage_c"]["kl_before"]
+    assert not (ours / "initial").exists()
+    assert _learn(visual, pre) == 0  # the same command, without --stop-after, goes on
+    assert (pre / "initial" / "initial.h5").read_bytes() == first  # not estimated again
+    assert (pre / "fluid.json").is_file() and not (pre / "prepared.json").exists()
+    # Nothing to stop after when the stages come from elsewhere; an unknown stage.
+    assert _learn(visual, tmp_path / "x", "--reuse", str(pre), "--stop-after", "initial") == 2
+    assert _written(tmp_path / "x") == []

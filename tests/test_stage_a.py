@@ -551,3 +551,46 @@ def test_refined_candidates_equal_a_fresh_search(fused, monkeypatch):
             strict=True,
         ):
             assert torch.equal(a, b)
+
+
+def test_sysid_warm_start_gives_the_latent_the_physical_inputs(tmp_path, tiny_particles):
+    """A probabilistic model warm-started from a Sys-ID model steps as that model does
+    when latent dimensions 0 and 1 hold the scene's unit viscosity and density."""
+    from liphys.models import SimulatorConfig, build_simulator
+    from liphys.models.cconv_net import SceneBatch
+    from liphys.stages.stage_a import StageATrainer, warm_start_from_sysid
+
+    sys_cfg = make_config(tiny_particles, "sysid", "tiny", iterations=1)
+    sysid = StageATrainer(tmp_path / "s", sys_cfg)
+    for p in sysid.model.transition.parameters():  # every input column matters
+        torch.nn.init.normal_(p, std=0.05)
+    sysid.save()
+    cfg = make_config(
+        tiny_particles, "probabilistic", "tiny", iterations=1, init=str(tmp_path / "s")
+    )
+    model = StageATrainer(tmp_path / "p", cfg).model
+    w = model.transition.net.conv0_fluid.weight
+    ws = sysid.model.transition.net.conv0_fluid.weight
+    assert torch.equal(w[..., :6, :], ws) and w[..., 6:, :].abs().max() == 0
+
+    s = sysid.draw()[0]
+    batch = SceneBatch.from_samples([s], cfg.model.radius)
+    pos, vel = s["pos_in"][-1].float(), s["vel_in"][-1].float()
+    unit = sysid.model.physical_inputs(batch)
+    z = torch.cat([unit, torch.zeros(len(pos), cfg.model.latent_dim - 2)], 1)
+    with torch.no_grad():
+        a = sysid.model.transition(pos, vel, unit, batch, sysid.model.gravity)[0]
+        b = model.transition(pos, vel, z, batch, model.gravity)[0]
+        c = model.transition(pos, vel, -z, batch, model.gravity)[0]
+    assert torch.allclose(a, b, atol=1e-6)
+    assert not torch.allclose(a, c, atol=1e-6)  # the latent is read
+
+    cconv = build_simulator(SimulatorConfig(kind="cconv", particle_radius=0.08, channels=(4, 4, 3)))
+    with pytest.raises(ConfigError, match="needs a Sys-ID model"):
+        warm_start_from_sysid(model, cconv)
+    with pytest.raises(ConfigError, match="no inputs for the Sys-ID"):
+        warm_start_from_sysid(cconv, sysid.model)
+    with pytest.raises(ConfigError, match="choose dlf, none, or a Sys-ID model"):
+        StageATrainer(
+            tmp_path / "q", make_config(tiny_particles, "probabilistic", "tiny", init="nope")
+        )

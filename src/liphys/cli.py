@@ -537,7 +537,18 @@ def _learn(args) -> int:
         method=args.method,
         reuse=args.reuse,
         initial=args.initial,
+        stop_after=args.stop_after,
     )
+    if "stopped_after" in fluid:
+        what = f"{fluid['n_particles']} particles in the first frame"
+        if "renderer" in fluid:
+            what += f", renderer warmed up to {fluid['renderer'].get('psnr', float('nan')):.2f} dB"
+        print(
+            f"stopped after the {fluid['stopped_after']} stage in {args.out}: {what}; the same "
+            f"command without --stop-after goes on from there, and --reuse {args.out} takes "
+            "them into another fluid folder"
+        )
+        return 0
     if args.method == "no_stage_b":
         c = fluid["stage_c"]
         what = f"photometric {c['photometric_before']:.5f} -> {c['photometric_after']:.5f}"
@@ -692,7 +703,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="free bits: KL (nats per particle and step) not pushed below this (default 0)",
     )
     ts.add_argument(
-        "--init", default=None, help="warm start: dlf (published CConv) | none (default: preset)"
+        "--init",
+        default=None,
+        help="warm start: dlf (published CConv) | a Sys-ID model (e.g. small-sysid; its "
+        "viscosity and density inputs become latent dimensions 0 and 1) | none (default: preset)",
     )
     ts.add_argument(
         "--noise", type=float, default=None, help="std of input position noise, m (preset)"
@@ -945,6 +959,10 @@ def build_parser() -> argparse.ArgumentParser:
     le.add_argument(
         "--reuse", type=Path, default=None,
         help="take the first frame and warmed-up renderer of this fluid folder (same video)",
+    )  # fmt: skip
+    le.add_argument(
+        "--stop-after", choices=("initial", "renderer"), default=None,
+        help="end after the first frame or the renderer warm-up (to --reuse them elsewhere)",
     )  # fmt: skip
     le.add_argument("--seed", type=int, default=0)
     le.add_argument("--quiet", action="store_true")

@@ -14,6 +14,9 @@ Algorithm 1 end to end, one resumable stage after another, each in its own folde
 Each stage is skipped when its result is already there, and resumes from its newest
 checkpoint when it was interrupted, so running the same command again after a kill
 goes on where it stopped. Another command on the same folder is refused.
+``stop_after`` (``--stop-after initial|renderer``) ends the call after the first or the
+second stage, so those can be prepared before the simulator exists or shared: the same
+command without it goes on from there, and ``--reuse`` takes them into other folders.
 """
 
 from __future__ import annotations
@@ -27,7 +30,7 @@ import torch
 
 from liphys.data.files import write_json_atomic
 from liphys.data.video import VideoFolder
-from liphys.errors import ConfigError
+from liphys.errors import ConfigError, DatasetError
 from liphys.stages.stage_b import StageBConfig
 from liphys.stages.stage_c import StageCConfig
 
@@ -171,6 +174,13 @@ METHODS = ("ours", "no_stage_b", "neurofluid", "sysid")
 fine-tuned on the photometric error alone (Stage C with β = 0, no visual posterior);
 ``neurofluid``: all of T_θ fine-tuned through the renderer; ``sysid``: a Sys-ID model's
 viscosity and density fitted through it."""
+STOP_AFTER = ("initial", "renderer")
+"""The stages a ``learn`` call may end after (``--stop-after``)."""
+
+PREPARED = "prepared.json"
+"""What a ``learn --stop-after`` call leaves in place of ``fluid.json``: the request, the
+observed frames and the first two stages' figures (``fluid_inputs`` reads it)."""
+
 _CHECK = {"ours": "B", "no_stage_b": "C", "neurofluid": "neurofluid", "sysid": "sysid"}
 
 
@@ -189,17 +199,27 @@ def learn(
     method: str = "ours",
     reuse=None,
     initial=None,
+    stop_after: str | None = None,
 ) -> dict:
     """Run (or resume) every stage; returns ``fluid.json``'s content. ``reuse``: another
     fluid folder of the same video whose first frame and warmed-up renderer are taken
     as they are (a baseline then fits through exactly the renderer ours did).
     ``initial``: a particle file whose first frame replaces the estimate (Table 6's
-    Ours†, the true initial state)."""
+    Ours†, the true initial state). ``stop_after``: ``initial`` or ``renderer`` ends
+    the call after that stage, with what it made (``{"stopped_after": ...}``) and no
+    ``fluid.json``."""
     from liphys.stages.stage_a import load_simulator
     from liphys.stages.stage_b import check_simulator, observed_frames
 
     if method not in METHODS:
         raise ConfigError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
+    if stop_after is not None and stop_after not in STOP_AFTER:
+        raise ConfigError(f"--stop-after {stop_after!r}: choose one of {', '.join(STOP_AFTER)}")
+    if stop_after is not None and reuse is not None:
+        raise ConfigError(
+            "--reuse takes the first frame and the renderer from another folder, so there "
+            "is nothing to stop after; drop --stop-after or --reuse"
+        )
     out = Path(out)
     lp = learn_preset(preset)
     b_cfg = replace(lp.stage_b, seed=seed)
@@ -237,7 +257,15 @@ def learn(
     src = Path(reuse) if reuse is not None else out
     if reuse is None:
         x0, warm, rend = _first_frame_and_renderer(v, video, given, renderer, out, preset, seed,
-                                                   progress, initial)  # fmt: skip
+                                                   progress, initial, stop_after)  # fmt: skip
+        if stop_after is not None:
+            prepared = {
+                "stopped_after": stop_after,
+                **_header(request, sim, x0, obs, out, warm, renderer),
+                "seconds_this_call": round(time.perf_counter() - t0, 2),
+            }
+            write_json_atomic(out / PREPARED, prepared)
+            return prepared
     else:
         from liphys.stages.renderer import load_renderer, read_particles
 
@@ -257,32 +285,54 @@ def learn(
 
     write_adapted(out / "simulator.pt", learned, simulator, sim_meta)
     fluid = {
+        **_header(request, sim, x0, obs, src, warm, renderer),
+        **result,
+        "seconds_this_call": {k: round(t, 2) for k, t in times.items()},
+    }
+    write_json_atomic(out / "fluid.json", fluid)
+    (out / PREPARED).unlink(missing_ok=True)  # superseded by fluid.json
+    return fluid
+
+
+def _header(request, sim, x0, obs, src: Path, warm: dict | None, renderer) -> dict:
+    """What ``fluid.json`` and ``prepared.json`` both begin with."""
+    head = {
         "format": FLUID_FORMAT,
         "request": request,
         "particle_radius": sim.config.particle_radius,
         "n_particles": int(len(x0)),
         "observed_frames": [obs[0], obs[-1]],
         "initial": json.loads((src / "initial" / "estimate.json").read_text()),
-        "renderer": {
-            **{k: warm[k] for k in ("psnr", "psnr_start") if k in warm},
-            "source": str(renderer),
-        },  # fmt: skip
-        **result,
-        "seconds_this_call": {k: round(t, 2) for k, t in times.items()},
     }
-    write_json_atomic(out / "fluid.json", fluid)
-    return fluid
+    if warm is not None:
+        keep = {k: warm[k] for k in ("psnr", "psnr_start") if k in warm}
+        head["renderer"] = {**keep, "source": str(renderer)}
+    return head
 
 
 def fluid_inputs(fluid) -> tuple[dict, Path, object, object]:
-    """What a finished fluid folder was learned from: ``fluid.json``'s content, the
+    """What a finished fluid folder was learned from (or, after ``learn --stop-after
+    renderer``, will be): ``fluid.json``'s (``prepared.json``'s) content, the
     video it observed (its derived ``video/`` for a folder without ``scene.json``), the
     first frame's particles and the warmed-up renderer (both from ``--reuse``'s folder
     when it took them from there)."""
     from liphys.stages.renderer import load_renderer, read_particles
 
     fluid = Path(fluid)
-    info = json.loads((fluid / "fluid.json").read_text())
+    path = fluid / "fluid.json"
+    if not path.is_file() and (fluid / PREPARED).is_file():
+        path = fluid / PREPARED  # learn --stop-after: the first frame and the renderer
+    if not path.is_file():
+        raise DatasetError(
+            f"{fluid}: not a fluid folder (no fluid.json); make one with liphys learn, or "
+            "liphys learn --stop-after renderer for the first frame and the renderer alone"
+        )
+    info = json.loads(path.read_text())
+    if info.get("stopped_after") == "initial":
+        raise DatasetError(
+            f"{fluid}: learn stopped after the first frame, before the renderer; run the same "
+            "command with --stop-after renderer (or without --stop-after)"
+        )
     req = info.get("request", info)
     video = fluid / "video" if (fluid / "video" / "scene.json").is_file() else Path(req["video"])
     src = Path(req["reuse"]) if req.get("reuse") else fluid
@@ -304,9 +354,9 @@ def _check_reuse(reuse: Path, video: Path) -> None:
 
 
 def _first_frame_and_renderer(v, video, given, renderer, out, preset, seed, progress,
-                              initial=None):  # fmt: skip
+                              initial=None, stop_after=None):  # fmt: skip
     """Stages 1 and 2: the estimated (or given) first frame and the renderer warmed up on
-    it."""
+    it (``stop_after="initial"``: the first frame only; ``warm`` and ``rend`` are None)."""
     from liphys.presets import get_visual_preset
     from liphys.render.video import truth_path
     from liphys.stages.initial_state import estimate_initial, write_estimate
@@ -331,6 +381,8 @@ def _first_frame_and_renderer(v, video, given, renderer, out, preset, seed, prog
         truth = truth_path(given) if truth_path(given).is_file() else None
         write_estimate(est, v, init_dir, truth=truth)
     x0 = read_particles(init_dir / "initial.h5")[0]
+    if stop_after == "initial":
+        return x0, None, None
     r_cfg = make_renderer_config(
         [video], vp, preset, particles=[init_dir / "initial.h5"], frames=[0], init=renderer,
         seed=seed, device="cpu",

@@ -392,14 +392,74 @@ def rotate_window(s: dict, angle: float) -> dict:
 
 
 def warm_start(model: Simulator, init: str) -> None:
-    """Initial transition weights from a published model (``dlf``)."""
-    if init != "dlf":
-        raise ConfigError(f"unknown --init {init!r}; choose dlf (or none)")
+    """Initial transition weights: ``dlf`` (the published CConv; latent or Sys-ID inputs
+    start at zero weight) or a Sys-ID model (a shipped name such as ``small-sysid``, a
+    run folder or a checkpoint), whose transition is copied whole. A probabilistic or
+    global-latent model then reads latent dimensions 0 and 1 where the Sys-ID model read
+    the viscosity and the density (the other latent dimensions start at zero weight), so
+    the latent begins with the physical meaning the Sys-ID model gave those inputs."""
     if not hasattr(model, "transition"):
         raise ConfigError(f"a {model.config.kind} model has no transition network to warm-start")
-    from liphys.pretrained import warm_start_from_dlf
+    if init == "dlf":
+        from liphys.pretrained import warm_start_from_dlf
 
-    warm_start_from_dlf(model)
+        warm_start_from_dlf(model)
+        return
+    try:
+        source, _ = load_simulator(init)
+    except (LiphysError, FileNotFoundError) as e:
+        raise ConfigError(
+            f"--init {init!r}: choose dlf, none, or a Sys-ID model (a shipped name such as "
+            f"small-sysid, a run folder or a checkpoint); {e}"
+        ) from e
+    warm_start_from_sysid(model, source, init)
+
+
+SYSID_LATENT_DIMS = (0, 1)
+"""The latent dimensions a Sys-ID warm start gives the viscosity's and the density's
+input weights."""
+
+
+def warm_start_from_sysid(model: Simulator, source: Simulator, name: str = "the source") -> None:
+    """Copy a Sys-ID model's transition into ``model``'s (see ``warm_start``)."""
+    cfg, src = model.config, source.config
+    if src.kind != "sysid":
+        raise ConfigError(
+            f"--init {name}: a warm start from a trained model needs a Sys-ID model "
+            f"(its viscosity and density inputs become latent dimensions); it is {src.kind!r}"
+        )
+    if model.config.kind not in ("probabilistic", "global_latent", "sysid"):
+        raise ConfigError(
+            f"--init {name}: a {cfg.kind} model has no inputs for the Sys-ID model's viscosity "
+            "and density; warm-start a probabilistic, global_latent or sysid model"
+        )
+    same = (
+        tuple(cfg.channels) == tuple(src.channels)
+        and cfg.kernel_size == src.kernel_size
+        and cfg.fits_radius(src.particle_radius)
+        and abs(cfg.radius_scale - src.radius_scale) < 1e-9
+        and abs(cfg.dt - src.dt) < 1e-9
+    )
+    if not same:
+        raise ConfigError(
+            f"--init {name}: its transition (widths {tuple(src.channels)}, kernel "
+            f"{src.kernel_size}, particle radius {src.particle_radius:g} m, dt {src.dt:g} s) "
+            f"does not match the model's ({tuple(cfg.channels)}, {cfg.kernel_size}, "
+            f"{cfg.particle_radius:g} m, {cfg.dt:g} s)"
+        )
+    state = {k: v.detach().clone() for k, v in source.transition.net.state_dict().items()}
+    extra = model.transition.net.conv0_fluid.weight.shape[3] - 4
+    if cfg.kind != "sysid":
+        w = state["conv0_fluid.weight"]  # [z, y, x, 4 + 2, c_out]
+        d = state["dense0.weight"]  # [c_out, 4 + 2]
+        w_new = w.new_zeros(*w.shape[:3], 4 + extra, w.shape[4])
+        d_new = d.new_zeros(d.shape[0], 4 + extra)
+        w_new[..., :4, :], d_new[:, :4] = w[..., :4, :], d[:, :4]
+        for j, dim in enumerate(SYSID_LATENT_DIMS[: min(2, extra)]):
+            w_new[..., 4 + dim, :] = w[..., 4 + j, :]
+            d_new[:, 4 + dim] = d[:, 4 + j]
+        state["conv0_fluid.weight"], state["dense0.weight"] = w_new, d_new
+    model.transition.net.load_state_dict(state)
 
 
 def _fmt(values: dict) -> str:
