@@ -9,6 +9,8 @@ posterior's mean), next to the Sys-ID sweep's curve of the same video.
 ``RUN``: the probabilistic Stage A model it was learned with; ``PROBE.json``:
 ``liphys evaluate probe RUN --out PROBE.json``. Latent means only (no sampling), fixed
 rays (as ``evaluate sweep``), so the curve has no gradient or sampling noise.
+``--dim0-viscosity NU ...``: for a model warm-started from a Sys-ID model (``--init
+SYSID``), latent dimension 0 set where the Sys-ID model read those viscosities.
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ import numpy as np
 import torch
 
 from liphys.stages.learn import fluid_inputs
-from liphys.stages.stage_a import load_simulator
+from liphys.stages.stage_a import SYSID_LATENT_DIMS, load_simulator
 from liphys.stages.stage_b import StageB, StageBConfig, load_posterior
 
 
@@ -34,6 +36,11 @@ def main() -> None:
     ap.add_argument(
         "--shift", type=float, nargs="*", default=[-1.0, 1.0],
         help="also: latent means moved this far along the probe's unit direction",
+    )  # fmt: skip
+    ap.add_argument(
+        "--dim0-viscosity", type=float, nargs="*", default=[],
+        help="also: latent dimension 0 set, on every particle, to where a Sys-ID model reads "
+        "each of these viscosities (for a model warm-started with --init SYSID)",
     )  # fmt: skip
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
@@ -68,6 +75,14 @@ def main() -> None:
             print(f"latent shifted {d:+g} along the probe (it reads "
                   f"{rows[-1]['viscosity_read']:.2f}): photometric {rows[-1]['photometric']:.6f}",
                   flush=True)  # fmt: skip
+        lo, hi = sim.config.viscosity_range
+        for nu in args.dim0_viscosity:
+            m = mu.clone()
+            m[:, SYSID_LATENT_DIMS[0]] = 2 * (nu - lo) / (hi - lo) - 1
+            fit.posterior.mu.copy_(m)
+            rows.append({"dim0_viscosity": nu, "photometric": fit.evaluate()["photometric"]})
+            print(f"latent dimension 0 at Sys-ID's viscosity {nu:g}: photometric "
+                  f"{rows[-1]['photometric']:.6f}", flush=True)  # fmt: skip
     print(f"Stage B posterior (probe reads {rows[0]['viscosity_read']:.3f}): "
           f"photometric {rows[0]['photometric']:.6f}")  # fmt: skip
     if args.out:
