@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from liphys.models.simulator import to_unit
 from liphys.stages.learn import fluid_inputs
 from liphys.stages.stage_a import SYSID_LATENT_DIMS, load_simulator
 from liphys.stages.stage_b import StageB, StageBConfig, load_posterior
@@ -75,10 +76,9 @@ def main() -> None:
             print(f"latent shifted {d:+g} along the probe (it reads "
                   f"{rows[-1]['viscosity_read']:.2f}): photometric {rows[-1]['photometric']:.6f}",
                   flush=True)  # fmt: skip
-        lo, hi = sim.config.viscosity_range
         for nu in args.dim0_viscosity:
             m = mu.clone()
-            m[:, SYSID_LATENT_DIMS[0]] = 2 * (nu - lo) / (hi - lo) - 1
+            m[:, SYSID_LATENT_DIMS[0]] = to_unit(nu, sim.config.viscosity_range)
             fit.posterior.mu.copy_(m)
             rows.append({"dim0_viscosity": nu, "photometric": fit.evaluate()["photometric"]})
             print(f"latent dimension 0 at Sys-ID's viscosity {nu:g}: photometric "

@@ -17,6 +17,7 @@ import json
 from dataclasses import replace
 from pathlib import Path
 
+from liphys.models.simulator import from_unit
 from liphys.stages.learn import fluid_inputs, learn_preset
 from liphys.stages.stage_a import SYSID_LATENT_DIMS, load_simulator
 from liphys.stages.stage_b import StageB
@@ -38,9 +39,8 @@ def main() -> None:
     a, b = info["observed_frames"]
     fit = StageB(sim, renderer, video, x0, cfg, list(range(a, b + 1)), run=Path(args.out))
     m = fit.fit(progress=False)
-    lo, hi = sim.config.viscosity_range
     z0 = m["latent_mean"][SYSID_LATENT_DIMS[0]]
-    m["dim0_viscosity"] = lo + (z0 + 1) * (hi - lo) / 2
+    m["dim0_viscosity"] = from_unit(z0, sim.config.viscosity_range)
     m["init_std"] = args.init_std
     (Path(args.out) / "summary.json").write_text(json.dumps(m, indent=1))
     print(f"{args.fluid}: photometric {m['photometric_before']:.6f} -> "

@@ -594,3 +594,21 @@ def test_sysid_warm_start_gives_the_latent_the_physical_inputs(tmp_path, tiny_pa
         StageATrainer(
             tmp_path / "q", make_config(tiny_particles, "probabilistic", "tiny", init="nope")
         )
+
+
+def test_a_run_resumes_without_its_warm_start_source(tmp_path, tiny_particles):
+    """A checkpoint replaces every weight, so resuming does not read ``--init`` again:
+    a run warm-started from a Sys-ID run folder resumes after that folder has moved."""
+    from liphys.stages.stage_a import StageATrainer, resume, train_simulator
+
+    sysid = StageATrainer(
+        tmp_path / "s", make_config(tiny_particles, "sysid", "tiny", iterations=1)
+    )
+    sysid.save()
+    cfg = make_config(
+        tiny_particles, "probabilistic", "tiny", iterations=1, init=str(tmp_path / "s")
+    )
+    train_simulator(tmp_path / "p", cfg, progress=False)
+    (tmp_path / "s").rename(tmp_path / "moved")
+    last = resume(tmp_path / "p", iterations=2, progress=False)
+    assert last.name.endswith("0000002.pt")

@@ -185,6 +185,23 @@ class VerletNeighbourhoods:
         )
 
 
+def remap_fluid_inputs(state: dict, columns: list[int | None]) -> dict:
+    """A ``CConvNet`` state dict whose first layers (``conv0_fluid`` and ``dense0``) read
+    ``len(columns)`` fluid input channels: new channel ``i`` takes the weights of old
+    channel ``columns[i]``, or zero weights where that is ``None`` (an input the network
+    starts by ignoring). Everything else is as given."""
+    out = dict(state)
+    w = state["conv0_fluid.weight"]  # [z, y, x, c_in, c_out]
+    d = state["dense0.weight"]  # [c_out, c_in]
+    w_new = w.new_zeros(*w.shape[:3], len(columns), w.shape[4])
+    d_new = d.new_zeros(d.shape[0], len(columns))
+    for i, j in enumerate(columns):
+        if j is not None:
+            w_new[..., i, :], d_new[:, i] = w[..., j, :], d[:, j]
+    out["conv0_fluid.weight"], out["dense0.weight"] = w_new, d_new
+    return out
+
+
 class CConvNet(nn.Module):
     """Fluid features ``[N, C_in]`` at positions ``[N, 3]`` to ``[N, channels[-1]]``.
 

@@ -297,6 +297,19 @@ class _Transition(nn.Module):
         return pos2, (pos2 - pos) / dt, nbh.fluid.counts()
 
 
+def to_unit(x, lo_hi: tuple[float, float]):
+    """A physical property mapped from its range ``lo_hi`` onto [-1, 1], as a Sys-ID
+    model reads it (and a latent warm-started from one begins to)."""
+    lo, hi = lo_hi
+    return 2 * (x - lo) / (hi - lo) - 1
+
+
+def from_unit(u, lo_hi: tuple[float, float]):
+    """The inverse of ``to_unit``."""
+    lo, hi = lo_hi
+    return lo + (u + 1) * (hi - lo) / 2
+
+
 class CConvSimulator(Simulator):
     """Deterministic CConv (Ummenhofer et al. 2020); with ``kind="sysid"`` each
     particle's viscosity and density are extra inputs."""
@@ -310,15 +323,10 @@ class CConvSimulator(Simulator):
         if not self.sysid:
             return None
         cfg = self.config
-
-        def unit(x, lo_hi):
-            lo, hi = lo_hi
-            return (2 * (x - lo) / (hi - lo) - 1)[:, None]
-
         nu, rho = batch.viscosity, batch.density
         if cfg.fixed_properties is not None:
             nu, rho = (torch.full_like(batch.viscosity, float(x)) for x in cfg.fixed_properties)
-        return torch.cat([unit(nu, cfg.viscosity_range), unit(rho, cfg.density_range)], 1)
+        return torch.stack([to_unit(nu, cfg.viscosity_range), to_unit(rho, cfg.density_range)], 1)
 
     def advance(self, state, pos, vel, sample=True):
         p, v, _ = self.transition(

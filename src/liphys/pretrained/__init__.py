@@ -138,11 +138,10 @@ def dlf_state_dict(path: Path, extra_channels: int = 0) -> dict[str, torch.Tenso
             layer = f"denses.{int(layer[5:]) - 1}"
         out[f"{layer}.{what}"] = v.float()
     if extra_channels:
-        w = out["conv0_fluid.weight"]  # [z, y, x, c_in, c_out]
-        pad = w.new_zeros(*w.shape[:3], extra_channels, w.shape[4])
-        out["conv0_fluid.weight"] = torch.cat([w, pad], 3)
-        d = out["dense0.weight"]  # [c_out, c_in]
-        out["dense0.weight"] = torch.cat([d, d.new_zeros(d.shape[0], extra_channels)], 1)
+        from liphys.models.cconv_net import remap_fluid_inputs
+
+        n = out["dense0.weight"].shape[1]
+        out = remap_fluid_inputs(out, [*range(n), *[None] * extra_channels])
     return out
 
 

@@ -33,6 +33,7 @@ from liphys.data import ParticleWindows
 from liphys.data.files import split_path, write_bytes_atomic, write_json_atomic
 from liphys.errors import ConfigError, DatasetError, LiphysError
 from liphys.models import Simulator, SimulatorConfig, build_simulator
+from liphys.models.cconv_net import remap_fluid_inputs
 from liphys.presets import SimulatorPreset, get_simulator_preset
 from liphys.progress import tqdm
 from liphys.stages.checkpoint import (
@@ -153,7 +154,9 @@ def make_config(
 class StageATrainer:
     """Setup, step and state of one run (see the module docstring)."""
 
-    def __init__(self, run: Path, config: TrainConfig):
+    def __init__(self, run: Path, config: TrainConfig, warm: bool = True):
+        """``warm=False``: skip the warm start (``config.sizes.init``), for a trainer whose
+        weights a checkpoint is about to replace."""
         self.run = Path(run)
         self.config = config
         self.rank, self.world = _dist()
@@ -179,7 +182,7 @@ class StageATrainer:
         with torch.random.fork_rng(devices=[]):  # seeded initial weights, global RNG untouched
             torch.manual_seed(config.seed)
             self.model: Simulator = build_simulator(config.model)
-            if config.sizes.init:
+            if config.sizes.init and warm:
                 warm_start(self.model, config.sizes.init)
             self.model.to(self.device)
         self.net = self.model
@@ -428,7 +431,7 @@ def warm_start_from_sysid(model: Simulator, source: Simulator, name: str = "the 
             f"--init {name}: a warm start from a trained model needs a Sys-ID model "
             f"(its viscosity and density inputs become latent dimensions); it is {src.kind!r}"
         )
-    if model.config.kind not in ("probabilistic", "global_latent", "sysid"):
+    if cfg.kind not in ("probabilistic", "global_latent", "sysid"):
         raise ConfigError(
             f"--init {name}: a {cfg.kind} model has no inputs for the Sys-ID model's viscosity "
             "and density; warm-start a probabilistic, global_latent or sysid model"
@@ -448,17 +451,12 @@ def warm_start_from_sysid(model: Simulator, source: Simulator, name: str = "the 
             f"{cfg.particle_radius:g} m, {cfg.dt:g} s)"
         )
     state = {k: v.detach().clone() for k, v in source.transition.net.state_dict().items()}
-    extra = model.transition.net.conv0_fluid.weight.shape[3] - 4
-    if cfg.kind != "sysid":
-        w = state["conv0_fluid.weight"]  # [z, y, x, 4 + 2, c_out]
-        d = state["dense0.weight"]  # [c_out, 4 + 2]
-        w_new = w.new_zeros(*w.shape[:3], 4 + extra, w.shape[4])
-        d_new = d.new_zeros(d.shape[0], 4 + extra)
-        w_new[..., :4, :], d_new[:, :4] = w[..., :4, :], d[:, :4]
-        for j, dim in enumerate(SYSID_LATENT_DIMS[: min(2, extra)]):
-            w_new[..., 4 + dim, :] = w[..., 4 + j, :]
-            d_new[:, 4 + dim] = d[:, 4 + j]
-        state["conv0_fluid.weight"], state["dense0.weight"] = w_new, d_new
+    if cfg.kind != "sysid":  # Sys-ID inputs 4 (viscosity) and 5 (density) become latent dims
+        extra = model.transition.net.conv0_fluid.weight.shape[3] - 4
+        columns: list[int | None] = [0, 1, 2, 3, *[None] * extra]
+        for j, dim in enumerate(SYSID_LATENT_DIMS[:extra]):
+            columns[4 + dim] = 4 + j
+        state = remap_fluid_inputs(state, columns)
     model.transition.net.load_state_dict(state)
 
 
@@ -570,8 +568,10 @@ def resume(run, iterations: int | None = None, progress: bool = True) -> Path:
     config = TrainConfig.from_dict(info["config"])
     if iterations is not None:
         config = replace(config, sizes=replace(config.sizes, iterations=iterations))
-    trainer = StageATrainer(run, config)
     last = latest_checkpoint(run)
+    # A checkpoint replaces every weight: the warm start's source is not read again, so a
+    # run resumes even where that source (a Sys-ID run folder) has moved.
+    trainer = StageATrainer(run, config, warm=last is None)
     if last is not None:
         trainer.load_state(load_checkpoint(last, kind="simulator"))
     if trainer.rank == 0:
