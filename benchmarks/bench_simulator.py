@@ -11,8 +11,12 @@ the same as trained ones. Training: one iteration (forward, backward, Adam) on
 ``--batch`` windows of 2 given and 2 predicted frames of the scene. Rollout: no
 gradient, after a warm-up; ms per frame is the time of ``--steps`` predicted frames
 minus that of reading the 2 given frames alone, over ``--steps`` (the cost of one more
-frame of a long rollout), with the rollout's default Verlet lists. Ratio = model ms per
-frame / solver ms per frame (below 1: the learned simulator is cheaper than the solver).
+frame of a long rollout), with the rollout's default Verlet lists; each time is the
+fastest of ``--repeats`` (noise on a shared machine only adds time). Timing goes in
+``--rounds`` rounds of one solver run then every model's rollouts, so each ratio
+compares times taken side by side (this machine's speed drifts over minutes); the table
+gives medians over rounds and each round's ratio. Ratio = model ms per frame / solver
+ms per frame (below 1: the learned simulator is cheaper than the solver).
 """
 
 from __future__ import annotations
@@ -58,13 +62,27 @@ def _window(item: dict, start: int) -> dict:
     }
 
 
+def untrained(kind: str, preset, sizes):
+    """A freshly initialised model of ``kind`` at a preset's radius and widths (untrained
+    weights cost what trained ones cost)."""
+    cfg = SimulatorConfig(
+        kind=kind,
+        particle_radius=preset.particle_radius,
+        channels=sizes.channels,
+        encoder_channels=sizes.encoder_channels,
+        gru_hidden=sizes.gru_hidden,
+    )
+    return build_simulator(cfg)
+
+
 def _timed(fn, repeats: int) -> float:
+    """The fastest of ``repeats`` calls: on a shared machine noise only ever adds time."""
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
         fn()
         times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+    return min(times)
 
 
 def main() -> None:
@@ -75,6 +93,7 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=4, help="windows per training iteration")
     ap.add_argument("--paper-batch", type=int, default=1, help="the same at the paper size")
     ap.add_argument("--skip-paper", action="store_true")
+    ap.add_argument("--rounds", type=int, default=3, help="solver-then-models rounds")
     ap.add_argument("--cache", default=None)
     args = ap.parse_args()
     torch.manual_seed(0)
@@ -92,21 +111,14 @@ def main() -> None:
         runner = SolverRunner(settings, cache_dir=args.cache)
         runner.prepare([spec])
         res = runner.run(spec)
-        solver_ms = 1000 * float(res.stats["stepping_s"]) / (args.frames - 1)
         item = _item(scene_record(res, settings))
         n = item["pos"].shape[1]
         batch = args.batch if name == "small" else args.paper_batch
         wins = [_window(item, (2 + 3 * i) % (args.frames - 4)) for i in range(batch)]
+        models, train = {}, {}
         for kind in ("constant_velocity", "cconv", "probabilistic"):
-            cfg = SimulatorConfig(
-                kind=kind,
-                particle_radius=preset.particle_radius,
-                channels=sizes.channels,
-                encoder_channels=sizes.encoder_channels,
-                gru_hidden=sizes.gru_hidden,
-            )
-            model = build_simulator(cfg)
-            it_s = float("nan")
+            model = models[kind] = untrained(kind, preset, sizes)
+            train[kind] = float("nan")
             if kind != "constant_velocity":
                 opt = torch.optim.Adam(model.parameters(), 1e-3)
 
@@ -116,27 +128,40 @@ def main() -> None:
                     opt.step()
 
                 step()  # warm-up
-                it_s = 1.0 / _timed(step, args.repeats)
+                train[kind] = 1.0 / _timed(step, args.repeats)
             model.rollout([item], 2, 2)  # warm-up
-            # Per frame: the time of `steps` more frames, without the setup (reading
-            # the given frames), which a long rollout pays once.
-            full = _timed(lambda m=model, it=item: m.rollout([it], 2, args.steps), args.repeats)
-            setup = _timed(lambda m=model, it=item: m.rollout([it], 2, 0), args.repeats)
-            ms = 1000 * (full - setup) / args.steps
-            rows.append((name, n, kind, batch, it_s, ms, solver_ms))
-            print(f"  {name} {kind}: {ms:.1f} ms/frame", flush=True)
+        # Rounds of solver, then each model: this machine's speed drifts over minutes,
+        # so each ratio compares times taken side by side, and the table gives the
+        # median over rounds.
+        solver, per_frame = [], {k: [] for k in models}
+        for r in range(args.rounds):
+            run = res if r == 0 else runner.run(spec)
+            solver.append(1000 * float(run.stats["stepping_s"]) / (args.frames - 1))
+            for kind, model in models.items():
+                # Per frame: the time of `steps` more frames, without the setup (reading
+                # the given frames), which a long rollout pays once.
+                full = _timed(lambda m=model, it=item: m.rollout([it], 2, args.steps), args.repeats)
+                setup = _timed(lambda m=model, it=item: m.rollout([it], 2, 0), args.repeats)
+                per_frame[kind].append(1000 * (full - setup) / args.steps)
+            line = ", ".join(f"{k} {v[-1]:.1f}" for k, v in per_frame.items())
+            print(f"  {name} round {r + 1}: SPlisHSPlasH {solver[-1]:.1f}, {line} ms/frame")
+        for kind in models:
+            ratios = [m / s for m, s in zip(per_frame[kind], solver, strict=True)]
+            rows.append((name, n, kind, batch, train[kind], per_frame[kind], solver, ratios))
 
     print()
     print(
         "| scene | particles | model | train batch | train it/s | rollout ms/frame "
-        "| SPlisHSPlasH ms/frame | ratio model/solver |"
+        "| SPlisHSPlasH ms/frame | ratio model/solver (median; per round) |"
     )
     print("|---|---:|---|---:|---:|---:|---:|---:|")
-    for name, n, kind, batch, it_s, ms, solver_ms in rows:
+    for name, n, kind, batch, it_s, ms, solver, ratios in rows:
         its = "-" if it_s != it_s else f"{it_s:.2f}"
+        each = ", ".join(f"{x:.3f}" for x in ratios)
         print(
-            f"| {name}: dam break | {n:,} | {kind} | {batch} | {its} | {ms:.1f} "
-            f"| {solver_ms:.1f} | {ms / solver_ms:.3f} |"
+            f"| {name}: dam break | {n:,} | {kind} | {batch} | {its} "
+            f"| {statistics.median(ms):.1f} | {statistics.median(solver):.1f} "
+            f"| {statistics.median(ratios):.3f} ({each}) |"
         )
 
 

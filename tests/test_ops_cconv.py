@@ -442,3 +442,59 @@ def test_vectorised_float_geometry_matches_the_scalar_path():
     torch.testing.assert_close(a.imp, b.imp, rtol=0, atol=1e-6)
     torch.testing.assert_close(ya, yb, rtol=1e-4, atol=1e-5)
     assert torch.equal(a.imp == 0, b.imp == 0)  # the same pairs dropped
+
+
+@pytest.mark.parametrize("c_in,c_out,n", [(96, 64, 1000), (5, 16, 37), (12, 48, 301), (7, 20, 50)])
+def test_packed_gemm_matches_the_library_gemm_and_float64(c_in, c_out, n):
+    """float32 forward contractions with C_out a multiple of 16 take the file's own
+    packed AVX2 GEMM (blocks of whole and partial 6-row tiles, K in chunks of 256); it
+    must give the library GEMM's numbers to float rounding, and float64's, and leave
+    the gradients (the backward rebuilds from the same inputs) as they were."""
+    from liphys.ops import _fused
+
+    mod = _fused.module()
+    g = torch.Generator().manual_seed(15)
+    p = torch.rand(n, 3, generator=g) * 0.4
+    f = torch.randn(n, c_in, generator=g)
+    conv = ContinuousConv(c_in, c_out, radius=0.1125, ignore_query_points=True, backend="fused")
+    conv.contraction = "scatter"
+    nb = radius_search(p, p, 0.1125)
+    go = torch.randn(n, c_out, generator=g)
+
+    def run(dtype):
+        fi = f.to(dtype).requires_grad_(True)
+        pi = p.to(dtype).requires_grad_(True)
+        y = conv.to(dtype)(fi, pi, pi, nb)
+        gf, gp = torch.autograd.grad(y, (fi, pi), go.to(dtype))
+        return y.detach().double(), gf.double(), gp.double()
+
+    outs = []
+    try:
+        for on in (True, False):
+            mod.set_packed_gemm(on)
+            outs.append(run(torch.float32))
+    finally:
+        mod.set_packed_gemm(True)
+    ref = run(torch.float64)
+    for packed, library, exact in zip(*outs, ref, strict=True):
+        scale = float(exact.abs().max())
+        torch.testing.assert_close(packed, library, rtol=0, atol=1e-5 * scale)
+        torch.testing.assert_close(packed, exact, rtol=0, atol=1e-5 * scale)
+
+
+@pytest.mark.parametrize("c_out", [1, 3, 4, 5, 8, 16, 17])
+def test_gather_form_equals_scatter_form_at_every_width(c_out):
+    """The gather form keeps its sums in registers for C_out of 1-4, 8 and 16 (any other
+    width sums in place) and prefetches the pairs ahead, across query rows: every width
+    must give the scatter form's numbers, on enough queries to cross many rows."""
+    g = torch.Generator().manual_seed(17)
+    p = torch.rand(900, 3, generator=g) * 0.5
+    f = torch.randn(900, 24, generator=g)
+    conv = ContinuousConv(24, c_out, radius=0.1125, ignore_query_points=True, backend="fused")
+    nb = radius_search(p, p, 0.1125)
+    outs = []
+    with torch.no_grad():
+        for form in ("gather", "scatter"):
+            conv.contraction = form
+            outs.append(conv(f, p, p, nb))
+    torch.testing.assert_close(outs[0], outs[1], rtol=1e-5, atol=1e-5)

@@ -10,8 +10,10 @@
 // * the contraction out[q] = sum_p sum_c w[p,c] f[j[p]] W[cell[p,c]] and its backward,
 //   in blocks of queries: the per-query cell features G [B, K^3 C_in] exist for one
 //   block at a time, next to one GEMM with the weights, so nothing of size N K^3 C is
-//   kept between forward and backward. For narrow outputs (C_out much below C_in) it
-//   runs the other way round: H = f W per input point, then 8 corners gathered per pair.
+//   kept between forward and backward. In float32 on AVX2 the forward's GEMM is this
+//   file's own (weights packed once per call, each thread scattering and multiplying its
+//   block while it is in L2). For narrow outputs (C_out much below C_in) it runs the
+//   other way round: H = f W per input point, then 8 corners gathered per pair.
 //
 // Pairs are sorted by query (row splits), so a thread owns whole output rows and needs
 // no atomics; sums into input points (feature and position gradients) go to one buffer
@@ -23,6 +25,11 @@
 #include <array>
 #include <cmath>
 #include <vector>
+#include <cstdint>
+
+#if defined(__AVX2__) && defined(__FMA__)
+#include <immintrin.h>
+#endif
 
 namespace {
 
@@ -494,15 +501,194 @@ struct Pairs {
 // G rows [s, e) of the scatter: G[q - s, cell, :] += w f[j]. (Bucketing each query's
 // corners by cell, to write every row once, was slower: it reads each f[j] 8 times.)
 template <class T>
+inline void scatter_row(const Geo& g, const Pairs<T>& P, int64_t q, T* gq) {
+  std::fill(gq, gq + g.k3() * P.c_in, T(0));
+  P.each(g, q, [&](int64_t p, const Corners<T>& c) {
+    add_corners(c, P.f + P.j[p] * P.c_in, P.c_in, gq);
+  });
+}
+
+template <class T>
 void scatter_block(const Geo& g, const Pairs<T>& P, int64_t s, int64_t e, T* G) {
   const int64_t row = g.k3() * P.c_in;
   _Pragma("omp parallel for schedule(dynamic, 4)")
-  for (int64_t q = s; q < e; ++q) {
-    T* gq = G + (q - s) * row;
-    std::fill(gq, gq + row, T(0));
+  for (int64_t q = s; q < e; ++q) scatter_row(g, P, q, G + (q - s) * row);
+}
+
+// ---------------------------------------------------------------------- packed GEMM
+// C [M, N] = A [M, K] (rows lda apart) times W [K, N], float32, N a multiple of 16, on
+// AVX2 + FMA: W packed once per layer call into panels of 16 columns ([N/16][K][16]), A
+// read in place (a block's cell features, just scattered), a 6 x 16 register tile, K in
+// chunks of KC so that a panel's chunk stays in L1. Called per block of queries, a
+// library GEMM re-packs the whole weight matrix every block: on a Zen 3 core that was a
+// sixth of the layer's time, and its kernel ran at about half of the FMA peak.
+#if defined(__AVX2__) && defined(__FMA__)
+constexpr bool kPackedGemm = true;
+
+void pack_panels16(const float* w, int64_t K, int64_t N, float* out) {
+  for (int64_t np = 0; np < N / 16; ++np)
+    for (int64_t k = 0; k < K; ++k)
+      std::copy(w + k * N + np * 16, w + k * N + np * 16 + 16, out + (np * K + k) * 16);
+}
+
+template <int R>
+inline void tile16(const float* A, int64_t lda, const float* B, int64_t kc, float* C,
+                   int64_t ldc, bool first) {
+  __m256 c0[R], c1[R];
+  for (int r = 0; r < R; ++r) {
+    c0[r] = first ? _mm256_setzero_ps() : _mm256_loadu_ps(C + r * ldc);
+    c1[r] = first ? _mm256_setzero_ps() : _mm256_loadu_ps(C + r * ldc + 8);
+  }
+  for (int64_t k = 0; k < kc; ++k) {
+    const __m256 b0 = _mm256_load_ps(B + 16 * k), b1 = _mm256_load_ps(B + 16 * k + 8);
+    for (int r = 0; r < R; ++r) {
+      const __m256 a = _mm256_broadcast_ss(A + r * lda + k);
+      c0[r] = _mm256_fmadd_ps(a, b0, c0[r]);
+      c1[r] = _mm256_fmadd_ps(a, b1, c1[r]);
+    }
+  }
+  for (int r = 0; r < R; ++r) {
+    _mm256_storeu_ps(C + r * ldc, c0[r]);
+    _mm256_storeu_ps(C + r * ldc + 8, c1[r]);
+  }
+}
+
+constexpr int64_t KC = 256;
+
+// One 16-column panel's chunk [k0, k0 + kc) for all M rows, in 6-row tiles.
+inline void panel_rows(const float* A, int64_t M, int64_t lda, const float* B, int64_t kc,
+                       float* C, int64_t ldc, bool first) {
+  for (int64_t m0 = 0; m0 < M; m0 += 6) {
+    const float* a = A + m0 * lda;
+    float* c = C + m0 * ldc;
+    switch (std::min<int64_t>(6, M - m0)) {
+      case 6: tile16<6>(a, lda, B, kc, c, ldc, first); break;
+      case 5: tile16<5>(a, lda, B, kc, c, ldc, first); break;
+      case 4: tile16<4>(a, lda, B, kc, c, ldc, first); break;
+      case 3: tile16<3>(a, lda, B, kc, c, ldc, first); break;
+      case 2: tile16<2>(a, lda, B, kc, c, ldc, first); break;
+      default: tile16<1>(a, lda, B, kc, c, ldc, first); break;
+    }
+  }
+}
+
+// K chunk outermost: a chunk of the block's rows serves every panel from L1.
+void gemm_packed(const float* A, int64_t M, int64_t K, int64_t lda, const float* Wp, int64_t N,
+                 float* C) {
+  for (int64_t k0 = 0; k0 < K; k0 += KC)
+    for (int64_t np = 0; np < N / 16; ++np)
+      panel_rows(A + k0, M, lda, Wp + (np * K + k0) * 16, std::min(KC, K - k0), C + np * 16, N,
+                 k0 == 0);
+}
+
+#else
+constexpr bool kPackedGemm = false;
+void pack_panels16(const float*, int64_t, int64_t, float*) {}
+void gemm_packed(const float*, int64_t, int64_t, int64_t, const float*, int64_t, float*) {}
+#endif
+
+// W [K, N] packed into 32-byte aligned panels held by `store`.
+const float* packed_panels(const float* w, int64_t K, int64_t N, std::vector<float>& store) {
+  store.resize(K * N + 8);
+  float* wp = store.data();
+  wp += (8 - ((uintptr_t)wp / sizeof(float)) % 8) % 8;
+  pack_panels16(w, K, N, wp);
+  return wp;
+}
+
+// The forward contraction, float32 with the packed GEMM: each thread scatters a block
+// of `rows` queries into its own buffer and multiplies it at once, while it is in L2.
+void contract_packed(const Geo& g, const Pairs<float>& P, const float* w, int64_t c_out,
+                     int64_t n_out, float* out) {
+  const int64_t K = g.k3() * P.c_in;
+  // About 512 KiB of cell features a block (the L2 of a Zen 3 core), whole 6-row tiles.
+  const int64_t rows = std::min<int64_t>(48, std::max<int64_t>(6, ((1 << 17) / K + 3) / 6 * 6));
+  std::vector<float> packed;
+  const float* wp = packed_panels(w, K, c_out, packed);
+  const int64_t nblk = (n_out + rows - 1) / rows;
+  _Pragma("omp parallel")
+  {
+    const int64_t lda = K;
+    std::vector<float> G(rows * lda);
+    _Pragma("omp for schedule(dynamic, 1)")
+    for (int64_t b = 0; b < nblk; ++b) {
+      const int64_t s = b * rows, e = std::min(n_out, s + rows);
+      for (int64_t q = s; q < e; ++q) scatter_row(g, P, q, G.data() + (q - s) * lda);
+      gemm_packed(G.data(), e - s, K, lda, wp, c_out, out + s * c_out);
+    }
+  }
+}
+
+// Whether float32 forward contractions take contract_packed (set_packed_gemm: tests
+// compare it with the library GEMM). The backward keeps the library's: for its dG =
+// grad W^T (a short K, a wide N) this tiling was slower (780 vs 681 ms at 10k/96/64).
+bool packed_gemm = true;
+
+// contract_packed where it applies (float32, C_out a multiple of 16); false otherwise.
+template <class T>
+bool contract_packed_if(const Geo&, const Pairs<T>&, const torch::Tensor&, torch::Tensor&) {
+  return false;
+}
+template <>
+bool contract_packed_if<float>(const Geo& g, const Pairs<float>& P, const torch::Tensor& w,
+                               torch::Tensor& out) {
+  const int64_t c_out = w.size(1);
+  if (!(kPackedGemm && packed_gemm && c_out % 16 == 0)) return false;
+  contract_packed(g, P, w.data_ptr<float>(), c_out, out.size(0), out.data_ptr<float>());
+  return true;
+}
+
+// The gather form's second half: out[q] = sum over q's pairs and corners of w H[j, cell]
+// (H = f W per input point, [N_in, K3, C_out]). C: C_out when known at compile time
+// (the sums stay in registers), 0 for any. The H rows are far apart in memory and the
+// corners pick a few lines of each, so the lines of the pair PREFETCH ahead are asked
+// for early: without that the loop waits on memory.
+template <class T, int C>
+void gather_rows_t(const Geo& g, const Pairs<T>& P, const T* hp, int64_t c_out, int64_t n_out,
+                   T* op) {
+  constexpr int64_t PREFETCH = 6;
+  const int64_t k3 = g.k3(), nc = C ? C : c_out, m = P.sp[n_out];
+  const int64_t kx = g.k[0], kxy = g.k[0] * g.k[1];
+  _Pragma("omp parallel for schedule(dynamic, 16)")
+  for (int64_t q = 0; q < n_out; ++q) {
+    T acc[C ? C : 1];
+    T* oq = op + q * nc;
+    T* a = C ? acc : oq;
+    for (int64_t ch = 0; ch < nc; ++ch) a[ch] = T(0);
     P.each(g, q, [&](int64_t p, const Corners<T>& c) {
-      add_corners(c, P.f + P.j[p] * P.c_in, P.c_in, gq);
+      const int64_t ahead = p + PREFETCH;
+      if (ahead < m) {
+        const int32_t pk = P.cell[ahead];
+        const int64_t base = ((pk >> 16 & 255) * g.k[1] + (pk >> 8 & 255)) * kx + (pk & 255);
+        const T* hn = hp + (P.j[ahead] * k3 + base) * nc;
+        __builtin_prefetch(hn);
+        __builtin_prefetch(hn + kx * nc);
+        __builtin_prefetch(hn + kxy * nc);
+        __builtin_prefetch(hn + (kx + kxy) * nc);
+      }
+      const T* hj = hp + P.j[p] * k3 * nc;
+      for (int kk = 0; kk < 8; ++kk) {
+        const T wk = c.w[kk];
+        const T* src = hj + c.cell[kk] * nc;
+        for (int64_t ch = 0; ch < nc; ++ch) a[ch] += wk * src[ch];
+      }
     });
+    if (C)
+      for (int64_t ch = 0; ch < nc; ++ch) oq[ch] = acc[ch];
+  }
+}
+
+template <class T>
+void gather_rows(const Geo& g, const Pairs<T>& P, const T* hp, int64_t c_out, int64_t n_out,
+                 T* op) {
+  switch (c_out) {
+    case 1: return gather_rows_t<T, 1>(g, P, hp, c_out, n_out, op);
+    case 2: return gather_rows_t<T, 2>(g, P, hp, c_out, n_out, op);
+    case 3: return gather_rows_t<T, 3>(g, P, hp, c_out, n_out, op);
+    case 4: return gather_rows_t<T, 4>(g, P, hp, c_out, n_out, op);
+    case 8: return gather_rows_t<T, 8>(g, P, hp, c_out, n_out, op);
+    case 16: return gather_rows_t<T, 16>(g, P, hp, c_out, n_out, op);
+    default: return gather_rows_t<T, 0>(g, P, hp, c_out, n_out, op);
   }
 }
 
@@ -517,6 +703,8 @@ torch::Tensor weights_by_input(const torch::Tensor& w, int64_t k3, int64_t c_in,
 // the two).
 bool simd_geometry = true;
 void set_simd_geometry(bool on) { simd_geometry = on; }
+void set_packed_gemm(bool on) { packed_gemm = on; }
+bool has_packed_gemm() { return kPackedGemm; }
 
 std::vector<torch::Tensor> pair_geometry(torch::Tensor inp, torch::Tensor outp, torch::Tensor j,
                                          torch::Tensor splits, std::vector<int64_t> k,
@@ -603,23 +791,10 @@ torch::Tensor cconv_forward(torch::Tensor f, torch::Tensor w, torch::Tensor cell
     const Pairs<scalar_t> P(f, cell, frac, imp, j, splits);
     if (gather) {
       const auto h = torch::mm(f, weights_by_input(w, k3, c_in, c_out));  // [N_in, K3 C_out]
-      const scalar_t* hp = h.data_ptr<scalar_t>();
-      scalar_t* op = out.data_ptr<scalar_t>();
-_Pragma("omp parallel for schedule(dynamic, 16)")
-      for (int64_t q = 0; q < n_out; ++q) {
-        scalar_t* oq = op + q * c_out;
-        std::fill(oq, oq + c_out, scalar_t(0));
-        P.each(g, q, [&](int64_t p, const Corners<scalar_t>& c) {
-          const scalar_t* hj = hp + P.j[p] * k3 * c_out;
-          for (int kk = 0; kk < 8; ++kk) {
-            const scalar_t wk = c.w[kk];
-            const scalar_t* src = hj + c.cell[kk] * c_out;
-            for (int64_t ch = 0; ch < c_out; ++ch) oq[ch] += wk * src[ch];
-          }
-        });
-      }
+      gather_rows(g, P, h.data_ptr<scalar_t>(), c_out, n_out, out.data_ptr<scalar_t>());
       return;
     }
+    if (contract_packed_if(g, P, w, out)) return;
     const int64_t rows = block_rows(k3 * c_in);
     auto G = torch::empty({std::min(rows, std::max<int64_t>(n_out, 1)), k3 * c_in}, f.options());
     for (int64_t s = 0; s < n_out; s += rows) {
@@ -1056,6 +1231,9 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("knn_radius", &knn_radius, "the k nearest points within a radius (cell list)");
   m.def("refine_pairs", &refine_pairs, "the pairs of a candidate list within a radius");
   m.def("set_simd_geometry", &set_simd_geometry, "float32 geometry: vectorised (True) or scalar");
+  m.def("set_packed_gemm", &set_packed_gemm,
+        "float32 forward contraction GEMM: packed AVX2 (True) or the library's");
+  m.def("has_packed_gemm", &has_packed_gemm, "whether the packed AVX2 GEMM was built");
   m.def("pair_geometry", &pair_geometry, "CConv per-pair cells, fractions and window");
   m.def("pair_geometry_backward", &pair_geometry_backward, "positions' gradient of pair_geometry");
   m.def("cconv_forward", &cconv_forward, "CConv contraction in blocks of queries");

@@ -1,0 +1,101 @@
+"""The fused kernels of a git revision against the working tree's, on whole rollouts of
+the paper-size Dam Break, interleaved in one process (this machine's speed drifts over
+minutes, so two separate runs do not compare):
+
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/ab_kernels.py [--rev HEAD] [--steps 5]
+
+Both kernel files are built (the revision's as its own extension), the same untrained
+paper-width models roll out the same scene with each in turn, ``--alternations`` times;
+each time is the marginal cost of a frame (``steps`` frames minus reading the 2 given
+ones), and the table gives the fastest of each, their ratio and how far the two
+trajectories end apart.
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+from torch.utils.cpp_extension import load
+
+from bench_generate import dam_break  # noqa: E402 - run from benchmarks/
+from bench_simulator import _item, untrained  # noqa: E402
+from liphys.generate.pipeline import scene_record
+from liphys.ops import _fused
+from liphys.presets import get_preset, get_simulator_preset
+from liphys.sph import SolverRunner, SolverSettings
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--rev", default="HEAD", help="git revision of the baseline kernels")
+    ap.add_argument("--steps", type=int, default=5)
+    ap.add_argument("--alternations", type=int, default=4)
+    ap.add_argument("--frames", type=int, default=40)
+    ap.add_argument("--cache", default=None)
+    args = ap.parse_args()
+    root = Path(__file__).resolve().parents[1]
+    src = subprocess.run(
+        ["git", "show", f"{args.rev}:src/liphys/ops/_kernels.cpp"],
+        cwd=root,
+        check=True,
+        capture_output=True,
+        text=True,
+    ).stdout
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "_kernels_base.cpp"
+        path.write_text(src)
+        tag = subprocess.run(
+            ["git", "rev-parse", "--short", args.rev], cwd=root, capture_output=True, text=True
+        ).stdout.strip()
+        base = load(
+            name=f"liphys_kernels_ab_{tag}",
+            sources=[str(path)],
+            extra_cflags=_fused.CFLAGS,
+            extra_ldflags=["-fopenmp"],
+        )
+    kernels = {args.rev: base, "working tree": _fused.module()}
+
+    preset = get_preset("paper", n_frames=args.frames)
+    settings = SolverSettings(map_cells_per_metre=preset.map_cells_per_metre)
+    spec = dam_break(preset.particle_radius, args.frames)
+    runner = SolverRunner(settings, cache_dir=args.cache)
+    runner.prepare([spec])
+    item = _item(scene_record(runner.run(spec), settings))
+    sizes = get_simulator_preset("paper")
+    original = _fused.module
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads")
+    print()
+    print(f"| model | {args.rev} ms/frame | working tree ms/frame | ratio | max apart, m |")
+    print("|---|---:|---:|---:|---:|")
+    try:
+        for kind in ("cconv", "probabilistic"):
+            torch.manual_seed(0)
+            model = untrained(kind, preset, sizes)
+            times = {k: [] for k in kernels}
+            ends = {}
+            for _ in range(args.alternations):
+                for name, mod in kernels.items():
+                    _fused.module = lambda mod=mod: mod
+                    gen = torch.Generator().manual_seed(1)
+                    t0 = time.perf_counter()
+                    traj = model.rollout([item], 2, args.steps, generator=gen)
+                    full = time.perf_counter() - t0
+                    t0 = time.perf_counter()
+                    model.rollout([item], 2, 0)
+                    setup = time.perf_counter() - t0
+                    times[name].append(1000 * (full - setup) / args.steps)
+                    ends[name] = traj[0][-1]
+            a, b = (min(v) for v in times.values())
+            apart = float((ends[args.rev] - ends["working tree"]).abs().max())
+            print(f"| {kind} | {a:.1f} | {b:.1f} | {b / a:.3f} | {apart:.1e} |", flush=True)
+    finally:
+        _fused.module = original
+
+
+if __name__ == "__main__":
+    main()
