@@ -354,6 +354,15 @@ inline void pair_geometry_grad_one(const Geo& g, const T* xi, const T* xq, const
   }
 }
 
+// A pair's packed base cell (x | y << 8 | z << 16, as pair_geometry writes it) as cell
+// coordinates, and cell coordinates as the kernel's flat cell index.
+inline std::array<int64_t, 3> unpack_cell(int32_t packed) {
+  return {packed & 255, (packed >> 8) & 255, (packed >> 16) & 255};
+}
+inline int64_t flat_cell(const Geo& g, int64_t ix, int64_t iy, int64_t iz) {
+  return (iz * g.k[1] + iy) * g.k[0] + ix;
+}
+
 // The 8 corners of a pair: cells and weights (trilinear x window), and the trilinear
 // factors per axis for the backward.
 template <class T>
@@ -365,9 +374,9 @@ struct Corners {
 
 template <class T>
 inline void corners(const Geo& g, int32_t packed, const T* a, T imp, Corners<T>& c) {
-  const int64_t ix = packed & 255, iy = (packed >> 8) & 255, iz = (packed >> 16) & 255;
+  const auto [ix, iy, iz] = unpack_cell(packed);
   const int64_t kx = g.k[0], ky = g.k[1], kz = g.k[2];
-  const int64_t base = (iz * ky + iy) * kx + ix;
+  const int64_t base = flat_cell(g, ix, iy, iz);
   const int64_t sx = ix < kx - 1 ? 1 : 0, sy = iy < ky - 1 ? kx : 0;
   const int64_t sz = iz < kz - 1 ? kx * ky : 0;
   for (int d = 0; d < 3; ++d) {
@@ -498,8 +507,9 @@ struct Pairs {
   }
 };
 
-// G rows [s, e) of the scatter: G[q - s, cell, :] += w f[j]. (Bucketing each query's
-// corners by cell, to write every row once, was slower: it reads each f[j] 8 times.)
+// One query's row of the scatter: G[cell, :] = sum of w f[j] over its pairs' corners.
+// (Bucketing each query's corners by cell, to write every row once, was slower: it
+// reads each f[j] 8 times.)
 template <class T>
 inline void scatter_row(const Geo& g, const Pairs<T>& P, int64_t q, T* gq) {
   std::fill(gq, gq + g.k3() * P.c_in, T(0));
@@ -508,6 +518,7 @@ inline void scatter_row(const Geo& g, const Pairs<T>& P, int64_t q, T* gq) {
   });
 }
 
+// G rows [s, e) of the scatter, the queries shared among the threads.
 template <class T>
 void scatter_block(const Geo& g, const Pairs<T>& P, int64_t s, int64_t e, T* G) {
   const int64_t row = g.k3() * P.c_in;
@@ -608,13 +619,12 @@ void contract_packed(const Geo& g, const Pairs<float>& P, const float* w, int64_
   const int64_t nblk = (n_out + rows - 1) / rows;
   _Pragma("omp parallel")
   {
-    const int64_t lda = K;
-    std::vector<float> G(rows * lda);
+    std::vector<float> G(rows * K);
     _Pragma("omp for schedule(dynamic, 1)")
     for (int64_t b = 0; b < nblk; ++b) {
       const int64_t s = b * rows, e = std::min(n_out, s + rows);
-      for (int64_t q = s; q < e; ++q) scatter_row(g, P, q, G.data() + (q - s) * lda);
-      gemm_packed(G.data(), e - s, K, lda, wp, c_out, out + s * c_out);
+      for (int64_t q = s; q < e; ++q) scatter_row(g, P, q, G.data() + (q - s) * K);
+      gemm_packed(G.data(), e - s, K, K, wp, c_out, out + s * c_out);
     }
   }
 }
@@ -658,9 +668,8 @@ void gather_rows_t(const Geo& g, const Pairs<T>& P, const T* hp, int64_t c_out, 
     P.each(g, q, [&](int64_t p, const Corners<T>& c) {
       const int64_t ahead = p + PREFETCH;
       if (ahead < m) {
-        const int32_t pk = P.cell[ahead];
-        const int64_t base = ((pk >> 16 & 255) * g.k[1] + (pk >> 8 & 255)) * kx + (pk & 255);
-        const T* hn = hp + (P.j[ahead] * k3 + base) * nc;
+        const auto [ix, iy, iz] = unpack_cell(P.cell[ahead]);
+        const T* hn = hp + (P.j[ahead] * k3 + flat_cell(g, ix, iy, iz)) * nc;
         __builtin_prefetch(hn);
         __builtin_prefetch(hn + kx * nc);
         __builtin_prefetch(hn + kxy * nc);
@@ -704,7 +713,6 @@ torch::Tensor weights_by_input(const torch::Tensor& w, int64_t k3, int64_t c_in,
 bool simd_geometry = true;
 void set_simd_geometry(bool on) { simd_geometry = on; }
 void set_packed_gemm(bool on) { packed_gemm = on; }
-bool has_packed_gemm() { return kPackedGemm; }
 
 std::vector<torch::Tensor> pair_geometry(torch::Tensor inp, torch::Tensor outp, torch::Tensor j,
                                          torch::Tensor splits, std::vector<int64_t> k,
@@ -1233,7 +1241,6 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("set_simd_geometry", &set_simd_geometry, "float32 geometry: vectorised (True) or scalar");
   m.def("set_packed_gemm", &set_packed_gemm,
         "float32 forward contraction GEMM: packed AVX2 (True) or the library's");
-  m.def("has_packed_gemm", &has_packed_gemm, "whether the packed AVX2 GEMM was built");
   m.def("pair_geometry", &pair_geometry, "CConv per-pair cells, fractions and window");
   m.def("pair_geometry_backward", &pair_geometry_backward, "positions' gradient of pair_geometry");
   m.def("cconv_forward", &cconv_forward, "CConv contraction in blocks of queries");
