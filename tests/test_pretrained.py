@@ -275,8 +275,14 @@ def test_probe_runs_the_posterior_of_a_latent_model(tiny_particles):
         encoder_channels=(8, 16, 16),
         gru_hidden=16,
     )
-    res = viscosity_probe(build_simulator(cfg), tiny_particles, frames=5, progress=False)
+    model = build_simulator(cfg)
+    res = viscosity_probe(model, tiny_particles, frames=5, progress=False)
     assert res["train_scenes"] == 3 and res["test_scenes"] == 1 and res["latent_spread"] >= 0
+    prior = viscosity_probe(model, tiny_particles, frames=5, progress=False, chain="prior")
+    assert res["chain"] == "posterior" and prior["chain"] == "prior"
+    assert res["coef"] != prior["coef"]  # another GRU and head
+    with pytest.raises(ConfigError, match="posterior or the prior"):
+        viscosity_probe(model, tiny_particles, frames=5, progress=False, chain="both")
     with pytest.raises(ConfigError, match="latent model"):
         viscosity_probe(load_simulator("dlf")[0], tiny_particles, progress=False)
 
@@ -296,3 +302,10 @@ def test_probe_command_and_its_untrained_control(tmp_path, tiny_particles, capsy
         res = json.loads(out.read_text())
         assert res["test_scenes"] == 1 and ("untrained" in res["model"]) == bool(extra)
     assert "viscosity probe" in capsys.readouterr().out
+    out = tmp_path / "probe_controls.json"
+    args = ["evaluate", "probe", str(run), "--frames", "3", "--quiet", "--out", str(out)]
+    assert main(args + ["--controls", "2", "--chain", "prior", "--seed", "4"]) == 0
+    res = json.loads(out.read_text())
+    assert [c["seed"] for c in res["controls"]] == [4, 5] and res["chain"] == "prior"
+    assert res["controls"][0]["r2"] != res["controls"][1]["r2"]
+    assert "untrained controls (2 seeds from 4)" in capsys.readouterr().out

@@ -612,3 +612,100 @@ def test_a_run_resumes_without_its_warm_start_source(tmp_path, tiny_particles):
     (tmp_path / "s").rename(tmp_path / "moved")
     last = resume(tmp_path / "p", iterations=2, progress=False)
     assert last.name.endswith("0000002.pt")
+
+
+def test_narrow_latents_and_a_frozen_transition(tmp_path, tiny_particles):
+    """``latent_std`` starts both chains at the constant N(0, std^2) (so their KL starts at
+    zero); ``freeze_transition`` leaves the transition's weights alone for that many
+    iterations while the rest trains, then trains it too."""
+    from liphys.stages.stage_a import StageATrainer
+
+    cfg = make_config(
+        tiny_particles, "probabilistic", "tiny", iterations=4, latent_std=0.1, freeze_transition=2
+    )
+    tr = StageATrainer(tmp_path / "p", cfg)
+    m = tr.model
+    s = tr.draw()[0]
+    b = SceneBatch.from_samples([s], cfg.model.radius)
+    pos, vel = s["pos_in"][-1].float(), s["vel_in"][-1].float()
+    zeros = m._zeros(b, cfg.model.latent_dim)
+    with torch.no_grad():
+        for chain in (m.prior, m.posterior):
+            h = torch.randn(len(pos), cfg.model.gru_hidden)
+            mu, std, _ = chain(m.encode(pos, vel, zeros, b), h)
+            assert mu.abs().max() == 0
+            assert torch.allclose(std, torch.full_like(std, 0.1), atol=1e-6)
+    before = {k: v.clone() for k, v in m.state_dict().items()}
+    tr.train_step()
+    tr.train_step()
+    moved = {k for k, v in m.state_dict().items() if not torch.equal(v, before[k])}
+    assert moved and not any(k.startswith("transition.") for k in moved)
+    assert any(k.startswith("posterior.") for k in moved)
+    tr.train_step()
+    assert not torch.equal(m.transition.net.dense0.weight, before["transition.net.dense0.weight"])
+
+    with pytest.raises(ConfigError, match="latent-std"):
+        make_config(tiny_particles, "probabilistic", "tiny", latent_std=-1)
+    with pytest.raises(ConfigError, match="freeze-transition"):
+        make_config(tiny_particles, "probabilistic", "tiny", freeze_transition=-1)
+    with pytest.raises(ConfigError, match="no latents"):
+        StageATrainer(tmp_path / "c", make_config(tiny_particles, "cconv", "tiny", latent_std=0.1))
+
+
+def test_latent_lr_gives_the_chains_their_own_rate(tmp_path, tiny_particles):
+    from liphys.stages.stage_a import StageATrainer
+
+    cfg = make_config(
+        tiny_particles, "probabilistic", "tiny", iterations=20, lr=1e-3, latent_lr=4e-3
+    )
+    tr = StageATrainer(tmp_path / "p", cfg)
+    tr.train_step()
+    chain, rest = tr.optimizer.param_groups
+    assert chain["lr"] == pytest.approx(4e-3) and rest["lr"] == pytest.approx(1e-3)
+    names = {id(p): k for k, p in tr.model.named_parameters()}
+    assert all(names[id(p)].startswith("transition.") for p in rest["params"])
+    assert not any(names[id(p)].startswith("transition.") for p in chain["params"])
+    assert len(chain["params"]) + len(rest["params"]) == len(names)
+    tr.step = 15  # after the first halving both rates halve
+    tr.train_step()
+    assert chain["lr"] == pytest.approx(4e-3 * tr.lr_at(15) / 1e-3)
+    with pytest.raises(ConfigError, match="no latents"):
+        StageATrainer(tmp_path / "c", make_config(tiny_particles, "cconv", "tiny", latent_lr=1e-3))
+
+
+def test_max_start_keeps_the_early_windows(tmp_path, tiny_particles):
+    from liphys.stages.stage_a import StageATrainer
+
+    every = ParticleWindows(str(tiny_particles / "train.h5"), k=2, m=2)
+    early = ParticleWindows(str(tiny_particles / "train.h5"), k=2, m=2, max_start=3)
+    assert {s for _, _, s in early.items} == {0, 1, 2}
+    assert set(early.items) < set(every.items)
+    tr = StageATrainer(tmp_path / "p", make_config(tiny_particles, "cconv", "tiny", max_start=2))
+    assert all(s["start"] < 2 for s in tr.draw())
+    with pytest.raises(ConfigError, match="max-start"):
+        make_config(tiny_particles, "cconv", "tiny", max_start=-1)
+
+
+def test_burn_in_frames_shape_the_chains_but_take_no_gradient(tiny_particles):
+    """With a burn-in the loss still depends on the burnt-in frames (through the chains'
+    state), but no gradient reaches them and their KL terms are left out."""
+    from liphys.stages.stage_a import StageATrainer
+
+    cfg = make_config(tiny_particles, "probabilistic", "tiny", window=(4, 2), burn_in=2)
+    tr = StageATrainer("/nonexistent-run-never-written", cfg)
+    s = tr.draw()[:1]
+    p0 = s[0]["pos_in"].clone().requires_grad_(True)
+    s = [dict(s[0], pos_in=p0)]
+    out = tr.model.loss(s, torch.Generator().manual_seed(0))
+    out["total"].backward()
+    assert p0.grad is None or p0.grad[:2].abs().max() == 0
+    v = s[0]["vel_in"]
+    moved = [dict(s[0], pos_in=p0.detach(), vel_in=torch.cat([v[:1] + 0.5, v[1:]]))]
+    again = tr.model.loss(moved, torch.Generator().manual_seed(0))
+    assert float(again["kl"].detach()) != float(out["kl"].detach())  # the burnt-in frame is read
+    with pytest.raises(ConfigError, match="burn-in"):
+        make_config(tiny_particles, "probabilistic", "tiny", window=(2, 2), burn_in=2)
+    with pytest.raises(ConfigError, match="no latent chains"):
+        make_config(tiny_particles, "cconv", "tiny", window=(4, 2), burn_in=2)
+    with pytest.raises(ConfigError, match="burn_in must be"):
+        SimulatorConfig(kind="probabilistic", burn_in=-1)

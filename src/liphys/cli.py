@@ -236,10 +236,15 @@ def _train(args) -> int:
             lr=args.lr,
             beta=args.beta,
             kl_floor=args.kl_floor,
+            burn_in=args.burn_in,
             init=None if args.init is None else ("" if args.init == "none" else args.init),
             noise=args.noise,
             rotate=args.rotate,
             position_grad=args.position_grad,
+            latent_std=args.latent_std,
+            latent_lr=args.latent_lr,
+            max_start=args.max_start,
+            freeze_transition=args.freeze_transition,
         )
         last = start_or_resume(args.out, config, progress=not args.quiet)
     print(f"wrote {last}")
@@ -340,14 +345,33 @@ def _probe(args) -> int:
             raise ConfigError("give --data: the model does not say which dataset it saw")
         data = Path(tc["data"][0]).parent
     res = viscosity_probe(
-        model, data, args.train_scenes, args.test_scenes, args.frames, not args.quiet
+        model, data, args.train_scenes, args.test_scenes, args.frames, not args.quiet, args.chain
     )
     res["model"] = str(args.run) + (" (untrained control)" if args.untrained else "")
     print(
-        f"viscosity probe of {args.run}: R^2 {res['r2']:.3f}, Spearman {res['spearman']:.3f} "
+        f"viscosity probe of {res['model']} ({args.chain}): R^2 {res['r2']:.3f}, "
+        f"Spearman {res['spearman']:.3f} "
         f"on {res['test_scenes']} test scenes (fit on {res['train_scenes']} training scenes, "
         f"{res['frames']} frames each)"
     )
+    if args.controls:
+        import torch
+
+        from liphys.models import build_simulator
+
+        res["controls"] = []
+        for seed in range(args.seed, args.seed + args.controls):
+            torch.manual_seed(seed)
+            fresh = build_simulator(model.config).eval()
+            c = viscosity_probe(
+                fresh, data, args.train_scenes, args.test_scenes, args.frames, False, args.chain
+            )
+            res["controls"].append({"seed": seed, "r2": c["r2"], "spearman": c["spearman"]})
+        r2s = [c["r2"] for c in res["controls"]]
+        print(
+            f"  untrained controls ({args.controls} seeds from {args.seed}): R^2 "
+            f"{min(r2s):.3f} to {max(r2s):.3f}, mean {sum(r2s) / len(r2s):.3f}"
+        )
     if args.fluid:
         from liphys.eval.probe import fluid_viscosities
 
@@ -723,6 +747,42 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="gradients through the geometry of predicted positions (default: preset)",
     )
+    ts.add_argument(
+        "--latent-std",
+        type=float,
+        default=None,
+        help="initial std of the prior's and posterior's latents, their means starting at "
+        "zero (default: the heads' own initialisation, std about 0.69)",
+    )
+    ts.add_argument(
+        "--burn-in",
+        type=int,
+        default=None,
+        metavar="B",
+        help="the first B given frames of a window are read by the latent chains without "
+        "gradient or KL (a longer history for B forward passes; default 0)",
+    )
+    ts.add_argument(
+        "--max-start",
+        type=int,
+        default=None,
+        metavar="F",
+        help="training windows start before frame F (default: anywhere)",
+    )
+    ts.add_argument(
+        "--latent-lr",
+        type=float,
+        default=None,
+        help="Adam's rate for the encoder, prior and posterior, on the same schedule "
+        "(default: --lr for every weight)",
+    )
+    ts.add_argument(
+        "--freeze-transition",
+        type=int,
+        default=None,
+        metavar="N",
+        help="keep the transition's weights fixed for the first N iterations (default 0)",
+    )
     ts.add_argument("--seed", type=int, default=0)
     ts.add_argument("--device", default=None, help="cpu or cuda (default: cuda when present)")
     ts.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -813,11 +873,25 @@ def build_parser() -> argparse.ArgumentParser:
     eq.add_argument("--train-scenes", type=int, default=200, help="scenes the probe is fit on")
     eq.add_argument("--test-scenes", type=int, default=None, help="test scenes (default all)")
     eq.add_argument("--frames", type=int, default=50, help="frames the posterior reads")
+    eq.add_argument(
+        "--chain",
+        choices=("posterior", "prior"),
+        default="posterior",
+        help="whose latent means are probed (default: the posterior's, as in training)",
+    )
     eq.add_argument("--out", type=Path, default=None, help="write the result as JSON")
     eq.add_argument(
         "--untrained",
         action="store_true",
         help="control: probe the same architecture with fresh weights (seeded by --seed)",
+    )
+    eq.add_argument(
+        "--controls",
+        type=int,
+        default=0,
+        metavar="N",
+        help="also probe N untrained copies of the architecture (seeds from --seed): random "
+        "features of the flow already reveal some viscosity, so compare against these",
     )
     eq.add_argument(
         "--fluid", type=Path, action="append", default=None,

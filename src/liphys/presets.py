@@ -151,6 +151,22 @@ class SimulatorPreset:
     step to the next (DeepLagrangianFluids' Open3D layers have none)."""
     window: tuple[int, int] = (2, 2)
     """Given and predicted frames per training window (the paper: 2 and 2)."""
+    latent_std: float = 0.0
+    """Initial std of the prior's and the posterior's latents: their heads' std outputs
+    start at this constant and their mean outputs at zero, so the latent begins as a
+    narrow constant and carries only what the loss asks for (0: the heads' default
+    initialisation, std about 0.69 and means of random features)."""
+    max_start: int = 0
+    """Training windows start before this frame (0: anywhere). The first frames of a
+    scene are where the fluid falls, splashes and spreads, so where its viscosity shows;
+    later it mostly lies still, whatever its viscosity."""
+    latent_lr: float = 0.0
+    """Adam's initial rate for the latent chains (encoder, prior and posterior), halved
+    on the same schedule as ``lr`` (0: ``lr`` for every weight)."""
+    freeze_transition: int = 0
+    """Iterations at the start during which the transition's weights are not updated
+    (after a Sys-ID warm start: the posterior and prior first learn to give the latent
+    dimensions the transition already reads; 0: train everything from the start)."""
 
 
 SIMULATOR_PRESETS = {
@@ -193,6 +209,17 @@ def get_simulator_preset(name: str, **overrides) -> SimulatorPreset:
             raise ConfigError(f"{k} must be >= 1, got {getattr(p, k)}")
     if not p.lr > 0:
         raise ConfigError(f"the learning rate must be positive, got {p.lr}")
+    if not (p.latent_std == 0 or 1e-3 < p.latent_std < 10):
+        raise ConfigError(
+            f"--latent-std must be 0 (default initialisation) or between 0.001 and 10, got "
+            f"{p.latent_std}"
+        )
+    if p.max_start < 0:
+        raise ConfigError(f"--max-start must be >= 0 (0: windows anywhere), got {p.max_start}")
+    if p.latent_lr < 0:
+        raise ConfigError(f"--latent-lr must be positive (or 0: --lr), got {p.latent_lr}")
+    if p.freeze_transition < 0:
+        raise ConfigError(f"--freeze-transition must be >= 0, got {p.freeze_transition}")
     return p
 
 

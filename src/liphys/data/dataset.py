@@ -74,14 +74,19 @@ class ParticleWindows(Dataset):
     baselines; models that must not see the hidden physics simply ignore them.
     """
 
-    def __init__(self, paths, k: int = 2, m: int = 2, stride: int = 1):
-        if k < 1 or m < 0 or stride < 1:
-            raise ConfigError(f"windows need k >= 1, m >= 0, stride >= 1 (got {k}, {m}, {stride})")
+    def __init__(self, paths, k: int = 2, m: int = 2, stride: int = 1, max_start: int = 0):
+        """``max_start > 0``: only windows whose first frame comes before that frame."""
+        if k < 1 or m < 0 or stride < 1 or max_start < 0:
+            raise ConfigError(
+                f"windows need k >= 1, m >= 0, stride >= 1, max_start >= 0 (got {k}, {m}, "
+                f"{stride}, {max_start})"
+            )
         self.files = _SplitFiles(paths)
         self.k, self.m = k, m
         self.items: list[tuple[int, str, int]] = []
         for fi, scene, t in self.files.index:
-            for s in range(0, t - (k + m) + 1, stride):
+            last = t - (k + m) + 1
+            for s in range(0, min(last, max_start) if max_start else last, stride):
                 self.items.append((fi, scene, s))
         if not self.items:
             raise DatasetError(f"no scene has {k + m} frames for a window of {k}+{m}")

@@ -2,7 +2,9 @@
 
 For a latent model, each scene's posterior is run over its first ``frames`` frames (the
 posterior GRU reads the true states, as in training); the scene's feature is the mean,
-over its particles and those frames, of the posterior latent means. A least-squares fit
+over its particles and those frames, of the posterior latent means. ``chain="prior"``
+reads the prior's means instead (the latents a rollout samples from, here after the
+same true frames). A least-squares fit
 (with intercept) of the true viscosity on the features of training scenes is scored on
 the test scenes: R^2 and Spearman's rank correlation. A latent that ignores viscosity
 scores R^2 near 0 or below; one that encodes it linearly scores near 1.
@@ -23,11 +25,21 @@ from liphys.progress import tqdm
 
 @torch.no_grad()
 def scene_latents(
-    model, data, split: str, scenes: int | None, frames: int, batch: int = 8, progress: bool = True
+    model,
+    data,
+    split: str,
+    scenes: int | None,
+    frames: int,
+    batch: int = 8,
+    progress: bool = True,
+    chain: str = "posterior",
 ) -> tuple[np.ndarray, np.ndarray]:
     """``(features [S, latent_dim], viscosity [S])`` of the first ``scenes`` scenes."""
     if not getattr(model, "probabilistic", False):
         raise ConfigError("the probe needs a latent model (probabilistic or global_latent)")
+    if chain not in ("posterior", "prior"):
+        raise ConfigError(f"the probe reads the posterior or the prior chain, not {chain!r}")
+    gru = getattr(model, chain)
     seqs = ParticleSequences(split_path(data, split))
     n = len(seqs) if scenes is None else min(scenes, len(seqs))
     feats, visc = [], []
@@ -38,10 +50,10 @@ def scene_latents(
         pos = torch.cat([s["pos"][:frames] for s in items], 1).float().to(model.device)
         vel = torch.cat([s["vel"][:frames] for s in items], 1).float().to(model.device)
         cfg = model.config
-        mem = {"post": (model._zeros(b, cfg.gru_hidden), model._zeros(b, cfg.latent_dim))}
+        mem = {"chain": (model._zeros(b, cfg.gru_hidden), model._zeros(b, cfg.latent_dim))}
         acc = 0
         for t in range(pos.shape[0]):
-            mu, _ = model._chain_step(model.posterior, mem, "post", pos[t], vel[t], b)
+            mu, _ = model._chain_step(gru, mem, "chain", pos[t], vel[t], b)
             acc = acc + (mu if model.global_latent else b.scene_mean(mu))
         feats.append((acc / pos.shape[0]).cpu().numpy())
         visc += [float(s["viscosity"].float().mean()) for s in items]
@@ -97,11 +109,14 @@ def viscosity_probe(
     test_scenes: int | None = None,
     frames: int = 50,
     progress: bool = True,
+    chain: str = "posterior",
 ) -> dict:
     """The probe of the module docstring on a dataset folder (``train.h5``, ``test.h5``)."""
-    xtr, ytr = scene_latents(model, data, "train", train_scenes, frames, progress=progress)
-    xte, yte = scene_latents(model, data, "test", test_scenes, frames, progress=progress)
+    kw = {"progress": progress, "chain": chain}
+    xtr, ytr = scene_latents(model, data, "train", train_scenes, frames, **kw)
+    xte, yte = scene_latents(model, data, "test", test_scenes, frames, **kw)
     out = fit_probe(xtr, ytr, xte, yte)
     out["frames"] = frames
+    out["chain"] = chain
     out["latent_spread"] = float(xte.std(0).mean())
     return out

@@ -73,6 +73,11 @@ class SimulatorConfig:
     """Free bits: the KL term (nats per particle and step, averaged over the batch) is
     not pushed below this, so the posterior is not driven onto the prior before the
     transition has learned to read the latent (0: Eq. 2 as written)."""
+    burn_in: int = 0
+    """Training: the first ``burn_in`` given frames of a window are read by the prior and
+    posterior chains without gradient and without KL terms, so the chains start the
+    window with a longer history (the paper's posterior reads x_{1:t}) at the cost of
+    forward passes only (0: every given frame is trained on)."""
     neighbor_scale: float = 40.0
     """c of w_i = exp(-n_i / c): about the mean neighbour count at 4.5 radii."""
     viscosity_range: tuple[float, float] = (0.01, 0.4)
@@ -95,6 +100,8 @@ class SimulatorConfig:
             raise ConfigError(f"unknown simulator kind {self.kind!r}; choose one of {KINDS}")
         if not self.particle_radius > 0:
             raise ConfigError(f"particle radius must be positive, got {self.particle_radius}")
+        if not (isinstance(self.burn_in, int) and self.burn_in >= 0):
+            raise ConfigError(f"burn_in must be a count of frames >= 0, got {self.burn_in!r}")
         if self.channels[-1] != 3:
             raise ConfigError(f"the transition's last block must have 3 channels: {self.channels}")
         fp = self.fixed_properties
@@ -481,15 +488,22 @@ class ProbabilisticSimulator(Simulator):
         pos_all, vel_all = torch.cat([pos_in, pos_out]), torch.cat([vel_in, vel_out])
         zero_h, zero_z = self._zeros(batch, cfg.gru_hidden), self._zeros(batch, cfg.latent_dim)
         mem = {"prior": (zero_h, zero_z), "post": (zero_h, zero_z)}
+        b = cfg.burn_in
+        if b >= k:
+            raise ConfigError(f"burn_in {b} needs more given frames than that; the window has {k}")
+        with torch.no_grad():  # the history before the trained frames: forward passes only
+            for t in range(b):
+                self._chain_step(self.posterior, mem, "post", pos_all[t], vel_all[t], batch)
+                self._chain_step(self.prior, mem, "prior", pos_in[t], vel_in[t], batch)
         # The posterior reads the true frames; the prior reads the given frames and then
         # the model's own predictions, as it will in a rollout.
-        q_seq = [
+        q_seq = [None] * b + [
             self._chain_step(self.posterior, mem, "post", pos_all[t], vel_all[t], batch)
-            for t in range(k + m)
+            for t in range(b, k + m)
         ]
-        p_seq = [
+        p_seq = [None] * b + [
             self._chain_step(self.prior, mem, "prior", pos_in[t], vel_in[t], batch)
-            for t in range(k)
+            for t in range(b, k)
         ]
         p, v = pos_in[-1], vel_in[-1]
         pos_terms = []
@@ -502,7 +516,7 @@ class ProbabilisticSimulator(Simulator):
                 p, v, n = self.transition(p, v, z, batch, self.gravity)
                 pos_terms.append(self.position_error(p, pos_out[t], n))
         else:
-            kls = [kl_diag_gaussians(*q_seq[t], *p_seq[t - 1]) for t in range(1, k)]
+            kls = [kl_diag_gaussians(*q_seq[t], *p_seq[t - 1]) for t in range(b + 1, k)]
             for t in range(m):
                 qm, qs = q_seq[k + t]
                 pm, ps = p_seq[-1]

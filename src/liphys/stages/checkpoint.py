@@ -169,7 +169,8 @@ def _kind_problem(value, ref, key: str) -> str | None:
     if isinstance(ref, bool) or isinstance(value, bool):
         ok = isinstance(value, bool) and isinstance(ref, bool)
     elif isinstance(ref, int):
-        ok = isinstance(value, int) and value >= 1  # every integer is a size or a count
+        # every integer is a size or a count: at least 1, or 0 where the default is 0
+        ok = isinstance(value, int) and value >= min(ref, 1)
     elif isinstance(ref, float):
         ok = isinstance(value, (int, float)) and math.isfinite(value)
     elif isinstance(ref, str):

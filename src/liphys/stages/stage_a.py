@@ -122,6 +122,7 @@ def make_config(
     device: str | None = None,
     beta: float | None = None,
     kl_floor: float | None = None,
+    burn_in: int | None = None,
     **overrides,
 ) -> TrainConfig:
     """A run's config from a dataset and a preset; ``overrides`` change preset fields,
@@ -131,6 +132,13 @@ def make_config(
     window = tuple(sizes.window if window is None else window)
     if window[0] < 1 or window[1] < 1:
         raise ConfigError(f"--window needs at least 1 given and 1 predicted frame, got {window}")
+    if burn_in is not None and not 0 <= burn_in < window[0]:
+        raise ConfigError(
+            f"--burn-in {burn_in}: the chains need at least one trained given frame after the "
+            f"burn-in; give --window {burn_in + 2} {window[1]} or more given frames"
+        )
+    if burn_in and kind not in ("probabilistic", "global_latent"):
+        raise ConfigError(f"--burn-in: a {kind} model has no latent chains to burn in")
     paths = _split_paths(data)
     sizes = replace(sizes, window=window)
     ds = ParticleWindows(paths, k=window[0], m=window[1])
@@ -145,6 +153,7 @@ def make_config(
         position_grad=sizes.position_grad,
         **({} if beta is None else {"beta": beta}),
         **({} if kl_floor is None else {"kl_floor": kl_floor}),
+        **({} if burn_in is None else {"burn_in": burn_in}),
     )
     if device is None:
         device = "cuda" if torch.cuda.is_available() else "cpu"
@@ -171,7 +180,9 @@ class StageATrainer:
                 f"the batch of {config.sizes.batch_size} windows does not split over "
                 f"{self.world} processes; choose --batch-size as a multiple of {self.world}"
             )
-        self.data = ParticleWindows(config.data, k=config.window_in, m=config.window_out)
+        self.data = ParticleWindows(
+            config.data, k=config.window_in, m=config.window_out, max_start=config.sizes.max_start
+        )
         r = _dataset_radius(self.data)
         if not config.model.fits_radius(r):
             raise DatasetError(
@@ -184,17 +195,40 @@ class StageATrainer:
             self.model: Simulator = build_simulator(config.model)
             if config.sizes.init and warm:
                 warm_start(self.model, config.sizes.init)
+            if config.sizes.latent_std and warm:
+                narrow_latents(self.model, config.sizes.latent_std)
             self.model.to(self.device)
+        if config.sizes.freeze_transition and not hasattr(self.model, "transition"):
+            raise ConfigError(f"a {config.model.kind} model has no transition network to freeze")
+        if config.sizes.freeze_transition and self.world > 1:
+            raise ConfigError(
+                "--freeze-transition runs in one process; train without torchrun or without it"
+            )
         self.net = self.model
         if self.world > 1:
             from torch.nn.parallel import DistributedDataParallel
 
             self.net = DistributedDataParallel(self.model)
-        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=config.sizes.lr)
+        self.optimizer = torch.optim.Adam(self._param_groups(), lr=config.sizes.lr)
         self.step = 0
         self._saved_at = -1
         self.batch_rng = torch.Generator().manual_seed(config.seed)
         self.latent_rng = torch.Generator(self.device).manual_seed(config.seed + 1 + self.rank)
+
+    def _param_groups(self) -> list[dict]:
+        """One group, or with ``latent_lr`` two: the latent chains (encoder, prior,
+        posterior) and the rest, each scaled by the schedule from its own rate."""
+        s = self.config.sizes
+        if not s.latent_lr:
+            return [{"params": list(self.model.parameters()), "base": 1.0}]
+        if not hasattr(self.model, "posterior"):
+            raise ConfigError(f"--latent-lr: a {self.config.model.kind} model has no latents")
+        chain = [p for k, p in self.model.named_parameters() if not k.startswith("transition.")]
+        rest = [p for k, p in self.model.named_parameters() if k.startswith("transition.")]
+        return [
+            {"params": chain, "base": s.latent_lr / s.lr},
+            {"params": rest, "base": 1.0},
+        ]
 
     # -- learning-rate schedule -----------------------------------------------------
     def lr_at(self, step: int) -> float:
@@ -289,7 +323,11 @@ class StageATrainer:
     def train_step(self) -> dict[str, float]:
         lr = self.lr_at(self.step)
         for group in self.optimizer.param_groups:
-            group["lr"] = lr
+            group["lr"] = lr * group.get("base", 1.0)  # checkpoints before latent_lr: 1
+        if self.config.sizes.freeze_transition:  # no gradient, so Adam leaves them alone
+            frozen = self.step < self.config.sizes.freeze_transition
+            for p in self.model.transition.parameters():
+                p.requires_grad_(not frozen)
         samples = self.draw()
         t0 = time.perf_counter()
         self.model.train()
@@ -416,6 +454,22 @@ def warm_start(model: Simulator, init: str) -> None:
             f"small-sysid, a run folder or a checkpoint); {e}"
         ) from e
     warm_start_from_sysid(model, source, init)
+
+
+def narrow_latents(model: Simulator, std: float) -> None:
+    """Start the prior's and the posterior's latents as the constant N(0, std^2): their
+    heads' weights are zeroed, the mean biases set to 0 and the std biases to the
+    softplus inverse of ``std`` (``SimulatorPreset.latent_std``)."""
+    heads = [getattr(model, k, None) for k in ("prior", "posterior")]
+    if any(h is None for h in heads):
+        raise ConfigError(f"--latent-std: a {model.config.kind} model has no latents")
+    raw = math.log(math.expm1(std - 1e-3))  # softplus(raw) + 1e-3 == std
+    ld = model.config.latent_dim
+    with torch.no_grad():
+        for chain in heads:
+            chain.head.weight.zero_()
+            chain.head.bias[:ld] = 0.0
+            chain.head.bias[ld:] = raw
 
 
 SYSID_LATENT_DIMS = (0, 1)
