@@ -309,3 +309,13 @@ def test_probe_command_and_its_untrained_control(tmp_path, tiny_particles, capsy
     assert [c["seed"] for c in res["controls"]] == [4, 5] and res["chain"] == "prior"
     assert res["controls"][0]["r2"] != res["controls"][1]["r2"]
     assert "untrained controls (2 seeds from 4)" in capsys.readouterr().out
+
+
+def test_models_lists_each_probe_against_its_controls(capsys):
+    from liphys.cli import main
+
+    assert main(["models"]) == 0
+    out = capsys.readouterr().out
+    block = out[out.index("small-probabilistic:") :]
+    assert "viscosity probe: R^2 0.383" in block and "on the prior chain: R^2 0.199" in block
+    assert "untrained controls (5 seeds): R^2 0.381 to 0.517" in block

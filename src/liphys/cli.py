@@ -194,6 +194,16 @@ def _models(args) -> int:
             print(
                 f"    viscosity probe: R^2 {pr['r2']:.3f}, Spearman {pr['spearman']:.3f}{control}"
             )
+            if "prior_r2" in pr:
+                print(f"    ... on the prior chain: R^2 {pr['prior_r2']:.3f}")
+            if "untrained_r2_range" in pr:
+                lo, hi = pr["untrained_r2_range"]
+                print(
+                    f"    untrained controls ({pr.get('untrained_seeds', '?')} seeds): "
+                    f"R^2 {lo:.3f} to {hi:.3f}: the probe does not show a learned viscosity"
+                    if pr["r2"] <= hi
+                    else f"    untrained controls: R^2 {lo:.3f} to {hi:.3f}"
+                )
     return 0
 
 
