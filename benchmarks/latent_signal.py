@@ -79,13 +79,12 @@ def features(model, data, starts, k=7, n=160, seed=0, lam=0.1) -> dict:
     for i in idx:
         s = ds[i]
         b = SceneBatch.from_samples([s], cfg.radius)
-        h, mu = model._zeros(b, cfg.gru_hidden), model._zeros(b, cfg.latent_dim)
+        mem = {"post": (model._zeros(b, cfg.gru_hidden), model._zeros(b, cfg.latent_dim))}
         with torch.no_grad():
             for t in range(k):
-                e = model.encode(s["pos_in"][t].float(), s["vel_in"][t].float(), mu, b)
-                h = model.posterior.gru(e, h)
-                mu = model.posterior.head(h)[:, : cfg.latent_dim]
-        hs.append(h.mean(0).numpy())
+                pos, vel = s["pos_in"][t].float(), s["vel_in"][t].float()
+                model._chain_step(model.posterior, mem, "post", pos, vel, b)
+        hs.append(mem["post"][0].mean(0).numpy())  # the GRU state after the last frame
         ys.append(float(s["viscosity"].float().mean()))
     h, y = np.asarray(hs), np.asarray(ys)
     a = int(0.7 * n)

@@ -49,10 +49,10 @@ def main() -> int:
 
     def dim0(s):
         b = SceneBatch.from_samples([s], cfg.radius)
-        h, mu = m._zeros(b, cfg.gru_hidden), m._zeros(b, cfg.latent_dim)
+        mem = {"post": (m._zeros(b, cfg.gru_hidden), m._zeros(b, cfg.latent_dim))}
         for t in range(k):
-            e = m.encode(s["pos_in"][t].float(), s["vel_in"][t].float(), mu, b)
-            mu, _, h = m.posterior(e, h)
+            mu, _ = m._chain_step(m.posterior, mem, "post", s["pos_in"][t].float(),
+                                  s["vel_in"][t].float(), b)  # fmt: skip
         return mu[:, 0]
 
     def unit_nu(s):

@@ -198,12 +198,11 @@ def _models(args) -> int:
                 print(f"    ... on the prior chain: R^2 {pr['prior_r2']:.3f}")
             if "untrained_r2_range" in pr:
                 lo, hi = pr["untrained_r2_range"]
-                print(
-                    f"    untrained controls ({pr.get('untrained_seeds', '?')} seeds): "
-                    f"R^2 {lo:.3f} to {hi:.3f}: the probe does not show a learned viscosity"
-                    if pr["r2"] <= hi
-                    else f"    untrained controls: R^2 {lo:.3f} to {hi:.3f}"
-                )
+                line = f"    untrained controls ({pr.get('untrained_seeds', '?')} seeds): "
+                line += f"R^2 {lo:.3f} to {hi:.3f}"
+                if pr["r2"] <= hi:
+                    line += ": the probe does not show a learned viscosity"
+                print(line)
     return 0
 
 
@@ -340,14 +339,17 @@ def _probe(args) -> int:
     from liphys.eval.probe import viscosity_probe
     from liphys.stages import load_simulator
 
-    model, meta = load_simulator(args.run)
-    if args.untrained:
+    def untrained(config, seed):  # the same architecture with fresh weights
         import torch
 
         from liphys.models import build_simulator
 
-        torch.manual_seed(args.seed)
-        model = build_simulator(model.config).eval()
+        torch.manual_seed(seed)
+        return build_simulator(config).eval()
+
+    model, meta = load_simulator(args.run)
+    if args.untrained:
+        model = untrained(model.config, args.seed)
     data = args.data
     if data is None:
         tc = meta.get("train_config") or {}
@@ -365,14 +367,9 @@ def _probe(args) -> int:
         f"{res['frames']} frames each)"
     )
     if args.controls:
-        import torch
-
-        from liphys.models import build_simulator
-
         res["controls"] = []
         for seed in range(args.seed, args.seed + args.controls):
-            torch.manual_seed(seed)
-            fresh = build_simulator(model.config).eval()
+            fresh = untrained(model.config, seed)
             c = viscosity_probe(
                 fresh, data, args.train_scenes, args.test_scenes, args.frames, False, args.chain
             )

@@ -39,7 +39,7 @@ def scene_latents(
         raise ConfigError("the probe needs a latent model (probabilistic or global_latent)")
     if chain not in ("posterior", "prior"):
         raise ConfigError(f"the probe reads the posterior or the prior chain, not {chain!r}")
-    gru = getattr(model, chain)
+    net = getattr(model, chain)
     seqs = ParticleSequences(split_path(data, split))
     n = len(seqs) if scenes is None else min(scenes, len(seqs))
     feats, visc = [], []
@@ -53,7 +53,7 @@ def scene_latents(
         mem = {"chain": (model._zeros(b, cfg.gru_hidden), model._zeros(b, cfg.latent_dim))}
         acc = 0
         for t in range(pos.shape[0]):
-            mu, _ = model._chain_step(gru, mem, "chain", pos[t], vel[t], b)
+            mu, _ = model._chain_step(net, mem, "chain", pos[t], vel[t], b)
             acc = acc + (mu if model.global_latent else b.scene_mean(mu))
         feats.append((acc / pos.shape[0]).cpu().numpy())
         visc += [float(s["viscosity"].float().mean()) for s in items]

@@ -375,9 +375,24 @@ class ConstantVelocity(Simulator):
         raise ConfigError("the constant-velocity baseline has nothing to train")
 
 
+STD_FLOOR = 1e-3
+"""Every latent std is ``softplus(raw) + STD_FLOOR``."""
+
+
+def latent_std(raw: torch.Tensor) -> torch.Tensor:
+    """A latent's std from its unconstrained value."""
+    return nn.functional.softplus(raw) + STD_FLOOR
+
+
+def raw_for_std(std: float) -> float:
+    """The unconstrained value ``latent_std`` maps to ``std`` (just above the floor for a
+    ``std`` at or under it)."""
+    return math.log(math.expm1(max(std - STD_FLOOR, 1e-6)))
+
+
 def _gaussian(raw: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     mu, s = raw.chunk(2, -1)
-    return mu, nn.functional.softplus(s) + 1e-3
+    return mu, latent_std(s)
 
 
 def kl_diag_gaussians(mu_q, std_q, mu_p, std_p) -> torch.Tensor:

@@ -34,6 +34,7 @@ from liphys.data.files import split_path, write_bytes_atomic, write_json_atomic
 from liphys.errors import ConfigError, DatasetError, LiphysError
 from liphys.models import Simulator, SimulatorConfig, build_simulator
 from liphys.models.cconv_net import remap_fluid_inputs
+from liphys.models.simulator import raw_for_std
 from liphys.presets import SimulatorPreset, get_simulator_preset
 from liphys.progress import tqdm
 from liphys.stages.checkpoint import (
@@ -463,7 +464,7 @@ def narrow_latents(model: Simulator, std: float) -> None:
     heads = [getattr(model, k, None) for k in ("prior", "posterior")]
     if any(h is None for h in heads):
         raise ConfigError(f"--latent-std: a {model.config.kind} model has no latents")
-    raw = math.log(math.expm1(std - 1e-3))  # softplus(raw) + 1e-3 == std
+    raw = raw_for_std(std)
     ld = model.config.latent_dim
     with torch.no_grad():
         for chain in heads:

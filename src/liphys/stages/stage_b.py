@@ -25,7 +25,6 @@ uninterrupted run (the rays and latent draws come from saved generators).
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -38,6 +37,7 @@ from liphys.data.files import write_json_atomic
 from liphys.data.video import VideoFolder
 from liphys.errors import ConfigError
 from liphys.models import SceneBatch, Simulator
+from liphys.models.simulator import latent_std, raw_for_std
 from liphys.stages.checkpoint import latest_checkpoint, load_checkpoint, reopen_log, save_step
 
 GRADIENTS = ("full", "detached")
@@ -72,12 +72,11 @@ class VisualPosterior(nn.Module):
     def __init__(self, n: int, latent_dim: int, init_std: float = 1.0):
         super().__init__()
         self.mu = nn.Parameter(torch.zeros(n, latent_dim))
-        raw = math.log(math.expm1(max(init_std - 1e-3, 1e-6)))  # softplus^-1
-        self.raw_std = nn.Parameter(torch.full((n, latent_dim), raw))
+        self.raw_std = nn.Parameter(torch.full((n, latent_dim), raw_for_std(init_std)))
 
     @property
     def std(self) -> torch.Tensor:
-        return nn.functional.softplus(self.raw_std) + 1e-3
+        return latent_std(self.raw_std)
 
     def draw(self, generator: torch.Generator | None = None, sample: bool = True):
         if not sample:
