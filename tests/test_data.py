@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from liphys.data import ParticleFile, ParticleSequences, ParticleWindows, collate_scenes
-from liphys.errors import DatasetError
+from liphys.errors import ConfigError, DatasetError
 from liphys.generate import eval_set_specs, generate, particle_dataset_specs
 from liphys.generate.pipeline import scene_record
 from liphys.presets import get_preset
@@ -56,6 +56,31 @@ def test_generator_writes_splits_and_manifest(tiny_dataset):
         assert a["spec"]["bodies"][0]["body"] in ("blob", "superellipsoid")
         g = pf.group(pf.scenes[0])
         assert g["positions"].attrs["units"] == "m" and g["velocities"].attrs["units"] == "m/s"
+
+
+def test_two_fluid_share_of_the_particle_dataset():
+    """--two-fluids F: that share of scenes holds two bodies with their own properties;
+    the one-fluid scenes stay those of the paper's recipe."""
+    preset = get_preset("small", n_train=40, n_test=10)
+    one = particle_dataset_specs(preset, 3)
+    assert particle_dataset_specs(preset, 3, two_fluids=0.0) == one
+    half = particle_dataset_specs(preset, 3, two_fluids=0.5)
+    for split in ("train", "test"):
+        two = [s for s in half[split] if len(s.bodies) == 2]
+        assert all(s.tags.get("two_fluids") for s in two)
+        assert 0 < len(two) < len(half[split])
+        for a, b in zip(half[split], one[split], strict=True):
+            if len(a.bodies) == 1:
+                assert a == b
+    all_two = particle_dataset_specs(preset, 3, two_fluids=1.0)["train"]
+    assert all(len(s.bodies) == 2 for s in all_two)
+    props = np.array([[(b.viscosity, b.density) for b in s.bodies] for s in all_two])
+    assert np.all(props[:, 0] != props[:, 1])  # each fluid draws its own
+    lo, hi = preset.viscosity_range
+    assert props[..., 0].min() >= lo and props[..., 0].max() <= hi
+    for bad in (-0.1, 1.5):
+        with pytest.raises(ConfigError, match="between 0 and 1"):
+            particle_dataset_specs(preset, 3, two_fluids=bad)
 
 
 def test_round_trip_solver_to_dataset(tmp_path, cache_dir):

@@ -264,18 +264,25 @@ def test_probe_recovers_a_linear_signal_and_rejects_noise():
     assert bad["r2"] < 0.2
 
 
-def test_probe_runs_the_posterior_of_a_latent_model(tiny_particles):
-    from liphys.eval.probe import viscosity_probe
+def _tiny_latent_model():
+    """An untrained probabilistic model at the tiny preset's radius, of small widths."""
     from liphys.models import SimulatorConfig, build_simulator
 
-    cfg = SimulatorConfig(
-        kind="probabilistic",
-        particle_radius=0.08,
-        channels=(8, 16, 16, 3),
-        encoder_channels=(8, 16, 16),
-        gru_hidden=16,
+    return build_simulator(
+        SimulatorConfig(
+            kind="probabilistic",
+            particle_radius=0.08,
+            channels=(8, 16, 16, 3),
+            encoder_channels=(8, 16, 16),
+            gru_hidden=16,
+        )
     )
-    model = build_simulator(cfg)
+
+
+def test_probe_runs_the_posterior_of_a_latent_model(tiny_particles):
+    from liphys.eval.probe import viscosity_probe
+
+    model = _tiny_latent_model()
     res = viscosity_probe(model, tiny_particles, frames=5, progress=False)
     assert res["train_scenes"] == 3 and res["test_scenes"] == 1 and res["latent_spread"] >= 0
     prior = viscosity_probe(model, tiny_particles, frames=5, progress=False, chain="prior")
@@ -285,6 +292,36 @@ def test_probe_runs_the_posterior_of_a_latent_model(tiny_particles):
         viscosity_probe(model, tiny_particles, frames=5, progress=False, chain="both")
     with pytest.raises(ConfigError, match="latent model"):
         viscosity_probe(load_simulator("dlf")[0], tiny_particles, progress=False)
+
+
+def test_probe_reads_each_fluid_of_a_two_fluid_scene(tmp_path, tiny_particles):
+    """In a scene of two fluids, each body is a probe sample with its own viscosity."""
+    import shutil
+
+    import h5py
+
+    from liphys.eval.probe import scene_latents, viscosity_probe
+
+    data = tmp_path / "two"
+    shutil.copytree(tiny_particles, data)
+    want = {}
+    for split in ("train", "test"):
+        with h5py.File(data / f"{split}.h5", "r+") as f:
+            for i, name in enumerate(sorted(k for k in f if isinstance(f[k], h5py.Group))):
+                g = f[name]
+                n = len(g["body_index"])
+                body = (np.arange(n) >= n // 2).astype(np.int16)  # the second half: fluid 1
+                g["body_index"][...] = body
+                g["viscosity"][...] = np.where(body == 1, 0.3, 0.02 + 0.01 * i)
+                want.setdefault(split, []).extend([0.02 + 0.01 * i, 0.3])
+    model = _tiny_latent_model()
+    x, y = scene_latents(model, data, "train", None, 4, progress=False)
+    assert x.shape == (6, model.config.latent_dim)
+    np.testing.assert_allclose(y, want["train"], rtol=1e-6)
+    assert not np.allclose(x[0], x[1])  # the halves of a scene are read apart
+    res = viscosity_probe(model, data, frames=4, progress=False)
+    assert (res["train_scenes"], res["train_fluids"]) == (3, 6)
+    assert (res["test_scenes"], res["test_fluids"]) == (1, 2)
 
 
 def test_probe_command_and_its_untrained_control(tmp_path, tiny_particles, capsys):

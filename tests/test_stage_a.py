@@ -1,5 +1,6 @@
 """Stage A: the simulators, their training loop and the particle-space evaluation."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -496,6 +497,19 @@ def test_evaluation_with_two_workers_gives_the_same_numbers(tiny_particles, tmp_
             assert a[k] == (pytest.approx(b[k], rel=1e-5) if isinstance(b[k], float) else b[k])
 
 
+def test_two_runs_of_one_kind_get_rows_of_their_own(tiny_particles, tmp_path):
+    from liphys.eval import evaluate_runs
+
+    runs = [tmp_path / "a", tmp_path / "b"]
+    for r in runs:
+        train_simulator(r, make_config(tiny_particles, "cconv", "tiny", iterations=1), False)
+    rows, md = evaluate_runs(
+        runs, constant_velocity=False, progress=False, scenes=1, rollout_steps=3
+    )
+    names = [row["method"] for row in rows]
+    assert len(set(names)) == 2 and all(str(r) in n for r, n in zip(runs, names, strict=True))
+
+
 @pytest.mark.parametrize("kind", ["cconv", "probabilistic"])
 def test_verlet_lists_leave_a_rollout_unchanged_and_save_searches(sequences, kind, monkeypatch):
     """A rollout's searches reuse lists searched at radius + skin; the trajectories are
@@ -590,10 +604,37 @@ def test_sysid_warm_start_gives_the_latent_the_physical_inputs(tmp_path, tiny_pa
         warm_start_from_sysid(model, cconv)
     with pytest.raises(ConfigError, match="no inputs for the Sys-ID"):
         warm_start_from_sysid(cconv, sysid.model)
-    with pytest.raises(ConfigError, match="choose dlf, none, or a Sys-ID model"):
+    with pytest.raises(ConfigError, match="choose dlf, none, a Sys-ID model or a model of"):
         StageATrainer(
             tmp_path / "q", make_config(tiny_particles, "probabilistic", "tiny", init="nope")
         )
+
+
+def test_init_from_a_model_of_the_same_kind_copies_every_weight(tmp_path, tiny_particles):
+    """``--init RUN`` with a trained model of the same kind fine-tunes it: the new run
+    starts with all of its weights (transition, encoder, both chains); a model of other
+    widths is refused by name."""
+    from liphys.stages.stage_a import StageATrainer
+
+    src = StageATrainer(
+        tmp_path / "a", make_config(tiny_particles, "probabilistic", "tiny", iterations=1)
+    )
+    for p in src.model.parameters():
+        torch.nn.init.normal_(p, std=0.05)
+    src.save()
+    cfg = make_config(
+        tiny_particles, "probabilistic", "tiny", iterations=1, init=str(tmp_path / "a")
+    )
+    new = StageATrainer(tmp_path / "b", cfg).model
+    for (k, x), y in zip(src.model.state_dict().items(), new.state_dict().values(), strict=True):
+        assert torch.equal(x, y), k
+    other = make_config(
+        tiny_particles, "probabilistic", "tiny", iterations=1, init=str(tmp_path / "a")
+    )
+    wider = dataclasses.replace(other.model, gru_hidden=other.model.gru_hidden + 1)
+    other = dataclasses.replace(other, model=wider)
+    with pytest.raises(ConfigError, match="weights do not fit"):
+        StageATrainer(tmp_path / "c", other)
 
 
 def test_a_run_resumes_without_its_warm_start_source(tmp_path, tiny_particles):

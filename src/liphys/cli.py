@@ -49,7 +49,7 @@ def _generate(args) -> int:
             viscosity_range=tuple(args.viscosity) if args.viscosity else None,
             density_range=tuple(args.density) if args.density else None,
         )
-        specs = particle_dataset_specs(preset, args.seed)
+        specs = particle_dataset_specs(preset, args.seed, two_fluids=args.two_fluids)
     else:
         preset = get_preset(
             args.preset,
@@ -363,7 +363,7 @@ def _probe(args) -> int:
     print(
         f"viscosity probe of {res['model']} ({args.chain}): R^2 {res['r2']:.3f}, "
         f"Spearman {res['spearman']:.3f} "
-        f"on {res['test_scenes']} test scenes (fit on {res['train_scenes']} training scenes, "
+        f"on {_fluids(res, 'test')} (fit on {_fluids(res, 'train')}, "
         f"{res['frames']} frames each)"
     )
     if args.controls:
@@ -389,6 +389,13 @@ def _probe(args) -> int:
     if args.out is not None:
         write_json_atomic(args.out, res)
     return 0
+
+
+def _fluids(res: dict, split: str) -> str:
+    """What a probe read: '60 test scenes', or '120 fluids of 60 test scenes'."""
+    scenes, fluids = res[f"{split}_scenes"], res[f"{split}_fluids"]
+    where = f"{scenes} {'training' if split == 'train' else 'test'} scenes"
+    return where if fluids == scenes else f"{fluids} fluids of {where}"
 
 
 def _evaluate_renderer(args) -> int:
@@ -662,6 +669,15 @@ def build_parser() -> argparse.ArgumentParser:
         help="density sampling range, kg/m^3 (default 500 2000)",
     )
     gp.add_argument(
+        "--two-fluids",
+        type=float,
+        default=0.0,
+        metavar="F",
+        help="share of scenes (0-1) with two bodies of different random fluids, so that "
+        "density acts and each particle's properties matter (default 0: one fluid a scene, "
+        "as the paper)",
+    )
+    gp.add_argument(
         "--report",
         action="store_true",
         help="also measure how much viscosity and density move the trajectories",
@@ -737,7 +753,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--init",
         default=None,
         help="warm start: dlf (published CConv) | a Sys-ID model (e.g. small-sysid; its "
-        "viscosity and density inputs become latent dimensions 0 and 1) | none (default: preset)",
+        "viscosity and density inputs become latent dimensions 0 and 1) | a trained model of "
+        "the same kind, copied whole to fine-tune it (e.g. small-cconv for --model cconv) | "
+        "none (default: preset)",
     )
     ts.add_argument(
         "--noise", type=float, default=None, help="std of input position noise, m (preset)"

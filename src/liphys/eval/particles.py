@@ -420,11 +420,13 @@ def evaluate_runs(
 
     methods = []
     first_cfg = None
-    for run in runs:
-        model, meta = load_simulator(run, device)
+    loaded = [(run, *load_simulator(run, device)) for run in runs]
+    labels = [method_label(meta) for _, _, meta in loaded]
+    for (run, model, meta), label in zip(loaded, labels, strict=True):
         tc = meta.get("train_config", {})
         first_cfg = first_cfg or tc
-        label = method_label(meta)
+        if labels.count(label) > 1:  # two runs of one kind: tell their rows apart
+            label = f"{label} ({run})"
         src = f"{run} (step {meta['step']})"
         methods.append((label, src, model, True))
         if latent_means and model.probabilistic:

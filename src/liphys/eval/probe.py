@@ -1,8 +1,10 @@
 """Does the latent carry the hidden physics? A linear probe of viscosity.
 
 For a latent model, each scene's posterior is run over its first ``frames`` frames (the
-posterior GRU reads the true states, as in training); the scene's feature is the mean,
-over its particles and those frames, of the posterior latent means. ``chain="prior"``
+posterior GRU reads the true states, as in training); each fluid body's feature is the
+mean, over its particles and those frames, of the posterior latent means, and its
+target that body's viscosity. With one fluid a scene (the paper's dataset) a body is a
+scene; in a two-fluid scene each fluid is probed on its own. ``chain="prior"``
 reads the prior's means instead (the latents a rollout samples from, here after the
 same true frames). A least-squares fit
 (with intercept) of the true viscosity on the features of training scenes is scored on
@@ -34,7 +36,8 @@ def scene_latents(
     progress: bool = True,
     chain: str = "posterior",
 ) -> tuple[np.ndarray, np.ndarray]:
-    """``(features [S, latent_dim], viscosity [S])`` of the first ``scenes`` scenes."""
+    """``(features [F, latent_dim], viscosity [F])`` of the fluid bodies of the first
+    ``scenes`` scenes (F = the scenes when each holds one fluid)."""
     if not getattr(model, "probabilistic", False):
         raise ConfigError("the probe needs a latent model (probabilistic or global_latent)")
     if chain not in ("posterior", "prior"):
@@ -54,12 +57,17 @@ def scene_latents(
         acc = 0
         for t in range(pos.shape[0]):
             mu, _ = model._chain_step(net, mem, "chain", pos[t], vel[t], b)
-            acc = acc + (mu if model.global_latent else b.scene_mean(mu))
-        feats.append((acc / pos.shape[0]).cpu().numpy())
-        visc += [float(s["viscosity"].float().mean()) for s in items]
+            acc = acc + model._latent_per_particle(mu, b)
+        acc = acc / pos.shape[0]
+        for s, z in zip(items, b.split(acc), strict=True):
+            body = s["body_index"].to(z.device)
+            for k in torch.unique(body).tolist():
+                sel = body == k
+                feats.append(z[sel].mean(0).cpu().numpy())
+                visc.append(float(s["viscosity"][sel.cpu()].float().mean()))
         bar.update(len(items))
     bar.close()
-    return np.concatenate(feats), np.asarray(visc)
+    return np.stack(feats), np.asarray(visc)
 
 
 def fit_probe(x_train, y_train, x_test, y_test) -> dict:
@@ -73,8 +81,8 @@ def fit_probe(x_train, y_train, x_test, y_test) -> dict:
     return {
         "r2": 1.0 - ss_res / ss_tot if ss_tot > 0 else float("nan"),
         "spearman": float(rho),
-        "train_scenes": len(y_train),
-        "test_scenes": len(y_test),
+        "train_fluids": len(y_train),
+        "test_fluids": len(y_test),
         "coef": coef.tolist(),
     }
 
@@ -116,6 +124,9 @@ def viscosity_probe(
     xtr, ytr = scene_latents(model, data, "train", train_scenes, frames, **kw)
     xte, yte = scene_latents(model, data, "test", test_scenes, frames, **kw)
     out = fit_probe(xtr, ytr, xte, yte)
+    n_train, n_test = (len(ParticleSequences(split_path(data, k))) for k in ("train", "test"))
+    out["train_scenes"] = n_train if train_scenes is None else min(train_scenes, n_train)
+    out["test_scenes"] = n_test if test_scenes is None else min(test_scenes, n_test)
     out["frames"] = frames
     out["chain"] = chain
     out["latent_spread"] = float(xte.std(0).mean())

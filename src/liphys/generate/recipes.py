@@ -46,26 +46,47 @@ def _try_place(rng, container, radius, draw, modes, attempts=50, max_bottom=1.5)
     raise ConfigError(f"no placement found after {attempts} draws: {last}")
 
 
-def _train_body(rng, preset: GeneratePreset) -> list[BodyPlacement]:
-    vol = float(np.exp(rng.uniform(*np.log(TRAIN_VOLUME))))
+def _random_body(rng, preset: GeneratePreset, volume: tuple[float, float]) -> BodyPlacement:
+    vol = float(np.exp(rng.uniform(*np.log(volume))))
     body = RandomBlob.random(rng, vol) if rng.random() < 0.5 else SuperEllipsoid.random(rng, vol)
-    return [
-        BodyPlacement(
-            body.name,
-            body.params(),
-            viscosity=float(rng.uniform(*preset.viscosity_range)),
-            density=float(rng.uniform(*preset.density_range)),
-            rotation=random_rotation(rng).tolist(),
-            scale=float(rng.uniform(0.8, 1.2)),
-            velocity=_horizontal_velocity(rng),
-        )
-    ]
+    return BodyPlacement(
+        body.name,
+        body.params(),
+        viscosity=float(rng.uniform(*preset.viscosity_range)),
+        density=float(rng.uniform(*preset.density_range)),
+        rotation=random_rotation(rng).tolist(),
+        scale=float(rng.uniform(0.8, 1.2)),
+        velocity=_horizontal_velocity(rng),
+    )
 
 
-def particle_dataset_specs(preset: GeneratePreset, seed: int) -> dict[str, list[SceneSpec]]:
+def _train_body(rng, preset: GeneratePreset) -> list[BodyPlacement]:
+    return [_random_body(rng, preset, TRAIN_VOLUME)]
+
+
+def _train_two_bodies(rng, preset: GeneratePreset) -> list[BodyPlacement]:
+    """Two random bodies of half the single body's volume range, each with its own
+    viscosity and density drawn from the preset's ranges: density acts between them
+    (Section 5.3's two fluids, with random properties instead of two fixed sets)."""
+    half = (TRAIN_VOLUME[0] / 2, TRAIN_VOLUME[1] / 2)
+    return [_random_body(rng, preset, half), _random_body(rng, preset, half)]
+
+
+def particle_dataset_specs(
+    preset: GeneratePreset, seed: int, two_fluids: float = 0.0
+) -> dict[str, list[SceneSpec]]:
     """Appendix C.1: random bodies falling in the default box, nu ~ U(0.01, 0.4),
     rho ~ U(500, 2000) (the preset's ranges), random rotation, scale U(0.8, 1.2),
-    horizontal velocity U(-2, 2)."""
+    horizontal velocity U(-2, 2).
+
+    ``two_fluids``: the fraction of scenes (in each split) that hold two bodies of
+    different fluids instead of one. Which scenes is drawn from a stream of its own, so
+    the one-fluid scenes are the same as at 0 (the paper's dataset)."""
+    if not (isinstance(two_fluids, (int, float)) and 0.0 <= two_fluids <= 1.0):
+        raise ConfigError(
+            f"the two-fluid fraction must be between 0 and 1 (a share of the scenes), "
+            f"got {two_fluids!r}"
+        )
     out = {}
     for split, n in (("train", preset.n_train), ("test", preset.n_test)):
         if n == 0:
@@ -73,13 +94,12 @@ def particle_dataset_specs(preset: GeneratePreset, seed: int) -> dict[str, list[
         specs = []
         for i in range(n):
             rng = _rng(seed, split, i)
-            bodies = _try_place(
-                rng,
-                "box",
-                preset.particle_radius,
-                lambda g: _train_body(g, preset),
-                ["air"],
-            )
+            two = two_fluids > 0 and _rng(seed, f"{split}/two_fluids", i).random() < two_fluids
+            if two:
+                draw, modes = (lambda g: _train_two_bodies(g, preset)), ["air", "air"]
+            else:
+                draw, modes = (lambda g: _train_body(g, preset)), ["air"]
+            bodies = _try_place(rng, "box", preset.particle_radius, draw, modes)
             specs.append(
                 SceneSpec(
                     name=f"{split}_{i:04d}",
@@ -89,7 +109,7 @@ def particle_dataset_specs(preset: GeneratePreset, seed: int) -> dict[str, list[
                     n_frames=preset.n_frames,
                     fps=preset.fps,
                     seed=seed,
-                    tags={"split": split, "index": i},
+                    tags={"split": split, "index": i, **({"two_fluids": True} if two else {})},
                 )
             )
         out[split] = specs

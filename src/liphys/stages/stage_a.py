@@ -439,7 +439,9 @@ def warm_start(model: Simulator, init: str) -> None:
     run folder or a checkpoint), whose transition is copied whole. A probabilistic or
     global-latent model then reads latent dimensions 0 and 1 where the Sys-ID model read
     the viscosity and the density (the other latent dimensions start at zero weight), so
-    the latent begins with the physical meaning the Sys-ID model gave those inputs."""
+    the latent begins with the physical meaning the Sys-ID model gave those inputs. A
+    trained model of the model's own kind (``small-cconv`` for a CConv) is copied whole
+    (``fine_tune_from``)."""
     if not hasattr(model, "transition"):
         raise ConfigError(f"a {model.config.kind} model has no transition network to warm-start")
     if init == "dlf":
@@ -451,10 +453,32 @@ def warm_start(model: Simulator, init: str) -> None:
         source, _ = load_simulator(init)
     except (LiphysError, FileNotFoundError) as e:
         raise ConfigError(
-            f"--init {init!r}: choose dlf, none, or a Sys-ID model (a shipped name such as "
-            f"small-sysid, a run folder or a checkpoint); {e}"
+            f"--init {init!r}: choose dlf, none, a Sys-ID model or a model of the same kind "
+            f"(a shipped name such as small-sysid, a run folder or a checkpoint); {e}"
         ) from e
-    warm_start_from_sysid(model, source, init)
+    if source.config.kind == model.config.kind:
+        fine_tune_from(model, source, init)
+    else:
+        warm_start_from_sysid(model, source, init)
+
+
+def fine_tune_from(model: Simulator, source: Simulator, name: str = "the source") -> None:
+    """Start ``model`` as a trained model of the same kind and architecture, every weight
+    copied (its transition, encoder and both chains): a fine-tune on other data."""
+    cfg, src = model.config, source.config
+    mine, theirs = model.state_dict(), source.state_dict()
+    shapes = {k: tuple(v.shape) for k, v in mine.items()}
+    if (
+        not cfg.fits_radius(src.particle_radius)
+        or abs(cfg.radius_scale - src.radius_scale) > 1e-9
+        or shapes != {k: tuple(v.shape) for k, v in theirs.items()}
+    ):
+        raise ConfigError(
+            f"--init {name}: a {src.kind} model of particle radius {src.particle_radius:g} m "
+            f"whose weights do not fit this {cfg.kind} model at {cfg.particle_radius:g} m; "
+            "give the same preset and widths it was trained with"
+        )
+    model.load_state_dict({k: v.detach().clone() for k, v in theirs.items()})
 
 
 def narrow_latents(model: Simulator, std: float) -> None:
