@@ -45,14 +45,9 @@ def main() -> None:
         methods.append(
             (f"every particle ν {nu:g}, ρ {args.density:g}", str(args.run), fixed.eval(), True)
         )
-    sizes = get_simulator_preset(meta.get("train_config", {}).get("preset", "small"))
-    settings = EvalSettings(
-        scenes=args.scenes,
-        samples=1,
-        n_given=sizes.n_given,
-        rollout_steps=sizes.rollout_steps,
-        short_stride=sizes.short_stride,
-    )
+    preset = meta.get("train_config", {}).get("preset", "small")
+    settings = EvalSettings.for_preset(get_simulator_preset(preset))
+    settings.scenes, settings.samples = args.scenes, 1
     rows, md = evaluate_particles(methods, args.data, settings, None, 0, False, args.workers)
     print(md)
     if args.out:

@@ -315,7 +315,8 @@ def test_probe_reads_each_fluid_of_a_two_fluid_scene(tmp_path, tiny_particles):
                 g["viscosity"][...] = np.where(body == 1, 0.3, 0.02 + 0.01 * i)
                 want.setdefault(split, []).extend([0.02 + 0.01 * i, 0.3])
     model = _tiny_latent_model()
-    x, y = scene_latents(model, data, "train", None, 4, progress=False)
+    x, y, scenes = scene_latents(model, data, "train", None, 4, progress=False)
+    assert scenes == 3
     assert x.shape == (6, model.config.latent_dim)
     np.testing.assert_allclose(y, want["train"], rtol=1e-6)
     assert not np.allclose(x[0], x[1])  # the halves of a scene are read apart

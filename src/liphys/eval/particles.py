@@ -53,6 +53,17 @@ class EvalSettings:
     short_stride: int = 10
     seed: int = 0
 
+    @classmethod
+    def for_preset(cls, sizes) -> EvalSettings:
+        """A ``SimulatorPreset``'s evaluation sizes."""
+        return cls(
+            scenes=sizes.eval_scenes,
+            samples=sizes.eval_samples,
+            n_given=sizes.n_given,
+            rollout_steps=sizes.rollout_steps,
+            short_stride=sizes.short_stride,
+        )
+
 
 @dataclass
 class MethodResult:
@@ -438,14 +449,7 @@ def evaluate_runs(
             raise ConfigError("give --data: there is no run to take the dataset from")
         data = Path(first_cfg["data"][0]).parent
     name = preset or (first_cfg or {}).get("preset", "small")
-    sizes = get_simulator_preset(name)
-    settings = EvalSettings(
-        scenes=sizes.eval_scenes,
-        samples=sizes.eval_samples,
-        n_given=sizes.n_given,
-        rollout_steps=sizes.rollout_steps,
-        short_stride=sizes.short_stride,
-    )
+    settings = EvalSettings.for_preset(get_simulator_preset(name))
     for k, v in overrides.items():
         if v is not None:
             if not hasattr(settings, k):

@@ -35,9 +35,9 @@ def scene_latents(
     batch: int = 8,
     progress: bool = True,
     chain: str = "posterior",
-) -> tuple[np.ndarray, np.ndarray]:
-    """``(features [F, latent_dim], viscosity [F])`` of the fluid bodies of the first
-    ``scenes`` scenes (F = the scenes when each holds one fluid)."""
+) -> tuple[np.ndarray, np.ndarray, int]:
+    """``(features [F, latent_dim], viscosity [F], scenes read)`` of the fluid bodies of
+    the first ``scenes`` scenes (F = the scenes when each holds one fluid)."""
     if not getattr(model, "probabilistic", False):
         raise ConfigError("the probe needs a latent model (probabilistic or global_latent)")
     if chain not in ("posterior", "prior"):
@@ -67,7 +67,7 @@ def scene_latents(
                 visc.append(float(s["viscosity"][sel.cpu()].float().mean()))
         bar.update(len(items))
     bar.close()
-    return np.stack(feats), np.asarray(visc)
+    return np.stack(feats), np.asarray(visc), n
 
 
 def fit_probe(x_train, y_train, x_test, y_test) -> dict:
@@ -121,12 +121,10 @@ def viscosity_probe(
 ) -> dict:
     """The probe of the module docstring on a dataset folder (``train.h5``, ``test.h5``)."""
     kw = {"progress": progress, "chain": chain}
-    xtr, ytr = scene_latents(model, data, "train", train_scenes, frames, **kw)
-    xte, yte = scene_latents(model, data, "test", test_scenes, frames, **kw)
+    xtr, ytr, n_train = scene_latents(model, data, "train", train_scenes, frames, **kw)
+    xte, yte, n_test = scene_latents(model, data, "test", test_scenes, frames, **kw)
     out = fit_probe(xtr, ytr, xte, yte)
-    n_train, n_test = (len(ParticleSequences(split_path(data, k))) for k in ("train", "test"))
-    out["train_scenes"] = n_train if train_scenes is None else min(train_scenes, n_train)
-    out["test_scenes"] = n_test if test_scenes is None else min(test_scenes, n_test)
+    out["train_scenes"], out["test_scenes"] = n_train, n_test
     out["frames"] = frames
     out["chain"] = chain
     out["latent_spread"] = float(xte.std(0).mean())

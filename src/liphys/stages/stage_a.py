@@ -462,21 +462,28 @@ def warm_start(model: Simulator, init: str) -> None:
         warm_start_from_sysid(model, source, init)
 
 
+def _same_steps(cfg: SimulatorConfig, src: SimulatorConfig) -> bool:
+    """Whether a trained transition's steps mean the same in ``cfg``: the same particle
+    radius, neighbourhood in radii and time step."""
+    return (
+        cfg.fits_radius(src.particle_radius)
+        and abs(cfg.radius_scale - src.radius_scale) < 1e-9
+        and abs(cfg.dt - src.dt) < 1e-9
+    )
+
+
 def fine_tune_from(model: Simulator, source: Simulator, name: str = "the source") -> None:
     """Start ``model`` as a trained model of the same kind and architecture, every weight
     copied (its transition, encoder and both chains): a fine-tune on other data."""
     cfg, src = model.config, source.config
     mine, theirs = model.state_dict(), source.state_dict()
     shapes = {k: tuple(v.shape) for k, v in mine.items()}
-    if (
-        not cfg.fits_radius(src.particle_radius)
-        or abs(cfg.radius_scale - src.radius_scale) > 1e-9
-        or shapes != {k: tuple(v.shape) for k, v in theirs.items()}
-    ):
+    if not _same_steps(cfg, src) or shapes != {k: tuple(v.shape) for k, v in theirs.items()}:
         raise ConfigError(
             f"--init {name}: a {src.kind} model of particle radius {src.particle_radius:g} m "
-            f"whose weights do not fit this {cfg.kind} model at {cfg.particle_radius:g} m; "
-            "give the same preset and widths it was trained with"
+            f"(dt {src.dt:g} s) whose weights do not fit this {cfg.kind} model at "
+            f"{cfg.particle_radius:g} m (dt {cfg.dt:g} s); give the same preset and widths it "
+            "was trained with"
         )
     model.load_state_dict({k: v.detach().clone() for k, v in theirs.items()})
 
@@ -518,9 +525,7 @@ def warm_start_from_sysid(model: Simulator, source: Simulator, name: str = "the 
     same = (
         tuple(cfg.channels) == tuple(src.channels)
         and cfg.kernel_size == src.kernel_size
-        and cfg.fits_radius(src.particle_radius)
-        and abs(cfg.radius_scale - src.radius_scale) < 1e-9
-        and abs(cfg.dt - src.dt) < 1e-9
+        and _same_steps(cfg, src)
     )
     if not same:
         raise ConfigError(
