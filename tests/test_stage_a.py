@@ -131,15 +131,21 @@ def test_scenes_in_one_batch_do_not_see_each_other(sequences, windows):
     assert torch.allclose(together, alone, atol=1e-6)
 
 
-def test_constant_velocity_is_exact_on_free_fall(sequences):
-    seq = dict(sequences[0])
-    t = torch.arange(30, dtype=torch.float32)[:, None, None] * 0.02
-    p0 = torch.tensor([[0.0, 2.0, 0.0], [0.3, 2.5, -0.2]])
+def _free_flight(seq, frames=30):
+    """``seq`` with two far-apart particles on exact parabolas (no neighbours in reach)."""
+    seq = dict(seq)
+    t = torch.arange(frames, dtype=torch.float32)[:, None, None] * 0.02
+    p0 = torch.tensor([[0.0, 2.5, 0.0], [0.6, 3.0, -0.4]])
     v0 = torch.tensor([[0.5, 0.0, 0.1], [-0.2, 1.0, 0.0]])
     g = torch.tensor([0.0, -9.81, 0.0])
     seq["pos"] = p0 + v0 * t + 0.5 * g * t**2
     seq["vel"] = v0 + g * t
     seq["viscosity"] = seq["density"] = torch.ones(2)
+    return seq
+
+
+def test_constant_velocity_is_exact_on_free_fall(sequences):
+    seq = _free_flight(sequences[0])
     model = build_simulator(SimulatorConfig(kind="constant_velocity", particle_radius=0.08))
     res, _ = evaluate_method(
         model, [seq], EvalSettings(1, 1, 10, 19, 5), "cv", "test", progress=False
@@ -152,6 +158,38 @@ def test_constant_velocity_is_exact_on_free_fall(sequences):
     assert escaped_fraction(leaked, seq) == 0.5
     row = res.summary()
     assert row["samples"] == 1 and "Constant" not in table_markdown([row])
+
+
+@pytest.mark.parametrize("kind", ["cconv", "sysid", "probabilistic"])
+def test_the_ballistic_integrator_is_exact_in_free_fall(sequences, kind):
+    """With the network's correction at zero, a ``ballistic`` step follows a free body's
+    parabola to float precision, from one given frame or from two; DLF's falls short by
+    about g dt^2 / 2 more every step (the half its network must learn)."""
+    seq = _free_flight(sequences[0])
+    err = {}
+    for integrator in ("ballistic", "dlf"):
+        torch.manual_seed(0)
+        model = build_simulator(_config(kind, integrator=integrator))
+        for p in model.transition.parameters():
+            p.data.zero_()
+        for n_given in (1, 2):
+            (traj,) = model.rollout([seq], n_given, 20, sample=False)
+            err[integrator, n_given] = float((traj - seq["pos"][: n_given + 20]).abs().max())
+    assert err["ballistic", 1] < 1e-4 and err["ballistic", 2] < 1e-4, err  # float32, 20 steps
+    # DLF: after k steps from finite differences the body is short by about k^2 g dt^2 / 4
+    assert err["dlf", 2] > 0.05, err
+
+
+def test_given_velocities_follow_the_integrator(sequences):
+    seq = _free_flight(sequences[0], frames=4)
+    dlf = build_simulator(_config("cconv"))
+    bal = build_simulator(_config("cconv", integrator="ballistic"))
+    assert torch.equal(dlf.given_velocities(seq["pos"], seq["vel"]), seq["vel"])
+    v = bal.given_velocities(seq["pos"], seq["vel"])
+    assert torch.equal(v[0], seq["vel"][0])
+    assert torch.allclose(v[1:], seq["vel"][1:], atol=1e-4)  # exact on a parabola
+    with pytest.raises(ConfigError, match="integrator"):
+        _config("cconv", integrator="euler")
 
 
 def _tiny_run(tmp_path, data, kind="probabilistic", name="run", iterations=4, **kw):
@@ -311,10 +349,13 @@ def test_cli_rejects_training_the_no_learning_baseline(tmp_path, tiny_particles,
 def test_mean_and_std_over_samples_are_reported():
     from liphys.eval.particles import MethodResult
 
-    r = MethodResult("m", "probabilistic", "x", d1=[1.0, 3.0], d2=[2.0, 2.0], dbar=[10.0, 14.0])
+    r = MethodResult(
+        "m", "probabilistic", "x", d1=[1.0, 3.0], d2=[2.0, 2.0], dbar=[10.0, 14.0], one=[30, 40]
+    )
     s = r.summary()
     assert s["d1_mm"] == 2.0 and s["d1_std_mm"] == 1.0 and s["dbar_mm"] == 12.0
-    assert "12.00 ± 2.00" in table_markdown([s])
+    assert s["one_mm"] == 35.0 and s["one_std_mm"] == 5.0
+    assert "12.00 ± 2.00 | 35.00 ± 5.00" in table_markdown([s])
     assert np.isnan(s["rollout_ms_per_frame"])
 
 

@@ -36,10 +36,13 @@ def _add_common(p: argparse.ArgumentParser) -> None:
 
 
 def _generate(args) -> int:
-    from liphys.generate import eval_set_specs, generate, particle_dataset_specs
+    from liphys.generate import eval_set_specs, generate, particle_dataset_specs, response_specs
     from liphys.presets import get_preset
 
-    if args.what == "particles":
+    if args.what == "response":
+        preset = get_preset(args.preset, particle_radius=args.radius)
+        specs = response_specs(preset, args.seed, starts=args.starts, frames=args.frames)
+    elif args.what == "particles":
         preset = get_preset(
             args.preset,
             particle_radius=args.radius,
@@ -70,7 +73,7 @@ def _generate(args) -> int:
         progress=not args.quiet,
     )
     print(summary.table())
-    if args.report:
+    if getattr(args, "report", False):
         print()
         _report(preset, args)
     return 1 if summary.scenes_failed else 0
@@ -250,6 +253,7 @@ def _train(args) -> int:
             noise=args.noise,
             rotate=args.rotate,
             position_grad=args.position_grad,
+            integrator=args.integrator,
             latent_std=args.latent_std,
             latent_lr=args.latent_lr,
             max_start=args.max_start,
@@ -331,6 +335,40 @@ def _sweep(args) -> int:
     print(f"best: viscosity {res['best_viscosity']:.4g}")
     if args.out:
         write_json_atomic(args.out, res)
+    return 0
+
+
+def _evaluate_response(args) -> int:
+    from liphys.data.files import write_bytes_atomic, write_json_atomic
+    from liphys.eval.response import (
+        evaluate_response,
+        identification_report,
+        response_markdown,
+        summarise,
+    )
+    from liphys.stages import load_simulator
+    from liphys.viz import response_figure
+
+    models = []
+    for name in args.models:
+        model, _ = load_simulator(name, args.device)
+        models.append((str(name), model.eval()))
+    report = evaluate_response(models, args.data, args.given, progress=not args.quiet)
+    if not args.no_identify:
+        for name, model in models:
+            if model.config.kind == "sysid":
+                report["models"][name]["identification"] = identification_report(
+                    model, args.data, progress=not args.quiet
+                )
+    report["summary"] = summarise(report)
+    md = response_markdown(report)
+    if args.out is not None:
+        args.out.mkdir(parents=True, exist_ok=True)
+        write_json_atomic(args.out / "response.json", report)
+        write_bytes_atomic(args.out / "response.md", md.encode())
+        write_bytes_atomic(args.out / "response.png", response_figure(report))
+        md += f"\nwrote {args.out}/response.json, response.md and response.png\n"
+    print(md, end="")
     return 0
 
 
@@ -557,9 +595,54 @@ def _show_video(args) -> int:
     return 0
 
 
-def _learn(args) -> int:
-    from liphys.stages.learn import learn
+def _learn_particles(args) -> int:
+    from liphys.stages.learn import learn_particles
 
+    for flag, value in (("--renderer", args.renderer), ("--container", args.container),
+                        ("--initial", args.initial), ("--reuse", args.reuse),
+                        ("--stop-after", args.stop_after)):  # fmt: skip
+        if value is not None:
+            raise ConfigError(
+                f"{flag} is for learning from a video; {args.video} is a particle file, whose "
+                "first frame, container and walls are its own"
+            )
+    fluid = learn_particles(
+        args.video,
+        args.simulator,
+        args.out,
+        scene=args.scene_name,
+        preset=args.preset,
+        frames=args.frames,
+        gradients=args.gradients,
+        seed=args.seed,
+        progress=not args.quiet,
+        method=args.method,
+    )
+    if args.method == "sysid":
+        p = fluid["properties"]
+        what = f"fitted viscosity {p['viscosity']:.4f} (density held at {p['density']:.0f})"
+    else:
+        stage = fluid.get("stage_c") or fluid.get(args.method)
+        what = (
+            f"particle error {1000 * stage['particle_before']:.1f} -> "
+            f"{1000 * stage['particle_after']:.1f} mm"
+        )
+    print(
+        f"wrote {args.out}: {fluid['n_particles']} particles of {fluid['request']['scene']}; "
+        f"{what}; simulate it with liphys simulate {args.out} --body bunny --out OUT.h5"
+    )
+    return 0
+
+
+def _learn(args) -> int:
+    from liphys.stages.learn import is_particle_file, learn
+
+    if is_particle_file(args.video):
+        return _learn_particles(args)
+    if args.renderer is None:
+        raise ConfigError("learning from a video needs --renderer (a renderer run folder)")
+    if args.scene_name is not None:
+        raise ConfigError("--scene-name picks a scene of a particle file; a video has one")
     fluid = learn(
         args.video,
         args.simulator,
@@ -691,6 +774,16 @@ def build_parser() -> argparse.ArgumentParser:
     ge.add_argument("--no-two-fluids", action="store_true", help="skip the two-fluid sets")
     ge.add_argument("--report", action="store_true", help="also run the sensitivity report")
     ge.set_defaults(func=_generate)
+    gr = gsub.add_parser(
+        "response",
+        help="the response set: starts simulated at six viscosities and once from a start "
+        "moved by 0.5 mm (evaluate response reads it)",
+    )
+    _add_common(gr)
+    gr.add_argument(
+        "--starts", type=int, default=12, help="starts, each run at every viscosity (default 12)"
+    )
+    gr.set_defaults(func=_generate)
     gs = gsub.add_parser("sensitivity", help="how much each hidden property moves trajectories")
     _add_common(gs)
     gs.set_defaults(func=_sensitivity)
@@ -771,6 +864,14 @@ def build_parser() -> argparse.ArgumentParser:
         action=argparse.BooleanOptionalAction,
         default=None,
         help="gradients through the geometry of predicted positions (default: preset)",
+    )
+    ts.add_argument(
+        "--integrator",
+        choices=("dlf", "ballistic"),
+        default=None,
+        help="the step before the network's correction: dlf (DeepLagrangianFluids'; a free "
+        "body falls half of g dt^2 a step short) or ballistic (exact in free fall; velocity "
+        "(p_t - p_t-1)/dt + g dt/2 everywhere) (default: preset)",
     )
     ts.add_argument(
         "--latent-std",
@@ -926,6 +1027,23 @@ def build_parser() -> argparse.ArgumentParser:
     eq.add_argument("--quiet", action="store_true")
     eq.set_defaults(func=_probe)
 
+    eR = esub.add_parser(
+        "response",
+        help="one-to-one error beside what viscosity does, and the response to viscosity, on "
+        "a response set (liphys generate response)",
+    )
+    eR.add_argument("models", nargs="+", help="run folders, checkpoints or shipped names")
+    eR.add_argument("--data", type=Path, required=True, help="liphys generate response folder")
+    eR.add_argument("--out", type=Path, default=None, help="folder for response.json/.md/.png")
+    eR.add_argument("--given", type=int, default=2, help="given frames of a rollout (default 2)")
+    eR.add_argument(
+        "--no-identify",
+        action="store_true",
+        help="skip fitting a Sys-ID model's viscosity to each scene's perfect particles",
+    )
+    eR.add_argument("--device", default="cpu")
+    eR.add_argument("--quiet", action="store_true")
+    eR.set_defaults(func=_evaluate_response)
     et = esub.add_parser(
         "transfer",
         help="Tables 3 and 4: learned fluids on novel geometries, boundaries and the future",
@@ -1026,11 +1144,21 @@ def build_parser() -> argparse.ArgumentParser:
         help="learn a fluid from its multi-view video: initial state, renderer warm-up, "
         "Stage B, Stage C (resumable)",
     )
-    le.add_argument("video", type=Path, help="video folder (transforms.json and images)")
+    le.add_argument(
+        "video",
+        type=Path,
+        help="video folder (transforms.json and images), or a particle file (.h5) whose scene "
+        "is observed particle by particle instead",
+    )
     le.add_argument(
         "--simulator", required=True, help="probabilistic Stage A model: run, checkpoint or name"
     )
-    le.add_argument("--renderer", required=True, help="pretrained renderer run folder")
+    le.add_argument(
+        "--renderer", default=None, help="pretrained renderer run folder (needed for a video)"
+    )
+    le.add_argument(
+        "--scene-name", default=None, help="which scene of a particle file (default: its only one)"
+    )
     le.add_argument("--out", type=Path, required=True, help="the fluid folder (created)")
     le.add_argument(
         "--container", default=None, help="box | pillar | MESH.obj (default: scene.json's)"
@@ -1129,7 +1257,7 @@ def _initial_out(video) -> Path:
 
 def _output_folder(args) -> Path | None:
     """The folder a long command writes, which it holds a lock on while it runs."""
-    if args.cmd == "generate" and args.what in ("particles", "eval-sets", "video"):
+    if args.cmd == "generate" and args.what in ("particles", "eval-sets", "video", "response"):
         return args.out
     if args.cmd == "train":  # a --resume folder that does not exist is not created
         if args.resume is not None:
@@ -1138,6 +1266,8 @@ def _output_folder(args) -> Path | None:
     if args.cmd == "estimate-initial":
         return args.out or _initial_out(args.video)
     if args.cmd == "evaluate" and args.what in ("particles", "transfer"):
+        return args.out
+    if args.cmd == "evaluate" and args.what == "response":
         return args.out
     if args.cmd in ("demo", "learn"):
         return args.out

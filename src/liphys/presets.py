@@ -149,6 +149,10 @@ class SimulatorPreset:
     position_grad: bool = True
     """Gradients through the neighbourhood geometry of predicted positions from one
     step to the next (DeepLagrangianFluids' Open3D layers have none)."""
+    integrator: str = "dlf"
+    """The transition's step before the correction (``SimulatorConfig.integrator``):
+    ``dlf`` (DeepLagrangianFluids', a free body falls half of g dt^2 a step short) or
+    ``ballistic`` (exact in free fall, velocities defined the same way everywhere)."""
     window: tuple[int, int] = (2, 2)
     """Given and predicted frames per training window (the paper: 2 and 2)."""
     latent_std: float = 0.0

@@ -175,6 +175,46 @@ def show_picture(records: list[SceneRecord], out: Path, n_cols: int = 5) -> Path
     return _save(fig, out)
 
 
+def response_figure(report: dict) -> bytes:
+    """PNG of a response report: the one-to-one error against the frame for every model
+    beside the truth's neighbouring-viscosity spread and floor, and per start each
+    model's ν-extreme spread beside the truth's."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t = report["truth"]
+    fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4))
+    frames = np.arange(len(t["floor_curve_mm"]))
+    a.plot(frames, t["spread_neighbour_curve_mm"], "k-", lw=2, label="truth: neighbouring ν")
+    a.plot(frames, t["floor_curve_mm"], "k:", lw=2, label="truth: start moved 0.5 mm")
+    for name, m in report["models"].items():
+        a.plot(frames, m["error_curve_mm"], label=f"{name} at the true ν")
+    a.axvline(report["n_given"] - 1, color="0.7", lw=0.8)
+    a.set_xlabel("frame")
+    a.set_ylabel("one-to-one distance (mm)")
+    a.set_title("error against what viscosity does", fontsize=9)
+    a.legend(fontsize=7)
+    n = len(report["starts"])
+    x = np.arange(n)
+    w = 0.8 / (1 + len(report["models"]))
+    b.bar(x, t["spread_extreme_mm"], w, color="k", label="truth")
+    for j, (name, m) in enumerate(report["models"].items()):
+        b.bar(x + (j + 1) * w, m["response_mm"], w, label=name)
+    v = report["viscosities"]
+    b.set_xticks(x + 0.4 - w / 2, [s.replace("start_", "") for s in report["starts"]])
+    b.set_xlabel("start")
+    b.set_ylabel(f"ν {v[0]:g} vs ν {v[-1]:g} (mm)")
+    b.set_title("response: rollout at the lowest ν against at the highest", fontsize=9)
+    b.legend(fontsize=7)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    plt.close(fig)
+    return buf.getvalue()
+
+
 def show_animation(rec: SceneRecord, out: Path, fps: float = 25.0, max_frames: int = 100) -> Path:
     """An animated GIF of one scene (every frame, or a subsample to ``max_frames``)."""
     import matplotlib

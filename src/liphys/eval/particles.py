@@ -75,6 +75,8 @@ class MethodResult:
     d1: list[float] = field(default_factory=list)
     d2: list[float] = field(default_factory=list)
     dbar: list[float] = field(default_factory=list)
+    one: list[float] = field(default_factory=list)
+    """Per sample: the one-to-one error d_t averaged over the long rollout's frames, mm."""
     per_scene: list[dict] = field(default_factory=list)
     ms_per_frame: float = float("nan")
     escaped: list[float] = field(default_factory=list)
@@ -83,10 +85,12 @@ class MethodResult:
     def summary(self) -> dict:
         def ms(v):
             a = np.asarray(v, dtype=np.float64)
+            if not len(a):
+                return float("nan"), 0.0
             return float(a.mean()), float(a.std()) if len(a) > 1 else 0.0
 
         out = {"method": self.name, "kind": self.kind, "source": self.source}
-        for key in ("d1", "d2", "dbar"):
+        for key in ("d1", "d2", "dbar", "one"):
             out[f"{key}_mm"], out[f"{key}_std_mm"] = ms(getattr(self, key))
         out["samples"] = len(self.dbar)
         out["escaped_pct"], _ = ms(self.escaped) if self.escaped else (float("nan"), 0.0)
@@ -171,9 +175,13 @@ def _evaluate_scene(model, seq, si, s: EvalSettings, n_samples, sample, clamp, s
     seconds = time.perf_counter() - t0
     true = seq["pos"][s.n_given : s.n_given + steps]
     dbs = np.array([mean_nearest_distance(p[s.n_given :], true) for p in longs])
+    ones = np.array(
+        [torch.linalg.vector_norm(p[s.n_given :].double() - true.double(), dim=-1).mean()
+         for p in longs]
+    )  # fmt: skip
     esc = np.array([escaped_fraction(p[-1], seq) for p in longs])
     return {
-        "cols": {"d1": e1.mean(1), "d2": e2.mean(1), "db": dbs, "es": esc},
+        "cols": {"d1": e1.mean(1), "d2": e2.mean(1), "db": dbs, "one": ones, "es": esc},
         "row": {
             "scene": seq["scene"],
             "particles": int(seq["pos"].shape[1]),
@@ -181,6 +189,7 @@ def _evaluate_scene(model, seq, si, s: EvalSettings, n_samples, sample, clamp, s
             "d2_mm": 1000 * float(e2.mean()),
             "dbar_mm": 1000 * float(dbs.mean()),
             "dbar_std_mm": 1000 * float(dbs.std()),
+            "one_mm": 1000 * float(ones.mean()),
             "escaped_pct": 100 * float(esc.mean()),
         },
         "rollout": longs[0].numpy(),
@@ -249,7 +258,7 @@ def evaluate_method(
     res = MethodResult(name, model.config.kind, source)
     kept: dict[str, np.ndarray] = {}
     # Per scene, one value per sample: d_{t+1}, d_{t+2}, d̄ and the escaped fraction.
-    cols: dict[str, list[np.ndarray]] = {"d1": [], "d2": [], "db": [], "es": []}
+    cols: dict[str, list[np.ndarray]] = {"d1": [], "d2": [], "db": [], "one": [], "es": []}
     n_scenes = min(s.scenes, len(data))
     if model.device.type != "cpu":
         workers = 1
@@ -267,10 +276,11 @@ def evaluate_method(
         bar.update(1)
         bar.set_postfix(dbar_mm=f"{1000 * np.mean(cols['db']):.1f}")
     bar.close()
-    d1, d2, db, es = (np.stack(cols[k], 1) for k in ("d1", "d2", "db", "es"))
+    d1, d2, db, one, es = (np.stack(cols[k], 1) for k in ("d1", "d2", "db", "one", "es"))
     res.d1 = (1000 * d1.mean(1)).tolist()
     res.d2 = (1000 * d2.mean(1)).tolist()
     res.dbar = (1000 * db.mean(1)).tolist()
+    res.one = (1000 * one.mean(1)).tolist()
     res.escaped = (100 * es.mean(1)).tolist()
     res.ms_per_frame = 1000 * rollout_time / max(rollout_frames, 1)
     return res, kept
@@ -282,16 +292,17 @@ def _pm(mean: float, std: float, samples: int) -> str:
 
 def table_markdown(rows: list[dict]) -> str:
     lines = [
-        "| Method | d_{t+1} (mm) | d_{t+2} (mm) | d̄ (mm) | samples | escaped (%) "
-        "| rollout ms/frame |",
-        "|---|---:|---:|---:|---:|---:|---:|",
+        "| Method | d_{t+1} (mm) | d_{t+2} (mm) | d̄ (mm) | one-to-one (mm) | samples "
+        "| escaped (%) | rollout ms/frame |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
         n = r["samples"]
         lines.append(
             f"| {r['method']} | {_pm(r['d1_mm'], r['d1_std_mm'], n)} | "
             f"{_pm(r['d2_mm'], r['d2_std_mm'], n)} | {_pm(r['dbar_mm'], r['dbar_std_mm'], n)} "
-            f"| {n} | {r['escaped_pct']:.1f} | {r['rollout_ms_per_frame']:.1f} |"
+            f"| {_pm(r['one_mm'], r['one_std_mm'], n)} | {n} | {r['escaped_pct']:.1f} "
+            f"| {r['rollout_ms_per_frame']:.1f} |"
         )
     return "\n".join(lines) + "\n"
 
@@ -348,7 +359,7 @@ def write_table(out: Path, rows: list[dict], results: list[MethodResult], settin
         "methods": [
             {
                 **r.summary(),
-                "per_sample": {"d1_mm": r.d1, "d2_mm": r.d2, "dbar_mm": r.dbar},
+                "per_sample": {"d1_mm": r.d1, "d2_mm": r.d2, "dbar_mm": r.dbar, "one_mm": r.one},
                 "per_scene": r.per_scene,
             }
             for r in results

@@ -118,17 +118,19 @@ def evaluate_transfer(
 
 
 def _cell(r: dict) -> str:
+    one = f" ({r['one_mm']:.1f})" if "one_mm" in r else ""
     if r["samples"] > 1:
-        return f"{r['dbar_mm']:.2f} ± {r['dbar_std_mm']:.2f}"
-    return f"{r['dbar_mm']:.2f}"
+        return f"{r['dbar_mm']:.2f} ± {r['dbar_std_mm']:.2f}{one}"
+    return f"{r['dbar_mm']:.2f}{one}"
 
 
 def table_markdown(rows: list[dict]) -> str:
-    """One row per method, one column per (set, properties): d̄ in mm."""
+    """One row per method, one column per (set, properties): d̄ in mm, and in brackets
+    the one-to-one error averaged over the rollout."""
     cols = list(dict.fromkeys((r["set"], r["properties"]) for r in rows))
     methods = list(dict.fromkeys(r["method"] for r in rows))
     cells = {(r["method"], r["set"], r["properties"]): _cell(r) for r in rows}
-    head = "| d̄ (mm) | " + " | ".join(f"{s} {p}" for s, p in cols) + " |"
+    head = "| d̄ (one-to-one), mm | " + " | ".join(f"{s} {p}" for s, p in cols) + " |"
     lines = [head, "|---|" + "---:|" * len(cols)]
     for m in methods:
         vals = [cells.get((m, s, p), "") for s, p in cols]

@@ -3,18 +3,24 @@
 from liphys.generate.pipeline import GenerationSummary, generate
 from liphys.generate.recipes import (
     EVAL_PROPERTY_SETS,
+    RESPONSE_VISCOSITIES,
     TWO_FLUID_PROPERTIES,
     eval_set_specs,
     particle_dataset_specs,
+    response_specs,
+    response_split,
 )
 from liphys.generate.sensitivity import sensitivity_report
 
 __all__ = [
     "EVAL_PROPERTY_SETS",
+    "RESPONSE_VISCOSITIES",
     "TWO_FLUID_PROPERTIES",
     "GenerationSummary",
     "eval_set_specs",
     "generate",
     "particle_dataset_specs",
+    "response_specs",
+    "response_split",
     "sensitivity_report",
 ]

@@ -228,3 +228,96 @@ def eval_set_specs(
             specs.append(spec(split, i, "box", bodies, {"bodies": "dense + light"}))
         out[split] = specs
     return out
+
+
+# Issue 24's yardstick: one start at several viscosities, and once moved a little.
+RESPONSE_VISCOSITIES = (0.01, 0.02, 0.05, 0.1, 0.2, 0.4)
+RESPONSE_SHIFTED_VISCOSITY = 0.1
+"""The viscosity at which each start is run again from a start moved by ``RESPONSE_SHIFT``."""
+RESPONSE_SHIFT = 5e-4
+"""m: how far the shifted start is moved (in a random direction), for the floor."""
+RESPONSE_DENSITY = 1000.0
+
+
+def response_split(viscosity: float) -> str:
+    """The split of the response set that holds every start at ``viscosity``."""
+    return f"nu{viscosity:g}"
+
+
+def response_specs(
+    preset: GeneratePreset, seed: int, starts: int = 12, frames: int | None = None
+) -> dict[str, list[SceneSpec]]:
+    """The response set: ``starts`` starts, each simulated at every viscosity of
+    ``RESPONSE_VISCOSITIES`` (split ``nu<ν>``, scene ``start_<i>``, the same particles
+    in the same places in every split) and once more at ``RESPONSE_SHIFTED_VISCOSITY``
+    from the start moved by ``RESPONSE_SHIFT`` (split ``shifted``): the predictability
+    floor. Two thirds of the starts are the test recipe's (a random body, rotation,
+    scale and horizontal velocity, placed in the air); the rest are thrown bodies
+    (Sphere, Bunny or a random body, thrown upwards at 1-3 m/s from low in the box),
+    which fly free for longer. ``frames``: frames per scene (default: the preset's
+    evaluation frames plus one, 61 at ``small``)."""
+    if starts < 1:
+        raise ConfigError(f"the response set needs at least one start, got {starts}")
+    r = preset.particle_radius
+    frames = preset.eval_frames + 1 if frames is None else int(frames)
+    if frames < 4:
+        raise ConfigError(f"a response scene needs at least 4 frames, got {frames}")
+    n_recipe = max(1, (2 * starts + 2) // 3)
+    placements: list[tuple[BodyPlacement, dict]] = []
+    for i in range(starts):
+        rng = _rng(seed, "response", i)
+        if i < n_recipe:
+            (body,) = _try_place(rng, "box", r, lambda g: _train_body(g, preset), ["air"])
+            tags = {"start": "test recipe"}
+        else:
+            name = ("sphere", "bunny", "random")[(i - n_recipe) % 3]
+
+            def draw(g, nm=name):
+                if nm == "random":
+                    b = _random_body(g, preset, TRAIN_VOLUME)
+                else:
+                    b = _eval_body(g, nm, RESPONSE_DENSITY, 0.1, scale=(0.5, 0.7))
+                b.velocity = [float(g.uniform(-1.5, 1.5)), float(g.uniform(1, 3)), 0.0]
+                b.velocity[2] = float(g.uniform(-1.5, 1.5))
+                return [b]
+
+            (body,) = _try_place(rng, "box", r, draw, ["air"], max_bottom=0.6)
+            tags = {"start": f"thrown {name}"}
+        direction = rng.normal(size=3)
+        shift = (RESPONSE_SHIFT * direction / np.linalg.norm(direction)).tolist()
+        placements.append((body, {**tags, "shift": shift}))
+
+    def spec(split, i, body, viscosity, tags):
+        return SceneSpec(
+            name=f"start_{i:02d}",
+            container="box",
+            particle_radius=r,
+            bodies=[
+                BodyPlacement(
+                    body.body,
+                    body.params,
+                    viscosity,
+                    RESPONSE_DENSITY,
+                    body.rotation,
+                    body.scale,
+                    list(body.translation),
+                    list(body.velocity),
+                )
+            ],
+            n_frames=frames,
+            fps=preset.fps,
+            seed=seed,
+            tags={"split": split, "index": i, "viscosity": viscosity, **tags},
+        )
+
+    out: dict[str, list[SceneSpec]] = {}
+    for nu in RESPONSE_VISCOSITIES:
+        split = response_split(nu)
+        out[split] = [spec(split, i, b, nu, t) for i, (b, t) in enumerate(placements)]
+    shifted = []
+    for i, (b, t) in enumerate(placements):
+        s = spec("shifted", i, b, RESPONSE_SHIFTED_VISCOSITY, t)
+        s.bodies[0].translation = [a + d for a, d in zip(b.translation, t["shift"], strict=True)]
+        shifted.append(s)
+    out["shifted"] = shifted
+    return out

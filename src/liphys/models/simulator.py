@@ -38,6 +38,10 @@ ROLLOUT_SKIN = 0.5
 
 KINDS = ("probabilistic", "global_latent", "cconv", "sysid", "constant_velocity")
 
+INTEGRATORS = ("dlf", "ballistic")
+"""How a transition moves particles before the network's correction and what it calls
+their velocity (``SimulatorConfig.integrator``)."""
+
 
 @dataclass(frozen=True)
 class SimulatorConfig:
@@ -94,6 +98,14 @@ class SimulatorConfig:
     """Whether gradients flow through the neighbourhood geometry of the positions a
     step starts from (off: as DeepLagrangianFluids trains; the correction still adds
     to the positions, so the loss of step k reaches step k-1 through them)."""
+    integrator: str = "dlf"
+    """``dlf``: DeepLagrangianFluids' step, p' = p + dt (v + v')/2 with v' = v + g dt, the
+    new velocity the finite difference (p'' - p)/dt; with finite-difference velocities a
+    free body falls only half of g dt^2 a step more than it did the step before, and the
+    network must learn the other half. ``ballistic``: the same move, but the velocity of
+    a frame is (p_t - p_{t-1})/dt + g dt/2, the end velocity of a step under gravity
+    alone, in training, rollout and every given frame after the first; a free body
+    then follows its parabola exactly with a zero correction."""
 
     def __post_init__(self):
         if self.kind not in KINDS:
@@ -102,6 +114,10 @@ class SimulatorConfig:
             raise ConfigError(f"particle radius must be positive, got {self.particle_radius}")
         if not (isinstance(self.burn_in, int) and self.burn_in >= 0):
             raise ConfigError(f"burn_in must be a count of frames >= 0, got {self.burn_in!r}")
+        if self.integrator not in INTEGRATORS:
+            raise ConfigError(
+                f"unknown integrator {self.integrator!r}; choose one of {INTEGRATORS}"
+            )
         if self.channels[-1] != 3:
             raise ConfigError(f"the transition's last block must have 3 channels: {self.channels}")
         fp = self.fixed_properties
@@ -176,6 +192,18 @@ class Simulator(nn.Module, abc.ABC):
     def probabilistic(self) -> bool:
         return False
 
+    def given_velocities(self, pos: torch.Tensor, vel: torch.Tensor) -> torch.Tensor:
+        """The velocities ``[k, N, 3]`` a model reads for the frames ``pos [k, N, 3]``
+        whose recorded velocities are ``vel``: those, for the ``dlf`` integrator; for
+        ``ballistic``, the first frame's recorded one and then the integrator's own
+        definition, (p_t - p_{t-1})/dt + g dt/2, so that given and predicted frames carry
+        the same quantity."""
+        if self.config.integrator == "dlf" or pos.shape[0] < 2:
+            return vel
+        dt = self.config.dt
+        fd = (pos[1:] - pos[:-1]) / dt + (0.5 * dt) * self.gravity.to(pos.dtype)
+        return torch.cat([vel[:1], fd])
+
     # -- one step ---------------------------------------------------------------
     def begin(self, batch: SceneBatch, pos: torch.Tensor, vel: torch.Tensor) -> RolloutState:
         """Read the given frames ``pos, vel [k, N, 3]``; nothing to read by default."""
@@ -211,7 +239,7 @@ class Simulator(nn.Module, abc.ABC):
             raise ConfigError("a rollout needs at least one given frame")
         batch = SceneBatch.from_samples(samples, self.config.radius, self.device)
         pos = _stack_frames(samples, "pos", self.device)[:n_given]
-        vel = _stack_frames(samples, "vel", self.device)[:n_given]
+        vel = self.given_velocities(pos, _stack_frames(samples, "vel", self.device)[:n_given])
         state = self.begin(batch, pos, vel)
         state.generator = generator
         skin = ROLLOUT_SKIN * self.config.particle_radius if skin is None else float(skin)
@@ -253,12 +281,17 @@ class Simulator(nn.Module, abc.ABC):
         crop = [torch.cat([s["pos_in"], s["pos_out"]]) for s in samples]
         batch = SceneBatch.from_samples(samples, cfg.radius, self.device, crop=crop)
         d = self.device
-        return (
-            batch,
-            _stack_frames(samples, "pos_in", d),
-            _stack_frames(samples, "vel_in", d),
-            _stack_frames(samples, "pos_out", d),
-        )
+        pos_in = _stack_frames(samples, "pos_in", d)
+        vel_in = self.given_velocities(pos_in, _stack_frames(samples, "vel_in", d))
+        return batch, pos_in, vel_in, _stack_frames(samples, "pos_out", d)
+
+    def _window_velocities_out(self, samples, pos_in, vel_in, pos_out) -> torch.Tensor:
+        """The predicted frames' true velocities, by the integrator's definition."""
+        vel_out = _stack_frames(samples, "vel_out", self.device)
+        if self.config.integrator == "dlf":
+            return vel_out
+        k = pos_in.shape[0]
+        return self.given_velocities(torch.cat([pos_in, pos_out]), torch.cat([vel_in, vel_out]))[k:]
 
     def position_error(
         self, pred: torch.Tensor, true: torch.Tensor, n_neighbors: torch.Tensor
@@ -272,7 +305,8 @@ class Simulator(nn.Module, abc.ABC):
 
 class _Transition(nn.Module):
     """T_θ: gravity and the old velocity move the particles, then the CConv network
-    corrects the positions; the velocity is the finite difference (Ummenhofer et al.)."""
+    corrects the positions; the velocity is the finite difference (Ummenhofer et al.),
+    plus g dt/2 for the ``ballistic`` integrator (``SimulatorConfig.integrator``)."""
 
     def __init__(self, config: SimulatorConfig, extra_channels: int):
         super().__init__()
@@ -301,7 +335,10 @@ class _Transition(nn.Module):
         at = pos1 if self.config.position_grad else pos1.detach()
         corr = self.net(torch.cat(feats, 1), at, batch, nbh) * self.config.correction_scale
         pos2 = pos1 + corr
-        return pos2, (pos2 - pos) / dt, nbh.fluid.counts()
+        vel2 = (pos2 - pos) / dt
+        if self.config.integrator == "ballistic":
+            vel2 = vel2 + (0.5 * dt) * gravity
+        return pos2, vel2, nbh.fluid.counts()
 
 
 def to_unit(x, lo_hi: tuple[float, float]):
@@ -498,7 +535,7 @@ class ProbabilisticSimulator(Simulator):
     def loss(self, samples, generator=None):
         cfg = self.config
         batch, pos_in, vel_in, pos_out = self._window(samples)
-        vel_out = _stack_frames(samples, "vel_out", self.device)
+        vel_out = self._window_velocities_out(samples, pos_in, vel_in, pos_out)
         k, m = pos_in.shape[0], pos_out.shape[0]
         pos_all, vel_all = torch.cat([pos_in, pos_out]), torch.cat([vel_in, vel_out])
         zero_h, zero_z = self._zeros(batch, cfg.gru_hidden), self._zeros(batch, cfg.latent_dim)

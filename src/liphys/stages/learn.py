@@ -451,3 +451,127 @@ def write_adapted(path: Path, sim, source, meta: dict) -> Path:
             "versions": {"torch": str(torch.__version__)},
         },
     )
+
+
+PARTICLE_METHODS = ("ours", "no_stage_b", "neurofluid", "sysid")
+
+
+def is_particle_file(path) -> bool:
+    """Whether ``learn``'s input is a particle split file rather than a video folder."""
+    p = Path(path)
+    return p.is_file() and p.suffix in (".h5", ".hdf5")
+
+
+def learn_particles(
+    particles,
+    simulator,
+    out,
+    scene: str | None = None,
+    preset: str = "small",
+    frames: int | None = None,
+    gradients: str | None = None,
+    seed: int = 0,
+    progress: bool = True,
+    method: str = "ours",
+) -> dict:
+    """``liphys learn PARTICLES.h5``: learn a fluid from one scene's particles instead of
+    a video. Its first frame (positions and velocities) starts every rollout; frames
+    ``1 .. frames-1`` are observed. ``ours``: Stage B (a per-particle posterior) and then
+    Stage C, each with the particle error (one-to-one, ``stage_b.ParticleError``) in
+    place of the photometric one; ``no_stage_b`` and ``neurofluid`` as for a video;
+    ``sysid``: the viscosity a frozen Sys-ID model needs to reproduce the particles
+    (``stages.identify.identify_viscosity``, a bracketing search over its training
+    range). Resumable like ``learn``; returns ``fluid.json``'s content."""
+    from liphys.stages.stage_a import load_simulator
+    from liphys.stages.stage_b import ParticleObservation, check_simulator
+
+    if method not in PARTICLE_METHODS:
+        raise ConfigError(f"unknown method {method!r}; choose one of {', '.join(PARTICLE_METHODS)}")
+    out = Path(out)
+    lp = learn_preset(preset)
+    b_cfg = replace(lp.stage_b, seed=seed)
+    if gradients is not None:
+        b_cfg = replace(b_cfg, gradients=gradients)
+    c_cfg = replace(lp.stage_c, seed=seed)
+    sim, sim_meta = load_simulator(simulator)
+    check_simulator(sim, None, _CHECK[method])
+    obs = ParticleObservation(particles, scene)
+    want = frames if frames is not None else lp.frames and min(lp.frames, obs.n_frames)
+    if want and want != obs.n_frames:
+        obs = ParticleObservation(particles, obs.scene, want)
+    obs.check(sim)
+    request = {
+        "particles": str(Path(particles).resolve()),
+        "scene": obs.scene,
+        "simulator": str(simulator),
+        "preset": preset,
+        "frames": obs.n_frames,
+        "method": method,
+        "stage_b": asdict(b_cfg),
+        "stage_c": asdict(c_cfg),
+    }
+    _claim(out, request)
+    done = out / "fluid.json"
+    if done.is_file():
+        return json.loads(done.read_text())
+    t0 = time.perf_counter()
+    frames_obs = list(range(1, obs.n_frames))
+    if method == "ours":
+        from liphys.stages.stage_b import StageB, load_posterior
+        from liphys.stages.stage_c import StageC
+
+        b = StageB(sim, None, obs, None, b_cfg, frames_obs, run=out / "stage_b").fit(progress)
+        learned, _ = load_simulator(simulator)
+        target = load_posterior(out / "stage_b")
+        sc = StageC(learned, None, obs, None, target, c_cfg, frames_obs, run=out / "stage_c")
+        result = {"stage_b": b, "stage_c": sc.fit(progress)}
+    elif method == "no_stage_b":
+        learned, result = _no_stage_b(sim, None, obs, None, c_cfg, frames_obs, out, progress)
+    elif method == "neurofluid":
+        from liphys.stages.baselines import NeuroFluidFit
+
+        cfg = replace(lp.neurofluid, seed=seed)
+        fit = NeuroFluidFit(sim, None, obs, None, cfg, frames_obs, run=out / method)
+        result = {method: fit.fit(progress)}
+        learned = fit.sim
+    else:
+        learned, result = _identify(sim, obs)
+    write_adapted(out / "simulator.pt", learned, simulator, sim_meta)
+    fluid = {
+        "format": FLUID_FORMAT,
+        "request": request,
+        "observed": "particles",
+        "particle_radius": sim.config.particle_radius,
+        "n_particles": int(obs.positions.shape[1]),
+        "observed_frames": [frames_obs[0], frames_obs[-1]],
+        **result,
+        "seconds_this_call": round(time.perf_counter() - t0, 2),
+    }
+    write_json_atomic(done, fluid)
+    return fluid
+
+
+def _identify(sim, obs) -> tuple:
+    """``--method sysid`` from particles: the fitted viscosity, at the middle density."""
+    import math
+
+    from liphys.stages.identify import identify_viscosity
+
+    n = obs.positions.shape[1]
+    seq = {
+        "pos": obs.positions,
+        "vel": obs.velocities,
+        "box": obs.boundary[0],
+        "box_normals": obs.boundary[1],
+        "viscosity": torch.zeros(n),
+        "density": torch.zeros(n),
+        "particle_radius": obs.radius,
+        "body_index": torch.zeros(n, dtype=torch.long),
+        "scene": obs.scene,
+    }
+    (nu,) = identify_viscosity(sim, [seq], n_given=1)
+    rho = math.sqrt(sim.config.density_range[0] * sim.config.density_range[1])
+    learned = type(sim)(replace(sim.config, fixed_properties=(nu, rho)))
+    learned.load_state_dict(sim.state_dict())
+    props = {"viscosity": nu, "density": rho}
+    return learned, {"sysid": {"viscosity": nu, "density": rho}, "properties": props}

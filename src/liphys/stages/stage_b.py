@@ -227,17 +227,107 @@ class Photometric:
         return torch.stack(terms).mean()
 
 
+class ParticleObservation:
+    """One scene of a particle split file observed in place of a video (``liphys learn
+    PARTICLES.h5``): its first frame (positions and recorded velocities) starts the
+    rollout, its container's walls are the record's, and every later frame is observed
+    particle by particle. Its viscosity and density are never read."""
+
+    def __init__(self, path, scene: str | None = None, frames: int | None = None):
+        from liphys.data.h5 import ParticleFile
+
+        self.path = Path(path)
+        if not self.path.is_file():
+            raise ConfigError(f"{self.path}: no such particle file")
+        with ParticleFile(self.path) as pf:
+            if not pf.scenes:
+                raise ConfigError(f"{self.path}: holds no scenes")
+            if scene is None:
+                if len(pf.scenes) > 1:
+                    shown = ", ".join(pf.scenes[:5]) + (" ..." if len(pf.scenes) > 5 else "")
+                    raise ConfigError(
+                        f"{self.path} holds {len(pf.scenes)} scenes ({shown}); say which one "
+                        "with --scene-name"
+                    )
+                scene = pf.scenes[0]
+            elif scene not in pf.scenes:
+                shown = ", ".join(pf.scenes[:5]) + (" ..." if len(pf.scenes) > 5 else "")
+                raise ConfigError(f"{self.path}: no scene {scene!r}; it has {shown}")
+            rec = pf.read(scene)
+        self.scene = scene
+        n = _frame_count(rec.n_frames, frames, f"{self.path} scene {scene}",
+                         f"pass --frames {rec.n_frames} or less")  # fmt: skip
+        self.n_frames = n
+        self.positions = torch.from_numpy(np.asarray(rec.positions[:n], np.float32))
+        self.velocities = torch.from_numpy(np.asarray(rec.velocities[:n], np.float32))
+        self.radius = float(rec.attrs["particle_radius"])
+        self.dt = float(rec.attrs["dt"])
+        self.container = rec.attrs.get("container", "")
+        self.boundary = (
+            torch.from_numpy(np.asarray(rec.boundary_positions, np.float32)),
+            torch.from_numpy(np.asarray(rec.boundary_normals, np.float32)),
+        )
+
+    def check(self, sim: Simulator) -> None:
+        """Refuse a simulator of another particle radius or step, saying which."""
+        cfg = sim.config
+        if not cfg.fits_radius(self.radius):
+            raise ConfigError(
+                f"{self.path} scene {self.scene} has particle radius {self.radius:g} m, the "
+                f"simulator {cfg.particle_radius:g} m; use a simulator trained at that radius"
+            )
+        if abs(self.dt - cfg.dt) > 1e-6 * cfg.dt:
+            raise ConfigError(
+                f"{self.path} scene {self.scene} steps {self.dt:g} s between frames, the "
+                f"simulator {cfg.dt:g} s; they must agree"
+            )
+
+    def batch(self, sim: Simulator, device="cpu") -> SceneBatch:
+        n = self.positions.shape[1]
+        item = {
+            "box": self.boundary[0],
+            "box_normals": self.boundary[1],
+            "viscosity": torch.zeros(n),
+            "density": torch.zeros(n),
+        }
+        return SceneBatch.from_samples([item], sim.config.radius, device)
+
+
+class ParticleError:
+    """The one-to-one error (mean distance between particle i of the rollout and of the
+    observation, m) over the observed frames: the loss of a fit to particles."""
+
+    name = "particle"
+
+    def __init__(self, positions: torch.Tensor, frames: list[int]):
+        self.truth, self.frames = positions, frames
+
+    def sample(self, n: int, gen: torch.Generator) -> dict:
+        return {}
+
+    def __call__(self, positions: list[torch.Tensor], flats: dict) -> torch.Tensor:
+        terms = [
+            torch.sqrt(((positions[t - 1] - self.truth[t]) ** 2).sum(1) + 1e-12).mean()
+            for t in self.frames
+        ]
+        return torch.stack(terms).mean()
+
+
+def _frame_count(have: int, asked: int | None, where: str, hint: str) -> int:
+    """The frames a fit observes (``asked``, default all ``have``), refused when there are
+    fewer than 2 or more than ``where`` holds."""
+    n = have if asked is None else int(asked)
+    if n < 2:
+        raise ConfigError(f"inference needs at least 2 frames of {where}, got {n}")
+    if n > have:
+        raise ConfigError(f"{where} has {have} frames, fewer than the {n} asked for; {hint}")
+    return n
+
+
 def observed_frames(video: VideoFolder, frames: int | None) -> list[int]:
     """Frames ``1 .. frames-1`` of the video (frame 0 is the initial state)."""
-    n = video.n_frames if frames is None else int(frames)
-    if n < 2:
-        raise ConfigError(f"inference needs at least 2 frames of the video, got {n}")
-    if n > video.n_frames:
-        raise ConfigError(
-            f"{video.path} has {video.n_frames} frames, fewer than the {n} asked for; "
-            "pass fewer (--frames) or render a longer video"
-        )
-    return list(range(1, n))
+    hint = "pass fewer (--frames) or render a longer video"
+    return list(range(1, _frame_count(video.n_frames, frames, str(video.path), hint)))
 
 
 class VisualFit:
@@ -254,23 +344,44 @@ class VisualFit:
     DESC = ""
 
     def _setup(self, sim, renderer, video, x0, config, frames, run, stage: str):
-        self.video = video if isinstance(video, VideoFolder) else VideoFolder(video)
-        check_simulator(sim, self.video, stage)
-        self.frames = list(range(1, self.video.n_frames)) if frames is None else list(frames)
-        if not self.frames or min(self.frames) < 1 or max(self.frames) >= self.video.n_frames:
+        """``video``: a video folder, or a ``ParticleObservation`` (then ``renderer`` is
+        None, ``x0`` its first frame, and the loss is the particle error)."""
+        particles = isinstance(video, ParticleObservation)
+        if particles:
+            self.video = None
+            check_simulator(sim, None, stage)
+            video.check(sim)
+            n_frames = video.n_frames
+        else:
+            self.video = video if isinstance(video, VideoFolder) else VideoFolder(video)
+            check_simulator(sim, self.video, stage)
+            n_frames = self.video.n_frames
+        self.frames = list(range(1, n_frames)) if frames is None else list(frames)
+        if not self.frames or min(self.frames) < 1 or max(self.frames) >= n_frames:
             raise ConfigError(
-                f"frames must lie in 1..{self.video.n_frames - 1} (frame 0 is the initial "
+                f"frames must lie in 1..{n_frames - 1} (frame 0 is the initial "
                 f"state), got {self.frames}"
             )
-        self.sim, self.renderer, self.config = sim.eval(), renderer.eval(), config
-        for p in [*sim.parameters(), *renderer.parameters()]:
+        self.sim, self.config = sim.eval(), config
+        self.renderer = None if renderer is None else renderer.eval()
+        frozen = [*sim.parameters(), *(() if renderer is None else renderer.parameters())]
+        for p in frozen:
             p.requires_grad_(False)
-        self.x0 = torch.as_tensor(np.asarray(x0), dtype=torch.float32)
-        self.v0 = torch.zeros_like(self.x0)
-        self.batch = video_batch(self.video, len(self.x0), sim)
         self.gen = torch.Generator().manual_seed(config.seed)
-        recompute = bool(getattr(config, "recompute", False))
-        self.photometric = Photometric(self.renderer, self.video, self.frames, recompute)
+        if particles:
+            self.x0 = video.positions[0].clone()
+            self.v0 = video.velocities[0].clone()
+            self.batch = video.batch(sim)
+            self.photometric = ParticleError(video.positions, self.frames)
+        else:
+            self.x0 = torch.as_tensor(np.asarray(x0), dtype=torch.float32)
+            self.v0 = torch.zeros_like(self.x0)
+            self.batch = video_batch(self.video, len(self.x0), sim)
+            recompute = bool(getattr(config, "recompute", False))
+            self.photometric = Photometric(self.renderer, self.video, self.frames, recompute)
+        self.loss_name = getattr(self.photometric, "name", "photometric")
+        self.LOG_FIELDS = tuple(self.loss_name if f == "photometric" else f
+                                for f in type(self).LOG_FIELDS)  # fmt: skip
         self.step = 0
         self.before: dict | None = None
         self.run = None if run is None else Path(run)
@@ -321,14 +432,14 @@ class VisualFit:
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         self.opt.step()
-        return {"photometric": loss.item()}
+        return {self.loss_name: loss.item()}
 
     @torch.no_grad()
     def evaluate(self, rays_per_frame: int = 2048, seed: int = 1) -> dict:
         """The photometric error of the rollout without sampling, on fixed rays."""
         gen = torch.Generator().manual_seed(seed)
         flats = self.photometric.sample(rays_per_frame, gen)
-        return {"photometric": float(self.photometric(self.rollout(sample=False), flats))}
+        return {self.loss_name: float(self.photometric(self.rollout(sample=False), flats))}
 
     def fit(self, progress: bool = False) -> dict:
         """Run (or resume, when ``run`` holds checkpoints) to the configured iterations;

@@ -113,7 +113,7 @@ class StageC(VisualFit):
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         self.opt.step()
-        return {"total": loss.item(), "photometric": photo.item(), "kl": kl.item()}
+        return {"total": loss.item(), self.loss_name: photo.item(), "kl": kl.item()}
 
     @torch.no_grad()
     def evaluate(self, rays_per_frame: int = 2048, seed: int = 1) -> dict:
@@ -121,7 +121,7 @@ class StageC(VisualFit):
         gen = torch.Generator().manual_seed(seed)
         flats = self.photometric.sample(rays_per_frame, gen)
         pos, priors = self.rollout(sample=False)
-        return {"photometric": float(self.photometric(pos, flats)), "kl": float(self.kl(priors))}
+        return {self.loss_name: float(self.photometric(pos, flats)), "kl": float(self.kl(priors))}
 
     def extra_metrics(self) -> dict:
         with torch.no_grad():

@@ -1,0 +1,322 @@
+"""The response yardstick (issue 24): does a simulator's own error stay well under what
+viscosity does, and does its rollout move with viscosity as the solver's does?
+
+It reads a response set (``liphys generate response``): every start simulated at each
+viscosity of ``RESPONSE_VISCOSITIES`` (split ``nu<ν>``) and once from a start moved by
+0.5 mm (split ``shifted``). Every number is a one-to-one distance (particle i against
+particle i, the same particles in every split), averaged over particles and over the
+predicted frames, in mm:
+
+* ``error``: the model's rollout from each scene's first ``n_given`` frames against that
+  scene (a Sys-ID model is given the scene's true viscosity), per start and viscosity;
+* ``spread_neighbour`` / ``spread_extreme``: the truth at one viscosity against the truth
+  at the next one up, and at the lowest against the highest; the error's ratio to them
+  says whether the model can tell neighbouring (or any) viscosities apart;
+* ``response``: the model's rollout at the lowest viscosity against its rollout at the
+  highest, over the truth's ``spread_extreme`` (1: it responds as the solver does);
+* ``floor``: the truth at ``RESPONSE_SHIFTED_VISCOSITY`` against its rerun from the
+  moved start, what no simulator can beat;
+* ``free_fall``: before a body first comes within 2.5 particle radii of a wall, the
+  centre-of-mass error and the shape error (particles about their centre of mass) at
+  the last free frame (frame 17 or earlier), where the truth is ballistic.
+
+``identify_viscosity`` fits a Sys-ID model's viscosity to perfect particles by the same
+one-to-one error (the identification figures).
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from liphys.data import ParticleSequences
+from liphys.errors import ConfigError, DatasetError
+from liphys.generate.recipes import (
+    RESPONSE_SHIFTED_VISCOSITY,
+    RESPONSE_VISCOSITIES,
+    response_split,
+)
+from liphys.stages.identify import (
+    identify_viscosity,
+    latent_mean_rollouts,
+    per_frame_one_to_one,
+    rollout_item,
+)
+
+FREE_FALL_FRAME = 17
+"""The frame at which the free-flight errors are read (the issue's), when still free."""
+CONTACT_GAP = 2.5
+"""A body touches the container once a particle comes this many radii near a wall."""
+
+
+def load_response_set(data: Path) -> dict[str, list[dict]]:
+    """Split name -> scenes (``ParticleSequences`` items) of a response-set folder."""
+    data = Path(data)
+    if not data.is_dir():
+        raise DatasetError(
+            f"{data}: no such folder; make a response set with liphys generate response "
+            f"--out {data}"
+        )
+    out = {}
+    for split in [response_split(nu) for nu in RESPONSE_VISCOSITIES] + ["shifted"]:
+        path = data / f"{split}.h5"
+        if not path.exists():
+            raise DatasetError(
+                f"{data} has no {split}.h5: it is not a complete response set; run liphys "
+                f"generate response --out {data} again to finish it"
+            )
+        seqs = ParticleSequences(path)
+        out[split] = [seqs[i] for i in range(len(seqs))]
+    names = [[s["scene"] for s in v] for v in out.values()]
+    if any(n != names[0] for n in names):
+        raise DatasetError(f"{data}: the splits do not hold the same starts")
+    return out
+
+
+def _check(model, seq, n_given):
+    cfg = model.config
+    if not cfg.fits_radius(float(seq["particle_radius"])):
+        raise ConfigError(
+            f"the response set's particle radius is {float(seq['particle_radius']):g} m, the "
+            f"model's {cfg.particle_radius:g} m; generate the set with --radius "
+            f"{cfg.particle_radius:g}"
+        )
+    T = int(seq["pos"].shape[0])
+    if T < n_given + 2:
+        raise DatasetError(f"scene {seq['scene']}: {T} frames, too few for {n_given} given")
+
+
+def first_contact(seq: dict, gap: float = CONTACT_GAP) -> int:
+    """The first frame at which a particle is within ``gap`` radii of the container's
+    bounding box (the frame count when it never is)."""
+    lo = seq["box"].min(0).values
+    hi = seq["box"].max(0).values
+    near = float(seq["particle_radius"]) * gap
+    d = torch.minimum(seq["pos"] - lo, hi - seq["pos"]).amin(dim=(1, 2))
+    hits = torch.nonzero(d < near)
+    return int(hits[0]) if len(hits) else int(seq["pos"].shape[0])
+
+
+def free_fall_errors(pred: torch.Tensor, true: torch.Tensor, frame: int) -> tuple[float, float]:
+    """Centre-of-mass and centred-shape error at ``frame``, m."""
+    p, t = pred[frame].double(), true[frame].double()
+    pc, tc = p.mean(0), t.mean(0)
+    com = float(torch.linalg.vector_norm(pc - tc))
+    shape = float(torch.linalg.vector_norm((p - pc) - (t - tc), dim=-1).mean())
+    return com, shape
+
+
+def evaluate_response(models, data: Path, n_given: int = 2, progress: bool = True) -> dict:
+    """The yardstick for ``models`` (``(name, Simulator)`` pairs) on a response set."""
+    sets = load_response_set(data)
+    splits = [response_split(nu) for nu in RESPONSE_VISCOSITIES]
+    starts = [s["scene"] for s in sets[splits[0]]]
+    truth = {sp: [s["pos"] for s in sets[sp]] for sp in splits}
+    frames = int(truth[splits[0]][0].shape[0])
+    sl = slice(n_given, frames)
+
+    def d(a, b):
+        return float(per_frame_one_to_one(a[sl], b[sl]).mean())
+
+    spreads_nb = [
+        [d(truth[a][i], truth[b][i]) for a, b in zip(splits, splits[1:], strict=False)]
+        for i in range(len(starts))
+    ]
+    spread_ext = [d(truth[splits[0]][i], truth[splits[-1]][i]) for i in range(len(starts))]
+    shifted_split = response_split(RESPONSE_SHIFTED_VISCOSITY)
+    floor = [d(truth[shifted_split][i], sets["shifted"][i]["pos"]) for i in range(len(starts))]
+    contact = [first_contact(s) for s in sets[splits[0]]]
+    nb_curve = np.mean(
+        [per_frame_one_to_one(truth[a][i], truth[b][i]) for a, b in zip(splits, splits[1:],
+         strict=False) for i in range(len(starts))], axis=0,
+    )  # fmt: skip
+    floor_curve = np.mean(
+        [per_frame_one_to_one(truth[shifted_split][i], sets["shifted"][i]["pos"])
+         for i in range(len(starts))], axis=0,
+    )  # fmt: skip
+    report = {
+        "data": str(data),
+        "n_given": n_given,
+        "frames": frames,
+        "viscosities": list(RESPONSE_VISCOSITIES),
+        "starts": starts,
+        "truth": {
+            "spread_neighbour_mm": [[1000 * x for x in row] for row in spreads_nb],
+            "spread_extreme_mm": [1000 * x for x in spread_ext],
+            "floor_mm": [1000 * x for x in floor],
+            "first_contact_frame": contact,
+            "spread_neighbour_curve_mm": [1000 * float(x) for x in nb_curve],
+            "floor_curve_mm": [1000 * float(x) for x in floor_curve],
+        },
+        "models": {},
+    }
+    total = len(models) * len(splits) * len(starts)
+    bar = tqdm(total=total, desc="response", unit="scene", disable=not progress)
+    try:
+        for name, model in models:
+            for s in sets[splits[0]]:
+                _check(model, s, n_given)
+            items = [rollout_item(s) for sp in splits for s in sets[sp]]
+            preds = latent_mean_rollouts(model, items, n_given, bar)
+            n = len(starts)
+            pred = {sp: preds[j * n : (j + 1) * n] for j, sp in enumerate(splits)}
+            err = [[d(pred[sp][i], truth[sp][i]) for sp in splits] for i in range(len(starts))]
+            curves = np.mean(
+                [per_frame_one_to_one(pred[sp][i], truth[sp][i]) for sp in splits
+                 for i in range(len(starts))], axis=0,
+            )  # fmt: skip
+            resp = [d(pred[splits[0]][i], pred[splits[-1]][i]) for i in range(len(starts))]
+            ff = []
+            for i in range(len(starts)):
+                f = min(FREE_FALL_FRAME, contact[i] - 1)
+                if f <= n_given:
+                    ff.append(None)
+                    continue
+                rows = [free_fall_errors(pred[sp][i], truth[sp][i], f) for sp in splits]
+                ff.append({"frame": f, "com_mm": 1000 * max(r[0] for r in rows),
+                           "shape_mm": 1000 * max(r[1] for r in rows)})  # fmt: skip
+            report["models"][name] = {
+                "error_mm": [[1000 * x for x in row] for row in err],
+                "error_curve_mm": [1000 * float(x) for x in curves],
+                "response_mm": [1000 * x for x in resp],
+                "free_fall": ff,
+            }
+    finally:
+        bar.close()
+    report["summary"] = summarise(report)
+    return report
+
+
+def _ratio(a, b) -> np.ndarray:
+    """``a / b`` where ``b`` is above 1 µm (in mm), NaN elsewhere (a spread of zero)."""
+    a, b = np.broadcast_arrays(np.asarray(a, float), np.asarray(b, float))
+    out = np.full(a.shape, np.nan)
+    np.divide(a, b, out=out, where=b > 1e-3)
+    return out
+
+
+def _ratio_stats(x):
+    a = np.asarray(x, float)
+    a = a[np.isfinite(a)]
+    if not len(a):
+        return {"mean": None, "min": None, "max": None}
+    return {"mean": float(a.mean()), "min": float(a.min()), "max": float(a.max())}
+
+
+def summarise(report: dict) -> dict:
+    """Per model: the error at the true ν over the truth's neighbouring and extreme
+    spreads, the response ratio, the free-fall maxima; and the truth's floor."""
+    t = report["truth"]
+    nb = np.asarray(t["spread_neighbour_mm"])  # [starts, levels - 1]
+    # a level's neighbouring spread: the mean of the spreads to its neighbours
+    levels = nb.shape[1] + 1
+    per_level = np.stack(
+        [nb[:, max(j - 1, 0) : j + 1].mean(1) if 0 < j < levels - 1
+         else nb[:, 0 if j == 0 else -1] for j in range(levels)], 1,
+    )  # fmt: skip
+    ext = np.asarray(t["spread_extreme_mm"])
+    out = {
+        "truth": {
+            "spread_neighbour_mm": float(nb.mean()),
+            "spread_extreme_mm": float(ext.mean()),
+            "floor_mm": float(np.mean(t["floor_mm"])),
+            "floor_over_neighbour": _ratio_stats(_ratio(t["floor_mm"], nb.mean(1)))["mean"],
+        },
+        "models": {},
+    }
+    for name, m in report["models"].items():
+        err = np.asarray(m["error_mm"])
+        ff = [x for x in m["free_fall"] if x is not None]
+        out["models"][name] = {
+            "error_mm": float(err.mean()),
+            "error_over_neighbour": _ratio_stats(np.nanmean(_ratio(err, per_level), 1)),
+            "error_over_extreme": _ratio_stats(_ratio(err.mean(1), ext)),
+            "response_ratio": _ratio_stats(_ratio(m["response_mm"], ext)),
+            "free_fall_com_mm": max((x["com_mm"] for x in ff), default=None),
+            "free_fall_shape_mm": max((x["shape_mm"] for x in ff), default=None),
+            "free_starts": len(ff),
+        }
+    return out
+
+
+def response_markdown(report: dict) -> str:
+    """The summary as a Markdown table."""
+    s = report["summary"]
+    t = s["truth"]
+
+    def f(x, digits=2):
+        return "-" if x is None else f"{x:.{digits}f}"
+
+    lines = [
+        f"Response set {report['data']}: {len(report['starts'])} starts x "
+        f"{len(report['viscosities'])} viscosities, one-to-one error over frames "
+        f"{report['n_given']}-{report['frames'] - 1} ({report['n_given']} given).",
+        "",
+        f"Truth: neighbouring-ν spread {t['spread_neighbour_mm']:.1f} mm, ν "
+        f"{report['viscosities'][0]:g} vs {report['viscosities'][-1]:g} spread "
+        f"{t['spread_extreme_mm']:.1f} mm; floor (rerun from a start moved 0.5 mm) "
+        f"{t['floor_mm']:.1f} mm ({f(t['floor_over_neighbour'])}x the neighbouring spread).",
+        "",
+        "| model | error at true ν (mm) | / neighbouring spread (min-max) | / extreme spread "
+        "| response ratio (min-max) | free fall: CoM / shape (mm, worst start) |",
+        "|---|---:|---:|---:|---:|---:|",
+    ]
+    for name, m in s["models"].items():
+        nb, ex, rr = m["error_over_neighbour"], m["error_over_extreme"], m["response_ratio"]
+        lines.append(
+            f"| {name} | {m['error_mm']:.1f} | {f(nb['mean'])} ({f(nb['min'])}-{f(nb['max'])}) "
+            f"| {f(ex['mean'])} | {f(rr['mean'])} ({f(rr['min'])}-{f(rr['max'])}) | "
+            f"{f(m['free_fall_com_mm'], 1)} / {f(m['free_fall_shape_mm'], 1)} "
+            f"({m['free_starts']} starts) |"
+        )
+    if any("identification" in m for m in report["models"].values()):
+        lines += [
+            "",
+            "| model | ν identified from perfect particles: within 1.3x | Spearman per start "
+            "(min / mean) |",
+            "|---|---:|---:|",
+        ]
+        for name, m in report["models"].items():
+            if "identification" in m:
+                idn = m["identification"]
+                lines.append(
+                    f"| {name} | {100 * idn['within_1.3x']:.0f} % | {idn['spearman_min']:.2f} / "
+                    f"{idn['spearman_mean']:.2f} |"
+                )
+    return "\n".join(lines) + "\n"
+
+
+def _spearman(a, b) -> float:
+    ra = np.argsort(np.argsort(a)).astype(float)
+    rb = np.argsort(np.argsort(b)).astype(float)
+    if ra.std() == 0 or rb.std() == 0:
+        return float("nan")
+    return float(np.corrcoef(ra, rb)[0, 1])
+
+
+def identification_report(model, data: Path, n_given: int = 1, progress: bool = True) -> dict:
+    """``identify_viscosity`` on every (start, ν) of a response set, from each scene's
+    first frame as ``liphys learn PARTICLES --method sysid`` fits it: the fitted values,
+    the share within a factor 1.3 of the truth and the Spearman rank correlation per
+    start."""
+    sets = load_response_set(data)
+    splits = [response_split(nu) for nu in RESPONSE_VISCOSITIES]
+    seqs = [s for sp in splits for s in sets[sp]]
+    n = len(sets[splits[0]])
+    with tqdm(total=len(seqs) * 20, desc="identify", unit="rollout", disable=not progress) as b:
+        fit = identify_viscosity(model, seqs, n_given, progress=b)
+    fitted = np.array(fit).reshape(len(splits), n).T  # [starts, levels]
+    true = np.array(RESPONSE_VISCOSITIES)
+    within = np.abs(np.log10(fitted) - np.log10(true)[None]) <= math.log10(1.3)
+    sp = [_spearman(row, true) for row in fitted]
+    return {
+        "fitted": fitted.tolist(),
+        "within_1.3x": float(within.mean()),
+        "spearman": sp,
+        "spearman_min": float(np.nanmin(sp)),
+        "spearman_mean": float(np.nanmean(sp)),
+    }

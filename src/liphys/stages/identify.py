@@ -1,0 +1,100 @@
+"""Identification from particles: the viscosity a frozen Sys-ID simulator must be given
+to reproduce observed particles (``liphys learn PARTICLES --method sysid`` and the
+identification figures of ``liphys evaluate response``)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+from liphys.errors import ConfigError
+
+
+def per_frame_one_to_one(a: torch.Tensor, b: torch.Tensor) -> np.ndarray:
+    """Mean distance between corresponding particles of ``a, b [T, N, 3]``, per frame, m."""
+    return torch.linalg.vector_norm(a.double() - b.double(), dim=-1).mean(-1).numpy()
+
+
+def latent_mean_rollouts(model, items, n_given, progress=None, max_particles=150_000):
+    """Latent-mean rollouts of ``items`` over all their frames, in batches."""
+    out, chunk, count = [], [], 0
+    steps = int(items[0]["pos"].shape[0]) - n_given
+    for it in items:
+        n = int(it["pos"].shape[1])
+        if chunk and count + n > max_particles:
+            out += model.rollout(chunk, n_given, steps, sample=False)
+            chunk, count = [], 0
+        chunk.append(it)
+        count += n
+        if progress is not None:
+            progress.update(1)
+    if chunk:
+        out += model.rollout(chunk, n_given, steps, sample=False)
+    return out
+
+
+def rollout_item(seq: dict) -> dict:
+    """What ``Simulator.rollout`` reads of a scene."""
+    return {k: seq[k] for k in ("pos", "vel", "box", "box_normals", "viscosity", "density",
+                                "particle_radius", "body_index", "scene")}  # fmt: skip
+
+
+def identify_viscosity(
+    model,
+    seqs: list[dict],
+    n_given: int = 2,
+    grid: int = 13,
+    refine: int = 7,
+    progress=None,
+    density: float | None = None,
+) -> list[float]:
+    """The viscosity a Sys-ID ``model`` is given that makes its rollout of each scene of
+    ``seqs`` (``ParticleSequences`` items) closest, one-to-one over every frame after the
+    given ones, to that scene: a log-spaced grid over the model's training range, then a
+    finer grid around each scene's best point, then a parabola through the best point
+    and its two neighbours in log ν (kept inside the bracket). The rollouts of a round
+    run as one batch. The scenes' own viscosity and density are never read: every
+    particle is given ``density`` (default: the geometric middle of the model's range,
+    which does not change a single fluid's motion)."""
+    if model.config.kind != "sysid":
+        raise ConfigError(
+            f"identifying a viscosity needs a Sys-ID model (one that reads it), not a "
+            f"{model.config.kind!r} one"
+        )
+    lo, hi = (math.log(x) for x in model.config.viscosity_range)
+    if density is None:
+        density = math.sqrt(model.config.density_range[0] * model.config.density_range[1])
+    centres = [np.linspace(lo, hi, grid) for _ in seqs]
+    best = []
+    for round_, width in enumerate((None, (hi - lo) / (grid - 1))):
+        cands = centres if round_ == 0 else [
+            np.clip(np.linspace(c - width, c + width, refine), lo, hi) for c in best
+        ]  # fmt: skip
+        items = []
+        for s, cs in zip(seqs, cands, strict=True):
+            for c in cs:
+                it = rollout_item(s)
+                it["viscosity"] = torch.full_like(s["viscosity"], math.exp(float(c)))
+                it["density"] = torch.full_like(s["density"], float(density))
+                items.append(it)
+        preds = latent_mean_rollouts(model, items, n_given, progress)
+        best = []
+        k = 0
+        for s, cs in zip(seqs, cands, strict=True):
+            errs = np.array(
+                [per_frame_one_to_one(preds[k + j][n_given:], s["pos"][n_given:]).mean()
+                 for j in range(len(cs))]
+            )  # fmt: skip
+            k += len(cs)
+            j = int(errs.argmin())
+            x = float(cs[j])
+            if round_ == 1 and 0 < j < len(cs) - 1:
+                y0, y1, y2 = errs[j - 1 : j + 2]
+                den = y0 - 2 * y1 + y2
+                if den > 0:
+                    h = float(cs[j + 1] - cs[j])
+                    x = float(np.clip(x + 0.5 * h * (y0 - y2) / den, cs[j - 1], cs[j + 1]))
+            best.append(x)
+    return [math.exp(x) for x in best]

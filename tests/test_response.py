@@ -1,0 +1,180 @@
+"""Issue 24: the response set, its yardstick, identification and learning from particles."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from liphys.cli import main
+from liphys.data import ParticleFile, ParticleSequences
+from liphys.errors import ConfigError
+from liphys.eval.response import first_contact, free_fall_errors, load_response_set
+from liphys.generate import RESPONSE_VISCOSITIES, response_split
+from liphys.models import build_simulator
+from liphys.stages import load_simulator
+from liphys.stages.identify import identify_viscosity
+from liphys.stages.learn import write_adapted
+from test_stage_a import _config
+
+
+@pytest.fixture(scope="module")
+def response_set(tmp_path_factory, cache_dir):
+    out = tmp_path_factory.mktemp("response") / "set"
+    argv = ["generate", "response", "--preset", "tiny", "--out", str(out), "--starts", "2"]
+    argv += ["--frames", "30", "--workers", "2", "--cache", str(cache_dir), "--quiet"]
+    assert main(argv) == 0
+    return out
+
+
+def _sim(kind, seed=0, radius=0.08):
+    """An untrained tiny model; a Sys-ID one made to read its viscosity input strongly."""
+    torch.manual_seed(seed)
+    model = build_simulator(_config(kind, radius, integrator="ballistic"))
+    if kind == "sysid":
+        with torch.no_grad():
+            model.transition.net.dense0.weight[:, 4] *= 50
+            model.transition.net.conv0_fluid.weight[..., 4, :] *= 50
+    return model
+
+
+def test_the_response_set_runs_one_start_at_every_viscosity(response_set):
+    sets = load_response_set(response_set)
+    splits = [response_split(nu) for nu in RESPONSE_VISCOSITIES]
+    assert set(sets) == {*splits, "shifted"}
+    lo, hi, shifted = sets[splits[0]][0], sets[splits[-1]][0], sets["shifted"][0]
+    assert torch.equal(lo["pos"][0], hi["pos"][0])  # the same start...
+    assert torch.allclose(lo["viscosity"], torch.tensor(0.01)) and torch.allclose(
+        hi["viscosity"], torch.tensor(0.4)
+    )
+    moved = torch.linalg.vector_norm(shifted["pos"][0] - lo["pos"][0], dim=1)
+    assert torch.allclose(moved, torch.full_like(moved, 5e-4), atol=2e-6)  # ...moved 0.5 mm
+    spread = [float((a["pos"][-1] - b["pos"][-1]).abs().max())
+              for a, b in zip(sets[splits[0]], sets[splits[-1]], strict=True)]  # fmt: skip
+    assert max(spread) > 1e-2  # viscosity acts
+    assert lo["pos"].shape[0] == 30
+
+
+def test_free_flight_figures_and_first_contact():
+    t = torch.arange(10.0)[:, None, None] * 0.02
+    start = torch.tensor([[0.0, 2.0, 0.0], [0.1, 2.0, 0.0]])
+    pos = start + t * torch.tensor([0.0, -1.0, 0.0])  # falls 2 cm a frame
+    seq = {
+        "pos": pos,
+        "box": torch.tensor([[-1.0, 1.85, -1.0], [1.0, 4.0, 1.0]]),
+        "particle_radius": torch.tensor(0.02),
+    }
+    assert first_contact(seq) == 5  # within 2.5 r = 5 cm of the floor at y 1.85
+    shifted = pos + torch.tensor([0.0, 0.0, 0.003])
+    com, shape = free_fall_errors(shifted, pos, 4)
+    assert abs(com - 0.003) < 1e-7 and shape < 1e-7
+    squeezed = pos.clone()
+    squeezed[:, 1, 0] -= 0.02  # the two move 2 cm closer: CoM moves 1 cm, shape 1 cm each
+    com, shape = free_fall_errors(squeezed, pos, 4)
+    assert abs(com - 0.01) < 1e-6 and abs(shape - 0.01) < 1e-6
+
+
+def test_evaluate_response_reports_and_draws(response_set, tmp_path):
+    for kind in ("sysid", "cconv"):
+        write_adapted(tmp_path / f"{kind}.pt", _sim(kind), "untrained", {})
+    out = tmp_path / "report"
+    argv = ["evaluate", "response", str(tmp_path / "sysid.pt"), str(tmp_path / "cconv.pt")]
+    assert main([*argv, "--data", str(response_set), "--out", str(out), "--quiet"]) == 0
+    report = json.loads((out / "response.json").read_text(), parse_constant=_no_nan)
+    s = report["summary"]
+    assert s["truth"]["spread_extreme_mm"] > s["truth"]["floor_mm"] > 0
+    sysid, cconv = (s["models"][str(tmp_path / f"{k}.pt")] for k in ("sysid", "cconv"))
+    # CConv never reads the viscosity: only its two given frames differ
+    assert cconv["response_ratio"]["max"] < 0.05
+    assert sysid["response_ratio"]["max"] > 2 * cconv["response_ratio"]["max"]
+    assert "identification" in report["models"][str(tmp_path / "sysid.pt")]
+    assert (out / "response.png").read_bytes()[:4] == b"\x89PNG"
+    assert "response ratio" in (out / "response.md").read_text()
+
+
+def _no_nan(name):
+    raise AssertionError(f"response.json holds {name}, which is not JSON")
+
+
+def test_identification_recovers_the_viscosity_a_model_was_run_at(response_set):
+    """Scenes made by the model itself at ν 0.03 and 0.2: the fit must find them."""
+    model = _sim("sysid")
+    seqs = []
+    for nu in (0.03, 0.2):
+        s = dict(ParticleSequences(response_set / "nu0.1.h5")[0])
+        s["viscosity"] = torch.full_like(s["viscosity"], nu)
+        s["density"] = torch.full_like(s["density"], 1000.0)
+        (traj,) = model.rollout([s], 1, s["pos"].shape[0] - 1, sample=False)
+        s["pos"] = traj
+        seqs.append(s)
+    fitted = identify_viscosity(model, seqs, n_given=1)
+    assert abs(np.log10(fitted[0] / 0.03)) < 0.03 and abs(np.log10(fitted[1] / 0.2)) < 0.03
+    with pytest.raises(ConfigError, match="Sys-ID"):
+        identify_viscosity(_sim("cconv"), seqs)
+
+
+def test_learn_from_particles(response_set, tmp_path):
+    write_adapted(tmp_path / "sysid.pt", _sim("sysid"), "untrained", {})
+    write_adapted(tmp_path / "prob.pt", _sim("probabilistic"), "untrained", {})
+    data = str(response_set / "nu0.2.h5")
+    common = ["--preset", "tiny", "--quiet", "--scene-name", "start_01"]
+    out = tmp_path / "fluid_sysid"
+    argv = ["learn", data, "--simulator", str(tmp_path / "sysid.pt"), "--out", str(out)]
+    assert main([*argv, "--method", "sysid", *common]) == 0
+    fluid = json.loads((out / "fluid.json").read_text())
+    assert fluid["observed"] == "particles" and 0.01 <= fluid["properties"]["viscosity"] <= 0.4
+    model, _ = load_simulator(out)
+    assert model.config.fixed_properties[0] == pytest.approx(fluid["properties"]["viscosity"])
+
+    out = tmp_path / "fluid_ours"
+    argv = ["learn", data, "--simulator", str(tmp_path / "prob.pt"), "--out", str(out)]
+    assert main([*argv, *common]) == 0
+    fluid = json.loads((out / "fluid.json").read_text())
+    assert {"particle_before", "particle_after"} <= set(fluid["stage_b"])
+    log = (out / "stage_b" / "log.csv").read_text().splitlines()
+    assert log[0].split(",")[1] == "particle"
+    err = [float(row.split(",")[1]) for row in log[1:]]
+    assert np.mean(err[-3:]) < 0.9 * np.mean(err[:3])  # Stage B fits the particles
+    sim = str(out)
+    assert main(["simulate", sim, "--body", "sphere", "--frames", "4", "--quiet",
+                 "--out", str(tmp_path / "sphere.h5")]) == 0  # fmt: skip
+    with ParticleFile(tmp_path / "sphere.h5") as pf:
+        assert pf.read(pf.scenes[0]).n_frames == 4
+
+
+def test_learn_from_particles_refuses_bad_input(response_set, tmp_path, capsys):
+    write_adapted(tmp_path / "sysid.pt", _sim("sysid"), "untrained", {})
+    write_adapted(tmp_path / "r05.pt", _sim("sysid", radius=0.05), "untrained", {})
+    data = str(response_set / "nu0.2.h5")
+    base = ["learn", data, "--out", str(tmp_path / "f"), "--method", "sysid", "--quiet"]
+    cases = [
+        (["--simulator", str(tmp_path / "sysid.pt")], "holds 2 scenes"),
+        (["--simulator", str(tmp_path / "sysid.pt"), "--scene-name", "nope"], "no scene 'nope'"),
+        (
+            [
+                "--simulator",
+                str(tmp_path / "sysid.pt"),
+                "--scene-name",
+                "start_00",
+                "--frames",
+                "99",
+            ],
+            "fewer than the 99",
+        ),  # fmt: skip
+        (["--simulator", str(tmp_path / "r05.pt"), "--scene-name", "start_00"], "radius"),
+        (
+            [
+                "--simulator",
+                str(tmp_path / "sysid.pt"),
+                "--scene-name",
+                "start_00",
+                "--renderer",
+                "x",
+            ],
+            "--renderer is for learning from a video",
+        ),  # fmt: skip
+    ]
+    for extra, message in cases:
+        assert main([*base, *extra]) == 2
+        assert message in capsys.readouterr().err
+    assert not (tmp_path / "f" / "fluid.json").exists()
