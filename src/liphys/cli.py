@@ -254,6 +254,7 @@ def _train(args) -> int:
             rotate=args.rotate,
             position_grad=args.position_grad,
             integrator=args.integrator,
+            transition=args.transition,
             latent_std=args.latent_std,
             latent_lr=args.latent_lr,
             max_start=args.max_start,
@@ -864,6 +865,14 @@ def build_parser() -> argparse.ArgumentParser:
         action=argparse.BooleanOptionalAction,
         default=None,
         help="gradients through the geometry of predicted positions (default: preset)",
+    )
+    ts.add_argument(
+        "--transition",
+        choices=("cconv", "sph_viscosity"),
+        default=None,
+        help="cconv (the paper's: gravity, then the network) or sph_viscosity (--model sysid: "
+        "SPlisHSPlasH's Standard viscosity with each particle's nu, implicit, before the "
+        "network) (default: preset)",
     )
     ts.add_argument(
         "--integrator",

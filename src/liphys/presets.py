@@ -149,6 +149,9 @@ class SimulatorPreset:
     position_grad: bool = True
     """Gradients through the neighbourhood geometry of predicted positions from one
     step to the next (DeepLagrangianFluids' Open3D layers have none)."""
+    transition: str = "cconv"
+    """``cconv`` (the paper's) or ``sph_viscosity`` (Sys-ID: SPlisHSPlasH's Standard
+    viscosity term with each particle's ν before the network; ``SimulatorConfig``)."""
     integrator: str = "dlf"
     """The transition's step before the correction (``SimulatorConfig.integrator``):
     ``dlf`` (DeepLagrangianFluids', a free body falls half of g dt^2 a step short) or

@@ -38,6 +38,10 @@ ROLLOUT_SKIN = 0.5
 
 KINDS = ("probabilistic", "global_latent", "cconv", "sysid", "constant_velocity")
 
+TRANSITIONS = ("cconv", "sph_viscosity")
+"""What moves particles besides gravity before the network's correction
+(``SimulatorConfig.transition``)."""
+
 INTEGRATORS = ("dlf", "ballistic")
 """How a transition moves particles before the network's correction and what it calls
 their velocity (``SimulatorConfig.integrator``)."""
@@ -98,6 +102,12 @@ class SimulatorConfig:
     """Whether gradients flow through the neighbourhood geometry of the positions a
     step starts from (off: as DeepLagrangianFluids trains; the correction still adds
     to the positions, so the loss of step k reaches step k-1 through them)."""
+    transition: str = "cconv"
+    """``cconv``: the paper's transition, gravity and then the CConv network's correction.
+    ``sph_viscosity`` (Sys-ID only): SPlisHSPlasH's Standard viscosity term with each
+    particle's ν (``models.sph_viscosity``, a backward-Euler step) acts on the velocity
+    after gravity, before the move and the network, so the model responds to ν by
+    construction and the network corrects what the term misses."""
     integrator: str = "dlf"
     """``dlf``: DeepLagrangianFluids' step, p' = p + dt (v + v')/2 with v' = v + g dt, the
     new velocity the finite difference (p'' - p)/dt; with finite-difference velocities a
@@ -114,6 +124,15 @@ class SimulatorConfig:
             raise ConfigError(f"particle radius must be positive, got {self.particle_radius}")
         if not (isinstance(self.burn_in, int) and self.burn_in >= 0):
             raise ConfigError(f"burn_in must be a count of frames >= 0, got {self.burn_in!r}")
+        if self.transition not in TRANSITIONS:
+            raise ConfigError(
+                f"unknown transition {self.transition!r}; choose one of {TRANSITIONS}"
+            )
+        if self.transition == "sph_viscosity" and self.kind != "sysid":
+            raise ConfigError(
+                f"the sph_viscosity transition reads each particle's viscosity, which only a "
+                f"sysid model is given; got a {self.kind!r} model"
+            )
         if self.integrator not in INTEGRATORS:
             raise ConfigError(
                 f"unknown integrator {self.integrator!r}; choose one of {INTEGRATORS}"
@@ -320,10 +339,17 @@ class _Transition(nn.Module):
             config.backend,
         )
 
-    def forward(self, pos, vel, extra, batch: SceneBatch, gravity, state=None):
-        """``state``: a ``RolloutState`` whose Verlet lists the search may reuse."""
+    def forward(self, pos, vel, extra, batch: SceneBatch, gravity, state=None, viscosity=None):
+        """``state``: a ``RolloutState`` whose Verlet lists the search may reuse;
+        ``viscosity [N]``: each particle's ν (the ``sph_viscosity`` transition)."""
         dt = self.config.dt
         vel1 = vel + dt * gravity
+        if self.config.transition == "sph_viscosity":
+            from liphys.models import sph_viscosity as sv
+
+            r = self.config.particle_radius
+            ij = sv.pairs(pos, r, batch.offset)
+            vel1 = sv.implicit_step(pos, vel1, viscosity, r, dt, ij)
         pos1 = pos + dt * (vel + vel1) / 2
         if state is not None:
             nbh = state.search(pos1, self.config.radius)
@@ -372,19 +398,27 @@ class CConvSimulator(Simulator):
             nu, rho = (torch.full_like(batch.viscosity, float(x)) for x in cfg.fixed_properties)
         return torch.stack([to_unit(nu, cfg.viscosity_range), to_unit(rho, cfg.density_range)], 1)
 
+    def viscosity(self, batch: SceneBatch) -> torch.Tensor | None:
+        """Each particle's ν as the ``sph_viscosity`` transition reads it (None: unused)."""
+        if self.config.transition != "sph_viscosity":
+            return None
+        fp = self.config.fixed_properties
+        return batch.viscosity if fp is None else torch.full_like(batch.viscosity, float(fp[0]))
+
     def advance(self, state, pos, vel, sample=True):
+        b = state.batch
         p, v, _ = self.transition(
-            pos, vel, self.physical_inputs(state.batch), state.batch, self.gravity, state
+            pos, vel, self.physical_inputs(b), b, self.gravity, state, self.viscosity(b)
         )
         return p, v
 
     def loss(self, samples, generator=None):
         batch, pos_in, vel_in, pos_out = self._window(samples)
-        extra = self.physical_inputs(batch)
+        extra, nu = self.physical_inputs(batch), self.viscosity(batch)
         p, v = pos_in[-1], vel_in[-1]
         terms = []
         for t in range(pos_out.shape[0]):
-            p, v, n = self.transition(p, v, extra, batch, self.gravity)
+            p, v, n = self.transition(p, v, extra, batch, self.gravity, viscosity=nu)
             terms.append(self.position_error(p, pos_out[t], n))
         pos_loss = torch.stack(terms).mean()
         return {"total": pos_loss, "position": pos_loss}

@@ -1,0 +1,114 @@
+"""SPlisHSPlasH's Standard viscosity, the term the datasets were simulated with, as a
+differentiable operator on particle velocities (issue 24's physics structure).
+
+SPlisHSPlasH (``Viscosity_Standard``, after Ihmsen et al. 2014) adds to particle i
+
+    a_i = d ν Σ_j (m_j / ρ_j) ((v_i - v_j) · x_ij) / (|x_ij|² + 0.01 h²) ∇W(x_ij),
+
+d = 10 in 3-D, x_ij = x_i - x_j, W its cubic spline kernel of support h = 4 r, and
+m_j / ρ_j the particle volume 0.8 (2r)³ at rest density. With ∇W(x) = -φ(|x|) x
+(φ ≥ 0) this is a_i = -Σ_j c_ij x_ij (x_ij · (v_i - v_j)), c_ij ≥ 0 symmetric: a graph
+Laplacian of the velocities, -L v. It is zero for a rigid translation or rotation and
+sums to zero over the particles, so it never moves a centre of mass. At dt = 0.02 s and
+ν up to 0.4 an explicit step is unstable (|dt L| reaches about 30), so ``implicit_step``
+takes the backward-Euler step (I + dt L) v' = v by conjugate gradients, which is
+unconditionally stable and as differentiable as its iterations.
+
+Per-particle viscosities enter each pair as the mean of the two (one fluid: ν).
+Walls add nothing (SPlisHSPlasH's boundary viscosity defaults to 0).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from liphys.ops import radius_search
+
+SUPPORT = 4.0
+"""SPlisHSPlasH's kernel support in particle radii."""
+VOLUME = 0.8
+"""SPlisHSPlasH's particle volume as a share of (2r)^3."""
+D = 10.0
+"""The Standard viscosity's factor in 3-D."""
+
+
+def grad_factor(r: torch.Tensor, h: float) -> torch.Tensor:
+    """φ(r) >= 0 with ∇W(x) = -φ(|x|) x for the cubic spline kernel of support ``h``
+    (SPlisHSPlasH's ``CubicKernel``): finite at r = 0, zero from r = h on."""
+    q = r / h
+    ell = 48.0 / (math.pi * h**3)
+    inner = ell * (2.0 - 3.0 * q) / h**2
+    outer = ell * (1.0 - q).clamp_min(0) ** 2 / (r.clamp_min(1e-12) * h)
+    return torch.where(q <= 0.5, inner, torch.where(q <= 1.0, outer, torch.zeros_like(r)))
+
+
+def pairs(positions: torch.Tensor, particle_radius: float, offset: torch.Tensor | None = None):
+    """The fluid pairs (i, j), i != j, within the kernel support (``offset`` keeps the
+    scenes of a batch apart, as ``SceneBatch.offset`` does)."""
+    q = positions.detach() if offset is None else positions.detach() + offset
+    nb = radius_search(q, q, SUPPORT * particle_radius, exclude_self=True)
+    return nb.query_index, nb.point_index
+
+
+def coefficients(positions, viscosity, particle_radius: float, ij) -> tuple:
+    """Per pair ``x_ij [M, 3]`` and ``c_ij [M]`` (see the module docstring)."""
+    i, j = ij
+    h = SUPPORT * particle_radius
+    x = positions[i] - positions[j]
+    r2 = (x * x).sum(1)
+    r = torch.sqrt(r2 + 1e-24)
+    nu = 0.5 * (viscosity[i] + viscosity[j])
+    vol = VOLUME * (2 * particle_radius) ** 3
+    c = D * nu * vol * grad_factor(r, h) / (r2 + 0.01 * h * h)
+    return x, c
+
+
+def laplacian(vel: torch.Tensor, x: torch.Tensor, c: torch.Tensor, ij) -> torch.Tensor:
+    """``L v [N, 3]``: Σ_j c_ij x_ij (x_ij · (v_i - v_j)) (the acceleration is -L v)."""
+    i, j = ij
+    s = c * ((vel[i] - vel[j]) * x).sum(1)
+    return torch.zeros_like(vel).index_add(0, i, s[:, None] * x)
+
+
+def acceleration(positions, velocities, viscosity, particle_radius: float, ij=None):
+    """SPlisHSPlasH's Standard viscosity acceleration ``[N, 3]`` (explicit form)."""
+    ij = pairs(positions, particle_radius) if ij is None else ij
+    x, c = coefficients(positions, viscosity, particle_radius, ij)
+    return -laplacian(velocities, x, c, ij)
+
+
+def implicit_step(
+    positions, velocities, viscosity, particle_radius: float, dt: float, ij=None,
+    iterations: int = 24, tol: float = 1e-6,
+) -> torch.Tensor:  # fmt: skip
+    """The velocities after a backward-Euler viscosity step of ``dt``:
+    (I + dt L) v' = v, by at most ``iterations`` conjugate-gradient steps (stopping once
+    the residual falls under ``tol`` of the right-hand side's norm). Differentiable
+    through every iteration it takes."""
+    ij = pairs(positions, particle_radius) if ij is None else ij
+    if ij[0].numel() == 0:
+        return velocities
+    x, c = coefficients(positions, viscosity, particle_radius, ij)
+
+    def op(v):
+        return v + dt * laplacian(v, x, c, ij)
+
+    b = velocities
+    v = b
+    r = b - op(v)
+    p = r
+    rs = (r * r).sum()
+    stop = (tol * tol) * float((b * b).sum().detach()) + 1e-30
+    for _ in range(iterations):
+        if float(rs.detach()) <= stop:
+            break
+        ap = op(p)
+        alpha = rs / (p * ap).sum().clamp_min(1e-30)
+        v = v + alpha * p
+        r = r - alpha * ap
+        rs_new = (r * r).sum()
+        p = r + (rs_new / rs.clamp_min(1e-30)) * p
+        rs = rs_new
+    return v

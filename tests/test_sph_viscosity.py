@@ -1,0 +1,119 @@
+"""SPlisHSPlasH's Standard viscosity term (issue 24): against a brute-force transcription
+of its formula, gradcheck, the implicit step and the transition that uses it."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from liphys.errors import ConfigError
+from liphys.models import build_simulator
+from liphys.models import sph_viscosity as sv
+from test_stage_a import _config, _free_flight, sequences  # noqa: F401 (fixture)
+
+
+def _cluster(n=40, r=0.05, seed=0, dtype=torch.float64):
+    g = torch.Generator().manual_seed(seed)
+    pos = torch.rand(n, 3, generator=g, dtype=dtype) * (6 * r)  # dense: many pairs
+    vel = torch.randn(n, 3, generator=g, dtype=dtype)
+    nu = 0.01 + 0.39 * torch.rand(n, generator=g, dtype=dtype)
+    return pos, vel, nu
+
+
+def _brute_force(pos, vel, nu, r):
+    """SPlisHSPlasH's Viscosity_Standard::step for one fluid model, written out: every
+    pair, its CubicKernel gradient (gradq = x / (|x| h)), d = 10, m_j / rho_j = 0.8 (2r)^3."""
+    pos, vel, nu = (np.asarray(t, np.float64) for t in (pos, vel, nu))
+    h = 4 * r
+    k_l = 48.0 / (math.pi * h**3)
+    vol = 0.8 * (2 * r) ** 3
+    acc = np.zeros_like(vel)
+    for i in range(len(pos)):
+        for j in range(len(pos)):
+            x = pos[i] - pos[j]
+            rl = np.linalg.norm(x)
+            if i == j or rl > h:
+                continue
+            q = rl / h
+            gradq = x / (rl * h)
+            if q <= 0.5:
+                grad_w = k_l * q * (3 * q - 2) * gradq
+            else:
+                grad_w = k_l * (-((1 - q) ** 2)) * gradq
+            visc = 0.5 * (nu[i] + nu[j])
+            acc[i] += 10 * visc * vol * np.dot(vel[i] - vel[j], x) / (rl**2 + 0.01 * h**2) * grad_w
+    return acc
+
+
+def test_the_viscosity_term_equals_splishsplash_formula():
+    pos, vel, nu = _cluster()
+    ours = sv.acceleration(pos, vel, nu, 0.05).numpy()
+    ref = _brute_force(pos, vel, nu, 0.05)
+    assert np.abs(ref).max() > 1.0  # the cluster is dense enough to test anything
+    np.testing.assert_allclose(ours, ref, rtol=1e-9, atol=1e-9)
+
+
+def test_the_viscosity_term_and_its_implicit_step_pass_gradcheck():
+    pos, vel, nu = _cluster(n=12)
+    pos.requires_grad_(True)
+    vel.requires_grad_(True)
+    nu.requires_grad_(True)
+    ij = sv.pairs(pos, 0.05)
+
+    def explicit(p, v, n):
+        return sv.acceleration(p, v, n, 0.05, ij)
+
+    def implicit(p, v, n):  # a fixed number of iterations: a smooth function
+        return sv.implicit_step(p, v, n, 0.05, 0.02, ij, iterations=6, tol=0.0)
+
+    assert torch.autograd.gradcheck(explicit, (pos, vel, nu))
+    assert torch.autograd.gradcheck(implicit, (pos, vel, nu))
+
+
+def test_the_implicit_step_solves_backward_euler_and_conserves_momentum():
+    pos, vel, nu = _cluster(n=60)
+    nu = torch.full_like(nu, 0.4)
+    ij = sv.pairs(pos, 0.05)
+    v1 = sv.implicit_step(pos, vel, nu, 0.05, 0.02, ij, iterations=200, tol=1e-12)
+    residual = v1 - 0.02 * sv.acceleration(pos, v1, nu, 0.05, ij) - vel
+    assert float(residual.abs().max()) < 1e-8
+    assert torch.allclose(v1.sum(0), vel.sum(0), atol=1e-9)  # pair forces cancel
+    assert float((v1**2).sum()) < float((vel**2).sum())  # viscosity dissipates
+    # an explicit step at this dt and viscosity is unstable: it amplifies the motion
+    explicit = vel + 0.02 * sv.acceleration(pos, vel, nu, 0.05, ij)
+    assert float((explicit**2).sum()) > float((vel**2).sum())
+    # rigid motion is untouched
+    omega = torch.tensor([0.3, -1.0, 0.5], dtype=pos.dtype)
+    rigid = torch.tensor([1.0, 2.0, 3.0], dtype=pos.dtype) + torch.linalg.cross(
+        omega.expand_as(pos), pos
+    )
+    assert float(sv.acceleration(pos, rigid, nu, 0.05, ij).abs().max()) < 1e-9
+
+
+def test_the_sph_viscosity_transition(sequences):
+    """Only a Sys-ID model may have it; with the network at zero a free body still flies
+    its parabola, and a higher viscosity slows a shearing flow more."""
+    with pytest.raises(ConfigError, match="sysid"):
+        _config("cconv", transition="sph_viscosity")
+    torch.manual_seed(0)
+    model = build_simulator(_config("sysid", transition="sph_viscosity", integrator="ballistic"))
+    for p in model.transition.parameters():
+        p.data.zero_()
+    seq = _free_flight(sequences[0])
+    (traj,) = model.rollout([seq], 2, 20, sample=False)
+    assert float((traj - seq["pos"][:22]).abs().max()) < 1e-4
+    # a block of fluid in the air, stirred: its velocity spread decays faster at high ν
+    r = 0.08
+    g = torch.arange(5, dtype=torch.float32) * 2 * r
+    block = torch.stack(torch.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3)
+    block = block + torch.tensor([0.0, 2.0, 0.0])
+    shear = torch.randn(block.shape, generator=torch.Generator().manual_seed(1))
+    spread = {}
+    for nu in (0.01, 0.4):
+        item = dict(seq, pos=block[None], vel=shear[None], viscosity=torch.full((125,), nu),
+                    density=torch.full((125,), 1000.0))  # fmt: skip
+        (traj,) = model.rollout([item], 1, 1, sample=False)
+        v = (traj[1] - traj[0]) / 0.02
+        spread[nu] = float((v - v.mean(0)).norm(dim=1).mean())
+    assert spread[0.4] < 0.85 * spread[0.01], spread
