@@ -7,10 +7,16 @@ import numpy as np
 import pytest
 import torch
 
+from liphys.data import ParticleSequences
 from liphys.errors import ConfigError
 from liphys.models import build_simulator
 from liphys.models import sph_viscosity as sv
-from test_stage_a import _config, _free_flight, sequences  # noqa: F401 (fixture)
+from test_stage_a import _config, _free_flight
+
+
+@pytest.fixture(scope="module")
+def sequences(tiny_particles):
+    return ParticleSequences(tiny_particles / "test.h5")
 
 
 def _cluster(n=40, r=0.05, seed=0, dtype=torch.float64):
