@@ -9,7 +9,7 @@ import torch
 
 from liphys.data import ParticleSequences
 from liphys.errors import ConfigError
-from liphys.models import build_simulator
+from liphys.models import SceneBatch, build_simulator
 from liphys.models import sph_viscosity as sv
 from test_stage_a import _config, _free_flight
 
@@ -98,9 +98,10 @@ def test_the_implicit_step_solves_backward_euler_and_conserves_momentum():
 
 
 def test_the_sph_viscosity_transition(sequences):
-    """Only a Sys-ID model may have it; with the network at zero a free body still flies
-    its parabola, and a higher viscosity slows a shearing flow more."""
-    with pytest.raises(ConfigError, match="sysid"):
+    """Not for a model without a viscosity input or latent; with the network at zero a
+    free body still flies its parabola, and a higher viscosity slows a stirred flow more;
+    a latent model reads ν from latent dimension 0 as a Sys-ID model from its input."""
+    with pytest.raises(ConfigError, match="neither"):
         _config("cconv", transition="sph_viscosity")
     torch.manual_seed(0)
     model = build_simulator(_config("sysid", transition="sph_viscosity", integrator="ballistic"))
@@ -123,3 +124,12 @@ def test_the_sph_viscosity_transition(sequences):
         v = (traj[1] - traj[0]) / 0.02
         spread[nu] = float((v - v.mean(0)).norm(dim=1).mean())
     assert spread[0.4] < 0.85 * spread[0.01], spread
+    prob = build_simulator(
+        _config("probabilistic", transition="sph_viscosity", integrator="ballistic")
+    )
+    z = torch.zeros(125, prob.config.latent_dim)
+    z[:, 0] = 0.3
+    nu = prob.transition.viscosity(z)
+    assert torch.allclose(nu, torch.full((125,), 0.01 + 1.3 * 0.39 / 2))
+    batch = SceneBatch.from_samples([item], model.config.radius)  # the ν 0.4 block
+    assert torch.allclose(model.transition.viscosity(model.physical_inputs(batch)), nu * 0 + 0.4)

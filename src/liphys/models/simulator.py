@@ -104,10 +104,12 @@ class SimulatorConfig:
     to the positions, so the loss of step k reaches step k-1 through them)."""
     transition: str = "cconv"
     """``cconv``: the paper's transition, gravity and then the CConv network's correction.
-    ``sph_viscosity`` (Sys-ID only): SPlisHSPlasH's Standard viscosity term with each
-    particle's ν (``models.sph_viscosity``, a backward-Euler step) acts on the velocity
-    after gravity, before the move and the network, so the model responds to ν by
-    construction and the network corrects what the term misses."""
+    ``sph_viscosity``: SPlisHSPlasH's Standard viscosity term (``models.sph_viscosity``, a
+    backward-Euler step) acts on the velocity after gravity, before the move and the
+    network, with each particle's ν read from the first extra input mapped back from
+    [-1, 1] onto ``viscosity_range`` (clamped): a Sys-ID model's true ν, a latent model's
+    ν_i = g(z_i) from latent dimension 0, so that dimension acts as viscosity by
+    construction (and a Sys-ID warm start wires it to where the Sys-ID model read ν)."""
     integrator: str = "dlf"
     """``dlf``: DeepLagrangianFluids' step, p' = p + dt (v + v')/2 with v' = v + g dt, the
     new velocity the finite difference (p'' - p)/dt; with finite-difference velocities a
@@ -128,10 +130,10 @@ class SimulatorConfig:
             raise ConfigError(
                 f"unknown transition {self.transition!r}; choose one of {TRANSITIONS}"
             )
-        if self.transition == "sph_viscosity" and self.kind != "sysid":
+        if self.transition == "sph_viscosity" and self.kind in ("cconv", "constant_velocity"):
             raise ConfigError(
-                f"the sph_viscosity transition reads each particle's viscosity, which only a "
-                f"sysid model is given; got a {self.kind!r} model"
+                f"the sph_viscosity transition reads each particle's viscosity from a Sys-ID "
+                f"input or a latent; a {self.kind!r} model has neither"
             )
         if self.integrator not in INTEGRATORS:
             raise ConfigError(
@@ -339,9 +341,13 @@ class _Transition(nn.Module):
             config.backend,
         )
 
-    def forward(self, pos, vel, extra, batch: SceneBatch, gravity, state=None, viscosity=None):
-        """``state``: a ``RolloutState`` whose Verlet lists the search may reuse;
-        ``viscosity [N]``: each particle's ν (the ``sph_viscosity`` transition)."""
+    def viscosity(self, extra: torch.Tensor) -> torch.Tensor:
+        """ν per particle as the ``sph_viscosity`` transition reads it: the first extra
+        input (a Sys-ID unit-scaled ν, or latent dimension 0) mapped onto the range."""
+        return from_unit(extra[:, 0].clamp(-1.0, 1.0), self.config.viscosity_range)
+
+    def forward(self, pos, vel, extra, batch: SceneBatch, gravity, state=None):
+        """``state``: a ``RolloutState`` whose Verlet lists the search may reuse."""
         dt = self.config.dt
         vel1 = vel + dt * gravity
         if self.config.transition == "sph_viscosity":
@@ -349,7 +355,7 @@ class _Transition(nn.Module):
 
             r = self.config.particle_radius
             ij = sv.pairs(pos, r, batch.offset)
-            vel1 = sv.implicit_step(pos, vel1, viscosity, r, dt, ij)
+            vel1 = sv.implicit_step(pos, vel1, self.viscosity(extra), r, dt, ij)
         pos1 = pos + dt * (vel + vel1) / 2
         if state is not None:
             nbh = state.search(pos1, self.config.radius)
@@ -398,27 +404,19 @@ class CConvSimulator(Simulator):
             nu, rho = (torch.full_like(batch.viscosity, float(x)) for x in cfg.fixed_properties)
         return torch.stack([to_unit(nu, cfg.viscosity_range), to_unit(rho, cfg.density_range)], 1)
 
-    def viscosity(self, batch: SceneBatch) -> torch.Tensor | None:
-        """Each particle's ν as the ``sph_viscosity`` transition reads it (None: unused)."""
-        if self.config.transition != "sph_viscosity":
-            return None
-        fp = self.config.fixed_properties
-        return batch.viscosity if fp is None else torch.full_like(batch.viscosity, float(fp[0]))
-
     def advance(self, state, pos, vel, sample=True):
-        b = state.batch
         p, v, _ = self.transition(
-            pos, vel, self.physical_inputs(b), b, self.gravity, state, self.viscosity(b)
+            pos, vel, self.physical_inputs(state.batch), state.batch, self.gravity, state
         )
         return p, v
 
     def loss(self, samples, generator=None):
         batch, pos_in, vel_in, pos_out = self._window(samples)
-        extra, nu = self.physical_inputs(batch), self.viscosity(batch)
+        extra = self.physical_inputs(batch)
         p, v = pos_in[-1], vel_in[-1]
         terms = []
         for t in range(pos_out.shape[0]):
-            p, v, n = self.transition(p, v, extra, batch, self.gravity, viscosity=nu)
+            p, v, n = self.transition(p, v, extra, batch, self.gravity)
             terms.append(self.position_error(p, pos_out[t], n))
         pos_loss = torch.stack(terms).mean()
         return {"total": pos_loss, "position": pos_loss}
