@@ -133,3 +133,53 @@ def test_the_sph_viscosity_transition(sequences):
     assert torch.allclose(nu, torch.full((125,), 0.01 + 1.3 * 0.39 / 2))
     batch = SceneBatch.from_samples([item], model.config.radius)  # the ν 0.4 block
     assert torch.allclose(model.transition.viscosity(model.physical_inputs(batch)), nu * 0 + 0.4)
+
+
+def test_free_bodies_keep_their_momentum_and_walled_ones_are_left_alone():
+    from liphys.models.momentum import conserve_free_momentum
+    from liphys.ops import radius_search
+
+    g = torch.Generator().manual_seed(3)
+    a = torch.rand(30, 3, generator=g, dtype=torch.float64) * 0.3
+    b = torch.rand(20, 3, generator=g, dtype=torch.float64) * 0.3 + 2.0  # far from a
+    pos = torch.cat([a, b])
+    corr = torch.randn(50, 3, generator=g, dtype=torch.float64, requires_grad=True)
+    pairs = radius_search(pos, pos, 0.2, exclude_self=True)
+    walls = torch.zeros(50, dtype=torch.long)
+    walls[45] = 3  # one particle of body b has a wall in reach
+    out = conserve_free_momentum(corr, pos, pairs, walls).detach()
+    ra = a - a.mean(0)
+    assert float(out[:30].sum(0).abs().max()) < 1e-12  # body a: no net push...
+    assert float(torch.linalg.cross(ra, out[:30]).sum(0).abs().max()) < 1e-8  # ...nor spin
+    assert torch.equal(out[30:], corr[30:].detach())  # body b touches a wall: unchanged
+    # the non-rigid part of the correction is kept: projecting twice changes nothing
+    again = conserve_free_momentum(out, pos, pairs, walls)
+    assert torch.allclose(again, out, atol=1e-12)
+    assert torch.autograd.gradcheck(
+        lambda c: conserve_free_momentum(c, pos, pairs, walls), (corr.detach().requires_grad_(),)
+    )
+
+
+def test_with_conserved_momentum_a_free_body_flies_its_parabola_whatever_the_network(sequences):
+    """An untrained network's correction moves a free body's centre of mass off its
+    parabola; with the projection (and the ballistic step) it cannot."""
+    seq = _free_flight(sequences[0])
+    r = 0.08
+    g = torch.arange(3, dtype=torch.float32) * 2 * r
+    block = torch.stack(torch.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3)
+    t = torch.arange(30, dtype=torch.float32)[:, None, None] * 0.02
+    v0 = torch.tensor([0.5, 1.0, -0.3])
+    grav = torch.tensor([0.0, -9.81, 0.0])
+    pos = block + torch.tensor([0.0, 2.0, 0.0]) + v0 * t + 0.5 * grav * t**2
+    item = dict(seq, pos=pos, vel=(v0 + grav * t).expand(30, 27, 3),
+                viscosity=torch.full((27,), 0.1), density=torch.full((27,), 1000.0))  # fmt: skip
+    com = {}
+    for conserve in (False, True):
+        torch.manual_seed(0)
+        cfg = _config("sysid", integrator="ballistic", conserve_momentum=conserve)
+        model = build_simulator(cfg)
+        with torch.no_grad():
+            model.transition.net.denses[-1].bias.fill_(20.0)  # a network that pushes
+        (traj,) = model.rollout([item], 2, 10, sample=False)
+        com[conserve] = float((traj.mean(1) - pos[:12].mean(1)).norm(dim=1).max())
+    assert com[False] > 0.05 and com[True] < 1e-4, com

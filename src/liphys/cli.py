@@ -187,6 +187,19 @@ def _models(args) -> int:
                 f"    Table 2 ({t.get('scenes', '?')} test scenes): d_t+1 {t['d1']:.2f} mm, "
                 f"d_t+2 {t['d2']:.2f} mm, d-bar {t['dbar']:.1f} mm, escaped {t['escaped']:.1f} %"
             )
+        rs = i.get("response")
+        if rs:
+            line = (
+                f"    response set ({rs.get('starts', '?')} starts): one-to-one error at the true "
+                f"nu {rs['error_mm']:.0f} mm = {rs['error_over_neighbour']:.2f}x the truth's "
+                f"neighbouring-nu spread; response ratio {rs['response_ratio']:.2f}"
+            )
+            if rs.get("within_1.3x") is not None:
+                line += (
+                    f"; nu identified from particles within 1.3x for "
+                    f"{100 * rs['within_1.3x']:.0f} %, Spearman >= {rs['spearman_min']:.2f}"
+                )
+            print(line)
         pr = i.get("probe")
         if pr:
             control = (
@@ -255,6 +268,7 @@ def _train(args) -> int:
             position_grad=args.position_grad,
             integrator=args.integrator,
             transition=args.transition,
+            conserve_momentum=args.conserve_momentum,
             latent_std=args.latent_std,
             latent_lr=args.latent_lr,
             max_start=args.max_start,
@@ -873,6 +887,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="cconv (the paper's: gravity, then the network) or sph_viscosity (--model sysid: "
         "SPlisHSPlasH's Standard viscosity with each particle's nu, implicit, before the "
         "network) (default: preset)",
+    )
+    ts.add_argument(
+        "--conserve-momentum",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="remove the linear and angular momentum change of fluid bodies that no wall "
+        "reaches from the network's correction (default: preset, off)",
     )
     ts.add_argument(
         "--integrator",

@@ -152,6 +152,9 @@ class SimulatorPreset:
     transition: str = "cconv"
     """``cconv`` (the paper's) or ``sph_viscosity`` (Sys-ID: SPlisHSPlasH's Standard
     viscosity term with each particle's ν before the network; ``SimulatorConfig``)."""
+    conserve_momentum: bool = False
+    """Project the correction so that a fluid body no wall reaches keeps its linear and
+    angular momentum (``SimulatorConfig.conserve_momentum``)."""
     integrator: str = "dlf"
     """The transition's step before the correction (``SimulatorConfig.integrator``):
     ``dlf`` (DeepLagrangianFluids', a free body falls half of g dt^2 a step short) or

@@ -110,6 +110,10 @@ class SimulatorConfig:
     [-1, 1] onto ``viscosity_range`` (clamped): a Sys-ID model's true ν, a latent model's
     ν_i = g(z_i) from latent dimension 0, so that dimension acts as viscosity by
     construction (and a Sys-ID warm start wires it to where the Sys-ID model read ν)."""
+    conserve_momentum: bool = False
+    """Remove from the network's correction the linear and angular momentum change of
+    every fluid body that no wall reaches (``models.momentum``): internal forces cannot
+    move a free body's centre of mass off its parabola or spin it."""
     integrator: str = "dlf"
     """``dlf``: DeepLagrangianFluids' step, p' = p + dt (v + v')/2 with v' = v + g dt, the
     new velocity the finite difference (p'' - p)/dt; with finite-difference velocities a
@@ -366,6 +370,10 @@ class _Transition(nn.Module):
             feats.append(extra)
         at = pos1 if self.config.position_grad else pos1.detach()
         corr = self.net(torch.cat(feats, 1), at, batch, nbh) * self.config.correction_scale
+        if self.config.conserve_momentum:
+            from liphys.models.momentum import conserve_free_momentum
+
+            corr = conserve_free_momentum(corr, pos1, nbh.fluid, nbh.boundary.counts())
         pos2 = pos1 + corr
         vel2 = (pos2 - pos) / dt
         if self.config.integrator == "ballistic":

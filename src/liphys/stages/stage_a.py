@@ -154,6 +154,7 @@ def make_config(
         position_grad=sizes.position_grad,
         integrator=sizes.integrator,
         transition=sizes.transition,
+        conserve_momentum=sizes.conserve_momentum,
         **({} if beta is None else {"beta": beta}),
         **({} if kl_floor is None else {"kl_floor": kl_floor}),
         **({} if burn_in is None else {"burn_in": burn_in}),
