@@ -61,8 +61,12 @@ def conserve_free_momentum(
     eye = torch.eye(3, dtype=dt, device=corr.device)
     rr = (r * r).sum(1)[:, None, None] * eye - r[:, :, None] * r[:, None, :]
     inertia = torch.zeros(k, 3, 3, dtype=dt, device=corr.device).index_add_(0, label, rr)
-    scale = inertia.diagonal(dim1=1, dim2=2).sum(1).clamp_min(1e-12)
-    inertia = inertia + (1e-9 * scale)[:, None, None] * eye  # one or two particles: singular
-    omega = torch.linalg.solve(inertia, ang.unsqueeze(-1)).squeeze(-1)
+    # ω = I⁺ L: the pseudo-inverse, so a component of one particle or of particles on a
+    # line (whose inertia is singular) gets no rotation about the axis it cannot turn on.
+    # The inertia depends on the positions only, which carry no gradient here.
+    w, vec = torch.linalg.eigh(inertia)
+    keep = w > 1e-6 * w[:, -1:].clamp_min(1e-30)
+    inv = torch.where(keep, 1.0 / w.clamp_min(1e-30), torch.zeros_like(w))
+    omega = (vec @ (inv[:, :, None] * (vec.transpose(1, 2) @ ang[:, :, None]))).squeeze(-1)
     rigid = mean[label] + torch.linalg.cross(omega[label], r)
     return torch.where(free[:, None], corr - rigid, corr)
