@@ -64,7 +64,7 @@ def test_free_flight_figures_and_first_contact():
         "box": torch.tensor([[-1.0, 1.85, -1.0], [1.0, 4.0, 1.0]]),
         "particle_radius": torch.tensor(0.02),
     }
-    assert first_contact(seq) == 5  # within 2.5 r = 5 cm of the floor at y 1.85
+    assert first_contact(seq) == 4  # within 4 r = 8 cm of the floor at y 1.85
     shifted = pos + torch.tensor([0.0, 0.0, 0.003])
     com, shape = free_fall_errors(shifted, pos, 4)
     assert abs(com - 0.003) < 1e-7 and shape < 1e-7
@@ -88,6 +88,7 @@ def test_evaluate_response_reports_and_draws(response_set, tmp_path):
     assert cconv["response_ratio"]["max"] < 0.05
     assert sysid["response_ratio"]["max"] > 2 * cconv["response_ratio"]["max"]
     assert "identification" in report["models"][str(tmp_path / "sysid.pt")]
+    assert "within 1.3x" in (out / "response.md").read_text()
     assert (out / "response.png").read_bytes()[:4] == b"\x89PNG"
     assert "response ratio" in (out / "response.md").read_text()
 

@@ -16,7 +16,8 @@ predicted frames, in mm:
   highest, over the truth's ``spread_extreme`` (1: it responds as the solver does);
 * ``floor``: the truth at ``RESPONSE_SHIFTED_VISCOSITY`` against its rerun from the
   moved start, what no simulator can beat;
-* ``free_fall``: before a body first comes within 2.5 particle radii of a wall, the
+* ``free_fall``: before a body first comes within 4 particle radii of a wall (the
+  solver's kernel support, where the walls begin to act on it), the
   centre-of-mass error and the shape error (particles about their centre of mass) at
   the last free frame (frame 17 or earlier), where the truth is ballistic.
 
@@ -49,8 +50,9 @@ from liphys.stages.identify import (
 
 FREE_FALL_FRAME = 17
 """The frame at which the free-flight errors are read (the issue's), when still free."""
-CONTACT_GAP = 2.5
-"""A body touches the container once a particle comes this many radii near a wall."""
+CONTACT_GAP = 4.0
+"""A body touches the container once a particle comes this many radii near a wall: the
+solver's kernel support, from which on its boundary takes part in the density."""
 
 
 def load_response_set(data: Path) -> dict[str, list[dict]]:
