@@ -179,3 +179,16 @@ def test_learn_from_particles_refuses_bad_input(response_set, tmp_path, capsys):
         assert main([*base, *extra]) == 2
         assert message in capsys.readouterr().err
     assert not (tmp_path / "f" / "fluid.json").exists()
+
+
+def test_models_print_the_response_figures(capsys):
+    assert main(["models"]) == 0
+    out = capsys.readouterr().out
+    block = out[out.index("small-sysid-visc:") :]
+    assert "response set (12 starts): one-to-one error at the true nu" in block
+    assert "identified from particles within 1.3x" in block
+    model, _ = load_simulator("small-sysid-visc")
+    cfg = model.config
+    assert (cfg.integrator, cfg.transition, cfg.conserve_momentum) == (
+        "ballistic", "sph_viscosity", True,
+    )  # fmt: skip
