@@ -676,6 +676,13 @@ def test_init_from_a_model_of_the_same_kind_copies_every_weight(tmp_path, tiny_p
     other = dataclasses.replace(other, model=wider)
     with pytest.raises(ConfigError, match="weights do not fit"):
         StageATrainer(tmp_path / "c", other)
+    # a network that learned DLF's step is refused by a ballistic run, with the fix named
+    ballistic = make_config(
+        tiny_particles, "probabilistic", "tiny", iterations=1, init=str(tmp_path / "a"),
+        integrator="ballistic",
+    )  # fmt: skip
+    with pytest.raises(ConfigError, match="give --integrator dlf"):
+        StageATrainer(tmp_path / "d", ballistic)
 
 
 def test_a_run_resumes_without_its_warm_start_source(tmp_path, tiny_particles):

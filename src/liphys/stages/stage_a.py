@@ -475,10 +475,22 @@ def _same_steps(cfg: SimulatorConfig, src: SimulatorConfig) -> bool:
     )
 
 
+def _same_integrator(cfg: SimulatorConfig, src: SimulatorConfig, name: str) -> None:
+    """Refuse a warm start whose network learned another step (``integrator``): it adds
+    what its own step left out, which is wrong under the other one."""
+    if cfg.integrator != src.integrator:
+        raise ConfigError(
+            f"--init {name} was trained with --integrator {src.integrator}, this run has "
+            f"--integrator {cfg.integrator}; give --integrator {src.integrator} (its network "
+            "learned to correct that step)"
+        )
+
+
 def fine_tune_from(model: Simulator, source: Simulator, name: str = "the source") -> None:
     """Start ``model`` as a trained model of the same kind and architecture, every weight
     copied (its transition, encoder and both chains): a fine-tune on other data."""
     cfg, src = model.config, source.config
+    _same_integrator(cfg, src, name)
     mine, theirs = model.state_dict(), source.state_dict()
     shapes = {k: tuple(v.shape) for k, v in mine.items()}
     if not _same_steps(cfg, src) or shapes != {k: tuple(v.shape) for k, v in theirs.items()}:
@@ -525,6 +537,7 @@ def warm_start_from_sysid(model: Simulator, source: Simulator, name: str = "the 
             f"--init {name}: a {cfg.kind} model has no inputs for the Sys-ID model's viscosity "
             "and density; warm-start a probabilistic, global_latent or sysid model"
         )
+    _same_integrator(cfg, src, name)
     same = (
         tuple(cfg.channels) == tuple(src.channels)
         and cfg.kernel_size == src.kernel_size
