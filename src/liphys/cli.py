@@ -355,12 +355,7 @@ def _sweep(args) -> int:
 
 def _evaluate_response(args) -> int:
     from liphys.data.files import write_bytes_atomic, write_json_atomic
-    from liphys.eval.response import (
-        evaluate_response,
-        identification_report,
-        response_markdown,
-        summarise,
-    )
+    from liphys.eval.response import evaluate_response, response_markdown
     from liphys.stages import load_simulator
     from liphys.viz import response_figure
 
@@ -368,14 +363,9 @@ def _evaluate_response(args) -> int:
     for name in args.models:
         model, _ = load_simulator(name, args.device)
         models.append((str(name), model.eval()))
-    report = evaluate_response(models, args.data, args.given, progress=not args.quiet)
-    if not args.no_identify:
-        for name, model in models:
-            if model.config.kind == "sysid":
-                report["models"][name]["identification"] = identification_report(
-                    model, args.data, progress=not args.quiet
-                )
-    report["summary"] = summarise(report)
+    report = evaluate_response(
+        models, args.data, args.given, identify=not args.no_identify, progress=not args.quiet
+    )
     md = response_markdown(report)
     if args.out is not None:
         args.out.mkdir(parents=True, exist_ok=True)

@@ -30,6 +30,7 @@ from liphys.data.files import split_path, write_bytes_atomic
 from liphys.errors import ConfigError, DatasetError
 from liphys.eval.metrics import mean_nearest_distance, one_to_one_distance
 from liphys.models import Simulator
+from liphys.models.simulator import batched_rollout
 from liphys.progress import tqdm
 
 METHOD_NAMES = {
@@ -39,7 +40,6 @@ METHOD_NAMES = {
     "global_latent": "Global latent",
     "probabilistic": "Ours (probabilistic)",
 }
-MAX_BATCH_PARTICLES = 120_000
 
 
 @dataclass
@@ -115,25 +115,6 @@ def _scene_item(seq: dict, start: int, length: int) -> dict:
     }
 
 
-def _batched_rollout(model, items, n_given, n_steps, sample, generator, clamp=False):
-    """``model.rollout`` over ``items`` in chunks of at most MAX_BATCH_PARTICLES."""
-    out, chunk, size = [], [], 0
-
-    def run(chunk):
-        return model.rollout(chunk, n_given, n_steps, sample, generator=generator, clamp=clamp)
-
-    for it in items:
-        n = int(it["pos"].shape[1])
-        if chunk and size + n > MAX_BATCH_PARTICLES:
-            out += run(chunk)
-            chunk, size = [], 0
-        chunk.append(it)
-        size += n
-    if chunk:
-        out += run(chunk)
-    return out
-
-
 def check_compatible(model: Simulator, seq: dict, source: str) -> None:
     r, mr = float(seq["particle_radius"]), model.config.particle_radius
     if not model.config.fits_radius(r):
@@ -162,7 +143,7 @@ def _evaluate_scene(model, seq, si, s: EvalSettings, n_samples, sample, clamp, s
     gen = torch.Generator(model.device).manual_seed(s.seed * 100_003 + si)
     starts = list(range(0, T - 3, s.short_stride))
     wins = [_scene_item(seq, a, 4) for a in starts for _ in range(n_samples)]
-    preds = _batched_rollout(model, wins, 2, 2, sample, gen)
+    preds = batched_rollout(model, wins, 2, 2, sample, gen)
     e1 = np.zeros((n_samples, len(starts)))
     e2 = np.zeros_like(e1)
     for w, pred in enumerate(preds):
@@ -171,7 +152,7 @@ def _evaluate_scene(model, seq, si, s: EvalSettings, n_samples, sample, clamp, s
         e1[i, k] = one_to_one_distance(pred[2], seq["pos"][a + 2])
         e2[i, k] = one_to_one_distance(pred[3], seq["pos"][a + 3])
     t0 = time.perf_counter()
-    longs = _batched_rollout(model, [seq] * n_samples, s.n_given, steps, sample, gen, clamp)
+    longs = batched_rollout(model, [seq] * n_samples, s.n_given, steps, sample, gen, clamp)
     seconds = time.perf_counter() - t0
     true = seq["pos"][s.n_given : s.n_given + steps]
     dbs = np.array([mean_nearest_distance(p[s.n_given :], true) for p in longs])

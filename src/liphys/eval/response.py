@@ -41,12 +41,8 @@ from liphys.generate.recipes import (
     RESPONSE_VISCOSITIES,
     response_split,
 )
-from liphys.stages.identify import (
-    identify_viscosity,
-    latent_mean_rollouts,
-    per_frame_one_to_one,
-    rollout_item,
-)
+from liphys.models.simulator import batched_rollout
+from liphys.stages.identify import identify_viscosity, per_frame_one_to_one, rollout_item
 
 FREE_FALL_FRAME = 17
 """The frame at which the free-flight errors are read (the issue's), when still free."""
@@ -112,8 +108,11 @@ def free_fall_errors(pred: torch.Tensor, true: torch.Tensor, frame: int) -> tupl
     return com, shape
 
 
-def evaluate_response(models, data: Path, n_given: int = 2, progress: bool = True) -> dict:
-    """The yardstick for ``models`` (``(name, Simulator)`` pairs) on a response set."""
+def evaluate_response(
+    models, data: Path, n_given: int = 2, identify: bool = False, progress: bool = True
+) -> dict:
+    """The yardstick for ``models`` (``(name, Simulator)`` pairs) on a response set;
+    ``identify`` adds each Sys-ID model's ``identification_report``."""
     sets = load_response_set(data)
     splits = [response_split(nu) for nu in RESPONSE_VISCOSITIES]
     starts = [s["scene"] for s in sets[splits[0]]]
@@ -163,7 +162,7 @@ def evaluate_response(models, data: Path, n_given: int = 2, progress: bool = Tru
             for s in sets[splits[0]]:
                 _check(model, s, n_given)
             items = [rollout_item(s) for sp in splits for s in sets[sp]]
-            preds = latent_mean_rollouts(model, items, n_given, bar)
+            preds = batched_rollout(model, items, n_given, frames - n_given, False, progress=bar)
             n = len(starts)
             pred = {sp: preds[j * n : (j + 1) * n] for j, sp in enumerate(splits)}
             err = [[d(pred[sp][i], truth[sp][i]) for sp in splits] for i in range(len(starts))]
@@ -189,6 +188,12 @@ def evaluate_response(models, data: Path, n_given: int = 2, progress: bool = Tru
             }
     finally:
         bar.close()
+    if identify:
+        for name, model in models:
+            if model.config.kind == "sysid":
+                report["models"][name]["identification"] = identification_report(
+                    model, sets, progress=progress
+                )
     report["summary"] = summarise(report)
     return report
 
@@ -300,12 +305,11 @@ def _spearman(a, b) -> float:
     return float(np.corrcoef(ra, rb)[0, 1])
 
 
-def identification_report(model, data: Path, n_given: int = 1, progress: bool = True) -> dict:
-    """``identify_viscosity`` on every (start, ν) of a response set, from each scene's
-    first frame as ``liphys learn PARTICLES --method sysid`` fits it: the fitted values,
-    the share within a factor 1.3 of the truth and the Spearman rank correlation per
-    start."""
-    sets = load_response_set(data)
+def identification_report(model, sets: dict, n_given: int = 1, progress: bool = True) -> dict:
+    """``identify_viscosity`` on every (start, ν) of a response set (``load_response_set``),
+    from each scene's first frame as ``liphys learn PARTICLES --method sysid`` fits it: the
+    fitted values, the share within a factor 1.3 of the truth and the Spearman rank
+    correlation per start."""
     splits = [response_split(nu) for nu in RESPONSE_VISCOSITIES]
     seqs = [s for sp in splits for s in sets[sp]]
     n = len(sets[splits[0]])

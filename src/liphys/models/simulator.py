@@ -196,6 +196,34 @@ class RolloutState:
         return Neighbourhoods.search(positions, self.batch, radius)
 
 
+MAX_BATCH_PARTICLES = 120_000
+"""Fluid particles of the scenes ``batched_rollout`` runs in one batch."""
+
+
+def batched_rollout(
+    model, items, n_given, n_steps, sample=True, generator=None, clamp=False, progress=None
+) -> list[torch.Tensor]:
+    """``model.rollout`` over ``items`` in batches of at most ``MAX_BATCH_PARTICLES``
+    fluid particles (``progress``: a bar advanced by one per scene)."""
+    out, chunk, size = [], [], 0
+
+    def run(chunk):
+        return model.rollout(chunk, n_given, n_steps, sample, generator=generator, clamp=clamp)
+
+    for it in items:
+        n = int(it["pos"].shape[1])
+        if chunk and size + n > MAX_BATCH_PARTICLES:
+            out += run(chunk)
+            chunk, size = [], 0
+        chunk.append(it)
+        size += n
+        if progress is not None:
+            progress.update(1)
+    if chunk:
+        out += run(chunk)
+    return out
+
+
 def _stack_frames(samples: list[dict], key: str, device) -> torch.Tensor:
     """``[T, N_total, 3]`` from each sample's ``[T, N_b, 3]``."""
     return torch.cat([s[key] for s in samples], 1).float().to(device)

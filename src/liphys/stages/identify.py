@@ -10,29 +10,12 @@ import numpy as np
 import torch
 
 from liphys.errors import ConfigError
+from liphys.models.simulator import batched_rollout
 
 
 def per_frame_one_to_one(a: torch.Tensor, b: torch.Tensor) -> np.ndarray:
     """Mean distance between corresponding particles of ``a, b [T, N, 3]``, per frame, m."""
     return torch.linalg.vector_norm(a.double() - b.double(), dim=-1).mean(-1).numpy()
-
-
-def latent_mean_rollouts(model, items, n_given, progress=None, max_particles=150_000):
-    """Latent-mean rollouts of ``items`` over all their frames, in batches."""
-    out, chunk, count = [], [], 0
-    steps = int(items[0]["pos"].shape[0]) - n_given
-    for it in items:
-        n = int(it["pos"].shape[1])
-        if chunk and count + n > max_particles:
-            out += model.rollout(chunk, n_given, steps, sample=False)
-            chunk, count = [], 0
-        chunk.append(it)
-        count += n
-        if progress is not None:
-            progress.update(1)
-    if chunk:
-        out += model.rollout(chunk, n_given, steps, sample=False)
-    return out
 
 
 def rollout_item(seq: dict) -> dict:
@@ -79,7 +62,8 @@ def identify_viscosity(
                 it["viscosity"] = torch.full_like(s["viscosity"], math.exp(float(c)))
                 it["density"] = torch.full_like(s["density"], float(density))
                 items.append(it)
-        preds = latent_mean_rollouts(model, items, n_given, progress)
+        steps = int(items[0]["pos"].shape[0]) - n_given
+        preds = batched_rollout(model, items, n_given, steps, sample=False, progress=progress)
         best = []
         k = 0
         for s, cs in zip(seqs, cands, strict=True):
