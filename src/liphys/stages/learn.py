@@ -495,10 +495,7 @@ def learn_particles(
     c_cfg = replace(lp.stage_c, seed=seed)
     sim, sim_meta = load_simulator(simulator)
     check_simulator(sim, None, _CHECK[method])
-    obs = ParticleObservation(particles, scene)
-    want = frames if frames is not None else lp.frames and min(lp.frames, obs.n_frames)
-    if want and want != obs.n_frames:
-        obs = ParticleObservation(particles, obs.scene, want)
+    obs = ParticleObservation(particles, scene, frames, at_most=lp.frames)
     obs.check(sim)
     request = {
         "particles": str(Path(particles).resolve()),
@@ -557,19 +554,7 @@ def _identify(sim, obs) -> tuple:
 
     from liphys.stages.identify import identify_viscosity
 
-    n = obs.positions.shape[1]
-    seq = {
-        "pos": obs.positions,
-        "vel": obs.velocities,
-        "box": obs.boundary[0],
-        "box_normals": obs.boundary[1],
-        "viscosity": torch.zeros(n),
-        "density": torch.zeros(n),
-        "particle_radius": obs.radius,
-        "body_index": torch.zeros(n, dtype=torch.long),
-        "scene": obs.scene,
-    }
-    (nu,) = identify_viscosity(sim, [seq], n_given=1)
+    (nu,) = identify_viscosity(sim, [obs.sequence()], n_given=1)
     rho = math.sqrt(sim.config.density_range[0] * sim.config.density_range[1])
     learned = type(sim)(replace(sim.config, fixed_properties=(nu, rho)))
     learned.load_state_dict(sim.state_dict())

@@ -233,7 +233,11 @@ class ParticleObservation:
     rollout, its container's walls are the record's, and every later frame is observed
     particle by particle. Its viscosity and density are never read."""
 
-    def __init__(self, path, scene: str | None = None, frames: int | None = None):
+    def __init__(
+        self, path, scene: str | None = None, frames: int | None = None, at_most: int | None = None
+    ):
+        """``frames``: observe exactly that many (refused past the file's); without it,
+        all of them, or ``at_most`` (a preset's) when the file has more."""
         from liphys.data.h5 import ParticleFile
 
         self.path = Path(path)
@@ -255,6 +259,8 @@ class ParticleObservation:
                 raise ConfigError(f"{self.path}: no scene {scene!r}; it has {shown}")
             rec = pf.read(scene)
         self.scene = scene
+        if frames is None and at_most:
+            frames = min(int(at_most), rec.n_frames)
         n = _frame_count(rec.n_frames, frames, f"{self.path} scene {scene}",
                          f"pass --frames {rec.n_frames} or less")  # fmt: skip
         self.n_frames = n
@@ -262,7 +268,6 @@ class ParticleObservation:
         self.velocities = torch.from_numpy(np.asarray(rec.velocities[:n], np.float32))
         self.radius = float(rec.attrs["particle_radius"])
         self.dt = float(rec.attrs["dt"])
-        self.container = rec.attrs.get("container", "")
         self.boundary = (
             torch.from_numpy(np.asarray(rec.boundary_positions, np.float32)),
             torch.from_numpy(np.asarray(rec.boundary_normals, np.float32)),
@@ -282,15 +287,24 @@ class ParticleObservation:
                 f"simulator {cfg.dt:g} s; they must agree"
             )
 
-    def batch(self, sim: Simulator, device="cpu") -> SceneBatch:
+    def sequence(self) -> dict:
+        """The observed frames as a ``ParticleSequences`` item (what ``Simulator.rollout``
+        reads), with zero viscosity and density: they are what is to be learned."""
         n = self.positions.shape[1]
-        item = {
+        return {
+            "pos": self.positions,
+            "vel": self.velocities,
             "box": self.boundary[0],
             "box_normals": self.boundary[1],
             "viscosity": torch.zeros(n),
             "density": torch.zeros(n),
+            "particle_radius": self.radius,
+            "body_index": torch.zeros(n, dtype=torch.long),
+            "scene": self.scene,
         }
-        return SceneBatch.from_samples([item], sim.config.radius, device)
+
+    def batch(self, sim: Simulator, device="cpu") -> SceneBatch:
+        return SceneBatch.from_samples([self.sequence()], sim.config.radius, device)
 
 
 class ParticleError:
