@@ -192,3 +192,31 @@ def test_models_print_the_response_figures(capsys):
     assert (cfg.integrator, cfg.transition, cfg.conserve_momentum) == (
         "ballistic", "sph_viscosity", True,
     )  # fmt: skip
+
+
+def test_a_latent_that_reads_viscosity_is_pinned_and_learned(response_set, tmp_path):
+    """A latent model whose transition reads ν from latent dimension 0: its response is
+    the latent pinned at each end (an untrained network still moves with the viscosity
+    term), the pinned-to-the-truth rollouts are a row of their own, and --learn learns a
+    fluid per viscosity, reads ν back from its latents and fills the transfer table."""
+    torch.manual_seed(0)
+    cfg = _config("probabilistic", 0.08, integrator="ballistic", transition="sph_viscosity")
+    write_adapted(tmp_path / "prob.pt", build_simulator(cfg), "untrained", {})
+    out = tmp_path / "report"
+    argv = ["evaluate", "response", str(tmp_path / "prob.pt"), "--data", str(response_set)]
+    argv += ["--out", str(out), "--learn", "1", "--learn-frames", "6", "--preset", "tiny"]
+    assert main([*argv, "--quiet"]) == 0
+    report = json.loads((out / "response.json").read_text(), parse_constant=_no_nan)
+    name = str(tmp_path / "prob.pt")
+    s = report["summary"]["models"]
+    assert s[name]["response_ratio"]["min"] > 0.05  # the viscosity term acts
+    assert f"{name} (latent ν pinned to the truth)" in s
+    learned = report["models"][name]["learned"]
+    (row,) = learned["starts"]
+    assert row["start"] == "start_00" and row["transfer_to"] == "start_01"
+    assert len(row["viscosity_read"]) == 6 and all(0.01 <= x <= 0.4 for x in row["viscosity_read"])
+    assert np.asarray(row["transfer_mm"]).shape == (6, 6)
+    assert "Transfer table" in (out / "response.md").read_text()
+    assert len(list((out / "learned").glob("*/start_00_nu*/fluid.json"))) == 6
+    with pytest.raises(ConfigError, match="sph_viscosity"):
+        build_simulator(_config("probabilistic", 0.08)).pinned_viscosity(0.1).__enter__()

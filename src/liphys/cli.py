@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import errno
+import re
 import signal
 import sys
 import threading
@@ -269,6 +270,7 @@ def _train(args) -> int:
             integrator=args.integrator,
             transition=args.transition,
             conserve_momentum=args.conserve_momentum,
+            velocity_input=args.velocity_input,
             latent_std=args.latent_std,
             latent_lr=args.latent_lr,
             max_start=args.max_start,
@@ -355,7 +357,12 @@ def _sweep(args) -> int:
 
 def _evaluate_response(args) -> int:
     from liphys.data.files import write_bytes_atomic, write_json_atomic
-    from liphys.eval.response import evaluate_response, response_markdown
+    from liphys.eval.response import (
+        evaluate_response,
+        learned_markdown,
+        learned_report,
+        response_markdown,
+    )
     from liphys.stages import load_simulator
     from liphys.viz import response_figure
 
@@ -363,10 +370,22 @@ def _evaluate_response(args) -> int:
     for name in args.models:
         model, _ = load_simulator(name, args.device)
         models.append((str(name), model.eval()))
+    if args.learn and args.out is None:
+        raise ConfigError("--learn keeps the fluids it learns under --out; give --out")
     report = evaluate_response(
         models, args.data, args.given, identify=not args.no_identify, progress=not args.quiet
     )
     md = response_markdown(report)
+    for name, model in models if args.learn else ():
+        if not model.probabilistic:
+            continue
+        folder = args.out / "learned" / re.sub(r"[^A-Za-z0-9_.-]+", "_", name).strip("_")
+        rep = learned_report(
+            name, args.data, folder, args.learn, args.learn_frames, args.given,
+            preset=args.preset, progress=not args.quiet,
+        )  # fmt: skip
+        report["models"][name]["learned"] = rep
+        md += "\n" + learned_markdown(rep)
     if args.out is not None:
         args.out.mkdir(parents=True, exist_ok=True)
         write_json_atomic(args.out / "response.json", report)
@@ -894,6 +913,14 @@ def build_parser() -> argparse.ArgumentParser:
         "(p_t - p_t-1)/dt + g dt/2 everywhere) (default: preset)",
     )
     ts.add_argument(
+        "--velocity-input",
+        choices=("absolute", "relative"),
+        default=None,
+        help="what the network reads of the velocities: absolute (DeepLagrangianFluids') or "
+        "relative (to its neighbourhood's mean, plus that mean where walls are near, so a "
+        "flying body is corrected alike at any speed) (default: preset)",
+    )
+    ts.add_argument(
         "--latent-std",
         type=float,
         default=None,
@@ -1060,6 +1087,26 @@ def build_parser() -> argparse.ArgumentParser:
         "--no-identify",
         action="store_true",
         help="skip fitting a Sys-ID model's viscosity to each scene's perfect particles",
+    )
+    eR.add_argument(
+        "--learn",
+        type=int,
+        default=0,
+        metavar="N",
+        help="for each latent model: learn a fluid from the particles of each of the first N "
+        "starts at every viscosity (liphys learn PARTICLES, kept under OUT/learned), read "
+        "the viscosity from its latents and transfer it to the next start (default 0: none)",
+    )
+    eR.add_argument(
+        "--learn-frames",
+        type=int,
+        default=25,
+        help="frames a learned fluid observes (default 25)",
+    )
+    eR.add_argument(
+        "--preset",
+        default="small",
+        help="the learn preset of --learn: tiny | small | paper (default small)",
     )
     eR.add_argument("--device", default="cpu")
     eR.add_argument("--quiet", action="store_true")

@@ -159,6 +159,10 @@ class SimulatorPreset:
     """The transition's step before the correction (``SimulatorConfig.integrator``):
     ``dlf`` (DeepLagrangianFluids', a free body falls half of g dt^2 a step short) or
     ``ballistic`` (exact in free fall, velocities defined the same way everywhere)."""
+    velocity_input: str = "absolute"
+    """What the transition network reads of the velocities (``SimulatorConfig.velocity_input``):
+    ``absolute`` (DeepLagrangianFluids') or ``relative`` (to the neighbourhood's mean,
+    with that mean itself only where walls are near)."""
     window: tuple[int, int] = (2, 2)
     """Given and predicted frames per training window (the paper: 2 and 2)."""
     latent_std: float = 0.0

@@ -155,37 +155,56 @@ def evaluate_response(
         },
         "models": {},
     }
-    total = len(models) * len(splits) * len(starts)
+    n = len(starts)
+    pinned = [m for _, m in models if getattr(m, "reads_viscosity", False)]
+    total = (len(models) + len(pinned)) * len(splits) * n
     bar = tqdm(total=total, desc="response", unit="scene", disable=not progress)
+
+    def entry(pred):
+        err = [[d(pred[sp][i], truth[sp][i]) for sp in splits] for i in range(n)]
+        curves = np.mean(
+            [per_frame_one_to_one(pred[sp][i], truth[sp][i]) for sp in splits
+             for i in range(n)], axis=0,
+        )  # fmt: skip
+        ff = []
+        for i in range(n):
+            f = min(FREE_FALL_FRAME, contact[i] - 1)
+            if f <= n_given:
+                ff.append(None)
+                continue
+            rows = [free_fall_errors(pred[sp][i], truth[sp][i], f) for sp in splits]
+            ff.append({"frame": f, "com_mm": 1000 * max(r[0] for r in rows),
+                       "shape_mm": 1000 * max(r[1] for r in rows)})  # fmt: skip
+        return {
+            "error_mm": [[1000 * x for x in row] for row in err],
+            "error_curve_mm": [1000 * float(x) for x in curves],
+            "response_mm": [1000 * d(pred[splits[0]][i], pred[splits[-1]][i]) for i in range(n)],
+            "free_fall": ff,
+        }
+
     try:
         for name, model in models:
             for s in sets[splits[0]]:
                 _check(model, s, n_given)
             items = [rollout_item(s) for sp in splits for s in sets[sp]]
             preds = batched_rollout(model, items, n_given, frames - n_given, False, progress=bar)
-            n = len(starts)
             pred = {sp: preds[j * n : (j + 1) * n] for j, sp in enumerate(splits)}
-            err = [[d(pred[sp][i], truth[sp][i]) for sp in splits] for i in range(len(starts))]
-            curves = np.mean(
-                [per_frame_one_to_one(pred[sp][i], truth[sp][i]) for sp in splits
-                 for i in range(len(starts))], axis=0,
-            )  # fmt: skip
-            resp = [d(pred[splits[0]][i], pred[splits[-1]][i]) for i in range(len(starts))]
-            ff = []
-            for i in range(len(starts)):
-                f = min(FREE_FALL_FRAME, contact[i] - 1)
-                if f <= n_given:
-                    ff.append(None)
-                    continue
-                rows = [free_fall_errors(pred[sp][i], truth[sp][i], f) for sp in splits]
-                ff.append({"frame": f, "com_mm": 1000 * max(r[0] for r in rows),
-                           "shape_mm": 1000 * max(r[1] for r in rows)})  # fmt: skip
-            report["models"][name] = {
-                "error_mm": [[1000 * x for x in row] for row in err],
-                "error_curve_mm": [1000 * float(x) for x in curves],
-                "response_mm": [1000 * x for x in resp],
-                "free_fall": ff,
-            }
+            report["models"][name] = entry(pred)
+            if not getattr(model, "reads_viscosity", False):
+                continue
+            # The latent moved until the fluid reads each scene's true ν: how far the
+            # latent reaches (the response) and what it buys at the true ν.
+            given = {}
+            for nu, sp in zip(RESPONSE_VISCOSITIES, splits, strict=True):
+                with model.pinned_viscosity(nu):
+                    given[sp] = batched_rollout(
+                        model, [rollout_item(s) for s in sets[sp]], n_given,
+                        frames - n_given, False, progress=bar,
+                    )  # fmt: skip
+            pinned_entry = entry(given)
+            report["models"][name]["response_mm"] = pinned_entry["response_mm"]
+            report["models"][name]["response_from"] = "latent dimension 0 pinned at each end"
+            report["models"][f"{name} (latent ν pinned to the truth)"] = pinned_entry
     finally:
         bar.close()
     if identify:
@@ -326,3 +345,127 @@ def identification_report(model, sets: dict, n_given: int = 1, progress: bool = 
         "spearman_min": float(np.nanmin(sp)),
         "spearman_mean": float(np.nanmean(sp)),
     }
+
+
+def learned_report(
+    simulator: str,
+    data: Path,
+    out: Path,
+    n_starts: int,
+    frames: int = 25,
+    n_given: int = 2,
+    preset: str = "small",
+    progress: bool = True,
+) -> dict:
+    """``liphys learn PARTICLES`` (the method, ``ours``) with the probabilistic
+    ``simulator`` on each of the first ``n_starts`` starts of a response set at every
+    viscosity, its first ``frames`` frames observed; the fluids are kept under ``out``
+    (``<start>_<split>``; a rerun reuses the finished ones). Per start: the viscosity
+    read from the adapted latents (the mean over particles of ν_i = g(z_i) of Stage B's
+    posterior; a model whose transition reads no viscosity gives none) and its Spearman
+    correlation with the truth; and the transfer table: each learned fluid simulates the
+    next start of the set (another body) at every viscosity, from its first ``n_given``
+    frames, one-to-one error in mm, and whether its own viscosity's column is the lowest
+    of its row."""
+    from liphys.stages import load_simulator
+    from liphys.stages.learn import learn_particles
+    from liphys.stages.stage_b import load_posterior
+
+    sets = load_response_set(data)
+    splits = [response_split(nu) for nu in RESPONSE_VISCOSITIES]
+    starts = [s["scene"] for s in sets[splits[0]]]
+    if not 1 <= n_starts <= len(starts):
+        raise ConfigError(f"--learn {n_starts}: the response set has {len(starts)} starts")
+    out = Path(out)
+    rows = []
+    bar = tqdm(total=n_starts * len(splits), desc="learn", unit="fluid", disable=not progress)
+    try:
+        for a in range(n_starts):
+            b = (a + 1) % len(starts)
+            read, table = [], []
+            for sp in splits:
+                fluid = out / f"{starts[a]}_{sp}"
+                learn_particles(
+                    Path(data) / f"{sp}.h5", simulator, fluid, scene=starts[a], preset=preset,
+                    frames=frames, progress=False,
+                )  # fmt: skip
+                model, _ = load_simulator(fluid)
+                model.eval()
+                if getattr(model, "reads_viscosity", False):
+                    mu, _ = load_posterior(fluid / "stage_b")
+                    read.append(float(model.transition.viscosity(mu).mean()))
+                items = [rollout_item(sets[s][b]) for s in splits]
+                T = int(items[0]["pos"].shape[0])
+                preds = batched_rollout(model, items, n_given, T - n_given, False)
+                table.append(
+                    [1000 * float(per_frame_one_to_one(p[n_given:], sets[s][b]["pos"][n_given:]
+                     ).mean()) for p, s in zip(preds, splits, strict=True)]
+                )  # fmt: skip
+                bar.update(1)
+            diag = [int(np.argmin(r)) == i for i, r in enumerate(table)]
+            rows.append({
+                "start": starts[a],
+                "transfer_to": starts[b],
+                "viscosity_read": read or None,
+                "spearman": _spearman(read, RESPONSE_VISCOSITIES) if read else None,
+                "transfer_mm": table,
+                "diagonal_lowest": int(sum(diag)),
+            })  # fmt: skip
+    finally:
+        bar.close()
+    sp = [r["spearman"] for r in rows if r["spearman"] is not None]
+    read = [r["viscosity_read"] for r in rows if r["viscosity_read"]]
+    true = np.log10(RESPONSE_VISCOSITIES)
+    within = [
+        abs(math.log10(x) - t) <= math.log10(1.3)
+        for r in read
+        for x, t in zip(r, true, strict=True)
+    ]
+    return {
+        "simulator": str(simulator),
+        "frames": frames,
+        "n_given": n_given,
+        "starts": rows,
+        "spearman_min": min(sp) if sp else None,
+        "spearman_mean": float(np.mean(sp)) if sp else None,
+        "within_1.3x": float(np.mean(within)) if within else None,
+        "diagonal_lowest_min": min(r["diagonal_lowest"] for r in rows),
+    }
+
+
+def learned_markdown(rep: dict) -> str:
+    """A learned report (``learned_report``) as Markdown."""
+    nus = ", ".join(f"{x:g}" for x in RESPONSE_VISCOSITIES)
+    lines = [
+        f"Fluids learned from particles with {rep['simulator']} ({rep['frames']} frames "
+        f"observed), at ν {nus}:",
+        "",
+        "| start | ν read from the adapted latents | Spearman | transfer to | rows whose own ν "
+        "is lowest |",
+        "|---|---|---:|---|---:|",
+    ]
+    for r in rep["starts"]:
+        read = (
+            "-" if not r["viscosity_read"] else ", ".join(f"{x:.3g}" for x in r["viscosity_read"])
+        )
+        sp = "-" if r["spearman"] is None else f"{r['spearman']:.2f}"
+        lines.append(
+            f"| {r['start']} | {read} | {sp} | {r['transfer_to']} | {r['diagonal_lowest']} of "
+            f"{len(r['transfer_mm'])} |"
+        )
+    for r in rep["starts"]:
+        lines += [
+            "",
+            f"Transfer table, fluids from {r['start']} simulating {r['transfer_to']} (one-to-one "
+            "mm; row: the fluid's ν, column: the scene's):",
+            "",
+            "| learned at \\ scene at | "
+            + " | ".join(f"{x:g}" for x in RESPONSE_VISCOSITIES)
+            + " |",
+            "|---|" + "---:|" * len(RESPONSE_VISCOSITIES),
+        ]
+        for nu, row in zip(RESPONSE_VISCOSITIES, r["transfer_mm"], strict=True):
+            best = int(np.argmin(row))
+            cells = [f"**{x:.1f}**" if j == best else f"{x:.1f}" for j, x in enumerate(row)]
+            lines.append(f"| {nu:g} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import abc
 import math
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 
 import torch
@@ -45,6 +46,9 @@ TRANSITIONS = ("cconv", "sph_viscosity")
 INTEGRATORS = ("dlf", "ballistic")
 """How a transition moves particles before the network's correction and what it calls
 their velocity (``SimulatorConfig.integrator``)."""
+
+VELOCITY_INPUTS = ("absolute", "relative")
+"""What the transition network is told of the velocities (``SimulatorConfig.velocity_input``)."""
 
 
 @dataclass(frozen=True)
@@ -122,6 +126,15 @@ class SimulatorConfig:
     a frame is (p_t - p_{t-1})/dt + g dt/2, the end velocity of a step under gravity
     alone, in training, rollout and every given frame after the first; a free body
     then follows its parabola exactly with a zero correction."""
+    velocity_input: str = "absolute"
+    """What the transition network reads of each particle's velocity v_i besides the
+    constant 1. ``absolute``: v_i (DeepLagrangianFluids'). ``relative``: v_i - v̄_i and
+    γ_i v̄_i, where v̄_i is the mean velocity of the particle's fluid neighbourhood
+    (itself included) under the network's window (1 - d²/R²)³, and γ_i ∈ [0, 1] the same
+    window summed over the wall particles within reach, capped at 1 (``velocity_features``).
+    Where walls are near (γ = 1) the two inputs add up to v_i and the network reads what
+    it did before; in a body no wall reaches (γ = 0) it reads velocities relative to the
+    neighbourhood only, so a body flying at any speed is corrected as one at rest."""
 
     def __post_init__(self):
         if self.kind not in KINDS:
@@ -143,6 +156,10 @@ class SimulatorConfig:
             raise ConfigError(
                 f"unknown integrator {self.integrator!r}; choose one of {INTEGRATORS}"
             )
+        if self.velocity_input not in VELOCITY_INPUTS:
+            raise ConfigError(
+                f"unknown velocity input {self.velocity_input!r}; choose one of {VELOCITY_INPUTS}"
+            )
         if self.channels[-1] != 3:
             raise ConfigError(f"the transition's last block must have 3 channels: {self.channels}")
         fp = self.fixed_properties
@@ -159,6 +176,11 @@ class SimulatorConfig:
     @property
     def radius(self) -> float:
         return self.radius_scale * self.particle_radius
+
+    @property
+    def velocity_channels(self) -> int:
+        """Input channels the transition network gives the velocity (3 or 6)."""
+        return 3 if self.velocity_input == "absolute" else 6
 
     def fits_radius(self, r: float) -> bool:
         """Whether data of particle radius ``r`` (m) is what the model was built for."""
@@ -356,6 +378,46 @@ class Simulator(nn.Module, abc.ABC):
         return (w * dist**cfg.gamma).mean()
 
 
+def _window(d2: torch.Tensor) -> torch.Tensor:
+    """(1 - d²)³ for squared distances in units of the radius, 0 beyond it."""
+    return (1.0 - d2).clamp_min(0.0) ** 3
+
+
+def input_columns(src: SimulatorConfig, dst: SimulatorConfig, extra: int) -> list[int | None]:
+    """For a warm start from a network trained as ``src`` into one built as ``dst``: the
+    source input channel each of ``dst``'s fluid inputs takes its weights from (the
+    ``columns`` of ``cconv_net.remap_fluid_inputs``), for the constant, the velocity and
+    the first ``extra`` extra inputs. An absolute velocity's weights go to both relative
+    inputs, which add up to it near walls, so the network starts as it was there."""
+    if src.velocity_input == "relative" and dst.velocity_input == "absolute":
+        raise ConfigError(
+            "the warm start's network reads relative velocities and this model absolute "
+            "ones; give --velocity-input relative"
+        )
+    base: list[int | None] = [0, 1, 2, 3]
+    if dst.velocity_input == "relative":
+        base += [1, 2, 3] if src.velocity_input == "absolute" else [4, 5, 6]
+    first = 1 + src.velocity_channels
+    return base + [first + k for k in range(extra)]
+
+
+def velocity_features(
+    vel: torch.Tensor, q: torch.Tensor, box: torch.Tensor, nbh: Neighbourhoods, radius: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(v - v̄, γ v̄)`` of ``SimulatorConfig.velocity_input = "relative"``: ``vel [N, 3]``
+    at positions ``q [N, 3]`` (with the batch's offsets, as ``box`` is), ``nbh`` the
+    step's searches at ``radius``."""
+    i, j = nbh.fluid.query_index, nbh.fluid.point_index
+    r2 = 1.0 / (radius * radius)
+    w = _window(((q[i] - q[j]) ** 2).sum(1) * r2)
+    total = torch.ones_like(vel[:, 0]).index_add(0, i, w)
+    mean = (vel + torch.zeros_like(vel).index_add(0, i, w[:, None] * vel[j])) / total[:, None]
+    bi, bj = nbh.boundary.query_index, nbh.boundary.point_index
+    wb = _window(((q[bi] - box[bj]) ** 2).sum(1) * r2)
+    gate = torch.zeros_like(vel[:, 0]).index_add(0, bi, wb).clamp_max(1.0)
+    return vel - mean, gate[:, None] * mean
+
+
 class _Transition(nn.Module):
     """T_θ: gravity and the old velocity move the particles, then the CConv network
     corrects the positions; the velocity is the finite difference (Ummenhofer et al.),
@@ -365,7 +427,7 @@ class _Transition(nn.Module):
         super().__init__()
         self.config = config
         self.net = CConvNet(
-            4 + extra_channels,
+            1 + config.velocity_channels + extra_channels,
             config.channels,
             config.radius,
             config.kernel_size,
@@ -393,10 +455,16 @@ class _Transition(nn.Module):
             nbh = state.search(pos1, self.config.radius)
         else:
             nbh = Neighbourhoods.search(pos1, batch, self.config.radius)
-        feats = [torch.ones_like(pos1[:, :1]), vel1]
+        at = pos1 if self.config.position_grad else pos1.detach()
+        if self.config.velocity_input == "relative":
+            velocity = velocity_features(
+                vel1, at + batch.offset, batch.box, nbh, self.config.radius
+            )
+        else:
+            velocity = (vel1,)
+        feats = [torch.ones_like(pos1[:, :1]), *velocity]
         if extra is not None:
             feats.append(extra)
-        at = pos1 if self.config.position_grad else pos1.detach()
         corr = self.net(torch.cat(feats, 1), at, batch, nbh) * self.config.correction_scale
         if self.config.conserve_momentum:
             from liphys.models.momentum import conserve_free_momentum
@@ -542,10 +610,33 @@ class ProbabilisticSimulator(Simulator):
         self.prior = _LatentGRU(enc, config.gru_hidden, ld)
         self.posterior = _LatentGRU(enc, config.gru_hidden, ld)
         self.transition = _Transition(config, ld)
+        self._pinned: float | None = None  # unit-scaled ν for latent dimension 0
 
     @property
     def probabilistic(self) -> bool:
         return True
+
+    @property
+    def reads_viscosity(self) -> bool:
+        """Whether the transition reads a viscosity from latent dimension 0 (the
+        ``sph_viscosity`` transition: ν_i = g(z_i))."""
+        return self.config.transition == "sph_viscosity"
+
+    @contextmanager
+    def pinned_viscosity(self, nu: float):
+        """Within it, latent dimension 0 of every latent the transition reads is set to
+        what reads as viscosity ``nu`` (the other dimensions as drawn): the latent moved
+        until the fluid reads ``nu``. Only for a model that ``reads_viscosity``."""
+        if not self.reads_viscosity:
+            raise ConfigError(
+                "only a model whose transition reads viscosity from its latent (--transition "
+                "sph_viscosity) can be pinned to a viscosity"
+            )
+        self._pinned = float(to_unit(float(nu), self.config.viscosity_range))
+        try:
+            yield self
+        finally:
+            self._pinned = None
 
     def encode(self, pos, vel, mu_prev, batch: SceneBatch, nbh=None) -> torch.Tensor:
         """Encoder features of a state and the previous latent mean, ``[N or B, C]``.
@@ -594,6 +685,8 @@ class ProbabilisticSimulator(Simulator):
             z = mem["z"]
         else:
             z = self._draw(*mem["next"], sample, state.generator)
+        if self._pinned is not None:
+            z = torch.cat([torch.full_like(z[:, :1], self._pinned), z[:, 1:]], 1)
         p, v, _ = self.transition(pos, vel, self._latent_per_particle(z, b), b, self.gravity, state)
         if not self.global_latent:
             nbh = state.search(p, self.config.radius)

@@ -160,8 +160,13 @@ def warm_start_from_dlf(model) -> None:
             f"{DLF_CHANNELS} and kernel 4, the model has {tuple(cfg.channels)} and "
             f"{cfg.kernel_size}"
         )
-    extra = net.conv0_fluid.weight.shape[3] - 4
-    net.load_state_dict(dlf_state_dict(dlf_weights_path(), extra))
+    from liphys.models import SimulatorConfig
+    from liphys.models.cconv_net import remap_fluid_inputs
+    from liphys.models.simulator import input_columns
+
+    extra = net.conv0_fluid.weight.shape[3] - 1 - cfg.velocity_channels
+    columns = input_columns(SimulatorConfig(kind="cconv"), cfg, 0) + [None] * extra
+    net.load_state_dict(remap_fluid_inputs(dlf_state_dict(dlf_weights_path()), columns))
 
 
 def load_shipped(name: str, device="cpu"):

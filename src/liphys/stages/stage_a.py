@@ -34,7 +34,7 @@ from liphys.data.files import split_path, write_bytes_atomic, write_json_atomic
 from liphys.errors import ConfigError, DatasetError, LiphysError
 from liphys.models import Simulator, SimulatorConfig, build_simulator
 from liphys.models.cconv_net import remap_fluid_inputs
-from liphys.models.simulator import raw_for_std
+from liphys.models.simulator import input_columns, raw_for_std
 from liphys.presets import SimulatorPreset, get_simulator_preset
 from liphys.progress import tqdm
 from liphys.stages.checkpoint import (
@@ -155,6 +155,7 @@ def make_config(
         integrator=sizes.integrator,
         transition=sizes.transition,
         conserve_momentum=sizes.conserve_momentum,
+        velocity_input=sizes.velocity_input,
         **({} if beta is None else {"beta": beta}),
         **({} if kl_floor is None else {"kl_floor": kl_floor}),
         **({} if burn_in is None else {"burn_in": burn_in}),
@@ -491,7 +492,16 @@ def fine_tune_from(model: Simulator, source: Simulator, name: str = "the source"
     copied (its transition, encoder and both chains): a fine-tune on other data."""
     cfg, src = model.config, source.config
     _same_integrator(cfg, src, name)
-    mine, theirs = model.state_dict(), source.state_dict()
+    mine, theirs = model.state_dict(), dict(source.state_dict())
+    if src.velocity_input != cfg.velocity_input:  # e.g. absolute -> relative
+        net = {
+            k[len("transition.net.") :]: v
+            for k, v in theirs.items()
+            if k.startswith("transition.net.")
+        }
+        extra = net["dense0.weight"].shape[1] - 1 - src.velocity_channels
+        net = remap_fluid_inputs(net, input_columns(src, cfg, extra))
+        theirs.update({f"transition.net.{k}": v for k, v in net.items()})
     shapes = {k: tuple(v.shape) for k, v in mine.items()}
     if not _same_steps(cfg, src) or shapes != {k: tuple(v.shape) for k, v in theirs.items()}:
         raise ConfigError(
@@ -551,12 +561,16 @@ def warm_start_from_sysid(model: Simulator, source: Simulator, name: str = "the 
             f"{cfg.particle_radius:g} m, {cfg.dt:g} s)"
         )
     state = {k: v.detach().clone() for k, v in source.transition.net.state_dict().items()}
-    if cfg.kind != "sysid":  # Sys-ID inputs 4 (viscosity) and 5 (density) become latent dims
-        extra = model.transition.net.conv0_fluid.weight.shape[3] - 4
-        columns: list[int | None] = [0, 1, 2, 3, *[None] * extra]
+    base = 1 + cfg.velocity_channels
+    if cfg.kind == "sysid":
+        columns = input_columns(src, cfg, 2)
+    else:  # the Sys-ID model's viscosity and density inputs become latent dimensions
+        extra = model.transition.net.conv0_fluid.weight.shape[3] - base
+        sysid = input_columns(src, cfg, 2)[base:]
+        columns = input_columns(src, cfg, 0) + [None] * extra
         for j, dim in enumerate(SYSID_LATENT_DIMS[:extra]):
-            columns[4 + dim] = 4 + j
-        state = remap_fluid_inputs(state, columns)
+            columns[base + dim] = sysid[j]
+    state = remap_fluid_inputs(state, columns)
     model.transition.net.load_state_dict(state)
 
 
