@@ -28,7 +28,9 @@ def test_generate_info_show(tmp_path, cache_dir, capsys):
     text = capsys.readouterr().out
     assert "3 simulated" in text and "train.h5: 2 scenes" in text
     assert main(["info", str(out)]) == 0
-    assert "train.h5: 2 scenes" in capsys.readouterr().out
+    info = capsys.readouterr().out
+    assert "train.h5: 2 scenes" in info  # and what a matching model needs (issue 28, 8)
+    assert "particle radius 0.08 m, dt 0.02 s" in info and "25 frames" in info
     assert main(["show", str(out), "--out", str(tmp_path / "p.png")]) == 0
     png = (tmp_path / "p.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000

@@ -248,3 +248,20 @@ def test_recipes_follow_the_paper(tmp_path):
         )
     two = ev["twofluid_observed"][0]
     assert [b.density for b in two.bodies] == [2000.0, 500.0]
+
+
+def test_json_that_liphys_writes_is_strict(tmp_path):
+    """Issue 28 (5): NaN and infinities become null, never a bare NaN a strict reader
+    refuses."""
+    import json
+    import math
+
+    from liphys.data.files import write_json_atomic
+
+    write_json_atomic(tmp_path / "a.json", {"r2": math.nan, "x": [1.0, math.inf, -math.inf]})
+
+    def refuse(name):
+        raise AssertionError(f"not JSON: {name}")
+
+    got = json.loads((tmp_path / "a.json").read_text(), parse_constant=refuse)
+    assert got == {"r2": None, "x": [1.0, None, None]}

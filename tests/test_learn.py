@@ -273,7 +273,7 @@ def test_a_video_with_only_transforms_json_and_images_is_learned(visual, tmp_pat
     assert not (bare / "scene.json").exists()  # the user's folder is left as it was
 
 
-def test_transfer_tables_for_a_learned_fluid(visual, learned, tmp_path, cache_dir):
+def test_transfer_tables_for_a_learned_fluid(visual, learned, tmp_path, cache_dir, capsys):
     """Tables 3 and 4 on the tiny evaluation sets: every method, set and metric present."""
     from liphys.generate import eval_set_specs, generate
     from liphys.presets import get_preset
@@ -285,8 +285,13 @@ def test_transfer_tables_for_a_learned_fluid(visual, learned, tmp_path, cache_di
     fluid = learned
     out = tmp_path / "transfer"
     argv = ["evaluate", "transfer", "--fluid", f"rho1000_nu0.08={fluid}", "--eval", str(ev)]
-    argv += ["--baseline", str(visual / "sim.pt"), "--samples", "2", "--future-given", "10"]
+    argv += ["--baseline", str(visual / "sim.pt"), "--samples", "2"]
     argv += ["--also", f"again:rho1000_nu0.08={fluid}"]
+    # Table 4's given frames follow the data (12 of the tiny sets' 15); too many is
+    # refused, naming the flag, before any table is written
+    assert main([*argv, "--out", str(tmp_path / "t50"), "--future-given", "50", "--quiet"]) == 2
+    assert "--future-given" in capsys.readouterr().err
+    assert not (tmp_path / "t50" / "table3.md").exists()
     assert main([*argv, "--out", str(out), "--quiet"]) == 0
     t3 = json.loads((out / "table3.json").read_text())
     t4 = json.loads((out / "table4.json").read_text())
@@ -420,3 +425,26 @@ def test_stop_after_prepares_the_first_stages_for_reuse(visual, tmp_path):
     # Nothing to stop after when the stages come from elsewhere; an unknown stage.
     assert _learn(visual, tmp_path / "x", "--reuse", str(pre), "--stop-after", "initial") == 2
     assert _written(tmp_path / "x") == []
+
+
+def test_simulate_warns_when_the_fluid_leaves_its_container(tmp_path, capsys):
+    """Issue 28 (7): a network that pushes every particle down through the floor; the
+    command says what share ends outside, and its picture's titles are not cut off."""
+    import imageio.v3 as iio
+
+    sim = _sim("cconv")
+    with torch.no_grad():
+        sim.transition.net.denses[-1].bias.copy_(torch.tensor([0.0, -60.0, 0.0]))  # m/128
+    write_adapted(tmp_path / "sink.pt", sim, "untrained", {})
+    out = tmp_path / "sink.h5"
+    argv = ["simulate", str(tmp_path / "sink.pt"), "--body", "sphere", "--frames", "12"]
+    assert main([*argv, "--out", str(out), "--quiet"]) == 0
+    err = capsys.readouterr().err
+    assert "liphys: warning:" in err and "100.0 % of the particles end outside" in err
+    write_adapted(tmp_path / "still.pt", _sim("cconv"), "untrained", {})
+    argv[1] = str(tmp_path / "still.pt")
+    assert main([*argv[:-1], "2", "--out", str(tmp_path / "still.h5"), "--quiet"]) == 0
+    assert "warning" not in capsys.readouterr().err
+    assert main(["show", str(out), "--out", str(tmp_path / "sink.png")]) == 0
+    im = iio.imread(tmp_path / "sink.png")[..., :3]
+    assert im[:2].min() == 255  # white above the titles: none runs off the top

@@ -279,22 +279,47 @@ def _tiny_latent_model():
     )
 
 
-def test_probe_runs_the_posterior_of_a_latent_model(tiny_particles):
+@pytest.fixture(scope="module")
+def probe_data(tmp_path_factory, tiny_particles):
+    """The tiny dataset with each scene copied at other viscosity labels (6 training, 3
+    test scenes): enough fluids for the probe's R^2 and Spearman."""
+    import shutil
+
+    import h5py
+
+    data = tmp_path_factory.mktemp("probe") / "data"
+    shutil.copytree(tiny_particles, data)
+    for split, labels in (("train", (0.3,)), ("test", (0.1, 0.3))):
+        with h5py.File(data / f"{split}.h5", "r+") as f:
+            names = sorted(k for k in f if isinstance(f[k], h5py.Group) and k != "failed")
+            for name in names:
+                for nu in labels:
+                    f.copy(f[name], f"{name}_nu{nu}")
+                    f[f"{name}_nu{nu}"]["viscosity"][...] = nu
+    return data
+
+
+def test_probe_runs_the_posterior_of_a_latent_model(probe_data, tiny_particles):
     from liphys.eval.probe import viscosity_probe
 
     model = _tiny_latent_model()
-    res = viscosity_probe(model, tiny_particles, frames=5, progress=False)
-    assert res["train_scenes"] == 3 and res["test_scenes"] == 1 and res["latent_spread"] >= 0
-    prior = viscosity_probe(model, tiny_particles, frames=5, progress=False, chain="prior")
+    res = viscosity_probe(model, probe_data, frames=5, progress=False)
+    assert res["train_scenes"] == 6 and res["test_scenes"] == 3 and res["latent_spread"] >= 0
+    assert np.isfinite(res["r2"]) and np.isfinite(res["spearman"])
+    prior = viscosity_probe(model, probe_data, frames=5, progress=False, chain="prior")
     assert res["chain"] == "posterior" and prior["chain"] == "prior"
     assert res["coef"] != prior["coef"]  # another GRU and head
     with pytest.raises(ConfigError, match="posterior or the prior"):
         viscosity_probe(model, tiny_particles, frames=5, progress=False, chain="both")
     with pytest.raises(ConfigError, match="latent model"):
         viscosity_probe(load_simulator("dlf")[0], tiny_particles, progress=False)
+    # issue 28 (5): one test scene is too few for a score, and says so
+    with pytest.raises(ConfigError, match="at least 3 test fluids"):
+        viscosity_probe(model, tiny_particles, frames=5, progress=False)
+    assert viscosity_probe(model, probe_data, frames=80, progress=False)["frames"] == 25
 
 
-def test_probe_reads_each_fluid_of_a_two_fluid_scene(tmp_path, tiny_particles):
+def test_probe_reads_each_fluid_of_a_two_fluid_scene(tmp_path, probe_data):
     """In a scene of two fluids, each body is a probe sample with its own viscosity."""
     import shutil
 
@@ -303,7 +328,7 @@ def test_probe_reads_each_fluid_of_a_two_fluid_scene(tmp_path, tiny_particles):
     from liphys.eval.probe import scene_latents, viscosity_probe
 
     data = tmp_path / "two"
-    shutil.copytree(tiny_particles, data)
+    shutil.copytree(probe_data, data)
     want = {}
     for split in ("train", "test"):
         with h5py.File(data / f"{split}.h5", "r+") as f:
@@ -316,16 +341,16 @@ def test_probe_reads_each_fluid_of_a_two_fluid_scene(tmp_path, tiny_particles):
                 want.setdefault(split, []).extend([0.02 + 0.01 * i, 0.3])
     model = _tiny_latent_model()
     x, y, scenes = scene_latents(model, data, "train", None, 4, progress=False)
-    assert scenes == 3
-    assert x.shape == (6, model.config.latent_dim)
+    assert scenes == 6
+    assert x.shape == (12, model.config.latent_dim)
     np.testing.assert_allclose(y, want["train"], rtol=1e-6)
     assert not np.allclose(x[0], x[1])  # the halves of a scene are read apart
     res = viscosity_probe(model, data, frames=4, progress=False)
-    assert (res["train_scenes"], res["train_fluids"]) == (3, 6)
-    assert (res["test_scenes"], res["test_fluids"]) == (1, 2)
+    assert (res["train_scenes"], res["train_fluids"]) == (6, 12)
+    assert (res["test_scenes"], res["test_fluids"]) == (3, 6)
 
 
-def test_probe_command_and_its_untrained_control(tmp_path, tiny_particles, capsys):
+def test_probe_command_and_its_untrained_control(tmp_path, tiny_particles, probe_data, capsys):
     import json
 
     from liphys.cli import main
@@ -336,12 +361,13 @@ def test_probe_command_and_its_untrained_control(tmp_path, tiny_particles, capsy
     for extra in ([], ["--untrained"]):
         out = tmp_path / f"probe{len(extra)}.json"
         args = ["evaluate", "probe", str(run), "--frames", "4", "--quiet", "--out", str(out)]
-        assert main(args + extra) == 0
+        assert main(args + extra + ["--data", str(probe_data)]) == 0
         res = json.loads(out.read_text())
-        assert res["test_scenes"] == 1 and ("untrained" in res["model"]) == bool(extra)
+        assert res["test_scenes"] == 3 and ("untrained" in res["model"]) == bool(extra)
     assert "viscosity probe" in capsys.readouterr().out
     out = tmp_path / "probe_controls.json"
     args = ["evaluate", "probe", str(run), "--frames", "3", "--quiet", "--out", str(out)]
+    args += ["--data", str(probe_data)]
     assert main(args + ["--controls", "2", "--chain", "prior", "--seed", "4"]) == 0
     res = json.loads(out.read_text())
     assert [c["seed"] for c in res["controls"]] == [4, 5] and res["chain"] == "prior"

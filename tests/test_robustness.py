@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 import time
+from fractions import Fraction
 
 import pytest
 
@@ -264,6 +265,17 @@ def test_an_older_pickled_checkpoint_is_refused_with_how_to_convert_it(
     for (k, va), vb in zip(a.state_dict().items(), b.state_dict().values(), strict=True):
         assert torch.equal(va, vb), k
     assert load_checkpoint(new)["np_state"].tolist() == [0, 1, 2, 3]
+    # issue 28 (11): a script's argparse.Namespace and paths become plain data; an object
+    # no liphys wrote is refused, saying so
+    import argparse
+    from pathlib import Path
+
+    torch.save({**old, "args": argparse.Namespace(lr=1e-3, out=Path("runs/x"))}, legacy)
+    assert main(["convert-checkpoint", str(legacy), "--out", str(new), "--trust"]) == 0
+    assert load_checkpoint(new)["args"] == {"lr": 1e-3, "out": "runs/x"}
+    torch.save({**old, "thing": Fraction(1, 3)}, legacy)
+    assert main(["convert-checkpoint", str(legacy), "--out", str(new), "--trust"]) == 2
+    assert "no liphys version wrote one" in capsys.readouterr().err
 
 
 def test_a_log_killed_before_its_header_reached_the_disk_is_started_again(tmp_path, tiny_particles):

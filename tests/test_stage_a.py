@@ -798,3 +798,23 @@ def test_burn_in_frames_shape_the_chains_but_take_no_gradient(tiny_particles):
         make_config(tiny_particles, "cconv", "tiny", window=(4, 2), burn_in=2)
     with pytest.raises(ConfigError, match="burn_in must be"):
         SimulatorConfig(kind="probabilistic", burn_in=-1)
+
+
+def test_a_failed_init_leaves_nothing_a_corrected_command_is_refused_for(
+    tmp_path, tiny_particles, capsys
+):
+    """Issue 28 (2): the warm start's check fails before anything is written, and a run
+    folder without a checkpoint yet is replaced by a corrected command."""
+    from liphys.cli import main
+
+    run = tmp_path / "run"
+    argv = ["train", "simulator", "--data", str(tiny_particles), "--out", str(run)]
+    argv += ["--model", "sysid", "--preset", "tiny", "--iterations", "2", "--quiet"]
+    assert main([*argv, "--init", "small-sysid"]) == 2  # a 0.05 m model on 0.08 m data
+    assert "particle radius" in capsys.readouterr().err
+    assert not (run / "config.json").exists()
+    # a folder some earlier liphys left with a config and no checkpoint is no obstacle
+    run.mkdir(exist_ok=True)
+    (run / "config.json").write_text('{"config": {"model": {"kind": "cconv"}}}')
+    assert main([*argv, "--init", "none"]) == 0
+    assert latest_checkpoint(run).name == "step_0000002.pt"

@@ -566,12 +566,16 @@ def test_initial_state_needs_a_transparent_background(cuboid_video, tmp_path):
 
 
 # -- command line ------------------------------------------------------------------------
-def test_cli_video_renderer_initial_state_and_pictures(tmp_path):
+def test_cli_video_renderer_initial_state_and_pictures(tmp_path, capsys):
     from liphys.cli import main
 
     data = _cuboid_file(tmp_path / "cuboid.h5")
     video = tmp_path / "video"
     common = ["--preset", "tiny", "--quiet"]
+    bad = ["generate", "video", "--data", str(data), "--out", str(tmp_path / "v5"), "--frames"]
+    assert main([*bad, "5", *common]) == 2  # issue 28 (9): the scene has 3 frames
+    assert "has 3 frames, fewer than --frames 5" in capsys.readouterr().err
+    assert not (tmp_path / "v5" / "transforms.json").exists()
     assert main(["generate", "video", "--data", str(data), "--out", str(video), *common]) == 0
     assert VideoFolder(video).n_frames == 3
     run = tmp_path / "renderer"
@@ -597,6 +601,7 @@ def test_cli_video_renderer_initial_state_and_pictures(tmp_path):
     argv = ["evaluate", "renderer", str(fine), "--video", str(video), "--view", "2"]
     assert main([*argv, "--particles", str(est / "initial.h5")]) == 0
     assert main([*argv, "--particles", str(est / "initial.h5"), "--view", "7"]) == 2
+    assert "has 3 views, 0 to 2" in capsys.readouterr().err  # issue 28 (6)
     assert main(["estimate-initial", str(tmp_path / "nowhere")]) == 2
 
 

@@ -4,15 +4,17 @@ from __future__ import annotations
 
 import argparse
 import errno
+import os
 import re
 import signal
 import sys
 import threading
+import warnings
 from pathlib import Path
 
 import numpy as np
 
-from liphys.errors import ConfigError, LiphysError
+from liphys.errors import ConfigError, LiphysError, LiphysWarning
 
 
 def _add_common(p: argparse.ArgumentParser) -> None:
@@ -141,11 +143,26 @@ def _info(args) -> int:
         )
         return 0
 
+    def span(values, unit, fmt="{:g}"):
+        lo, hi = min(values), max(values)
+        return (
+            f"{fmt.format(lo)} {unit}" if lo == hi else f"{fmt.format(lo)}-{fmt.format(hi)} {unit}"
+        )
+
     for f in split_files(args.path):
         with ParticleFile(f) as pf:
-            n = [int(pf.group(s)["positions"].shape[1]) for s in pf.scenes]
-            t = [int(pf.group(s)["positions"].shape[0]) for s in pf.scenes]
-            rng = f"{min(n)}-{max(n)} particles, {min(t)}-{max(t)} frames" if n else "empty"
+            groups = [pf.group(s) for s in pf.scenes]
+            n = [int(g["positions"].shape[1]) for g in groups]
+            t = [int(g["positions"].shape[0]) for g in groups]
+            r = [float(g.attrs["particle_radius"]) for g in groups]
+            dt = [float(g.attrs["dt"]) for g in groups if "dt" in g.attrs]
+            if n:
+                rng = (
+                    f"{span(n, 'particles')}, {span(t, 'frames')}; particle radius "
+                    f"{span(r, 'm')}" + (f", dt {span(dt, 's')}" if dt else "")
+                )
+            else:
+                rng = "empty"
             print(f"{f.name}: {len(pf.scenes)} scenes ({rng}), {len(pf.failed)} failed")
             for s in pf.failed:
                 print(f"  failed {s}: {pf.failure(s).get('error')}")
@@ -499,10 +516,13 @@ def _generate_video(args) -> int:
         workers=args.workers,
         seed=args.seed,
         progress=not args.quiet,
+        exact_frames=args.frames is not None,
     )
     n = sum(len(f) for f in video.frames)
+    asked = _visual_preset(args).n_frames
+    short = f" (all the scene has; the preset renders {asked})" if video.n_frames < asked else ""
     print(
-        f"wrote {args.out}: {video.n_frames} frames x {len(video.frames[0])} views "
+        f"wrote {args.out}: {video.n_frames} frames{short} x {len(video.frames[0])} views "
         f"({n} images, {video.size[0]}x{video.size[1]}); true particles in "
         f"{truth_path(args.out)}"
     )
@@ -1132,7 +1152,13 @@ def build_parser() -> argparse.ArgumentParser:
     )  # fmt: skip
     et.add_argument("--samples", type=int, default=10, help="samples of latent models")
     et.add_argument("--scenes", type=int, default=None, help="scenes per set (default all)")
-    et.add_argument("--future-given", type=int, default=50, help="Table 4: true frames given")
+    et.add_argument(
+        "--future-given",
+        type=int,
+        default=None,
+        help="Table 4: true frames given before the rollout (default: five sixths of the "
+        "cuboid scene's frames, the paper's 50 of 60)",
+    )
     et.add_argument("--no-unadapted", action="store_true", help="skip the unadapted Stage A row")
     et.add_argument("--workers", type=int, default=1)
     et.add_argument("--out", type=Path, required=True)
@@ -1363,15 +1389,35 @@ def _run(args) -> int:
         return args.func(args)
 
 
+def _show_warning(message, category, filename, lineno, file=None, line=None):
+    if issubclass(category, LiphysWarning):
+        print(f"liphys: warning: {message}", file=sys.stderr)
+    else:
+        _python_showwarning(message, category, filename, lineno, file, line)
+
+
+_python_showwarning = warnings.showwarning
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGTERM, _interrupt)
+    with warnings.catch_warnings():
+        warnings.simplefilter("always", LiphysWarning)
+        warnings.showwarning = _show_warning
+        return _main(args)
+
+
+def _main(args) -> int:
     try:
         return _run(args)
     except LiphysError as e:
         print(f"liphys: error: {e}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # the reader of the output went away (liphys info | head)
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
     except OSError as e:
         if e.errno not in _WRITE_ERRNOS:
             raise

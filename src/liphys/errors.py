@@ -15,3 +15,27 @@ class DatasetError(LiphysError):
 
 class SolverError(LiphysError):
     """SPlisHSPlasH failed on a scene (crash, non-finite state, timeout)."""
+
+
+class LiphysWarning(UserWarning):
+    """Something a result should not be read without (the command line prints it as
+    ``liphys: warning: ...``)."""
+
+
+OUTSIDE_WARN = 0.01
+"""Warn when more than this share of a rollout's particles ends outside its container."""
+
+
+def warn_outside(share: float, what: str) -> None:
+    """A ``LiphysWarning`` when ``share`` (0-1) of ``what``'s particles are outside the
+    container (beyond a particle radius of its walls) at the last frame."""
+    import warnings
+
+    if share > OUTSIDE_WARN:
+        warnings.warn(
+            f"{what}: {100 * share:.1f} % of the particles end outside the container (the "
+            "simulator lets fluid through its walls: a model of another particle radius, "
+            "preset or container than the one it was trained for?)",
+            LiphysWarning,
+            stacklevel=3,
+        )

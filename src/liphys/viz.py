@@ -33,7 +33,10 @@ def _save(fig, out: Path) -> Path:
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     buf = io.BytesIO()
-    fig.savefig(buf, dpi=110, format=out.suffix.lstrip(".") or "png")
+    # a tight box grows the canvas to every title (a 3D axes' titles can stand above it)
+    fig.savefig(
+        buf, dpi=110, format=out.suffix.lstrip(".") or "png", bbox_inches="tight", pad_inches=0.1
+    )
     plt.close(fig)
     write_bytes_atomic(out, buf.getvalue())
     return out

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 from pathlib import Path
 
@@ -30,9 +31,27 @@ def write_bytes_atomic(path: Path, data: bytes, tmp: Path | None = None) -> None
         raise
 
 
+def finite_json(obj):
+    """``obj`` with every NaN or infinite float replaced by None (JSON's null): JSON has
+    no NaN, and a strict reader refuses the bare ``NaN`` Python would write."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: finite_json(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [finite_json(v) for v in obj]
+    return obj
+
+
+def json_text(obj, sort_keys: bool = False) -> str:
+    """Indented, strict JSON of ``obj`` (``finite_json``), with a final newline."""
+    return json.dumps(finite_json(obj), indent=2, sort_keys=sort_keys, allow_nan=False) + "\n"
+
+
 def write_json_atomic(path: Path, obj) -> None:
-    """Write ``obj`` as indented, key-sorted JSON atomically (``write_bytes_atomic``)."""
-    write_bytes_atomic(path, json.dumps(obj, indent=2, sort_keys=True).encode())
+    """Write ``obj`` as indented, key-sorted, strict JSON (``json_text``) atomically
+    (``write_bytes_atomic``)."""
+    write_bytes_atomic(path, json_text(obj, sort_keys=True).encode())
 
 
 def split_path(data, split: str) -> Path:

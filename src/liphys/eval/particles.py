@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import csv
 import io
-import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,8 +25,8 @@ import numpy as np
 import torch
 
 from liphys.data import ParticleFile, ParticleSequences, assemble_split, write_scene_file
-from liphys.data.files import split_path, write_bytes_atomic
-from liphys.errors import ConfigError, DatasetError
+from liphys.data.files import json_text, split_path, write_bytes_atomic
+from liphys.errors import ConfigError, DatasetError, warn_outside
 from liphys.eval.metrics import mean_nearest_distance, one_to_one_distance
 from liphys.models import Simulator
 from liphys.models.simulator import batched_rollout
@@ -263,6 +262,8 @@ def evaluate_method(
     res.dbar = (1000 * db.mean(1)).tolist()
     res.one = (1000 * one.mean(1)).tolist()
     res.escaped = (100 * es.mean(1)).tolist()
+    worst = int(np.argmax(res.escaped))
+    warn_outside(res.escaped[worst] / 100, f"{name} on scene {res.per_scene[worst]['scene']}")
     res.ms_per_frame = 1000 * rollout_time / max(rollout_frames, 1)
     return res, kept
 
@@ -346,7 +347,7 @@ def write_table(out: Path, rows: list[dict], results: list[MethodResult], settin
             for r in results
         ],
     }
-    write_bytes_atomic(out / "table2.json", (json.dumps(detail, indent=2) + "\n").encode())
+    write_bytes_atomic(out / "table2.json", json_text(detail).encode())
     return md
 
 

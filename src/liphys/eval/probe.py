@@ -70,6 +70,12 @@ def scene_latents(
     return np.stack(feats), np.asarray(visc), n
 
 
+def _frames(data) -> int:
+    """The frames of the test split's scenes (the fewest, where they differ)."""
+    seqs = ParticleSequences(split_path(data, "test"))
+    return min(int(seqs[i]["pos"].shape[0]) for i in range(len(seqs)))
+
+
 def fit_probe(x_train, y_train, x_test, y_test) -> dict:
     """Least squares with intercept on train; R^2 and Spearman's rho on test."""
     a = np.c_[x_train, np.ones(len(x_train))]
@@ -123,9 +129,17 @@ def viscosity_probe(
     kw = {"progress": progress, "chain": chain}
     xtr, ytr, n_train = scene_latents(model, data, "train", train_scenes, frames, **kw)
     xte, yte, n_test = scene_latents(model, data, "test", test_scenes, frames, **kw)
+    if len(yte) < 3 or np.ptp(yte) == 0 or np.ptp(ytr) == 0:
+        raise ConfigError(
+            f"{data}: the probe is fitted on {len(ytr)} training fluids of "
+            f"{len(set(ytr.tolist()))} viscosities and scored on {len(yte)} test fluids of "
+            f"{len(set(yte.tolist()))}; R^2 and Spearman need at least 3 test fluids and "
+            "more than one viscosity in each split: give a larger dataset (liphys generate "
+            "particles --preset small) or more --train-scenes / --test-scenes"
+        )
     out = fit_probe(xtr, ytr, xte, yte)
     out["train_scenes"], out["test_scenes"] = n_train, n_test
-    out["frames"] = frames
+    out["frames"] = min(frames, _frames(data))
     out["chain"] = chain
     out["latent_spread"] = float(xte.std(0).mean())
     return out

@@ -27,7 +27,7 @@ import json
 from pathlib import Path
 
 from liphys.data import ParticleFile
-from liphys.data.files import write_bytes_atomic
+from liphys.data.files import json_text, write_bytes_atomic
 from liphys.errors import ConfigError, DatasetError
 from liphys.eval.particles import EvalSettings, evaluate_particles, method_label
 
@@ -63,7 +63,7 @@ def evaluate_transfer(
     baselines: tuple[str, ...] = ("small-cconv",),
     samples: int = 10,
     scenes: int | None = None,
-    future_given: int = 50,
+    future_given: int | None = None,
     unadapted: bool = True,
     workers: int = 1,
     progress: bool = True,
@@ -71,12 +71,34 @@ def evaluate_transfer(
 ) -> dict:
     """Write Tables 3 and 4 (Markdown, CSV, JSON) under ``out``; returns their rows.
     ``also``: more rows that differ by property set, label -> {props: fluid folder}
-    (e.g. the Sys-ID baseline fitted to each video)."""
+    (e.g. the Sys-ID baseline fitted to each video). ``future_given``: Table 4's true
+    frames given (None: five sixths of the cuboid scene's frames, the paper's 50 of 60)."""
     from liphys.stages import load_simulator
 
     if not fluids:
         raise ConfigError("give at least one learned fluid: --fluid PROPS=FLUID")
     eval_dir, out = Path(eval_dir), Path(out)
+    given_of = {}  # every set is checked before the first table is written
+    for tag in fluids:
+        for table, kind in (("table3", "geometry"), ("table3", "boundary"), ("table4", "cuboid")):
+            split = eval_dir / f"{kind}_{tag}.h5"
+            if not split.is_file():
+                raise DatasetError(
+                    f"{split}: no such evaluation set; make them with liphys generate "
+                    f"eval-sets --out {eval_dir}"
+                )
+            n = _frames(split)
+            if table == "table3":
+                given = 1
+            else:
+                given = n * 5 // 6 if future_given is None else future_given
+                if not 1 <= given < n:
+                    raise ConfigError(
+                        f"{split}: {n} frames, too few for --future-given {given} (the true "
+                        f"frames given before the rollout); give at most --future-given "
+                        f"{n - 1}, or leave it out to give five sixths of the frames"
+                    )
+            given_of[split] = (given, n)
     base = []
     for b in baselines:
         model, meta = load_simulator(b)
@@ -94,15 +116,7 @@ def evaluate_transfer(
         methods.append((OURS, str(fluid), ours, True))
         for table, kind in (("table3", "geometry"), ("table3", "boundary"), ("table4", "cuboid")):
             split = eval_dir / f"{kind}_{tag}.h5"
-            if not split.is_file():
-                raise DatasetError(
-                    f"{split}: no such evaluation set; make them with liphys generate "
-                    f"eval-sets --out {eval_dir}"
-                )
-            n = _frames(split)
-            given = 1 if table == "table3" else future_given
-            if given >= n:
-                raise ConfigError(f"{split}: {n} frames, fewer than {given} given + 1")
+            given, n = given_of[split]
             settings = EvalSettings(
                 scenes=scenes or 10**9, samples=samples, n_given=given, rollout_steps=n - given,
                 short_stride=10,
@@ -148,4 +162,4 @@ def _write(out: Path, name: str, rows: list[dict]) -> None:
     w.writeheader()
     w.writerows(rows)
     write_bytes_atomic(out / f"{name}.csv", fh.getvalue().encode())
-    write_bytes_atomic(out / f"{name}.json", (json.dumps(rows, indent=2) + "\n").encode())
+    write_bytes_atomic(out / f"{name}.json", json_text(rows).encode())

@@ -151,8 +151,11 @@ def generate_video(
     workers: int = 2,
     seed: int = 0,
     progress: bool = True,
+    exact_frames: bool = False,
 ) -> VideoFolder:
-    """Render ``preset.n_frames`` frames of one scene into the video folder ``out``."""
+    """Render ``preset.n_frames`` frames of one scene into the video folder ``out`` (all
+    the scene has, where it has fewer; ``exact_frames``: refuse a scene that has fewer,
+    as for an explicit ``--frames``)."""
     if material not in MATERIALS:
         raise ConfigError(f"unknown material {material!r}; choose {', '.join(MATERIALS)}")
     variant = resolve_variant(variant)
@@ -164,6 +167,11 @@ def generate_video(
             raise ConfigError(f"{path}: holds no scenes")
         name = scene or pf.scenes[0]
         rec = pf.read(name)
+    if exact_frames and rec.n_frames < preset.n_frames:
+        raise ConfigError(
+            f"{path}: scene {name} has {rec.n_frames} frames, fewer than --frames "
+            f"{preset.n_frames}; give --frames {rec.n_frames} or fewer"
+        )
     n_frames = min(preset.n_frames, rec.n_frames)
     radius = float(rec.attrs["particle_radius"])
     pos = rec.positions[:n_frames]

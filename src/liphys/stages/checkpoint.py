@@ -8,12 +8,13 @@ torn file; the newest checkpoint is the one with the highest step.
 
 from __future__ import annotations
 
+import argparse
 import io
 import json
 import math
 import os
 import pickle
-from pathlib import Path
+from pathlib import Path, PurePath
 
 import torch
 
@@ -260,7 +261,16 @@ def _plain(x):
             return plain(x)
     if dataclasses.is_dataclass(x) and not isinstance(x, type):
         return _plain(dataclasses.asdict(x))
-    raise DatasetError(f"cannot convert a {type(x).__module__}.{type(x).__name__} to plain data")
+    if isinstance(x, argparse.Namespace):  # a training script's arguments, saved whole
+        return _plain(vars(x))
+    if isinstance(x, PurePath):
+        return str(x)
+    raise DatasetError(
+        f"cannot convert a {type(x).__module__}.{type(x).__name__} to plain data: no liphys "
+        "version wrote one into a checkpoint (they hold tensors, numbers, strings, lists, "
+        "dicts, numpy values and dataclasses), so the file was written by other code; save "
+        "its weights as a plain dict of tensors instead"
+    )
 
 
 def convert_checkpoint(src, dst, trust: bool = False) -> Path:

@@ -480,7 +480,11 @@ def evaluate_renderer(run, video, particles, frame: int = 0, views=None, device=
     views = list(range(len(fr.views))) if views is None else list(views)
     bad = [v for v in views if not 0 <= v < len(fr.views)]
     if bad:
-        raise ConfigError(f"{video.path}: frame {frame} has no views {bad}")
+        n = len(fr.views)
+        raise ConfigError(
+            f"{video.path}: no view {', '.join(map(str, bad))}; frame {frame} has {n} views, "
+            f"0 to {n - 1}: give --view with one of those"
+        )
     pos = torch.from_numpy(x).float().to(device)
     bg = torch.from_numpy(video.background).to(device)
     scores = [psnr(render_view(model, fr, v, pos, bg), fr.target[v].numpy()) for v in views]

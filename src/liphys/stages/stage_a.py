@@ -629,6 +629,8 @@ def start_or_resume(run, config: TrainConfig, progress: bool = True) -> Path:
     run = Path(run)
     if not (run / "config.json").exists():
         return _start(run, config, progress, None)
+    if latest_checkpoint(run) is None:  # nothing trained yet: a corrected command replaces it
+        return _start(run, config, progress, None)
     refuse_other_run(
         run,
         read_run_config(run).get("config", {}),
@@ -645,12 +647,14 @@ def _start(run: Path, config: TrainConfig, progress: bool, until: int | None) ->
         import torch.distributed as dist
 
         dist.barrier()
+    # Every check and the warm start come first: a command that fails them leaves
+    # nothing behind that a corrected command would be refused for.
+    trainer = StageATrainer(run, config)
     if rank == 0:
         run.mkdir(parents=True, exist_ok=True)
         write_json_atomic(run / "config.json", _run_info(config))
     if world > 1:  # the folder exists before any rank trains
         dist.barrier()
-    trainer = StageATrainer(run, config)
     return trainer.fit(progress, until)
 
 
