@@ -2,7 +2,8 @@
 of an uninterrupted run (the soak behind issue 13; ``tests/test_robustness.py`` is the
 short version in the suite).
 
-    python benchmarks/kill_rerun.py [--kills 3] [--rounds 1] [--threads 1] [--out runs/soak]
+    .venv/bin/python benchmarks/kill_rerun.py [--kills 3] [--rounds 1] [--threads 1]
+        [--out runs/soak] [--only learn]
 
 Commands (``tiny`` sizes): generate particles, generate eval-sets, generate video,
 train simulator (probabilistic), train renderer, estimate-initial, learn (Stages B and C
@@ -21,7 +22,13 @@ import time
 from dataclasses import asdict
 from pathlib import Path
 
-from liphys.killtest import kill_and_rerun, liphys_argv
+try:
+    from liphys.killtest import kill_and_rerun, liphys_argv
+except ModuleNotFoundError as e:  # run with a Python that has not got liphys installed
+    sys.exit(
+        f"kill_rerun: {e}; run it with the project's interpreter: .venv/bin/python "
+        "benchmarks/kill_rerun.py (make setup creates it)"
+    )
 
 TINY = ("--preset", "tiny", "--quiet")
 
@@ -98,6 +105,27 @@ def commands(work: Path) -> list[tuple[str, object]]:
     ]
 
 
+NEEDS = {
+    "video": ("particles",),
+    "simulator": ("particles",),
+    "renderer": ("video",),
+    "estimate-initial": ("video",),
+    "learn": ("simulator", "renderer"),
+}
+"""The commands whose reference output a command reads."""
+
+
+def needed(only: list[str]) -> set[str]:
+    """``only`` and every command it reads the output of, transitively."""
+    out, todo = set(), list(only)
+    while todo:
+        name = todo.pop()
+        if name not in out:
+            out.add(name)
+            todo.extend(NEEDS.get(name, ()))
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", type=Path, default=Path("runs/soak"))
@@ -107,6 +135,12 @@ def main(argv=None) -> int:
     ap.add_argument("--rtol", type=float, default=None, help="default: 0 with 1 thread, else 1e-5")
     ap.add_argument("--only", action="append", default=None, help="command name (repeatable)")
     args = ap.parse_args(argv)
+    names = [n for n, _ in commands(Path("."))]
+    unknown = sorted(set(args.only or ()) - set(names))
+    if unknown:
+        ap.error(f"--only {', '.join(unknown)}: choose from {', '.join(names)}")
+    # a command given alone still needs the outputs it reads: those run too, unkilled
+    run = needed(args.only) if args.only else set(names)
     rtol = args.rtol if args.rtol is not None else (0.0 if args.threads == 1 else 1e-5)
     rows = []
     t0 = time.perf_counter()
@@ -115,13 +149,13 @@ def main(argv=None) -> int:
         shutil.rmtree(work, ignore_errors=True)
         work.mkdir(parents=True)
         for i, (name, argv_for) in enumerate(commands(work)):
-            if args.only and name not in args.only:
+            if name not in run:
                 continue
             rep = kill_and_rerun(
                 name,
                 argv_for,
                 work,
-                args.kills,
+                args.kills if not args.only or name in args.only else 0,
                 seed=1000 * rnd + i,
                 threads=args.threads,
                 rtol=rtol,

@@ -9,6 +9,7 @@ import subprocess
 import sys
 import time
 from fractions import Fraction
+from pathlib import Path
 
 import pytest
 
@@ -339,6 +340,49 @@ def test_video_renderer_and_first_frame_killed_reach_the_uninterrupted_result(
         seed=7,
     )
     assert first.ok, first.line()
+    # learn (first frame, renderer fine-tune, Stages B and C) and simulate (issue 28, 4)
+    from liphys.stages import make_config, train_simulator
+
+    sim = tmp_path / "sim"
+    train_simulator(sim, make_config(tiny_particles, "probabilistic", "tiny", iterations=2), False)
+    learned = kill_and_rerun(
+        "learn",
+        lambda o, c: liphys_argv(
+            "learn",
+            src,
+            "--simulator",
+            sim,
+            "--renderer",
+            tmp_path / "renderer.reference",
+            "--out",
+            o,
+            *TINY,
+        ),  # fmt: skip
+        tmp_path,
+        kills=1,
+        seed=8,
+    )
+    assert learned.ok, learned.line()
+    assert (tmp_path / "learn.killed" / "initial" / "initial.png").is_file()
+    fluid = tmp_path / "learn.reference"
+    simulated = kill_and_rerun(
+        "simulate",
+        lambda o, c: liphys_argv(
+            "simulate",
+            fluid,
+            "--body",
+            "sphere",
+            "--frames",
+            6,
+            "--out",
+            Path(o) / "s.h5",
+            "--quiet",
+        ),  # fmt: skip
+        tmp_path,
+        kills=1,
+        seed=9,
+    )
+    assert simulated.ok, simulated.line()
 
 
 def test_progress_written_to_a_file_is_plain_lines(monkeypatch):

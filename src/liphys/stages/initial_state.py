@@ -334,8 +334,8 @@ def write_initial(positions, video: VideoFolder, out, radius: float, frame: int,
 
 
 def write_estimate(est: InitialEstimate, video: VideoFolder, out, truth=None) -> dict:
-    """Write ``initial.h5`` (a particle file of one frame), ``estimate.json``,
-    ``occupancy.npz`` and ``initial.png`` into ``out``; returns the report."""
+    """Write ``initial.h5`` (a particle file of one frame), ``occupancy.npz``,
+    ``initial.png`` and, last, ``estimate.json`` into ``out``; returns the report."""
     import io
 
     from liphys.data.files import write_bytes_atomic, write_json_atomic
@@ -354,6 +354,7 @@ def write_estimate(est: InitialEstimate, video: VideoFolder, out, truth=None) ->
         report["comparison"] = compare_to_truth(
             est.positions, read_particles(truth)[est.stats["frame"]], est.radius
         )
-    write_json_atomic(out / "estimate.json", report)
     show_video(video, out / "initial.png", frame=est.stats["frame"], particles=est.positions)
+    # the report last: a rerun after a kill takes it as the sign that all is written
+    write_json_atomic(out / "estimate.json", report)
     return report
