@@ -349,13 +349,14 @@ def test_baselines_fit_through_the_same_renderer(visual, learned, tmp_path):
     assert _written(tmp_path / "b") == []
 
 
-def test_demo_runs_the_pipeline_on_tiny_sizes(visual, tmp_path, cache_dir):
-    """make demo's command at the tiny size: truth, video, learn, simulate, GIF, d̄."""
+def test_demo_runs_the_pipeline_on_tiny_sizes(tmp_path, cache_dir, capsys):
+    """make demo's command at the tiny size, out of the box (issue 28, 1): its own tiny
+    models trained on the way, truth, video, learn, simulate, GIF, d̄."""
     out = tmp_path / "demo"
-    argv = ["demo", "--preset", "tiny", "--out", str(out), "--workers", "1", "--quiet"]
-    argv += ["--simulator", str(visual / "sim.pt"), "--baseline", str(visual / "cconv.pt")]
-    argv += ["--renderer", str(visual / "renderer"), "--cache", str(cache_dir)]
-    assert main(argv) == 0
+    argv = ["demo", "--preset", "tiny", "--out", str(out), "--workers", "2", "--quiet"]
+    assert main([*argv, "--cache", str(cache_dir)]) == 0
+    assert "d-bar against the DFSPH truth" in capsys.readouterr().out
+    assert {p.name for p in (out / "models").iterdir()} >= {"probabilistic", "cconv", "renderer"}
     result = json.loads((out / "demo.json").read_text())
     assert set(result["dbar_mm"]) == {"ours", "cconv"}
     assert all(np.isfinite(v) and v > 0 for v in result["dbar_mm"].values())

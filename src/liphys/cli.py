@@ -1328,9 +1328,24 @@ def build_parser() -> argparse.ArgumentParser:
     )
     de.add_argument("--out", type=Path, default=Path("runs/demo"))
     de.add_argument("--preset", default="demo", help="demo (default) | tiny | small")
-    de.add_argument("--simulator", default="small-probabilistic")
-    de.add_argument("--baseline", default="small-cconv")
-    de.add_argument("--renderer", default="small-renderer")
+    de.add_argument(
+        "--simulator",
+        default=None,
+        help="the probabilistic simulator learned into (default: small-probabilistic; at "
+        "--preset tiny one trained on the way)",
+    )
+    de.add_argument(
+        "--baseline",
+        default=None,
+        help="the simulator compared with, run without the video (default: small-cconv; at "
+        "--preset tiny one trained on the way)",
+    )
+    de.add_argument(
+        "--renderer",
+        default=None,
+        help="the renderer fine-tuned on the video's first frame (default: small-renderer; "
+        "at --preset tiny one trained on the way)",
+    )
     de.add_argument("--seed", type=int, default=0)
     de.add_argument("--workers", type=int, default=2)
     de.add_argument("--cache", type=Path, default=None)

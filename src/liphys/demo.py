@@ -49,18 +49,57 @@ def demo_specs(preset, seed: int) -> dict:
     return {"observed": cuboid, "novel": [novel]}
 
 
+SHIPPED = {"simulator": "small-probabilistic", "baseline": "small-cconv",
+           "renderer": "small-renderer"}  # fmt: skip
+"""The models the demo uses at the ``demo`` and ``small`` presets (particle radius 0.05 m)."""
+
+
+def tiny_models(out: Path, seed: int, workers: int, cache, progress: bool) -> dict[str, Path]:
+    """Models for the ``tiny`` preset's particle radius (0.08 m), which no shipped model
+    has: a tiny particle dataset, a probabilistic simulator and a CConv trained on it,
+    and a renderer trained on a video of one of its training scenes (seconds each at
+    the tiny sizes; resumable like every step)."""
+    from liphys.generate import generate, particle_dataset_specs
+    from liphys.presets import get_preset, get_visual_preset
+    from liphys.render.video import generate_video
+    from liphys.stages import make_config, start_or_resume
+    from liphys.stages.renderer import make_renderer_config, train_renderer
+
+    out = Path(out)
+    gp = get_preset("tiny")
+    data = out / "particles"
+    generate(data, "particles", "tiny", gp, particle_dataset_specs(gp, seed), seed,
+             workers=workers, cache_dir=cache, progress=progress)  # fmt: skip
+    models = {}
+    for key, kind in (("simulator", "probabilistic"), ("baseline", "cconv")):
+        models[key] = out / kind
+        start_or_resume(models[key], make_config(data, kind, "tiny", seed=seed), progress)
+    vp = get_visual_preset("tiny")
+    video = out / "train_video"
+    if not (video / "transforms.json").is_file():
+        generate_video(data, video, vp, split="train", workers=workers, seed=seed,
+                       progress=progress)  # fmt: skip
+    models["renderer"] = out / "renderer"
+    cfg = make_renderer_config([video], vp, "tiny", seed=seed, device="cpu")
+    train_renderer(models["renderer"], cfg, vp.rays_per_batch, vp.renderer_checkpoint_every,
+                   progress)  # fmt: skip
+    return models
+
+
 def run_demo(
     out,
     preset: str = "demo",
-    simulator: str = "small-probabilistic",
-    baseline: str = "small-cconv",
-    renderer: str = "small-renderer",
+    simulator: str | None = None,
+    baseline: str | None = None,
+    renderer: str | None = None,
     seed: int = 0,
     workers: int = 2,
     cache=None,
     progress: bool = True,
 ) -> dict:
-    """Run (or resume) the demo into ``out``; returns the figures it prints."""
+    """Run (or resume) the demo into ``out``; returns the figures it prints. Models left
+    out are the shipped ones (``SHIPPED``), or at the ``tiny`` preset ones trained on
+    the way (``tiny_models``)."""
     from liphys.eval.metrics import mean_nearest_distance
     from liphys.generate import generate
     from liphys.presets import get_preset, get_visual_preset
@@ -71,6 +110,14 @@ def run_demo(
 
     out = Path(out)
     gen_preset = get_preset("small" if preset == "demo" else preset)
+    given = {"simulator": simulator, "baseline": baseline, "renderer": renderer}
+    if preset == "tiny" and None in given.values():
+        trained = tiny_models(out / "models", seed, workers, cache, progress)
+        given = {k: v if v is not None else trained[k] for k, v in given.items()}
+    simulator, baseline, renderer = (
+        given[k] if given[k] is not None else SHIPPED[k]
+        for k in ("simulator", "baseline", "renderer")
+    )
     truth = out / "truth"
     summary = generate(
         truth, "demo", preset, gen_preset, demo_specs(gen_preset, seed), seed,
