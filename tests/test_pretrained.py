@@ -383,3 +383,21 @@ def test_models_lists_each_probe_against_its_controls(capsys):
     block = out[out.index("small-probabilistic:") :]
     assert "viscosity probe: R^2 0.383" in block and "on the prior chain: R^2 0.199" in block
     assert "untrained controls (5 seeds): R^2 0.381 to 0.517" in block
+
+
+def test_the_docs_and_liphys_models_agree():
+    """Issue 28 (10): RESULTS opens with the registry's table as `liphys models
+    --markdown` prints it, and the README names every shipped model."""
+    from pathlib import Path
+
+    from liphys.pretrained import MODELS_BEGIN, MODELS_END, models_markdown, shipped_models
+
+    root = Path(__file__).resolve().parents[1]
+    results = (root / "docs" / "RESULTS.md").read_text()
+    block = results[results.index(MODELS_BEGIN) + len(MODELS_BEGIN) : results.index(MODELS_END)]
+    assert block.strip() == models_markdown().strip(), (
+        "docs/RESULTS.md's shipped-models table is stale: paste `liphys models --markdown`"
+    )
+    readme = (root / "README.md").read_text()
+    missing = [n for n in shipped_models() if f"`{n}`" not in readme]
+    assert not missing, f"the README does not name {missing}"

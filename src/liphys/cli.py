@@ -177,7 +177,11 @@ def _convert_checkpoint(args) -> int:
 
 
 def _models(args) -> int:
-    from liphys.pretrained import shipped_models
+    from liphys.pretrained import models_markdown, shipped_models
+
+    if args.markdown:
+        print(models_markdown(), end="")
+        return 0
 
     for name, e in shipped_models().items():
         i = e.info
@@ -1315,6 +1319,11 @@ def build_parser() -> argparse.ArgumentParser:
     si.set_defaults(func=_simulate)
 
     mo = sub.add_parser("models", help="the shipped pretrained simulators, usable by name")
+    mo.add_argument(
+        "--markdown",
+        action="store_true",
+        help="their figures as one Markdown table (the one docs/RESULTS.md opens with)",
+    )
     mo.set_defaults(func=_models)
 
     inf = sub.add_parser("info", help="summarise a dataset folder or split file")

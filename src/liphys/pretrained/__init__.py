@@ -75,6 +75,54 @@ def shipped_models() -> dict[str, ShippedModel]:
     return _registry()
 
 
+def models_markdown() -> str:
+    """The shipped models' figures as one Markdown table, from the registry alone
+    (``liphys models --markdown``; RESULTS carries it between ``MODELS_BEGIN`` and
+    ``MODELS_END``, and a test checks the copy is current)."""
+
+    def f(x, digits=2, unit=""):
+        return "-" if x is None else f"{x:.{digits}f}{unit}"
+
+    lines = [
+        "| model | kind | r (m) | iterations, wall | Table 2: d_{t+1} / d̄ (mm), worst scene "
+        "escaped | response set: error at true ν (mm) / ÷ neighbouring spread / response "
+        "ratio | ν from perfect particles: within 1.3x, Spearman min / mean | renderer PSNR |",
+        "|---|---|---:|---|---|---|---|---:|",
+    ]
+    for name, e in _registry().items():
+        i = e.info
+        it = i.get("iterations")
+        wall = i.get("wall_s")
+        trained = (
+            "-" if it is None else f"{it}" + ("" if wall is None else f", {wall / 60:.0f} min")
+        )
+        t2 = i.get("table2")
+        t2s = "-" if not t2 else (
+            f"{f(t2['d1'])} / {f(t2['dbar'])}, {f(t2.get('worst_scene_escaped'))} %"
+        )  # fmt: skip
+        rs = i.get("response")
+        rss = "-" if not rs else (
+            f"{f(rs['error_mm'], 1)} / {f(rs.get('error_over_neighbour'))} / "
+            f"{f(rs.get('response_ratio'))}"
+        )  # fmt: skip
+        ident = "-"
+        if rs and rs.get("within_1.3x") is not None:
+            ident = (
+                f"{100 * rs['within_1.3x']:.0f} %, {f(rs.get('spearman_min'))} / "
+                f"{f(rs.get('spearman_mean'))}"
+            )
+        psnr = f(i.get("psnr"), 1, " dB")
+        lines.append(
+            f"| `{name}` | {e.kind} | {e.particle_radius:g} | {trained} | {t2s} | {rss} | "
+            f"{ident} | {psnr} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+MODELS_BEGIN = "<!-- shipped models: liphys models --markdown -->"
+MODELS_END = "<!-- end of shipped models -->"
+
+
 def is_shipped_name(name) -> bool:
     return isinstance(name, str) and name in _registry()
 
