@@ -8,12 +8,12 @@ demo: setup
 	.venv/bin/liphys demo --out runs/demo
 
 test: setup
-	$(PY) -m ruff check src tests benchmarks
+	$(PY) -m ruff check src tests benchmarks experiments
 	$(PY) -m pytest -q
 
 lint:
-	$(PY) -m ruff check src tests benchmarks
-	$(PY) -m ruff format --check src tests benchmarks
+	$(PY) -m ruff check src tests benchmarks experiments
+	$(PY) -m ruff format --check src tests benchmarks experiments
 
 bench:
 	$(PY) benchmarks/bench_generate.py

@@ -59,7 +59,7 @@ def _models(size: str):
 
 
 def _scene(sim, r: float, steps: int, rays: int):
-    from liphys.render.cameras import ray_box
+    from liphys.cameras import ray_box
     from liphys.scenes.bodies import Cuboid
     from liphys.stages.stage_b import container_batch
 

@@ -26,9 +26,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from liphys.cameras import camera_rays, ray_box
 from liphys.models.physnerf import PhysNeRF, ball_query
 from liphys.presets import get_visual_preset
-from liphys.render.cameras import camera_rays, ray_box
 from liphys.render.video import rig_for
 from liphys.scenes.bodies import Cuboid
 from liphys.stages.renderer import model_config

@@ -105,8 +105,8 @@ def video(tmp_path_factory):
     """A small synthetic video folder (2 frames x 3 views, 16x16) that loads."""
     import imageio.v3 as iio
 
+    from liphys.cameras import Intrinsics, hemisphere_rig
     from liphys.data.video import VideoFolder, write_video_metadata
-    from liphys.render.cameras import Intrinsics, hemisphere_rig
 
     root = tmp_path_factory.mktemp("fuzzvideo")
     folder = root / "video"

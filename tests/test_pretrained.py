@@ -121,11 +121,12 @@ def test_dlf_keeps_a_dropped_block_in_the_box():
 
 def test_dlf_warm_start_begins_as_the_published_model():
     from liphys.models import SimulatorConfig, build_simulator
+    from liphys.stages.stage_a import warm_start_from_dlf
 
     ref, _ = load_simulator("dlf-r0.05")
     cfg = SimulatorConfig(kind="sysid", particle_radius=0.05, channels=pretrained.DLF_CHANNELS)
     model = build_simulator(cfg)
-    pretrained.warm_start_from_dlf(model)
+    warm_start_from_dlf(model)
     r = 0.05
     pos = _block(6, r) + 0.01 * torch.rand(216, 3)
     vel = torch.randn(216, 3) * 0.3
@@ -212,7 +213,7 @@ class _Payload:
 
 
 def test_a_checkpoint_that_would_run_code_is_refused(tmp_path):
-    from liphys.stages.checkpoint import load_checkpoint
+    from liphys.store.checkpoint import load_checkpoint
 
     marker = tmp_path / "pwned"
     bad = tmp_path / "evil.pt"
@@ -232,7 +233,7 @@ def test_a_shipped_run_loads_by_name_and_matches_the_run(tmp_path, tiny_particle
     train_simulator(run, make_config(tiny_particles, "cconv", "tiny", iterations=2), False)
     pkg = tmp_path / "pkg"
     shutil.copytree(pretrained.package_dir(), pkg)
-    monkeypatch.setattr(pretrained, "package_dir", lambda: pkg)
+    monkeypatch.setattr("liphys.store.registry.package_dir", lambda: pkg)
     entry = pretrained.ship(run, "tiny-cconv", "liphys train simulator ...", table2={"d1": 1.0})
     assert entry.info["iterations"] == 2 and entry.info["dataset"]["recipe_hash"]
     assert entry.info["table2"] == {"d1": 1.0} and entry.path.stat().st_size < 10 * 2**20

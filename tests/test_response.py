@@ -110,6 +110,11 @@ def test_identification_recovers_the_viscosity_a_model_was_run_at(response_set):
         seqs.append(s)
     fitted = identify_viscosity(model, seqs, n_given=1)
     assert abs(np.log10(fitted[0] / 0.03)) < 0.03 and abs(np.log10(fitted[1] / 0.2)) < 0.03
+    # through perfect masks instead of particles (issue 25's silhouettes)
+    from liphys.eval.response import silhouette_error
+
+    by_mask = identify_viscosity(model, seqs, n_given=1, error=silhouette_error(seqs, 1))
+    assert abs(np.log10(by_mask[0] / 0.03)) < 0.1 and abs(np.log10(by_mask[1] / 0.2)) < 0.1
     with pytest.raises(ConfigError, match="Sys-ID"):
         identify_viscosity(_sim("cconv"), seqs)
 

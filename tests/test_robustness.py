@@ -240,7 +240,7 @@ def test_an_older_pickled_checkpoint_is_refused_with_how_to_convert_it(
 
     from liphys.models import SimulatorConfig
     from liphys.stages import load_simulator, make_config, train_simulator
-    from liphys.stages.checkpoint import load_checkpoint
+    from liphys.store.checkpoint import load_checkpoint
 
     good = train_simulator(
         tmp_path / "run", make_config(tiny_particles, "cconv", "tiny", iterations=2), False

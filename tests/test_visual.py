@@ -9,6 +9,15 @@ import numpy as np
 import pytest
 import torch
 
+from liphys.cameras import (
+    Intrinsics,
+    camera_rays,
+    check_rigid,
+    hemisphere_rig,
+    look_at,
+    project,
+    ray_box,
+)
 from liphys.data.h5 import SceneRecord, write_scene_file
 from liphys.data.video import VideoFolder
 from liphys.errors import ConfigError, DatasetError
@@ -20,15 +29,6 @@ from liphys.models.physnerf import (
     positional_encoding,
 )
 from liphys.presets import get_visual_preset
-from liphys.render.cameras import (
-    Intrinsics,
-    camera_rays,
-    check_rigid,
-    hemisphere_rig,
-    look_at,
-    project,
-    ray_box,
-)
 from liphys.render.video import generate_video, truth_path
 from liphys.scenes import make_container
 from liphys.scenes.bodies import Cuboid

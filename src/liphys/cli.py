@@ -170,7 +170,7 @@ def _info(args) -> int:
 
 
 def _convert_checkpoint(args) -> int:
-    from liphys.stages.checkpoint import convert_checkpoint
+    from liphys.store.checkpoint import convert_checkpoint
 
     print(f"wrote {convert_checkpoint(args.checkpoint, args.out, trust=args.trust)}")
     return 0
@@ -363,7 +363,7 @@ def _evaluate_transfer(args) -> int:
 
 def _sweep(args) -> int:
     from liphys.data.files import write_json_atomic
-    from liphys.stages.baselines import sysid_sweep
+    from liphys.stages.learn import sysid_sweep
 
     res = sysid_sweep(
         args.fluid, args.simulator, args.viscosity, args.density, args.rays, not args.quiet
@@ -394,8 +394,9 @@ def _evaluate_response(args) -> int:
     if args.learn and args.out is None:
         raise ConfigError("--learn keeps the fluids it learns under --out; give --out")
     report = evaluate_response(
-        models, args.data, args.given, identify=not args.no_identify, progress=not args.quiet
-    )
+        models, args.data, args.given, identify=not args.no_identify, progress=not args.quiet,
+        identify_by=tuple(args.identify_by or ["particles"]), identify_starts=args.identify_starts,
+    )  # fmt: skip
     md = response_markdown(report)
     for name, model in models if args.learn else ():
         if not model.probabilistic:
@@ -1111,6 +1112,21 @@ def build_parser() -> argparse.ArgumentParser:
         "--no-identify",
         action="store_true",
         help="skip fitting a Sys-ID model's viscosity to each scene's perfect particles",
+    )
+    eR.add_argument(
+        "--identify-by",
+        action="append",
+        choices=("particles", "silhouette"),
+        default=None,
+        help="what identification fits: the one-to-one particle error (default) or "
+        "Gaussian-splat silhouettes of the true particles, perfect masks from 5 cameras "
+        "(repeatable)",
+    )
+    eR.add_argument(
+        "--identify-starts",
+        type=int,
+        default=None,
+        help="identify on the first N starts only (default: all)",
     )
     eR.add_argument(
         "--learn",

@@ -358,8 +358,8 @@ def show_video(
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from liphys.cameras import project
     from liphys.data.video import VideoFolder
-    from liphys.render.cameras import project
 
     v = video if isinstance(video, VideoFolder) else VideoFolder(video)
     views = v.frames[frame][:n_views]

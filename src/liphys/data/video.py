@@ -26,9 +26,9 @@ from pathlib import Path
 
 import numpy as np
 
+from liphys.cameras import Intrinsics, check_rigid, project
 from liphys.data.files import write_json_atomic
 from liphys.errors import DatasetError
-from liphys.render.cameras import Intrinsics, check_rigid, project
 
 TRANSFORMS = "transforms.json"
 SCENE = "scene.json"

@@ -124,7 +124,7 @@ def check_compatible(model: Simulator, seq: dict, source: str) -> None:
 
 
 def _shipped_hint(r: float) -> str:
-    from liphys.pretrained import shipped_models
+    from liphys.store.registry import shipped_models
 
     names = [n for n, e in shipped_models().items() if abs(e.particle_radius - r) <= 1e-6 * r]
     return f", or use a shipped model built for {r:g} m: {', '.join(names)}" if names else ""
@@ -262,8 +262,9 @@ def evaluate_method(
     res.dbar = (1000 * db.mean(1)).tolist()
     res.one = (1000 * one.mean(1)).tolist()
     res.escaped = (100 * es.mean(1)).tolist()
-    worst = int(np.argmax(res.escaped))
-    warn_outside(res.escaped[worst] / 100, f"{name} on scene {res.per_scene[worst]['scene']}")
+    per_scene = es.mean(0)  # es: [samples, scenes]
+    worst = int(np.argmax(per_scene))
+    warn_outside(float(per_scene[worst]), f"{name} on scene {res.per_scene[worst]['scene']}")
     res.ms_per_frame = 1000 * rollout_time / max(rollout_frames, 1)
     return res, kept
 
@@ -393,7 +394,7 @@ def method_label(meta: dict) -> str:
     """A model's row label: a shipped model's own, else its kind's (``METHOD_NAMES``)."""
     label = METHOD_NAMES.get(meta["model_kind"], meta["model_kind"])
     if meta.get("shipped"):
-        from liphys.pretrained import get_shipped
+        from liphys.store.registry import get_shipped
 
         label = get_shipped(meta["shipped"]).info.get("label", label)
     return label

@@ -109,10 +109,13 @@ def free_fall_errors(pred: torch.Tensor, true: torch.Tensor, frame: int) -> tupl
 
 
 def evaluate_response(
-    models, data: Path, n_given: int = 2, identify: bool = False, progress: bool = True
-) -> dict:
+    models, data: Path, n_given: int = 2, identify: bool = False, progress: bool = True,
+    identify_by: tuple[str, ...] = ("particles",), identify_starts: int | None = None,
+) -> dict:  # fmt: skip
     """The yardstick for ``models`` (``(name, Simulator)`` pairs) on a response set;
-    ``identify`` adds each Sys-ID model's ``identification_report``."""
+    ``identify`` adds each Sys-ID model's ``identification_report``, by each of
+    ``identify_by`` (``particles``, ``silhouette``), on the first ``identify_starts``
+    starts (default all)."""
     sets = load_response_set(data)
     splits = [response_split(nu) for nu in RESPONSE_VISCOSITIES]
     starts = [s["scene"] for s in sets[splits[0]]]
@@ -209,9 +212,12 @@ def evaluate_response(
         bar.close()
     if identify:
         for name, model in models:
-            if model.config.kind == "sysid":
-                report["models"][name]["identification"] = identification_report(
-                    model, sets, progress=progress
+            if model.config.kind != "sysid":
+                continue
+            for by in identify_by:
+                key = "identification" if by == "particles" else f"identification_{by}"
+                report["models"][name][key] = identification_report(
+                    model, sets, progress=progress, by=by, starts=identify_starts
                 )
     report["summary"] = summarise(report)
     return report
@@ -299,7 +305,7 @@ def response_markdown(report: dict) -> str:
             f"{f(m['free_fall_com_mm'], 1)} / {f(m['free_fall_shape_mm'], 1)} "
             f"({m['free_starts']} starts) |"
         )
-    if any("identification" in m for m in report["models"].values()):
+    if any(k.startswith("identification") for m in report["models"].values() for k in m):
         lines += [
             "",
             "| model | ν identified from perfect particles: within 1.3x | Spearman per start "
@@ -307,11 +313,12 @@ def response_markdown(report: dict) -> str:
             "|---|---:|---:|",
         ]
         for name, m in report["models"].items():
-            if "identification" in m:
-                idn = m["identification"]
+            for key in sorted(k for k in m if k.startswith("identification")):
+                idn = m[key]
+                by = "" if key == "identification" else f" (by {idn['by']})"
                 lines.append(
-                    f"| {name} | {100 * idn['within_1.3x']:.0f} % | {idn['spearman_min']:.2f} / "
-                    f"{idn['spearman_mean']:.2f} |"
+                    f"| {name}{by} | {100 * idn['within_1.3x']:.0f} % | "
+                    f"{idn['spearman_min']:.2f} / {idn['spearman_mean']:.2f} |"
                 )
     return "\n".join(lines) + "\n"
 
@@ -324,21 +331,67 @@ def _spearman(a, b) -> float:
     return float(np.corrcoef(ra, rb)[0, 1])
 
 
-def identification_report(model, sets: dict, n_given: int = 1, progress: bool = True) -> dict:
+SILHOUETTE_VIEWS = (5, 48, 2)
+"""Cameras, image size (pixels) and frame stride of ``silhouette_error``."""
+
+
+def silhouette_error(
+    seqs: list[dict], n_given: int, views: tuple[int, int, int] = SILHOUETTE_VIEWS
+):
+    """An ``error(pred, i)`` for ``identify_viscosity``: the mean squared difference
+    between the Gaussian-splat silhouettes (``models.splat``) of a rollout of scene ``i``
+    and of its true particles, in ``views[0]`` cameras of ``views[1]``² pixels around the
+    container, every ``views[2]``-th frame after the given ones: what a perfect mask of
+    a video would show (no renderer, no first-frame error)."""
+    from liphys.cameras import Intrinsics, hemisphere_rig
+    from liphys.models.splat import silhouettes
+
+    n_views, size, stride = views
+    setups, targets = [], []
+    for s in seqs:
+        lo, hi = s["box"].min(0).values.double(), s["box"].max(0).values.double()
+        centre = (0.5 * (lo + hi)).numpy()
+        r = 0.5 * float(torch.linalg.vector_norm(hi - lo))
+        intr = Intrinsics.from_fov(40.0, size, size)
+        cams = hemisphere_rig(n_views, centre, 1.05 * r / math.sin(math.radians(20.0)), seed=0)
+        radius = float(s["particle_radius"])
+        frames = list(range(n_given, int(s["pos"].shape[0]), stride))
+        setups.append((cams, intr, radius, frames))
+        targets.append(
+            torch.stack([silhouettes(s["pos"][t].double(), cams, intr, radius) for t in frames])
+        )
+
+    def error(pred, i):
+        cams, intr, radius, frames = setups[i]
+        got = torch.stack([silhouettes(pred[t].double(), cams, intr, radius) for t in frames])
+        return float(((got - targets[i]) ** 2).mean())
+
+    return error
+
+
+def identification_report(
+    model, sets: dict, n_given: int = 1, progress: bool = True, by: str = "particles",
+    starts: int | None = None,
+) -> dict:  # fmt: skip
     """``identify_viscosity`` on every (start, ν) of a response set (``load_response_set``),
     from each scene's first frame as ``liphys learn PARTICLES --method sysid`` fits it: the
     fitted values, the share within a factor 1.3 of the truth and the Spearman rank
-    correlation per start."""
+    correlation per start. ``by``: ``particles`` (the one-to-one error) or ``silhouette``
+    (``silhouette_error``: perfect masks); ``starts``: the first that many starts only."""
     splits = [response_split(nu) for nu in RESPONSE_VISCOSITIES]
-    seqs = [s for sp in splits for s in sets[sp]]
-    n = len(sets[splits[0]])
+    n = len(sets[splits[0]]) if starts is None else min(starts, len(sets[splits[0]]))
+    seqs = [s for sp in splits for s in sets[sp][:n]]
+    if by not in ("particles", "silhouette"):
+        raise ConfigError(f"identification by {by!r}: choose particles or silhouette")
+    error = silhouette_error(seqs, n_given) if by == "silhouette" else None
     with tqdm(total=len(seqs) * 20, desc="identify", unit="rollout", disable=not progress) as b:
-        fit = identify_viscosity(model, seqs, n_given, progress=b)
+        fit = identify_viscosity(model, seqs, n_given, progress=b, error=error)
     fitted = np.array(fit).reshape(len(splits), n).T  # [starts, levels]
     true = np.array(RESPONSE_VISCOSITIES)
     within = np.abs(np.log10(fitted) - np.log10(true)[None]) <= math.log10(1.3)
     sp = [_spearman(row, true) for row in fitted]
     return {
+        "by": by,
         "fitted": fitted.tolist(),
         "within_1.3x": float(within.mean()),
         "spearman": sp,

@@ -17,8 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
+from liphys.cameras import Intrinsics
 from liphys.errors import ConfigError, LiphysError
-from liphys.render.cameras import Intrinsics
 
 MATERIALS = ("dyed", "dielectric")
 VARIANTS = ("scalar_rgb", "llvm_ad_rgb")

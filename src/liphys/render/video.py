@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from liphys.cameras import Intrinsics, hemisphere_rig
 from liphys.data.files import split_path
 from liphys.data.h5 import ParticleFile, SceneRecord, write_scene_file
 from liphys.data.video import VideoFolder, write_video_metadata
@@ -28,7 +29,6 @@ from liphys.errors import ConfigError
 from liphys.presets import VisualPreset
 from liphys.procs import pool_initializer
 from liphys.progress import tqdm
-from liphys.render.cameras import Intrinsics, hemisphere_rig
 from liphys.render.pbr import MATERIALS, reconstruct_surface, render_views, resolve_variant
 
 

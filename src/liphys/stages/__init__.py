@@ -1,6 +1,5 @@
 """Training stages. Stage A trains the particle simulators (``stage_a``)."""
 
-from liphys.stages.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
 from liphys.stages.stage_a import (
     StageATrainer,
     TrainConfig,
@@ -11,6 +10,7 @@ from liphys.stages.stage_a import (
     start_or_resume,
     train_simulator,
 )
+from liphys.store.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
 
 __all__ = [
     "StageATrainer",

@@ -93,30 +93,3 @@ class SysIDFit(_Rollout, VisualFit):
     def extra_metrics(self) -> dict:
         nu, rho = self.trained.values()
         return {"viscosity": float(nu), "density": float(rho)}
-
-
-def sysid_sweep(
-    fluid, simulator, viscosities, density: float = 1000.0, rays: int = 2048, progress=True
-) -> dict:
-    """Which viscosity best explains a fluid's video? The photometric error, on fixed
-    rays of every observed frame, of a Sys-ID model's rollout from the fluid's first
-    frame through its warmed-up renderer, for each given viscosity (no fitting, so no
-    gradient noise: the error curve itself)."""
-    from liphys.progress import tqdm
-    from liphys.stages.learn import fluid_inputs
-    from liphys.stages.stage_a import load_simulator
-    from liphys.stages.stage_b import StageBConfig
-
-    info, video, x0, rend = fluid_inputs(fluid)
-    sim, _ = load_simulator(simulator)
-    a, b = info["observed_frames"]
-    fit = SysIDFit(sim, rend, video, x0, StageBConfig(iterations=1), list(range(a, b + 1)))
-    rows = []
-    for nu in tqdm(list(viscosities), desc="viscosity sweep", disable=not progress):
-        with torch.no_grad():
-            fit.trained.log_nu.fill_(math.log(nu))
-            fit.trained.log_rho.fill_(math.log(density))
-        rows.append({"viscosity": float(nu), "photometric": fit.evaluate(rays)["photometric"]})
-    best = min(rows, key=lambda r: r["photometric"])
-    return {"fluid": str(fluid), "simulator": str(simulator), "density": density,
-            "rays_per_frame": rays, "rows": rows, "best_viscosity": best["viscosity"]}  # fmt: skip

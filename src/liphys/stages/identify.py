@@ -32,6 +32,7 @@ def identify_viscosity(
     refine: int = 7,
     progress=None,
     density: float | None = None,
+    error=None,
 ) -> list[float]:
     """The viscosity a Sys-ID ``model`` is given that makes its rollout of each scene of
     ``seqs`` (``ParticleSequences`` items) closest, one-to-one over every frame after the
@@ -40,7 +41,9 @@ def identify_viscosity(
     and its two neighbours in log ν (kept inside the bracket). The rollouts of a round
     run as one batch. The scenes' own viscosity and density are never read: every
     particle is given ``density`` (default: the geometric middle of the model's range,
-    which does not change a single fluid's motion)."""
+    which does not change a single fluid's motion). ``error(pred, i)``: the error of a
+    rollout ``pred [T, N, 3]`` of scene ``i`` to minimise instead (default: the
+    one-to-one distance over the frames after the given ones)."""
     if model.config.kind != "sysid":
         raise ConfigError(
             f"identifying a viscosity needs a Sys-ID model (one that reads it), not a "
@@ -66,11 +69,14 @@ def identify_viscosity(
         preds = batched_rollout(model, items, n_given, steps, sample=False, progress=progress)
         best = []
         k = 0
-        for s, cs in zip(seqs, cands, strict=True):
-            errs = np.array(
-                [per_frame_one_to_one(preds[k + j][n_given:], s["pos"][n_given:]).mean()
-                 for j in range(len(cs))]
-            )  # fmt: skip
+        for i, (s, cs) in enumerate(zip(seqs, cands, strict=True)):
+            if error is None:
+                errs = np.array(
+                    [per_frame_one_to_one(preds[k + j][n_given:], s["pos"][n_given:]).mean()
+                     for j in range(len(cs))]
+                )  # fmt: skip
+            else:
+                errs = np.array([float(error(preds[k + j], i)) for j in range(len(cs))])
             k += len(cs)
             j = int(errs.argmin())
             x = float(cs[j])

@@ -30,12 +30,12 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from liphys.cameras import camera_rays, project, ray_box
 from liphys.data.video import VideoFolder, over_background
 from liphys.errors import ConfigError, DatasetError
 from liphys.models.physnerf import alpha_composite
 from liphys.presets import VisualPreset
 from liphys.progress import tqdm
-from liphys.render.cameras import camera_rays, project, ray_box
 
 SAMPLINGS = ("random", "relaxed", "lattice")
 

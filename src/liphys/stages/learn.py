@@ -22,6 +22,7 @@ command without it goes on from there, and ``--reuse`` takes them into other fol
 from __future__ import annotations
 
 import json
+import math
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -105,7 +106,7 @@ def _request(video, simulator, renderer, preset, container, b, c, frames) -> dic
 
 def _claim(out: Path, request: dict) -> None:
     """Write ``request.json``, or refuse a folder that holds another learning run."""
-    from liphys.stages.checkpoint import config_differences
+    from liphys.store.checkpoint import config_differences
 
     path = out / "request.json"
     if path.is_file():
@@ -437,7 +438,7 @@ def _default_frames(lp: LearnPreset, v: VideoFolder) -> int:
 
 def write_adapted(path: Path, sim, source, meta: dict) -> Path:
     """The adapted simulator as a Stage A checkpoint (``load_simulator`` reads it)."""
-    from liphys.stages.checkpoint import save_checkpoint
+    from liphys.store.checkpoint import save_checkpoint
 
     return save_checkpoint(
         path,
@@ -560,3 +561,30 @@ def _identify(sim, obs) -> tuple:
     learned.load_state_dict(sim.state_dict())
     props = {"viscosity": nu, "density": rho}
     return learned, {"sysid": {"viscosity": nu, "density": rho}, "properties": props}
+
+
+def sysid_sweep(
+    fluid, simulator, viscosities, density: float = 1000.0, rays: int = 2048, progress=True
+) -> dict:
+    """Which viscosity best explains a fluid's video? The photometric error, on fixed
+    rays of every observed frame, of a Sys-ID model's rollout from the fluid's first
+    frame through its warmed-up renderer, for each given viscosity (no fitting, so no
+    gradient noise: the error curve itself)."""
+    from liphys.progress import tqdm
+    from liphys.stages.baselines import SysIDFit
+    from liphys.stages.stage_a import load_simulator
+    from liphys.stages.stage_b import StageBConfig
+
+    info, video, x0, rend = fluid_inputs(fluid)
+    sim, _ = load_simulator(simulator)
+    a, b = info["observed_frames"]
+    fit = SysIDFit(sim, rend, video, x0, StageBConfig(iterations=1), list(range(a, b + 1)))
+    rows = []
+    for nu in tqdm(list(viscosities), desc="viscosity sweep", disable=not progress):
+        with torch.no_grad():
+            fit.trained.log_nu.fill_(math.log(nu))
+            fit.trained.log_rho.fill_(math.log(density))
+        rows.append({"viscosity": float(nu), "photometric": fit.evaluate(rays)["photometric"]})
+    best = min(rows, key=lambda r: r["photometric"])
+    return {"fluid": str(fluid), "simulator": str(simulator), "density": density,
+            "rays_per_frame": rays, "rows": rows, "best_viscosity": best["viscosity"]}  # fmt: skip

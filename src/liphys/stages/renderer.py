@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from liphys.cameras import camera_rays, ray_box
 from liphys.data.files import write_json_atomic
 from liphys.data.h5 import ParticleFile
 from liphys.data.video import VideoFolder, View, over_background
@@ -32,17 +33,15 @@ from liphys.errors import ConfigError, DatasetError
 from liphys.models.physnerf import PhysNeRF, PhysNeRFConfig
 from liphys.presets import VisualPreset
 from liphys.progress import tqdm
-from liphys.render.cameras import camera_rays, ray_box
-from liphys.stages.checkpoint import (
-    build_checked,
+from liphys.store.checkpoint import (
     latest_checkpoint,
     load_checkpoint,
     read_run_config,
     refuse_other_run,
     reopen_log,
-    resolve_checkpoint,
     save_step,
 )
+from liphys.store.loading import load_renderer, renderer_file
 
 
 def read_particles(path) -> np.ndarray:
@@ -380,33 +379,6 @@ def train_renderer(
         metrics["psnr_start"] = json.loads(start_path.read_text())["psnr"]
     write_json_atomic(run / "metrics.json", metrics)
     return metrics
-
-
-def renderer_file(run) -> Path:
-    """A renderer run folder's newest checkpoint, the checkpoint file given, or the file
-    of a shipped renderer named (``liphys models``)."""
-    from liphys import pretrained
-
-    if not Path(run).exists() and pretrained.is_shipped_name(str(run)):
-        return pretrained.renderer_path(str(run))
-    return resolve_checkpoint(run)
-
-
-def load_renderer(run, device="cpu", query: str | None = None) -> PhysNeRF:
-    """The renderer of a run folder's newest checkpoint, a checkpoint file or a shipped
-    renderer's name."""
-    file = renderer_file(run)
-    ck = load_checkpoint(file, kind="renderer")
-
-    def build(ck):
-        mc = ck["model_config"] if not query else {**ck["model_config"], "query": query}
-        model = PhysNeRF(PhysNeRFConfig.from_dict(mc))
-        model.load_state_dict(ck["model"])
-        return model
-
-    model = build_checked(file, ck, build).to(device)
-    model.eval()
-    return model
 
 
 def make_renderer_config(

@@ -37,15 +37,15 @@ from liphys.models.cconv_net import remap_fluid_inputs
 from liphys.models.simulator import input_columns, raw_for_std
 from liphys.presets import SimulatorPreset, get_simulator_preset
 from liphys.progress import tqdm
-from liphys.stages.checkpoint import (
-    build_checked,
+from liphys.store.checkpoint import (
     latest_checkpoint,
     load_checkpoint,
     read_run_config,
     refuse_other_run,
-    resolve_checkpoint,
     save_step,
 )
+from liphys.store.loading import load_simulator
+from liphys.store.registry import DLF_CHANNELS, dlf_state_dict, dlf_weights_path
 
 LOG_FIELDS = ("step", "total", "position", "kl", "lr", "windows", "particles", "seconds")
 KEEP_CHECKPOINTS = 3
@@ -449,8 +449,6 @@ def warm_start(model: Simulator, init: str) -> None:
     if not hasattr(model, "transition"):
         raise ConfigError(f"a {model.config.kind} model has no transition network to warm-start")
     if init == "dlf":
-        from liphys.pretrained import warm_start_from_dlf
-
         warm_start_from_dlf(model)
         return
     try:
@@ -464,6 +462,22 @@ def warm_start(model: Simulator, init: str) -> None:
         fine_tune_from(model, source, init)
     else:
         warm_start_from_sysid(model, source, init)
+
+
+def warm_start_from_dlf(model) -> None:
+    """Load the published CConv into a simulator's transition network (full widths
+    32, 64, 64, 3); latent or Sys-ID inputs start at zero weight."""
+    net = model.transition.net
+    cfg = model.config
+    if tuple(cfg.channels) != DLF_CHANNELS or cfg.kernel_size != 4:
+        raise ConfigError(
+            f"a warm start from the DeepLagrangianFluids weights needs transition widths "
+            f"{DLF_CHANNELS} and kernel 4, the model has {tuple(cfg.channels)} and "
+            f"{cfg.kernel_size}"
+        )
+    extra = net.conv0_fluid.weight.shape[3] - 1 - cfg.velocity_channels
+    columns = input_columns(SimulatorConfig(kind="cconv"), cfg, 0) + [None] * extra
+    net.load_state_dict(remap_fluid_inputs(dlf_state_dict(dlf_weights_path()), columns))
 
 
 def _same_steps(cfg: SimulatorConfig, src: SimulatorConfig) -> bool:
@@ -698,34 +712,3 @@ def resume(run, iterations: int | None = None, progress: bool = True) -> Path:
         info["config"] = config.to_dict()
         write_json_atomic(run / "config.json", info)
     return trainer.fit(progress)
-
-
-def load_simulator(path, device="cpu") -> tuple[Simulator, dict]:
-    """A trained simulator from a run folder (its newest checkpoint), a checkpoint file, a
-    fluid learned from a video (``liphys learn``'s folder) or the name of a shipped model
-    (``liphys models``), with the checkpoint's metadata."""
-    from liphys import pretrained
-
-    if not Path(path).exists():
-        if pretrained.is_shipped_name(str(path)):
-            return pretrained.load_shipped(str(path), device)
-        if not Path(path).suffix and len(Path(path).parts) == 1:
-            pretrained.get_shipped(str(path))  # raises: names the shipped models
-    if (Path(path) / "fluid.json").is_file():  # a fluid learned from a video (liphys learn)
-        path = Path(path) / "simulator.pt"
-        if not path.is_file():
-            raise DatasetError(
-                f"{path.parent}: the learning run has not finished (no simulator.pt); run "
-                "the same liphys learn command again to finish it"
-            )
-    file = resolve_checkpoint(path)
-    ck = load_checkpoint(file, kind="simulator")
-
-    def build(ck):
-        model = build_simulator(SimulatorConfig.from_dict(ck["model_config"]))
-        model.load_state_dict(ck["model"])
-        return model
-
-    model = build_checked(file, ck, build, SimulatorConfig().to_dict())
-    model.to(device).eval()
-    return model, {k: ck[k] for k in ("step", "model_kind", "train_config") if k in ck}

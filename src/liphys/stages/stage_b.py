@@ -38,7 +38,7 @@ from liphys.data.video import VideoFolder
 from liphys.errors import ConfigError
 from liphys.models import SceneBatch, Simulator
 from liphys.models.simulator import latent_std, raw_for_std
-from liphys.stages.checkpoint import latest_checkpoint, load_checkpoint, reopen_log, save_step
+from liphys.store.checkpoint import latest_checkpoint, load_checkpoint, reopen_log, save_step
 
 GRADIENTS = ("full", "detached")
 KEEP_CHECKPOINTS = 2

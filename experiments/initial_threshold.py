@@ -3,7 +3,7 @@ particles are known: particle count (against the truth's) and volume IoU of the
 estimate at each threshold of the fitted field's voxel-long opacity (0 = the visual
 hull alone).
 
-    .venv/bin/python benchmarks/initial_threshold.py VIDEO [VIDEO ...] [--preset small]
+    .venv/bin/python experiments/initial_threshold.py VIDEO [VIDEO ...] [--preset small]
 
 Each video's truth is the particle file ``generate video`` leaves beside it
 (``VIDEO.particles.h5``). Choose the threshold on training videos, then report it on

@@ -2,7 +2,7 @@
 each with one lever of the ``small`` preset's recipe turned off, and the paper's plain
 recipe, all with the same seed and budget, evaluated on the first test scenes.
 
-    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/stage_a_ablation.py \\
+    OMP_NUM_THREADS=1 .venv/bin/python experiments/stage_a_ablation.py \\
         --data data/small/particles --out runs/ablation [--iterations 250] [--scenes 6]
 
 Each row is ``liphys train simulator ... --model cconv --preset small --iterations N``

@@ -7,8 +7,8 @@ each window's unit-scaled viscosity (Sys-ID's scaling) into latent dimension 0, 
 fixed test windows (R^2 and correlation). If this does not learn within a budget, no
 label-free training of the same chain can be expected to within it. Usage::
 
-    python benchmarks/latent_supervised.py --frames 7 --iterations 400
-    python benchmarks/latent_supervised.py --frames 20 --max-start 10 --iterations 300
+    python experiments/latent_supervised.py --frames 7 --iterations 400
+    python experiments/latent_supervised.py --frames 20 --max-start 10 --iterations 300
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """Stage B from a smaller starting σ: can the visual posterior find the latent's reach?
 
-    .venv/bin/python benchmarks/stage_b_sigma.py FLUID --simulator RUN --init-std 0.1 --out DIR
+    .venv/bin/python experiments/stage_b_sigma.py FLUID --simulator RUN --init-std 0.1 --out DIR
 
 ``FLUID``: a prepared or learned fluid folder (its first frame and warmed-up renderer,
 ``liphys learn --stop-after renderer``); ``RUN``: the Stage A model. Runs Stage B at the

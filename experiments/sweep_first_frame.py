@@ -3,7 +3,7 @@ alone: `liphys learn VIDEO --stop-after renderer` (the estimated first frame and
 renderer warmed up on it), then `liphys evaluate sweep`'s error curve on fixed rays. No
 Stage B or C runs, so it takes minutes, not the half hour of a whole `learn`.
 
-    .venv/bin/python benchmarks/sweep_first_frame.py VIDEO [VIDEO ...] --renderer RUN --out DIR
+    .venv/bin/python experiments/sweep_first_frame.py VIDEO [VIDEO ...] --renderer RUN --out DIR
 
 Writes ``DIR/<video name>/`` (a prepared fluid folder: ``initial/``, ``renderer/``,
 ``prepared.json``; ``learn --reuse`` takes it) and ``DIR/sweep_<video name>.json``, and

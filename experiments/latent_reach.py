@@ -3,7 +3,7 @@ a learned fluid's video when every particle's latent mean is set to where the St
 viscosity probe reads a given viscosity (along the probe's direction, from the Stage B
 posterior's mean), next to the Sys-ID sweep's curve of the same video.
 
-    .venv/bin/python benchmarks/latent_reach.py FLUID --simulator RUN --probe PROBE.json
+    .venv/bin/python experiments/latent_reach.py FLUID --simulator RUN --probe PROBE.json
 
 ``FLUID``: a ``liphys learn`` folder (its first frame, renderer and Stage B posterior);
 ``RUN``: the probabilistic Stage A model it was learned with; ``PROBE.json``:

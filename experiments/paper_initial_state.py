@@ -2,7 +2,7 @@
 particles) rendered from 20 views at 400 x 400 (``paper`` preset, one frame), then
 ``estimate_initial`` at the ``paper`` preset (128 cells, 3000 steps of 4096 rays).
 
-    .venv/bin/python benchmarks/paper_initial_state.py [--out /tmp/paper-initial]
+    .venv/bin/python experiments/paper_initial_state.py [--out /tmp/paper-initial]
 
 About 15 minutes on a 2-core CPU; not part of ``make bench``.
 """
@@ -11,10 +11,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 
-from bench_render import cuboid, cuboid_file  # noqa: E402 - run from benchmarks/
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+from bench_render import cuboid, cuboid_file  # noqa: E402 - the benchmark's scene
 from liphys.presets import get_visual_preset
 from liphys.render.video import generate_video
 from liphys.stages.initial_state import compare_to_truth, estimate_initial

@@ -17,7 +17,7 @@ clearly the loss says so. Three measurements on the ``small`` dataset:
 ``--starts A B`` draws the windows of 1 and 2 from those whose first frame is in [A, B)
 (3 draws from every window, as training does). Usage::
 
-    python benchmarks/latent_signal.py --model small-probabilistic --sysid small-sysid
+    python experiments/latent_signal.py --model small-probabilistic --sysid small-sysid
 """
 
 from __future__ import annotations
