@@ -130,3 +130,64 @@ def _workers_alive(cache_dir) -> list[int]:
         if "liphys.sph.worker" in cmd and str(cache_dir) in cmd:
             alive.append(int(d.name))
     return alive
+
+
+def _flags() -> dict:
+    import argparse
+
+    from liphys.cli import build_parser
+    from liphys.cli.reference import _commands
+
+    out = {}
+    for path, parser in _commands(build_parser(), ["liphys"]):
+        flags = sorted(o for a in parser._actions for o in a.option_strings)
+        key = " ".join(path[1:]) or "liphys"
+        pos = sorted(a.dest for a in parser._actions if not a.option_strings
+                     and not isinstance(a, argparse._SubParsersAction))  # fmt: skip
+        out[key] = {"flags": flags, "positionals": pos}
+    return out
+
+
+def test_no_command_or_flag_is_lost():
+    """Issue 26: the command line as it was before the cli package (tests/data)."""
+    import json
+    from pathlib import Path
+
+    before = json.loads((Path(__file__).parent / "data" / "cli_flags.json").read_text())
+    now = _flags()
+    lost = [f"{cmd} {f}" for cmd, v in before.items() for f in v["flags"]
+            if f not in now.get(cmd, {}).get("flags", [])]  # fmt: skip
+    assert not lost, f"flags lost: {lost}"
+    assert all(now[c]["positionals"] == v["positionals"] for c, v in before.items())
+
+
+def test_every_option_is_documented_and_the_reference_is_current():
+    import re
+    from pathlib import Path
+
+    from liphys.cli.reference import reference
+
+    root = Path(__file__).resolve().parents[1]
+    assert (root / "docs" / "CLI.md").read_text() == reference(), (
+        "docs/CLI.md is stale: python -m liphys.cli.reference > docs/CLI.md"
+    )
+    text = (root / "README.md").read_text() + "".join(
+        p.read_text() for p in (root / "docs").glob("*.md")
+    )
+    missing = [f"{cmd} {f}" for cmd, v in _flags().items() for f in v["flags"]
+               if not re.search(re.escape(f) + r"(?![\w-])", text)]  # fmt: skip
+    assert not missing, missing
+
+
+def test_a_changed_preset_default_shows_in_help(monkeypatch, capsys):
+    """The help reads the presets when the parser is built: no edit of the CLI."""
+    from dataclasses import replace
+
+    from liphys import presets
+
+    small = replace(presets.SIMULATOR_PRESETS["small"], iterations=1234, noise=0.0007)
+    monkeypatch.setitem(presets.SIMULATOR_PRESETS, "small", small)
+    with pytest.raises(SystemExit):
+        main(["train", "simulator", "--help"])
+    out = " ".join(capsys.readouterr().out.split())
+    assert "small 1234" in out and "small 0.0007" in out

@@ -139,7 +139,8 @@ class SimulatorPreset:
     """Warm start of the transition network: ``dlf`` (DeepLagrangianFluids' published
     weights; needs widths 32, 64, 64, 3), a Sys-ID model (a shipped name such as
     ``small-sysid``, a run folder or a checkpoint: its transition, with its viscosity and
-    density inputs as latent dimensions 0 and 1) or empty (random initial weights)."""
+    density inputs as latent dimensions 0 and 1) or empty (``none`` on the command line:
+    random initial weights)."""
     noise: float = 0.0
     """Std of Gaussian noise on the given frames' positions, m (velocities get this
     std divided by dt), so the model learns to correct its own drift (as GNS does)."""

@@ -1,0 +1,5 @@
+import sys
+
+from liphys.cli import main
+
+sys.exit(main())

@@ -1,0 +1,252 @@
+"""``liphys evaluate`` particles, transfer and response: the paper's tables and the response
+yardstick."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+from liphys.cli import diagnose
+from liphys.errors import ConfigError
+
+
+def _evaluate(args) -> int:
+    from liphys.eval import evaluate_runs
+
+    _, md = evaluate_runs(
+        args.runs,
+        data=args.data,
+        preset=args.preset,
+        out=args.out,
+        constant_velocity=not args.no_constant_velocity,
+        latent_means=args.latent_means,
+        clamped=args.clamped,
+        device=args.device,
+        keep_rollouts=args.rollouts,
+        progress=not args.quiet,
+        scenes=args.scenes,
+        samples=args.samples,
+        rollout_steps=args.steps,
+        workers=args.workers,
+    )
+    print(md, end="")
+    print(f"wrote {args.out / 'table2.md'}, table2.csv, table2.json and rollouts/")
+    return 0
+
+
+def _evaluate_transfer(args) -> int:
+    from liphys.eval.transfer import evaluate_transfer, table_markdown
+
+    fluids = {}
+    for item in args.fluid:
+        tag, sep, path = item.partition("=")
+        if not sep or not tag or not path:
+            raise ConfigError(f"--fluid {item!r}: write PROPS=FLUID, e.g. rho1000_nu0.08=FLUID")
+        fluids[tag] = Path(path)
+    also: dict[str, dict[str, Path]] = {}
+    for item in args.also or []:
+        label, sep, rest = item.rpartition(":")
+        tag, sep2, path = rest.partition("=")
+        if not (sep and sep2 and label and tag and path):
+            raise ConfigError(f"--also {item!r}: write LABEL:PROPS=FLUID")
+        also.setdefault(label, {})[tag] = Path(path)
+    tables = evaluate_transfer(
+        fluids,
+        args.eval,
+        args.out,
+        baselines=tuple(args.baseline or ["small-cconv"]),
+        samples=args.samples,
+        scenes=args.scenes,
+        future_given=args.future_given,
+        unadapted=not args.no_unadapted,
+        workers=args.workers,
+        progress=not args.quiet,
+        also=also,
+    )
+    for name, rows in tables.items():
+        print(f"{name}:\n{table_markdown(rows)}")
+    print(f"wrote {args.out}/table3.md, table4.md (and .csv, .json), one folder per set")
+    return 0
+
+
+def _evaluate_response(args) -> int:
+    from liphys.data.files import write_bytes_atomic, write_json_atomic
+    from liphys.eval.response import (
+        evaluate_response,
+        learned_markdown,
+        learned_report,
+        response_markdown,
+    )
+    from liphys.stages import load_simulator
+    from liphys.viz import response_figure
+
+    models = []
+    for name in args.models:
+        model, _ = load_simulator(name, args.device)
+        models.append((str(name), model.eval()))
+    if args.learn and args.out is None:
+        raise ConfigError("--learn keeps the fluids it learns under --out; give --out")
+    report = evaluate_response(
+        models, args.data, args.given, identify=not args.no_identify, progress=not args.quiet,
+        identify_by=tuple(args.identify_by or ["particles"]), identify_starts=args.identify_starts,
+    )  # fmt: skip
+    md = response_markdown(report)
+    for name, model in models if args.learn else ():
+        if not model.probabilistic:
+            continue
+        folder = args.out / "learned" / re.sub(r"[^A-Za-z0-9_.-]+", "_", name).strip("_")
+        rep = learned_report(
+            name, args.data, folder, args.learn, args.learn_frames, args.given,
+            preset=args.preset, progress=not args.quiet,
+        )  # fmt: skip
+        report["models"][name]["learned"] = rep
+        md += "\n" + learned_markdown(rep)
+    if args.out is not None:
+        args.out.mkdir(parents=True, exist_ok=True)
+        write_json_atomic(args.out / "response.json", report)
+        write_bytes_atomic(args.out / "response.md", md.encode())
+        write_bytes_atomic(args.out / "response.png", response_figure(report))
+        md += f"\nwrote {args.out}/response.json, response.md and response.png\n"
+    print(md, end="")
+    return 0
+
+
+def _parser_ev(sub) -> None:
+    ev = sub.add_parser("evaluate", help="evaluate trained models (Table 2, renderer PSNR)")
+    esub = ev.add_subparsers(dest="what", required=True)
+    _parser_ep(esub)
+    diagnose._parser_eq(esub)
+    _parser_eR(esub)
+    _parser_et(esub)
+    diagnose._parser_ew(esub)
+    diagnose._parser_er(esub)
+
+
+def _parser_ep(esub) -> None:
+    ep = esub.add_parser("particles", help="particle-space errors on the held-out test scenes")
+    ep.add_argument("runs", type=Path, nargs="*", help="run folders of liphys train simulator")
+    ep.add_argument("--data", type=Path, default=None, help="dataset (default: the first run's)")
+    ep.add_argument("--out", type=Path, required=True, help="folder for the table and rollouts")
+    ep.add_argument("--preset", default=None, help="evaluation sizes (default: the run's)")
+    ep.add_argument("--scenes", type=int, default=None, help="override test scenes evaluated")
+    ep.add_argument("--samples", type=int, default=None, help="override latent samples")
+    ep.add_argument("--steps", type=int, default=None, help="override predicted frames (190)")
+    ep.add_argument("--rollouts", type=int, default=2, help="scenes whose rollouts are saved")
+    ep.add_argument(
+        "--no-constant-velocity", action="store_true", help="leave out the no-learning baseline"
+    )
+    ep.add_argument(
+        "--latent-means",
+        action="store_true",
+        help="also run latent models on their latent means (no sampling)",
+    )
+    ep.add_argument(
+        "--clamped",
+        action="store_true",
+        help="also rows whose rollouts are pushed back into the container (a diagnostic)",
+    )
+    ep.add_argument("--device", default="cpu")
+    ep.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        help="scenes evaluated in parallel, one process and thread each (CPU; same numbers)",
+    )
+    ep.add_argument("--quiet", action="store_true")
+    ep.set_defaults(func=_evaluate)
+
+
+def _parser_eR(esub) -> None:
+    eR = esub.add_parser(
+        "response",
+        help="one-to-one error beside what viscosity does, and the response to viscosity, on "
+        "a response set (liphys generate response)",
+    )
+    eR.add_argument("models", nargs="+", help="run folders, checkpoints or shipped names")
+    eR.add_argument("--data", type=Path, required=True, help="liphys generate response folder")
+    eR.add_argument("--out", type=Path, default=None, help="folder for response.json/.md/.png")
+    eR.add_argument("--given", type=int, default=2, help="given frames of a rollout (default 2)")
+    eR.add_argument(
+        "--no-identify",
+        action="store_true",
+        help="skip fitting a Sys-ID model's viscosity to each scene's perfect particles",
+    )
+    eR.add_argument(
+        "--identify-by",
+        action="append",
+        choices=("particles", "silhouette"),
+        default=None,
+        help="what identification fits: the one-to-one particle error (default) or "
+        "Gaussian-splat silhouettes of the true particles, perfect masks from 5 cameras "
+        "(repeatable)",
+    )
+    eR.add_argument(
+        "--identify-starts",
+        type=int,
+        default=None,
+        help="identify on the first N starts only (default: all)",
+    )
+    eR.add_argument(
+        "--learn",
+        type=int,
+        default=0,
+        metavar="N",
+        help="for each latent model: learn a fluid from the particles of each of the first N "
+        "starts at every viscosity (liphys learn PARTICLES, kept under OUT/learned), read "
+        "the viscosity from its latents and transfer it to the next start (default 0: none)",
+    )
+    eR.add_argument(
+        "--learn-frames",
+        type=int,
+        default=25,
+        help="frames a learned fluid observes (default 25)",
+    )
+    eR.add_argument(
+        "--preset",
+        default="small",
+        help="the learn preset of --learn: tiny | small | paper (default small)",
+    )
+    eR.add_argument("--device", default="cpu")
+    eR.add_argument("--quiet", action="store_true")
+    eR.set_defaults(func=_evaluate_response)
+
+
+def _parser_et(esub) -> None:
+    et = esub.add_parser(
+        "transfer",
+        help="Tables 3 and 4: learned fluids on novel geometries, boundaries and the future",
+    )
+    et.add_argument(
+        "--fluid", action="append", required=True, metavar="PROPS=FLUID",
+        help="a learned fluid and the property set of its video, e.g. rho1000_nu0.08=FLUID "
+        "(repeat for each set)",
+    )  # fmt: skip
+    et.add_argument("--eval", type=Path, required=True, help="liphys generate eval-sets folder")
+    et.add_argument(
+        "--baseline", action="append", default=None,
+        help="a baseline run or shipped name (repeatable; default small-cconv)",
+    )  # fmt: skip
+    et.add_argument(
+        "--also", action="append", default=None, metavar="LABEL:PROPS=FLUID",
+        help="a row that differs by property set, e.g. 'Sys-ID:rho1000_nu0.08=FLUID' "
+        "(repeat for each set)",
+    )  # fmt: skip
+    et.add_argument("--samples", type=int, default=10, help="samples of latent models")
+    et.add_argument("--scenes", type=int, default=None, help="scenes per set (default all)")
+    et.add_argument(
+        "--future-given",
+        type=int,
+        default=None,
+        help="Table 4: true frames given before the rollout (default: five sixths of the "
+        "cuboid scene's frames, the paper's 50 of 60)",
+    )
+    et.add_argument("--no-unadapted", action="store_true", help="skip the unadapted Stage A row")
+    et.add_argument("--workers", type=int, default=1)
+    et.add_argument("--out", type=Path, required=True)
+    et.add_argument("--quiet", action="store_true")
+    et.set_defaults(func=_evaluate_transfer)
+
+
+def add_parsers(sub) -> None:
+    """This module's commands, on the top-level subparsers."""
+    _parser_ev(sub)

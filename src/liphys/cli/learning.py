@@ -1,0 +1,283 @@
+"""``liphys estimate-initial``, ``learn`` and ``simulate``: from a video (or particles) to a
+fluid, and the fluid in new scenes."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from liphys.cli.options import initial_out, visual_preset
+from liphys.errors import ConfigError
+
+
+def _estimate_initial(args) -> int:
+    from liphys.data.video import VideoFolder
+    from liphys.render.video import truth_path
+    from liphys.stages.initial_state import estimate_initial, write_estimate
+
+    video = VideoFolder(args.video)
+    out = args.out or initial_out(args.video)
+    est = estimate_initial(
+        video,
+        visual_preset(args),
+        frame=args.frame,
+        sampling=args.sampling,
+        seed=args.seed,
+        progress=not args.quiet,
+    )
+    truth = args.truth
+    if truth is None and truth_path(args.video).is_file():
+        truth = truth_path(args.video)
+    report = write_estimate(est, video, out, truth=truth)
+    s = report["estimate"]
+    print(
+        f"wrote {out}: {s['n_particles']} particles in {s['occupied_voxels']} voxels "
+        f"({s['volume_m3']:.4f} m^3), {s['seconds']:.1f} s"
+    )
+    if "comparison" in report:
+        c = report["comparison"]
+        print(
+            f"against {truth}: volume IoU {c['iou']:.3f}, estimated-to-true "
+            f"{c['est_to_true_mm']:.1f} mm, true-to-estimated {c['true_to_est_mm']:.1f} mm"
+        )
+    return 0
+
+
+def _learn_particles(args) -> int:
+    from liphys.stages.learn import learn_particles
+
+    for flag, value in (("--renderer", args.renderer), ("--container", args.container),
+                        ("--initial", args.initial), ("--reuse", args.reuse),
+                        ("--stop-after", args.stop_after)):  # fmt: skip
+        if value is not None:
+            raise ConfigError(
+                f"{flag} is for learning from a video; {args.video} is a particle file, whose "
+                "first frame, container and walls are its own"
+            )
+    fluid = learn_particles(
+        args.video,
+        args.simulator,
+        args.out,
+        scene=args.scene_name,
+        preset=args.preset,
+        frames=args.frames,
+        gradients=args.gradients,
+        seed=args.seed,
+        progress=not args.quiet,
+        method=args.method,
+    )
+    if args.method == "sysid":
+        p = fluid["properties"]
+        what = f"fitted viscosity {p['viscosity']:.4f} (density held at {p['density']:.0f})"
+    else:
+        stage = fluid.get("stage_c") or fluid.get(args.method)
+        what = (
+            f"particle error {1000 * stage['particle_before']:.1f} -> "
+            f"{1000 * stage['particle_after']:.1f} mm"
+        )
+    print(
+        f"wrote {args.out}: {fluid['n_particles']} particles of {fluid['request']['scene']}; "
+        f"{what}; simulate it with liphys simulate {args.out} --body bunny --out OUT.h5"
+    )
+    return 0
+
+
+def _learn(args) -> int:
+    from liphys.stages.learn import is_particle_file, learn
+
+    if is_particle_file(args.video):
+        return _learn_particles(args)
+    if args.renderer is None:
+        raise ConfigError("learning from a video needs --renderer (a renderer run folder)")
+    if args.scene_name is not None:
+        raise ConfigError("--scene-name picks a scene of a particle file; a video has one")
+    fluid = learn(
+        args.video,
+        args.simulator,
+        args.renderer,
+        args.out,
+        preset=args.preset,
+        container=args.container,
+        frames=args.frames,
+        gradients=args.gradients,
+        recompute=args.recompute,
+        seed=args.seed,
+        progress=not args.quiet,
+        method=args.method,
+        reuse=args.reuse,
+        initial=args.initial,
+        stop_after=args.stop_after,
+    )
+    if "stopped_after" in fluid:
+        what = f"{fluid['n_particles']} particles in the first frame"
+        if "renderer" in fluid:
+            what += f", renderer warmed up to {fluid['renderer'].get('psnr', float('nan')):.2f} dB"
+        print(
+            f"stopped after the {fluid['stopped_after']} stage in {args.out}: {what}; the same "
+            f"command without --stop-after goes on from there, and --reuse {args.out} takes "
+            "them into another fluid folder"
+        )
+        return 0
+    if args.method == "no_stage_b":
+        c = fluid["stage_c"]
+        what = f"photometric {c['photometric_before']:.5f} -> {c['photometric_after']:.5f}"
+    elif args.method == "ours":
+        b, c = fluid["stage_b"], fluid["stage_c"]
+        what = (
+            f"Stage B photometric {b['photometric_before']:.5f} -> "
+            f"{b['photometric_after']:.5f}, Stage C photometric {c['photometric_before']:.5f}"
+            f" -> {c['photometric_after']:.5f}, KL {c['kl_before']:.4f} -> {c['kl_after']:.4f}"
+        )
+    else:
+        m = fluid[args.method]
+        what = f"photometric {m['photometric_before']:.5f} -> {m['photometric_after']:.5f}"
+        if "properties" in fluid:
+            p = fluid["properties"]
+            what += f"; fitted viscosity {p['viscosity']:.4f}, density {p['density']:.0f}"
+    print(
+        f"wrote {args.out}: {fluid['n_particles']} particles; {what}; simulate it with "
+        f"liphys simulate {args.out} --body bunny --out OUT.h5"
+    )
+    return 0
+
+
+def _simulate(args) -> int:
+    from liphys.transfer import simulate
+
+    out = simulate(
+        args.model,
+        args.out,
+        body=args.body,
+        container=args.container,
+        frames=args.frames,
+        scene=args.scene,
+        scene_name=args.scene_name,
+        given=args.given,
+        seed=args.seed,
+        scale=args.scale,
+        viscosity=args.viscosity,
+        density=args.density,
+        sample=not args.latent_means,
+        progress=not args.quiet,
+    )
+    print(f"wrote {out}; look at it with liphys show {out} --out PICTURE.png (or .gif)")
+    if args.video is not None:
+        from liphys.render.video import generate_video
+
+        preset = visual_preset(args)
+        generate_video(out, args.video, preset, split="rollout", workers=args.workers,
+                       seed=args.seed, progress=not args.quiet)  # fmt: skip
+        print(f"wrote {args.video}: the simulation rendered by the ground-truth renderer")
+    return 0
+
+
+def _parser_es(sub) -> None:
+    es = sub.add_parser(
+        "estimate-initial", help="the first frame's particles from a video's images"
+    )
+    es.add_argument("video", type=Path, help="video folder")
+    es.add_argument("--out", type=Path, default=None, help="output folder (default VIDEO.initial)")
+    es.add_argument("--preset", default="small", help="tiny | small | paper (default: small)")
+    es.add_argument("--frame", type=int, default=0)
+    es.add_argument(
+        "--sampling", default="random", help="random (default, the paper's) | relaxed | lattice"
+    )
+    es.add_argument(
+        "--truth", type=Path, default=None, help="true particles to compare with (reporting only)"
+    )
+    es.add_argument("--seed", type=int, default=0)
+    es.add_argument("--quiet", action="store_true")
+    es.set_defaults(func=_estimate_initial)
+
+
+def _parser_le(sub) -> None:
+    le = sub.add_parser(
+        "learn",
+        help="learn a fluid from its multi-view video: initial state, renderer warm-up, "
+        "Stage B, Stage C (resumable)",
+    )
+    le.add_argument(
+        "video",
+        type=Path,
+        help="video folder (transforms.json and images), or a particle file (.h5) whose scene "
+        "is observed particle by particle instead",
+    )
+    le.add_argument(
+        "--simulator", required=True, help="probabilistic Stage A model: run, checkpoint or name"
+    )
+    le.add_argument(
+        "--renderer", default=None, help="pretrained renderer run folder (needed for a video)"
+    )
+    le.add_argument(
+        "--scene-name", default=None, help="which scene of a particle file (default: its only one)"
+    )
+    le.add_argument("--out", type=Path, required=True, help="the fluid folder (created)")
+    le.add_argument(
+        "--container", default=None, help="box | pillar | MESH.obj (default: scene.json's)"
+    )
+    le.add_argument("--preset", default="small", help="tiny | small | paper (default: small)")
+    le.add_argument("--frames", type=int, default=None, help="video frames to observe (preset: 50)")
+    le.add_argument(
+        "--gradients", choices=("full", "detached"), default=None,
+        help="Stage B: through the whole rollout (default) or one step (Algorithm 1)",
+    )  # fmt: skip
+    le.add_argument(
+        "--recompute", action=argparse.BooleanOptionalAction, default=None,
+        help="Stage B: recompute each step in the backward pass (less memory)",
+    )  # fmt: skip
+    le.add_argument(
+        "--method", choices=("ours", "no_stage_b", "neurofluid", "sysid"), default="ours",
+        help="ours (Stages B and C, default); no_stage_b (Stage C on the photometric error "
+        "alone); baselines: neurofluid (fine-tune all of the transition), sysid (fit a "
+        "Sys-ID model's viscosity and density)",
+    )  # fmt: skip
+    le.add_argument(
+        "--initial", type=Path, default=None,
+        help="a particle file whose first frame replaces the estimate (Ours†: the truth)",
+    )  # fmt: skip
+    le.add_argument(
+        "--reuse", type=Path, default=None,
+        help="take the first frame and warmed-up renderer of this fluid folder (same video)",
+    )  # fmt: skip
+    le.add_argument(
+        "--stop-after", choices=("initial", "renderer"), default=None,
+        help="end after the first frame or the renderer warm-up (to --reuse them elsewhere)",
+    )  # fmt: skip
+    le.add_argument("--seed", type=int, default=0)
+    le.add_argument("--quiet", action="store_true")
+    le.set_defaults(func=_learn)
+
+
+def _parser_si(sub) -> None:
+    si = sub.add_parser(
+        "simulate", help="simulate a fluid (learned, trained or shipped) in a new scene"
+    )
+    si.add_argument("model", help="learned fluid folder, Stage A run, checkpoint or shipped name")
+    si.add_argument("--body", default=None, help="bunny | sphere | dambreak | cuboid")
+    si.add_argument(
+        "--container",
+        default="box",
+        help="box | pillar | MESH.obj: a closed mesh the fluid lives inside (default box)",
+    )
+    si.add_argument("--scene", default=None, help="a particle file: start from its true frames")
+    si.add_argument("--scene-name", default=None, help="which scene of --scene (default: first)")
+    si.add_argument("--given", type=int, default=1, help="true frames given with --scene")
+    si.add_argument("--frames", type=int, default=60, help="frames in all (default 60)")
+    si.add_argument("--out", type=Path, required=True, help="output particle file (.h5)")
+    si.add_argument("--scale", type=float, default=None, help="body scale (default random)")
+    si.add_argument("--viscosity", type=float, default=float("nan"), help="for a Sys-ID model")
+    si.add_argument("--density", type=float, default=float("nan"), help="for a Sys-ID model")
+    si.add_argument("--latent-means", action="store_true", help="the prior's means, no sampling")
+    si.add_argument("--video", type=Path, default=None, help="also render it into this folder")
+    si.add_argument("--preset", default="small", help="the video's size (with --video)")
+    si.add_argument("--workers", type=int, default=2, help="render processes (with --video)")
+    si.add_argument("--seed", type=int, default=0)
+    si.add_argument("--quiet", action="store_true")
+    si.set_defaults(func=_simulate)
+
+
+def add_parsers(sub) -> None:
+    """This module's commands, on the top-level subparsers."""
+    _parser_es(sub)
+    _parser_le(sub)
+    _parser_si(sub)

@@ -1,0 +1,129 @@
+"""Command-line options declared once: by the config dataclass field they fill.
+
+``add_fields`` gives a parser one ``--flag`` per named field of a dataclass (``batch_size``
+-> ``--batch-size``), its type from the field's annotation (a bool becomes ``--x/--no-x``,
+a tuple ``nargs``), its help from the field's docstring (the string literal under it in
+the class body, read from the source) and, where a preset fills the field, its value in
+each preset, read when the parser is built: a changed default shows in ``--help`` with
+no edit here. Every such flag defaults to None, "the preset's", so the command line
+overrides a preset only where a flag is given."""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import dataclasses
+import functools
+import inspect
+import re
+import textwrap
+from pathlib import Path
+
+
+@functools.cache
+def field_docs(cls) -> dict[str, str]:
+    """Field name -> the docstring under it in ``cls``'s body (plain text, one line)."""
+    tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
+    body = tree.body[0].body
+    out = {}
+    for node, nxt in zip(body, body[1:], strict=False):
+        if (
+            isinstance(node, ast.AnnAssign)
+            and isinstance(node.target, ast.Name)
+            and isinstance(nxt, ast.Expr)
+            and isinstance(nxt.value, ast.Constant)
+            and isinstance(nxt.value.value, str)
+        ):
+            text = re.sub(r"``([^`]*)``", r"\1", nxt.value.value)
+            out[node.target.id] = " ".join(text.split())
+    return out
+
+
+def _kind(annotation: str):
+    """(type, nargs, is_bool) of a field annotation written as a string."""
+    a = annotation.replace(" ", "")
+    if a == "bool":
+        return None, None, True
+    m = re.fullmatch(r"tuple\[(int|float|str)(?:,\1)*\]", a)
+    if m:
+        n = a.count(",") + 1
+        return {"int": int, "float": float, "str": str}[m.group(1)], n, False
+    if a.startswith("tuple[") and a.endswith(",...]"):
+        return {"int": int, "float": float, "str": str}[a[6:-5]], "+", False
+    for name, t in (("int", int), ("float", float), ("str", str)):
+        if a in (name, f"{name}|None"):
+            return t, None, False
+    raise TypeError(f"no command-line form for a field annotated {annotation!r}")
+
+
+def _value(v) -> str:
+    if isinstance(v, tuple):
+        return " ".join(map(str, v))
+    if isinstance(v, bool):
+        return "on" if v else "off"
+    if v == "":
+        return "none"
+    return f"{v:g}" if isinstance(v, float) else str(v)
+
+
+def add_fields(
+    parser: argparse.ArgumentParser,
+    cls,
+    names: list[str],
+    presets: dict | None = None,
+    default=None,
+    choices: dict[str, tuple] | None = None,
+    metavars: dict[str, object] | None = None,
+    helps: dict[str, str] | None = None,
+) -> None:
+    """One flag per field of ``names`` (see the module docstring). ``presets``: name ->
+    instance, whose values the help lists; ``default``: an instance whose value the help
+    gives instead, where no preset fills the field; ``helps``: a text to use in place of
+    a field's docstring; ``choices``, ``metavars``: argparse's, by field."""
+    docs = field_docs(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    for name in names:
+        f = fields[name]
+        typ, nargs, is_bool = _kind(f.type if isinstance(f.type, str) else f.type.__name__)
+        text = (helps or {}).get(name) or docs.get(name, "")
+        if presets:
+            vals = ", ".join(f"{p} {_value(getattr(inst, name))}" for p, inst in presets.items())
+            text += f" (default: the preset's; {vals})"
+        elif default is not None:
+            text += f" (default {_value(getattr(default, name))})"
+        kw: dict = {"default": None, "help": text.replace("%", "%%")}
+        if is_bool:
+            kw["action"] = argparse.BooleanOptionalAction
+        else:
+            kw["type"] = typ
+            if nargs is not None:
+                kw["nargs"] = nargs
+        if choices and name in choices:
+            kw["choices"] = choices[name]
+        if metavars and name in metavars:
+            kw["metavar"] = metavars[name]
+        parser.add_argument("--" + name.replace("_", "-"), **kw)
+
+
+def field_values(args, names: list[str]) -> dict:
+    """The parsed values of ``add_fields``' flags, by field name (None: not given)."""
+    return {n: getattr(args, n) for n in names}
+
+
+def visual_preset(args):
+    """The visual preset of ``--preset``, with the flags that override its sizes."""
+    from liphys.presets import get_visual_preset
+
+    return get_visual_preset(
+        args.preset,
+        n_frames=getattr(args, "frames", None),
+        n_views=getattr(args, "views", None),
+        width=getattr(args, "size", None),
+        height=getattr(args, "size", None),
+        spp=getattr(args, "spp", None),
+    )
+
+
+def initial_out(video) -> Path:
+    """``estimate-initial``'s default output folder: ``VIDEO.initial`` beside the video."""
+    return Path(video).with_name(Path(video).name + ".initial")
