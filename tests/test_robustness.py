@@ -413,3 +413,16 @@ def test_progress_written_to_a_file_is_plain_lines(monkeypatch):
         bar.set_description(f"stage {i}")
     bar.close()
     assert len(out.getvalue().splitlines()) <= 3, out.getvalue()
+
+
+def test_a_kill_during_the_first_atomic_write_leaves_a_folder_a_rerun_takes(tmp_path):
+    """Found by benchmarks/kill_rerun.py: a kill while dataset.json was being written left
+    only its temporary file, and the rerun refused the folder as foreign."""
+    from liphys.procs import holds_files
+
+    (tmp_path / LOCK_NAME).write_text("{}")
+    (tmp_path / "dataset.json.partial").write_text("{")
+    (tmp_path / "f000_v00.partial.png").write_bytes(b"")
+    assert not holds_files(tmp_path)
+    (tmp_path / "notes.txt").write_text("a user's file")
+    assert holds_files(tmp_path)

@@ -816,5 +816,7 @@ def test_a_failed_init_leaves_nothing_a_corrected_command_is_refused_for(
     # a folder some earlier liphys left with a config and no checkpoint is no obstacle
     run.mkdir(exist_ok=True)
     (run / "config.json").write_text('{"config": {"model": {"kind": "cconv"}}}')
+    (run / "log.csv").write_text("step,total\n1,9.9\n")  # its rows are not this run's
     assert main([*argv, "--init", "none"]) == 0
     assert latest_checkpoint(run).name == "step_0000002.pt"
+    assert len((run / "log.csv").read_text().splitlines()) == 3  # a header, 2 iterations

@@ -69,8 +69,10 @@ def worker_env(**extra: str) -> dict[str, str]:
 
 def holds_files(folder: Path) -> bool:
     """Whether ``folder`` holds anything besides a liphys lock file (which a command
-    writes into its output folder before anything else)."""
-    return any(p.name != LOCK_NAME for p in Path(folder).iterdir())
+    writes into its output folder before anything else) and the temporary files of
+    liphys's atomic writes (``NAME.partial``, ``NAME.partial.png``) that a kill can
+    leave before the first file is in place."""
+    return any(p.name != LOCK_NAME and ".partial" not in p.name for p in Path(folder).iterdir())
 
 
 class FolderLock:

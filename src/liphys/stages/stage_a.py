@@ -38,6 +38,7 @@ from liphys.models.simulator import input_columns, raw_for_std
 from liphys.presets import SimulatorPreset, get_simulator_preset
 from liphys.progress import tqdm
 from liphys.store.checkpoint import (
+    config_differences,
     latest_checkpoint,
     load_checkpoint,
     read_run_config,
@@ -643,7 +644,15 @@ def start_or_resume(run, config: TrainConfig, progress: bool = True) -> Path:
     run = Path(run)
     if not (run / "config.json").exists():
         return _start(run, config, progress, None)
-    if latest_checkpoint(run) is None:  # nothing trained yet: a corrected command replaces it
+    if latest_checkpoint(run) is None:  # nothing saved yet
+        try:
+            saved = read_run_config(run).get("config", {})
+        except (LiphysError, ValueError):
+            saved = {}
+        if not config_differences(saved, json.loads(json.dumps(config.to_dict()))):
+            return resume(run, progress=progress)  # the same run, killed before a checkpoint
+        # another command on a run that saved nothing: the corrected command replaces it
+        (run / "log.csv").unlink(missing_ok=True)
         return _start(run, config, progress, None)
     refuse_other_run(
         run,
