@@ -23,6 +23,7 @@ from liphys.data import ParticleFile, write_scene_file
 from liphys.data.h5 import SceneRecord
 from liphys.errors import ConfigError, warn_outside
 from liphys.progress import tqdm
+from liphys.scenes.containers import outside_fraction
 
 BODIES = ("bunny", "sphere", "dambreak", "cuboid")
 
@@ -196,15 +197,6 @@ def run_scene(
     )
 
 
-def outside_share(pos: np.ndarray, boundary: np.ndarray, radius: float) -> float:
-    """The share of particles ``pos [N, 3]`` more than ``radius`` outside the bounding box
-    of the container's boundary particles (``eval.particles.escaped_fraction``'s rule)."""
-    if not len(boundary) or not len(pos):
-        return 0.0
-    lo, hi = boundary.min(0) - radius, boundary.max(0) + radius
-    return float(((pos < lo) | (pos > hi)).any(1).mean())
-
-
 def simulate(
     model,
     out,
@@ -243,7 +235,7 @@ def simulate(
 
         rec = scene_record(split_path(scene, "test"), scene_name)
     res = run_scene(sim, rec, frames, given, sample, seed, progress)
-    share = outside_share(
+    share = outside_fraction(
         res.positions[-1], res.boundary_positions, float(res.attrs["particle_radius"])
     )
     res.attrs["outside_fraction"] = share

@@ -316,3 +316,12 @@ class ParticleFile:
             )
         except (KeyError, OSError, TypeError, ValueError) as e:
             raise DatasetError(f"{self.path}: scene {name!r} is damaged ({e}); regenerate") from e
+
+
+def split_frames(path) -> int:
+    """The frames of a split file's scenes (the fewest, where they differ), from the
+    datasets' shapes alone: no positions are read."""
+    with ParticleFile(path) as pf:
+        if not pf.scenes:
+            raise DatasetError(f"{path}: holds no scenes")
+        return min(int(pf.group(s)["positions"].shape[0]) for s in pf.scenes)

@@ -31,6 +31,7 @@ from liphys.eval.metrics import mean_nearest_distance, one_to_one_distance
 from liphys.models import Simulator
 from liphys.models.simulator import batched_rollout
 from liphys.progress import tqdm
+from liphys.scenes.containers import outside_fraction
 
 METHOD_NAMES = {
     "constant_velocity": "Constant velocity + gravity",
@@ -100,10 +101,7 @@ class MethodResult:
 def escaped_fraction(pos: torch.Tensor, seq: dict) -> float:
     """Fraction of particles ``[N, 3]`` more than one particle radius outside the
     container's boundary particles' bounding box (fluid that leaked through a wall)."""
-    lo = seq["box"].min(0).values - seq["particle_radius"]
-    hi = seq["box"].max(0).values + seq["particle_radius"]
-    out = ((pos < lo) | (pos > hi)).any(1)
-    return float(out.float().mean())
+    return outside_fraction(pos, seq["box"], float(seq["particle_radius"]))
 
 
 def _scene_item(seq: dict, start: int, length: int) -> dict:

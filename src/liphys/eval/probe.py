@@ -20,6 +20,7 @@ from scipy.stats import spearmanr
 
 from liphys.data import ParticleSequences
 from liphys.data.files import split_path
+from liphys.data.h5 import split_frames
 from liphys.errors import ConfigError
 from liphys.models import SceneBatch
 from liphys.progress import tqdm
@@ -68,12 +69,6 @@ def scene_latents(
         bar.update(len(items))
     bar.close()
     return np.stack(feats), np.asarray(visc), n
-
-
-def _frames(data) -> int:
-    """The frames of the test split's scenes (the fewest, where they differ)."""
-    seqs = ParticleSequences(split_path(data, "test"))
-    return min(int(seqs[i]["pos"].shape[0]) for i in range(len(seqs)))
 
 
 def fit_probe(x_train, y_train, x_test, y_test) -> dict:
@@ -139,7 +134,7 @@ def viscosity_probe(
         )
     out = fit_probe(xtr, ytr, xte, yte)
     out["train_scenes"], out["test_scenes"] = n_train, n_test
-    out["frames"] = min(frames, _frames(data))
+    out["frames"] = min(frames, split_frames(split_path(data, "test")))
     out["chain"] = chain
     out["latent_spread"] = float(xte.std(0).mean())
     return out

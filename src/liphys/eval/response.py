@@ -198,11 +198,11 @@ def evaluate_response(
             # The latent moved until the fluid reads each scene's true ν: how far the
             # latent reaches (the response) and what it buys at the true ν.
             given = {}
-            for nu, sp in zip(RESPONSE_VISCOSITIES, splits, strict=True):
+            for j, (nu, sp) in enumerate(zip(RESPONSE_VISCOSITIES, splits, strict=True)):
                 with model.pinned_viscosity(nu):
                     given[sp] = batched_rollout(
-                        model, [rollout_item(s) for s in sets[sp]], n_given,
-                        frames - n_given, False, progress=bar,
+                        model, items[j * n : (j + 1) * n], n_given, frames - n_given, False,
+                        progress=bar,
                     )  # fmt: skip
             pinned_entry = entry(given)
             report["models"][name]["response_mm"] = pinned_entry["response_mm"]
@@ -343,17 +343,16 @@ def silhouette_error(
     and of its true particles, in ``views[0]`` cameras of ``views[1]``² pixels around the
     container, every ``views[2]``-th frame after the given ones: what a perfect mask of
     a video would show (no renderer, no first-frame error)."""
-    from liphys.cameras import Intrinsics, hemisphere_rig
     from liphys.models.splat import silhouettes
+    from liphys.presets import get_visual_preset
+    from liphys.render.video import rig_for
 
     n_views, size, stride = views
+    rig = get_visual_preset("small", n_views=n_views, width=size, height=size)
     setups, targets = [], []
     for s in seqs:
-        lo, hi = s["box"].min(0).values.double(), s["box"].max(0).values.double()
-        centre = (0.5 * (lo + hi)).numpy()
-        r = 0.5 * float(torch.linalg.vector_norm(hi - lo))
-        intr = Intrinsics.from_fov(40.0, size, size)
-        cams = hemisphere_rig(n_views, centre, 1.05 * r / math.sin(math.radians(20.0)), seed=0)
+        box = s["box"].double().numpy()
+        cams, intr = rig_for((box.min(0), box.max(0)), rig, seed=0)  # a video's cameras
         radius = float(s["particle_radius"])
         frames = list(range(n_given, int(s["pos"].shape[0]), stride))
         setups.append((cams, intr, radius, frames))

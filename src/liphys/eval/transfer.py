@@ -26,26 +26,21 @@ import io
 import json
 from pathlib import Path
 
-from liphys.data import ParticleFile
 from liphys.data.files import json_text, write_bytes_atomic
+from liphys.data.h5 import split_frames
 from liphys.errors import ConfigError, DatasetError
 from liphys.eval.particles import EvalSettings, evaluate_particles, method_label
 
 OURS = "Ours (prior adapted to the video)"
 UNADAPTED = "Ours without Stages B and C (the Stage A prior)"
+TABLE_SETS = (("table3", "geometry"), ("table3", "boundary"), ("table4", "cuboid"))
+"""The evaluation sets of each table: split ``<set>_<properties>.h5``."""
 
 
 def _label(source: str, meta: dict) -> str:
     """The row label; a run or checkpoint also names its source."""
     label = method_label(meta)
     return label if meta.get("shipped") else f"{label} ({source})"
-
-
-def _frames(split: Path) -> int:
-    with ParticleFile(split) as pf:
-        if not pf.scenes:
-            raise DatasetError(f"{split}: holds no scenes")
-        return int(pf.read(pf.scenes[0]).n_frames)
 
 
 def _fluid_source(fluid: Path) -> str:
@@ -80,14 +75,14 @@ def evaluate_transfer(
     eval_dir, out = Path(eval_dir), Path(out)
     given_of = {}  # every set is checked before the first table is written
     for tag in fluids:
-        for table, kind in (("table3", "geometry"), ("table3", "boundary"), ("table4", "cuboid")):
+        for table, kind in TABLE_SETS:
             split = eval_dir / f"{kind}_{tag}.h5"
             if not split.is_file():
                 raise DatasetError(
                     f"{split}: no such evaluation set; make them with liphys generate "
                     f"eval-sets --out {eval_dir}"
                 )
-            n = _frames(split)
+            n = split_frames(split)
             if table == "table3":
                 given = 1
             else:
@@ -114,7 +109,7 @@ def evaluate_transfer(
             if tag in per_set:
                 methods.append((label, str(per_set[tag]), load_simulator(per_set[tag])[0], True))
         methods.append((OURS, str(fluid), ours, True))
-        for table, kind in (("table3", "geometry"), ("table3", "boundary"), ("table4", "cuboid")):
+        for table, kind in TABLE_SETS:
             split = eval_dir / f"{kind}_{tag}.h5"
             given, n = given_of[split]
             settings = EvalSettings(

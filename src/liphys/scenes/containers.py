@@ -168,6 +168,17 @@ _CONTAINERS = {
 CONTAINER_NAMES = tuple(_CONTAINERS)
 
 
+def outside_fraction(pos, boundary, radius: float) -> float:
+    """The share of particles ``pos [N, 3]`` more than ``radius`` outside the bounding box
+    of a container's boundary particles ``boundary [M, 3]`` (fluid that went through a
+    wall); 0 where there are no particles or no boundary. Arrays or CPU tensors."""
+    pos, boundary = np.asarray(pos), np.asarray(boundary)
+    if not len(boundary) or not len(pos):
+        return 0.0
+    lo, hi = boundary.min(0) - radius, boundary.max(0) + radius
+    return float(((pos < lo) | (pos > hi)).any(1).mean())
+
+
 def make_container(name: str):
     """``box`` (the default box), ``pillar`` (the unseen boundary: the same box with a
     0.1 m radius cylinder in its centre), or the path of a closed ``.obj`` mesh that the

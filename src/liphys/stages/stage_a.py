@@ -38,11 +38,11 @@ from liphys.models.simulator import input_columns, raw_for_std
 from liphys.presets import SimulatorPreset, get_simulator_preset
 from liphys.progress import tqdm
 from liphys.store.checkpoint import (
-    config_differences,
     latest_checkpoint,
     load_checkpoint,
     read_run_config,
     refuse_other_run,
+    run_differences,
     save_step,
 )
 from liphys.store.loading import load_simulator
@@ -649,7 +649,7 @@ def start_or_resume(run, config: TrainConfig, progress: bool = True) -> Path:
             saved = read_run_config(run).get("config", {})
         except (LiphysError, ValueError):
             saved = {}
-        if not config_differences(saved, json.loads(json.dumps(config.to_dict()))):
+        if not run_differences(saved, config.to_dict()):
             return resume(run, progress=progress)  # the same run, killed before a checkpoint
         # another command on a run that saved nothing: the corrected command replaces it
         (run / "log.csv").unlink(missing_ok=True)

@@ -150,11 +150,17 @@ def config_differences(saved: dict, requested: dict, prefix: str = "") -> list[s
     return out
 
 
+def run_differences(saved: dict, asked: dict) -> list[str]:
+    """``config_differences`` between a run folder's saved config (JSON) and the config
+    a command asks for, taken through JSON as the saved one was (tuples become lists)."""
+    return config_differences(saved, json.loads(json.dumps(asked)))
+
+
 def refuse_other_run(run: Path, saved: dict, asked: dict, what: str, resume: str) -> None:
     """A ``ConfigError`` naming the differing keys when the run folder ``run`` holds a run
     (``saved``) other than the one ``asked`` for; nothing when they are the same, so the
     same command run again resumes. ``resume`` says how to go on with the saved run."""
-    diff = config_differences(saved, json.loads(json.dumps(asked)))
+    diff = run_differences(saved, asked)
     if diff:
         raise ConfigError(
             f"{run} holds another {what} ({'; '.join(diff[:4])}); choose another --out, or {resume}"
