@@ -820,3 +820,41 @@ def test_a_failed_init_leaves_nothing_a_corrected_command_is_refused_for(
     assert main([*argv, "--init", "none"]) == 0
     assert latest_checkpoint(run).name == "step_0000002.pt"
     assert len((run / "log.csv").read_text().splitlines()) == 3  # a header, 2 iterations
+
+
+def test_pushforward_trains_on_the_models_own_drifted_state(tiny_particles):
+    """With a pushforward of W frames the window holds W more predicted frames; the loss
+    compares only those after the W rolled out without gradients, from the model's own
+    state there, so it equals a window given the model's drifted frames."""
+    from liphys.stages.stage_a import StageATrainer
+
+    cfg = make_config(tiny_particles, "sysid", "tiny", window=(2, 2), pushforward=2)
+    tr = StageATrainer("/nonexistent-run-never-written", cfg)
+    (s,) = tr.draw()[:1]
+    assert s["pos_out"].shape[0] == 4  # 2 rolled out + 2 compared
+    p0 = s["pos_in"].clone().requires_grad_(True)
+    s = dict(s, pos_in=p0)
+    out = tr.model.loss([s], pushforward=2)
+    out["total"].backward()
+    assert p0.grad is None or p0.grad.abs().max() == 0  # no gradient through the warm-up
+    # the same loss by hand: roll out 2 frames, then a plain window from there
+    with torch.no_grad():
+        batch, pos_in, vel_in, _ = tr.model._window([s])
+        p, v = pos_in[-1], vel_in[-1]
+        extra = tr.model.physical_inputs(batch)
+        for _ in range(2):
+            p, v, _ = tr.model.transition(p, v, extra, batch, tr.model.gravity)
+        terms = []
+        for t in (2, 3):
+            p, v, n = tr.model.transition(p, v, extra, batch, tr.model.gravity)
+            terms.append(tr.model.position_error(p, s["pos_out"][t], n))
+    total = float(out["total"].detach())
+    assert total == pytest.approx(float(torch.stack(terms).mean()), rel=1e-5)
+    plain = tr.model.loss([dict(s, pos_out=s["pos_out"][2:])])
+    assert float(plain["total"].detach()) != pytest.approx(total, rel=1e-3)
+    with pytest.raises(ConfigError, match="leaves none"):
+        tr.model.loss([s], pushforward=4)
+    with pytest.raises(ConfigError, match="posterior reads the true frames"):
+        make_config(tiny_particles, "probabilistic", "tiny", pushforward=1)
+    with pytest.raises(ConfigError, match="pushforward -1"):
+        make_config(tiny_particles, "cconv", "tiny", pushforward=-1)

@@ -182,6 +182,11 @@ class SimulatorPreset:
     """Iterations at the start during which the transition's weights are not updated
     (after a Sys-ID warm start: the posterior and prior first learn to give the latent
     dimensions the transition already reads; 0: train everything from the start)."""
+    pushforward: int = 0
+    """Frames each training window is first rolled out without gradients before its
+    predicted frames are compared with the truth, so the network learns from its own
+    drifted states (GNS's pushforward trick, DMCF's warm-up; deterministic models only;
+    0: from the true given frames, as the paper)."""
 
 
 SIMULATOR_PRESETS = {

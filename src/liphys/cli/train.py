@@ -78,7 +78,7 @@ def _parser_tr(sub) -> None:
 PRESET_FIELDS = [
     "iterations", "batch_size", "lr", "window", "init", "noise", "rotate", "position_grad",
     "integrator", "transition", "conserve_momentum", "velocity_input", "latent_std",
-    "max_start", "latent_lr", "freeze_transition",
+    "max_start", "latent_lr", "freeze_transition", "pushforward",
 ]  # fmt: skip
 """The ``SimulatorPreset`` fields ``train simulator`` takes as flags."""
 MODEL_FIELDS = ["beta", "kl_floor", "burn_in"]
@@ -109,6 +109,7 @@ def _parser_ts(tsub) -> None:
     choices = {"integrator": INTEGRATORS, "transition": TRANSITIONS,
                "velocity_input": VELOCITY_INPUTS}  # fmt: skip
     metavars = {"window": ("GIVEN", "PREDICTED"), "max_start": "F", "freeze_transition": "N",
+                "pushforward": "W",
                 "burn_in": "B"}  # fmt: skip
     add_fields(ts, SimulatorPreset, PRESET_FIELDS, presets=SIMULATOR_PRESETS,
                choices=choices, metavars=metavars)  # fmt: skip

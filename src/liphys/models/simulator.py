@@ -333,14 +333,20 @@ class Simulator(nn.Module, abc.ABC):
         return [t.cpu() for t in torch.split(traj, batch.counts, dim=1)]
 
     # -- training -----------------------------------------------------------------
-    def forward(self, samples: list[dict], generator=None) -> dict[str, torch.Tensor]:
+    def forward(
+        self, samples: list[dict], generator=None, pushforward: int = 0
+    ) -> dict[str, torch.Tensor]:
+        if pushforward:
+            return self.loss(samples, generator, pushforward=pushforward)
         return self.loss(samples, generator)
 
     @abc.abstractmethod
     def loss(self, samples: list[dict], generator=None) -> dict[str, torch.Tensor]:
         """Loss terms on windows (``pos_in, vel_in [k, N, 3]``, ``pos_out [m, N, 3]``):
         ``total``, ``position`` and, for latent models, ``kl``. Latent samples come
-        from ``generator`` (a ``torch.Generator``; default: torch's own)."""
+        from ``generator`` (a ``torch.Generator``; default: torch's own). A model that
+        takes ``pushforward=W`` first rolls the window out over ``pos_out``'s first ``W``
+        frames without gradients and compares only the frames after them."""
 
     def _window(self, samples: list[dict]):
         cfg = self.config
@@ -514,12 +520,20 @@ class CConvSimulator(Simulator):
         )
         return p, v
 
-    def loss(self, samples, generator=None):
+    def loss(self, samples, generator=None, pushforward: int = 0):
         batch, pos_in, vel_in, pos_out = self._window(samples)
         extra = self.physical_inputs(batch)
         p, v = pos_in[-1], vel_in[-1]
+        if not 0 <= pushforward < pos_out.shape[0]:
+            raise ConfigError(
+                f"a pushforward of {pushforward} frames leaves none of the window's "
+                f"{pos_out.shape[0]} predicted frames to compare"
+            )
+        with torch.no_grad():  # the model's own drifted state (GNS's pushforward trick)
+            for _ in range(pushforward):
+                p, v, _ = self.transition(p, v, extra, batch, self.gravity)
         terms = []
-        for t in range(pos_out.shape[0]):
+        for t in range(pushforward, pos_out.shape[0]):
             p, v, n = self.transition(p, v, extra, batch, self.gravity)
             terms.append(self.position_error(p, pos_out[t], n))
         pos_loss = torch.stack(terms).mean()

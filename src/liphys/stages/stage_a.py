@@ -141,6 +141,14 @@ def make_config(
         )
     if burn_in and kind not in ("probabilistic", "global_latent"):
         raise ConfigError(f"--burn-in: a {kind} model has no latent chains to burn in")
+    if sizes.pushforward < 0:
+        raise ConfigError(f"--pushforward {sizes.pushforward}: give 0 or more frames")
+    if sizes.pushforward and kind in ("probabilistic", "global_latent"):
+        raise ConfigError(
+            f"--pushforward: a {kind} model's posterior reads the true frames of the "
+            "window, so it has no drifted state to train on; use it with --model sysid "
+            "or cconv"
+        )
     paths = _split_paths(data)
     sizes = replace(sizes, window=window)
     ds = ParticleWindows(paths, k=window[0], m=window[1])
@@ -187,7 +195,10 @@ class StageATrainer:
                 f"{self.world} processes; choose --batch-size as a multiple of {self.world}"
             )
         self.data = ParticleWindows(
-            config.data, k=config.window_in, m=config.window_out, max_start=config.sizes.max_start
+            config.data,
+            k=config.window_in,
+            m=config.window_out + config.sizes.pushforward,
+            max_start=config.sizes.max_start,
         )
         r = _dataset_radius(self.data)
         if not config.model.fits_radius(r):
@@ -337,7 +348,7 @@ class StageATrainer:
         samples = self.draw()
         t0 = time.perf_counter()
         self.model.train()
-        terms = self.net(samples, self.latent_rng)
+        terms = self.net(samples, self.latent_rng, pushforward=self.config.sizes.pushforward)
         total = terms["total"]
         values = {k: float(v.detach()) for k, v in terms.items()}
         if not self._all_finite(values["total"]):
