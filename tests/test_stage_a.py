@@ -854,7 +854,17 @@ def test_pushforward_trains_on_the_models_own_drifted_state(tiny_particles):
     assert float(plain["total"].detach()) != pytest.approx(total, rel=1e-3)
     with pytest.raises(ConfigError, match="leaves none"):
         tr.model.loss([s], pushforward=4)
-    with pytest.raises(ConfigError, match="posterior reads the true frames"):
-        make_config(tiny_particles, "probabilistic", "tiny", pushforward=1)
+    prob = StageATrainer(
+        "/nonexistent-run-never-written",
+        make_config(tiny_particles, "probabilistic", "tiny", window=(2, 2), pushforward=1),
+    )
+    (s,) = prob.draw()[:1]
+    g = torch.Generator
+    pushed = prob.model.loss([s], g().manual_seed(0), pushforward=1)
+    whole = prob.model.loss([s], g().manual_seed(0))
+    pushed["total"].backward()  # the compared frames still train every weight
+    assert all(p.grad is not None for p in prob.model.transition.parameters())
+    assert float(pushed["position"].detach()) != float(whole["position"].detach())
+    assert float(pushed["kl"].detach()) == pytest.approx(float(whole["kl"].detach()))
     with pytest.raises(ConfigError, match="pushforward -1"):
         make_config(tiny_particles, "cconv", "tiny", pushforward=-1)

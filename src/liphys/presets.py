@@ -185,7 +185,8 @@ class SimulatorPreset:
     pushforward: int = 0
     """Frames each training window is first rolled out without gradients before its
     predicted frames are compared with the truth, so the network learns from its own
-    drifted states (GNS's pushforward trick, DMCF's warm-up; deterministic models only;
+    drifted states (GNS's pushforward trick, DMCF's warm-up; a latent model draws those
+    frames' latents from its posterior as in the compared ones, and their KL terms count;
     0: from the true given frames, as the paper)."""
 
 

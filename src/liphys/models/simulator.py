@@ -524,11 +524,7 @@ class CConvSimulator(Simulator):
         batch, pos_in, vel_in, pos_out = self._window(samples)
         extra = self.physical_inputs(batch)
         p, v = pos_in[-1], vel_in[-1]
-        if not 0 <= pushforward < pos_out.shape[0]:
-            raise ConfigError(
-                f"a pushforward of {pushforward} frames leaves none of the window's "
-                f"{pos_out.shape[0]} predicted frames to compare"
-            )
+        _check_pushforward(pushforward, pos_out.shape[0])
         with torch.no_grad():  # the model's own drifted state (GNS's pushforward trick)
             for _ in range(pushforward):
                 p, v, _ = self.transition(p, v, extra, batch, self.gravity)
@@ -538,6 +534,15 @@ class CConvSimulator(Simulator):
             terms.append(self.position_error(p, pos_out[t], n))
         pos_loss = torch.stack(terms).mean()
         return {"total": pos_loss, "position": pos_loss}
+
+
+def _check_pushforward(pushforward: int, predicted: int) -> int:
+    if not 0 <= pushforward < predicted:
+        raise ConfigError(
+            f"a pushforward of {pushforward} frames leaves none of the window's "
+            f"{predicted} predicted frames to compare"
+        )
+    return pushforward
 
 
 def clamp_to_container(batch: SceneBatch, pos, vel, config: SimulatorConfig):
@@ -707,11 +712,12 @@ class ProbabilisticSimulator(Simulator):
             mem["next"] = self._chain_step(self.prior, mem, "prior", p, v, b, nbh)
         return p, v
 
-    def loss(self, samples, generator=None):
+    def loss(self, samples, generator=None, pushforward: int = 0):
         cfg = self.config
         batch, pos_in, vel_in, pos_out = self._window(samples)
         vel_out = self._window_velocities_out(samples, pos_in, vel_in, pos_out)
         k, m = pos_in.shape[0], pos_out.shape[0]
+        w = _check_pushforward(pushforward, m)
         pos_all, vel_all = torch.cat([pos_in, pos_out]), torch.cat([vel_in, vel_out])
         zero_h, zero_z = self._zeros(batch, cfg.gru_hidden), self._zeros(batch, cfg.latent_dim)
         mem = {"prior": (zero_h, zero_z), "post": (zero_h, zero_z)}
@@ -740,18 +746,22 @@ class ProbabilisticSimulator(Simulator):
             z = self._latent_per_particle(self._draw(*q_seq[-1], True, generator), batch)
             kl = kl_diag_gaussians(*q_seq[-1], *p_seq[-1]).mean()
             for t in range(m):
-                p, v, n = self.transition(p, v, z, batch, self.gravity)
-                pos_terms.append(self.position_error(p, pos_out[t], n))
+                with torch.set_grad_enabled(t >= w and torch.is_grad_enabled()):
+                    p, v, n = self.transition(p, v, z, batch, self.gravity)
+                if t >= w:
+                    pos_terms.append(self.position_error(p, pos_out[t], n))
         else:
             kls = [kl_diag_gaussians(*q_seq[t], *p_seq[t - 1]) for t in range(b + 1, k)]
             for t in range(m):
                 qm, qs = q_seq[k + t]
                 pm, ps = p_seq[-1]
                 kls.append(kl_diag_gaussians(qm, qs, pm, ps))
-                p, v, n = self.transition(
-                    p, v, self._draw(qm, qs, True, generator), batch, self.gravity
-                )
-                pos_terms.append(self.position_error(p, pos_out[t], n))
+                z = self._draw(qm, qs, True, generator)
+                # The first w frames: the model's own drifted state, without gradients.
+                with torch.set_grad_enabled(t >= w and torch.is_grad_enabled()):
+                    p, v, n = self.transition(p, v, z, batch, self.gravity)
+                if t >= w:
+                    pos_terms.append(self.position_error(p, pos_out[t], n))
                 if t + 1 < m:
                     p_seq.append(self._chain_step(self.prior, mem, "prior", p, v, batch))
             kl = torch.stack([x.mean() for x in kls]).mean()

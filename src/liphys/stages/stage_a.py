@@ -143,12 +143,6 @@ def make_config(
         raise ConfigError(f"--burn-in: a {kind} model has no latent chains to burn in")
     if sizes.pushforward < 0:
         raise ConfigError(f"--pushforward {sizes.pushforward}: give 0 or more frames")
-    if sizes.pushforward and kind in ("probabilistic", "global_latent"):
-        raise ConfigError(
-            f"--pushforward: a {kind} model's posterior reads the true frames of the "
-            "window, so it has no drifted state to train on; use it with --model sysid "
-            "or cconv"
-        )
     paths = _split_paths(data)
     sizes = replace(sizes, window=window)
     ds = ParticleWindows(paths, k=window[0], m=window[1])
