@@ -449,3 +449,67 @@ def test_simulate_warns_when_the_fluid_leaves_its_container(tmp_path, capsys):
     assert main(["show", str(out), "--out", str(tmp_path / "sink.png")]) == 0
     im = iio.imread(tmp_path / "sink.png")[..., :3]
     assert im[:2].min() == 255  # white above the titles: none runs off the top
+
+
+def test_loss_weights_are_parsed_and_bad_ones_named():
+    from liphys.stages.stage_b import StageBConfig, parse_loss
+
+    assert parse_loss(None) == {"photometric": 1.0}
+    assert parse_loss("silhouette") == {"silhouette": 1.0}
+    assert parse_loss("photometric=0.5, silhouette=2") == {"photometric": 0.5, "silhouette": 2.0}
+    assert parse_loss("photometric=0,silhouette=1") == {"silhouette": 1.0}
+    for bad, what in (("rgb=1", "no loss 'rgb'"), ("silhouette=x", "not a number"),
+                      ("silhouette=-1", ">= 0"), ("photometric=0", "above 0")):  # fmt: skip
+        with pytest.raises(ConfigError, match=what):
+            parse_loss(bad)
+    with pytest.raises(ConfigError, match="no loss"):
+        StageBConfig(loss="depth=1")
+
+
+def test_the_silhouette_loss_sees_where_the_particles_are(visual):
+    """The video's alpha against splats of its own particles is lower than against the
+    same particles moved by a few radii, every frame, and its gradient reaches a Stage B
+    posterior's means through the rollout."""
+    from liphys.stages.renderer import read_particles
+    from liphys.stages.stage_b import Mixed, Silhouette, StageB, StageBConfig
+
+    video = VideoFolder(visual / "video")
+    truth = torch.from_numpy(read_particles(visual / "cuboid.h5"))
+    sil = Silhouette(video, [1, 2], video.radius, size=24)
+    assert sil.targets[1].shape[0] == len(video.frames[1])
+    assert 0.2 < float(sil.targets[1].max()) <= 1.0
+    right = float(sil([truth[1], truth[2]], {}))
+    moved = float(sil([truth[1] + 0.15, truth[2] + 0.15], {}))
+    assert right < 0.5 * moved
+    cfg = StageBConfig(iterations=1, lr=0.1, rays_per_frame=16, loss="photometric=1,silhouette=1")
+    b = StageB(_sim(), None, video, truth[0].numpy(), cfg, frames=[1, 2])
+    assert isinstance(b.photometric, Mixed) and b.loss_name == "loss"
+    only = StageB(_sim(), None, video, truth[0].numpy(), StageBConfig(loss="silhouette"), [1, 2])
+    assert isinstance(only.photometric, Silhouette)
+    loss = only.photometric(only.rollout(), {})
+    loss.backward()
+    assert only.posterior.mu.grad.abs().max() > 0
+
+
+def test_learn_with_the_silhouette_loss(visual, learned, tmp_path, capsys):
+    """``learn --loss``: Sys-ID fits through the masks alone, ours through both losses;
+    the logs and fluid.json name the loss they fit."""
+    write_adapted(tmp_path / "sysid.pt", _sim("sysid"), "untrained", {})
+    reuse = ["--reuse", str(learned)]
+    sysid = tmp_path / "sysid"
+    argv = ["--method", "sysid", "--simulator", str(tmp_path / "sysid.pt"), "--loss", "silhouette"]
+    head = ["learn", str(visual / "video"), "--renderer", str(visual / "renderer")]
+    assert main([*head, "--out", str(sysid), "--preset", "tiny", "--quiet", *argv, *reuse]) == 0
+    info = json.loads((sysid / "fluid.json").read_text())
+    m = info["sysid"]
+    assert m["silhouette_before"] > 0 and "photometric_before" not in m
+    assert info["properties"]["viscosity"] != pytest.approx(0.02**0.5, rel=1e-4)
+    assert "silhouette" in capsys.readouterr().out
+    ours = tmp_path / "ours"
+    assert _learn(visual, ours, "--loss", "photometric=1,silhouette=2", *reuse) == 0
+    b = json.loads((ours / "fluid.json").read_text())["stage_b"]
+    assert b["loss_after"] != b["loss_before"]
+    assert (ours / "stage_b" / "log.csv").read_text().splitlines()[0].startswith("step,loss")
+    # a particle file is fit particle by particle: --loss is refused there
+    assert main(["learn", str(visual / "cuboid.h5"), "--simulator", str(tmp_path / "sysid.pt"),
+                 "--out", str(tmp_path / "p"), "--loss", "silhouette"]) == 2  # fmt: skip

@@ -48,7 +48,7 @@ def _learn_particles(args) -> int:
 
     for flag, value in (("--renderer", args.renderer), ("--container", args.container),
                         ("--initial", args.initial), ("--reuse", args.reuse),
-                        ("--stop-after", args.stop_after)):  # fmt: skip
+                        ("--stop-after", args.stop_after), ("--loss", args.loss)):  # fmt: skip
         if value is not None:
             raise ConfigError(
                 f"{flag} is for learning from a video; {args.video} is a particle file, whose "
@@ -107,6 +107,7 @@ def _learn(args) -> int:
         reuse=args.reuse,
         initial=args.initial,
         stop_after=args.stop_after,
+        loss=args.loss,
     )
     if "stopped_after" in fluid:
         what = f"{fluid['n_particles']} particles in the first frame"
@@ -119,18 +120,15 @@ def _learn(args) -> int:
         )
         return 0
     if args.method == "no_stage_b":
-        c = fluid["stage_c"]
-        what = f"photometric {c['photometric_before']:.5f} -> {c['photometric_after']:.5f}"
+        what = _moved(fluid["stage_c"])
     elif args.method == "ours":
-        b, c = fluid["stage_b"], fluid["stage_c"]
+        c = fluid["stage_c"]
         what = (
-            f"Stage B photometric {b['photometric_before']:.5f} -> "
-            f"{b['photometric_after']:.5f}, Stage C photometric {c['photometric_before']:.5f}"
-            f" -> {c['photometric_after']:.5f}, KL {c['kl_before']:.4f} -> {c['kl_after']:.4f}"
+            f"Stage B {_moved(fluid['stage_b'])}, Stage C {_moved(c)}, KL {c['kl_before']:.4f}"
+            f" -> {c['kl_after']:.4f}"
         )
     else:
-        m = fluid[args.method]
-        what = f"photometric {m['photometric_before']:.5f} -> {m['photometric_after']:.5f}"
+        what = _moved(fluid[args.method])
         if "properties" in fluid:
             p = fluid["properties"]
             what += f"; fitted viscosity {p['viscosity']:.4f}, density {p['density']:.0f}"
@@ -169,6 +167,13 @@ def _simulate(args) -> int:
                        seed=args.seed, progress=not args.quiet)  # fmt: skip
         print(f"wrote {args.video}: the simulation rendered by the ground-truth renderer")
     return 0
+
+
+def _moved(metrics: dict) -> str:
+    """``NAME a -> b`` of a stage's observation loss (photometric, silhouette or their
+    weighted sum, ``loss``) before and after it."""
+    name = next(k[: -len("_before")] for k in metrics if k.endswith("_before") and k != "kl_before")
+    return f"{name} {metrics[name + '_before']:.5f} -> {metrics[name + '_after']:.5f}"
 
 
 def _parser_es(sub) -> None:
@@ -242,6 +247,13 @@ def _parser_le(sub) -> None:
     le.add_argument(
         "--stop-after", choices=("initial", "renderer"), default=None,
         help="end after the first frame or the renderer warm-up (to --reuse them elsewhere)",
+    )  # fmt: skip
+    le.add_argument(
+        "--loss", default=None, metavar="NAME=W,...",
+        help="a video's observation losses and their weights, e.g. photometric=1,silhouette=1 "
+        "(photometric: PhysNeRF's colours on sampled rays; silhouette: the video's alpha "
+        "against Gaussian splats of the particles, every pixel of every view at 64 px); "
+        "Stages B, C and the baselines (default: photometric alone)",
     )  # fmt: skip
     le.add_argument("--seed", type=int, default=0)
     le.add_argument("--quiet", action="store_true")

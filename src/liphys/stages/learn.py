@@ -201,8 +201,11 @@ def learn(
     reuse=None,
     initial=None,
     stop_after: str | None = None,
+    loss: str | None = None,
 ) -> dict:
-    """Run (or resume) every stage; returns ``fluid.json``'s content. ``reuse``: another
+    """Run (or resume) every stage; returns ``fluid.json``'s content. ``loss``: the
+    observation losses' weights of Stages B, C and the baselines (``stage_b.parse_loss``;
+    None: the photometric loss alone). ``reuse``: another
     fluid folder of the same video whose first frame and warmed-up renderer are taken
     as they are (a baseline then fits through exactly the renderer ours did).
     ``initial``: a particle file whose first frame replaces the estimate (Table 6's
@@ -229,6 +232,13 @@ def learn(
     if recompute is not None:
         b_cfg = replace(b_cfg, recompute=recompute)
     c_cfg = replace(lp.stage_c, seed=seed)
+    if loss is not None:
+        from liphys.stages.stage_b import parse_loss
+
+        loss = ",".join(f"{k}={w:g}" for k, w in parse_loss(loss).items())
+        b_cfg, c_cfg = replace(b_cfg, loss=loss), replace(c_cfg, loss=loss)
+        lp = replace(lp, sysid=replace(lp.sysid, loss=loss),
+                     neurofluid=replace(lp.neurofluid, loss=loss))  # fmt: skip
     sim, sim_meta = load_simulator(simulator)
     check_simulator(sim, None, _CHECK[method])  # the right kind of model, before any work
     given = Path(video)

@@ -56,8 +56,14 @@ class StageBConfig:
     init_std: float = 1.0
     seed: int = 0
     checkpoint_every: int = 50
+    loss: str = ""
+    """Observation losses and their weights, as ``photometric=1,silhouette=1``
+    (``parse_loss``; empty: the photometric loss alone)."""
+    silhouette_size: int = 0
+    """Pixels across at which the silhouette loss compares masks (0: ``SILHOUETTE_SIZE``)."""
 
     def __post_init__(self):
+        parse_loss(self.loss)
         if self.gradients not in GRADIENTS:
             raise ConfigError(f"gradients must be one of {GRADIENTS}, got {self.gradients!r}")
         if self.iterations < 1 or self.rays_per_frame < 1 or not self.lr > 0:
@@ -227,6 +233,108 @@ class Photometric:
         return torch.stack(terms).mean()
 
 
+SILHOUETTE_SIZE = 64
+"""Width in pixels at which ``Silhouette`` compares masks (the height keeps the aspect)."""
+
+
+def scaled_intrinsics(intr, width: int):
+    """``intr`` of an image resampled to ``width`` pixels across (aspect kept)."""
+    from liphys.cameras import Intrinsics
+
+    sx = width / intr.w
+    height = max(1, round(intr.h * sx))
+    sy = height / intr.h
+    return Intrinsics(intr.fl_x * sx, intr.fl_y * sy, intr.cx * sx, intr.cy * sy, width, height)
+
+
+class Silhouette:
+    """The video's masks (its alpha) against Gaussian-splat silhouettes of the particle
+    states (``models.splat``), every pixel of every view of every observed frame at
+    ``size`` pixels across (issue 25): a loss that sees the whole image each iteration,
+    where the photometric one sees a few rays. The mean squared difference, in [0, 1]."""
+
+    name = "silhouette"
+
+    def __init__(self, video: VideoFolder, frames: list[int], radius: float, size: int = 0):
+        size = int(size or SILHOUETTE_SIZE)
+        if size < 4:
+            raise ConfigError(f"a silhouette needs at least 4 pixels across, got {size}")
+        self.frames, self.radius = frames, float(radius)
+        self.views, self.targets = {}, {}
+        for t in frames:
+            views = video.frames[t]
+            alpha = torch.from_numpy(np.ascontiguousarray(video.images(t)[..., 3]))
+            cams = [(torch.from_numpy(np.asarray(v.c2w, np.float32)),
+                     scaled_intrinsics(v.intr, size)) for v in views]  # fmt: skip
+            self.views[t] = cams
+            self.targets[t] = torch.stack([
+                nn.functional.interpolate(a[None, None], size=(c[1].h, c[1].w), mode="area")[0, 0]
+                for a, c in zip(alpha, cams, strict=True)
+            ])  # fmt: skip
+
+    def sample(self, n: int, gen: torch.Generator) -> dict:
+        return {}
+
+    def masks(self, positions: torch.Tensor, t: int) -> torch.Tensor:
+        """``[V, h, w]``: the splat silhouettes of one state in frame ``t``'s views."""
+        from liphys.models.splat import splat_silhouette
+
+        return torch.stack(
+            [splat_silhouette(positions, c2w, intr, self.radius) for c2w, intr in self.views[t]]
+        )
+
+    def __call__(self, positions: list[torch.Tensor], flats: dict) -> torch.Tensor:
+        """``positions[t-1]`` is frame ``t``."""
+        terms = [((self.masks(positions[t - 1], t) - self.targets[t]) ** 2).mean()
+                 for t in self.frames]  # fmt: skip
+        return torch.stack(terms).mean()
+
+
+LOSSES = ("photometric", "silhouette")
+"""The observation losses ``learn --loss`` weighs."""
+
+
+def parse_loss(text: str | dict | None) -> dict[str, float]:
+    """``photometric=1,silhouette=0.5`` (or a dict) as ``{name: weight}``: names from
+    ``LOSSES``, weights ≥ 0, at least one above 0; a bare name weighs 1. None: the
+    photometric loss alone."""
+    if text is None or text == "":
+        return {"photometric": 1.0}
+    items = text.items() if isinstance(text, dict) else (
+        (part.split("=", 1) + ["1"])[:2] for part in str(text).split(",") if part.strip()
+    )  # fmt: skip
+    out = {}
+    for name, w in items:
+        name = str(name).strip()
+        if name not in LOSSES:
+            raise ConfigError(f"--loss: no loss {name!r}; choose from {', '.join(LOSSES)}")
+        try:
+            weight = float(w)
+        except ValueError:
+            raise ConfigError(f"--loss: {name}={w!r} is not a number") from None
+        if not weight >= 0 or weight == float("inf"):
+            raise ConfigError(f"--loss: {name}'s weight must be a finite number >= 0, got {w}")
+        out[name] = weight
+    if not any(w > 0 for w in out.values()):
+        raise ConfigError("--loss: give at least one loss a weight above 0")
+    return {k: v for k, v in out.items() if v > 0}
+
+
+class Mixed:
+    """A weighted sum of observation losses (``parse_loss``), each sampled on its own."""
+
+    name = "loss"
+
+    def __init__(self, parts: dict[str, tuple[float, object]]):
+        self.parts = parts
+
+    def sample(self, n: int, gen: torch.Generator) -> dict:
+        return {k: obs.sample(n, gen) for k, (_, obs) in self.parts.items()}
+
+    def __call__(self, positions: list[torch.Tensor], flats: dict) -> torch.Tensor:
+        return sum(w * obs(positions, flats[k]) for k, (w, obs) in self.parts.items())
+
+
 class ParticleObservation:
     """One scene of a particle split file observed in place of a video (``liphys learn
     PARTICLES.h5``): its first frame (positions and recorded velocities) starts the
@@ -391,14 +499,29 @@ class VisualFit:
             self.x0 = torch.as_tensor(np.asarray(x0), dtype=torch.float32)
             self.v0 = torch.zeros_like(self.x0)
             self.batch = video_batch(self.video, len(self.x0), sim)
-            recompute = bool(getattr(config, "recompute", False))
-            self.photometric = Photometric(self.renderer, self.video, self.frames, recompute)
+            self.photometric = self._observation_loss(config)
         self.loss_name = getattr(self.photometric, "name", "photometric")
         self.LOG_FIELDS = tuple(self.loss_name if f == "photometric" else f
                                 for f in type(self).LOG_FIELDS)  # fmt: skip
         self.step = 0
         self.before: dict | None = None
         self.run = None if run is None else Path(run)
+
+    def _observation_loss(self, config):
+        """The video's loss of ``config.loss`` (``parse_loss``): one, or a ``Mixed`` sum."""
+        weights = parse_loss(getattr(config, "loss", ""))
+        recompute = bool(getattr(config, "recompute", False))
+        parts = {}
+        for name, w in weights.items():
+            if name == "photometric":
+                obs = Photometric(self.renderer, self.video, self.frames, recompute)
+            else:
+                size = getattr(config, "silhouette_size", 0)
+                obs = Silhouette(self.video, self.frames, self.video.radius, size)
+            parts[name] = (w, obs)
+        if len(parts) == 1 and next(iter(parts.values()))[0] == 1.0:
+            return next(iter(parts.values()))[1]
+        return Mixed(parts)
 
     def _optimiser(self, params) -> None:
         self.opt = torch.optim.Adam(params, lr=self.config.lr)

@@ -37,8 +37,15 @@ class StageCConfig:
     beta: float = 0.01
     seed: int = 0
     checkpoint_every: int = 50
+    loss: str = ""
+    """Observation losses and their weights, as in ``StageBConfig.loss``."""
+    silhouette_size: int = 0
+    """As ``StageBConfig.silhouette_size``."""
 
     def __post_init__(self):
+        from liphys.stages.stage_b import parse_loss
+
+        parse_loss(self.loss)
         if self.iterations < 1 or self.rays_per_frame < 1 or not self.lr > 0:
             raise ConfigError("Stage C needs iterations, rays per frame and lr above zero")
         if not self.beta >= 0 or self.checkpoint_every < 1:
