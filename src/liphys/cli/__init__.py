@@ -26,7 +26,13 @@ def _interrupt(signum, frame):
 
 def _output_folder(args) -> Path | None:
     """The folder a long command writes, which it holds a lock on while it runs."""
-    if args.cmd == "generate" and args.what in ("particles", "eval-sets", "video", "response"):
+    if args.cmd == "generate" and args.what in (
+        "particles",
+        "eval-sets",
+        "video",
+        "response",
+        "identify",
+    ):
         return args.out
     if args.cmd == "train":  # a --resume folder that does not exist is not created
         if args.resume is not None:
@@ -34,7 +40,7 @@ def _output_folder(args) -> Path | None:
         return args.out
     if args.cmd == "estimate-initial":
         return args.out or initial_out(args.video)
-    if args.cmd == "evaluate" and args.what in ("particles", "transfer"):
+    if args.cmd == "evaluate" and args.what in ("particles", "transfer", "identify"):
         return args.out
     if args.cmd == "evaluate" and args.what == "response":
         return args.out

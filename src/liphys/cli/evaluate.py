@@ -118,6 +118,7 @@ def _parser_ev(sub) -> None:
     diagnose._parser_eq(esub)
     _parser_eR(esub)
     _parser_et(esub)
+    _parser_ei(esub)
     diagnose._parser_ew(esub)
     diagnose._parser_er(esub)
 
@@ -245,6 +246,38 @@ def _parser_et(esub) -> None:
     et.add_argument("--out", type=Path, required=True)
     et.add_argument("--quiet", action="store_true")
     et.set_defaults(func=_evaluate_transfer)
+
+
+def _evaluate_identify(args) -> int:
+    from liphys.eval.identify import evaluate_identify
+
+    rep = evaluate_identify(args.fluids, args.data, args.out, scenes=args.scenes,
+                            samples=args.samples, workers=args.workers,
+                            progress=not args.quiet)  # fmt: skip
+    for m, s in rep["methods"].items():
+        fit = "no viscosity read" if s["mean_abs_dlog10"] is None else (
+            f"mean |dlog10 nu| {s['mean_abs_dlog10']:.3f}, Spearman {s['spearman']}"
+        )  # fmt: skip
+        print(f"{m}: {s['fluids']} fluids, {fit}, rows lowest at their own nu "
+              f"{s['own_lowest_one']} (one-to-one)")  # fmt: skip
+    print(f"wrote {args.out}/identify.md, identify.json and identify.png")
+    return 0
+
+
+def _parser_ei(esub) -> None:
+    ei = esub.add_parser(
+        "identify",
+        help="the identification benchmark from video: fitted against true viscosity, and "
+        "each learned fluid in the benchmark's scenes at every viscosity",
+    )
+    ei.add_argument("fluids", type=Path, nargs="+", help="fluid folders (liphys learn VIDEO)")
+    ei.add_argument("--data", type=Path, required=True, help="liphys generate identify folder")
+    ei.add_argument("--out", type=Path, required=True, help="folder for identify.md/.json/.png")
+    ei.add_argument("--scenes", type=int, default=None, help="scenes per set (default all)")
+    ei.add_argument("--samples", type=int, default=1, help="latent samples (default 1: means)")
+    ei.add_argument("--workers", type=int, default=1)
+    ei.add_argument("--quiet", action="store_true")
+    ei.set_defaults(func=_evaluate_identify)
 
 
 def add_parsers(sub) -> None:

@@ -7,6 +7,7 @@ import argparse
 from pathlib import Path
 
 from liphys.cli.options import visual_preset
+from liphys.errors import ConfigError
 
 
 def _add_common(p: argparse.ArgumentParser) -> None:
@@ -125,6 +126,7 @@ def _parser_gen(sub) -> None:
     _parser_gp(gsub)
     _parser_ge(gsub)
     _parser_gr(gsub)
+    _parser_gi(gsub)
     _parser_gs(gsub)
     _parser_gv(gsub)
 
@@ -189,6 +191,64 @@ def _parser_gr(gsub) -> None:
         "--starts", type=int, default=12, help="starts, each run at every viscosity (default 12)"
     )
     gr.set_defaults(func=_generate)
+
+
+def _generate_identify(args) -> int:
+    from liphys.generate import generate
+    from liphys.generate.recipes import identify_specs
+    from liphys.presets import get_preset
+    from liphys.render.video import generate_video
+
+    preset = get_preset(args.preset, particle_radius=args.radius)
+    specs = identify_specs(preset, args.seed, per_set=args.per_set, frames=args.frames)
+    observed = [k for k in specs if k.startswith(("cuboid_", "thrown_"))]
+    videos = observed if args.videos == ["all"] else [] if args.videos == ["none"] else args.videos
+    unknown = [v for v in videos if v not in observed]
+    if unknown:
+        raise ConfigError(
+            f"--videos {' '.join(unknown)}: no such observed scene; choose from "
+            f"{', '.join(observed)}, all or none"
+        )
+    out = Path(args.out)
+    summary = generate(out / "particles", "identify", args.preset, preset, specs, args.seed,
+                       workers=args.workers, cache_dir=args.cache,
+                       progress=not args.quiet)  # fmt: skip
+    print(summary.table())
+    if summary.scenes_failed:
+        return 1
+    rig = visual_preset(args)
+    for i, split in enumerate(videos):  # resumable: a finished video is kept as it is
+        video = generate_video(out / "particles", out / "videos" / split, rig, split=split,
+                               workers=args.workers, seed=args.seed,
+                               progress=not args.quiet)  # fmt: skip
+        print(f"video {i + 1}/{len(videos)}: {out / 'videos' / split}, {video.n_frames} frames")
+    print(
+        f"wrote {out}: {len(specs)} splits in {out / 'particles'} and {len(videos)} videos in "
+        f"{out / 'videos'}; learn each video, then liphys evaluate identify FLUID... --data {out}"
+    )
+    return 0
+
+
+def _parser_gi(gsub) -> None:
+    gi = gsub.add_parser(
+        "identify",
+        help="the identification benchmark from video (issue 25): Cuboid and thrown-Sphere "
+        "videos of five fluids and the paper's three, and scenes to run each learned fluid in",
+    )
+    _add_common(gi)
+    gi.add_argument(
+        "--per-set", type=int, default=10,
+        help="geometry and boundary scenes per viscosity (default 10)",
+    )  # fmt: skip
+    gi.add_argument(
+        "--videos", nargs="+", default=["all"], metavar="SPLIT",
+        help="observed scenes to render (default all: cuboid_nu* thrown_nu* cuboid_rho*); "
+        "none: the particles only",
+    )  # fmt: skip
+    gi.add_argument("--views", type=int, default=None, help="override cameras")
+    gi.add_argument("--size", type=int, default=None, help="override image width and height")
+    gi.add_argument("--spp", type=int, default=None, help="override samples per pixel")
+    gi.set_defaults(func=_generate_identify)
 
 
 def _parser_gs(gsub) -> None:

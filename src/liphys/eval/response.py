@@ -323,7 +323,7 @@ def response_markdown(report: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _spearman(a, b) -> float:
+def spearman(a, b) -> float:
     ra = np.argsort(np.argsort(a)).astype(float)
     rb = np.argsort(np.argsort(b)).astype(float)
     if ra.std() == 0 or rb.std() == 0:
@@ -388,7 +388,7 @@ def identification_report(
     fitted = np.array(fit).reshape(len(splits), n).T  # [starts, levels]
     true = np.array(RESPONSE_VISCOSITIES)
     within = np.abs(np.log10(fitted) - np.log10(true)[None]) <= math.log10(1.3)
-    sp = [_spearman(row, true) for row in fitted]
+    sp = [spearman(row, true) for row in fitted]
     return {
         "by": by,
         "fitted": fitted.tolist(),
@@ -459,7 +459,7 @@ def learned_report(
                 "start": starts[a],
                 "transfer_to": starts[b],
                 "viscosity_read": read or None,
-                "spearman": _spearman(read, RESPONSE_VISCOSITIES) if read else None,
+                "spearman": spearman(read, RESPONSE_VISCOSITIES) if read else None,
                 "transfer_mm": table,
                 "diagonal_lowest": int(sum(diag)),
             })  # fmt: skip

@@ -137,6 +137,66 @@ def _prop_tag(density: float, viscosity: float) -> str:
     return f"rho{density:g}_nu{viscosity:g}"
 
 
+def _spec_maker(preset: GeneratePreset, seed: int, frames: int):
+    """``spec(split, i, container, bodies, tags)`` of an evaluation scene."""
+
+    def spec(split, i, container, bodies, tags):
+        return SceneSpec(
+            name=f"{split}_{i:04d}",
+            container=container,
+            particle_radius=preset.particle_radius,
+            bodies=bodies,
+            n_frames=frames,
+            fps=preset.fps,
+            seed=seed,
+            tags={"split": split, "index": i, **tags},
+        )
+
+    return spec
+
+
+def _cuboid_split(spec, seed, split, r, density, viscosity, key=None):
+    """The observed scene: the Cuboid dropped from the centre of the box. ``key``: the
+    name its generator is seeded by (default ``split``; one key, one start)."""
+    cub = BodyPlacement("cuboid", make_body("cuboid").params(), viscosity, density)
+    place_bodies(_rng(seed, key or split, 0), "box", [cub], r, ["centre"], max_bottom=0.5)
+    return [spec(split, 0, "box", [cub], {"density": density, "viscosity": viscosity})]
+
+
+def _geometry_split(spec, seed, split, r, n, density, viscosity, key=None):
+    """Bunny, Sphere or Dam Break in the default box, ``n`` scenes (``key``: as
+    ``_cuboid_split``'s)."""
+    specs = []
+    for i in range(n):
+        rng = _rng(seed, key or split, i)
+        name = ("bunny", "sphere", "dambreak")[int(rng.integers(3))]
+        mode = "wall" if name == "dambreak" else "air"
+
+        def draw(g, nm=name, d=density, v=viscosity):
+            return [_eval_body(g, nm, d, v)]
+
+        bodies = _try_place(rng, "box", r, draw, [mode], max_bottom=1.0)
+        tags = {"density": density, "viscosity": viscosity, "body": name}
+        specs.append(spec(split, i, "box", bodies, tags))
+    return specs
+
+
+def _boundary_split(spec, seed, split, r, n, density, viscosity, key=None):
+    """Dam Break in the pillar box, collapsing towards the pillar, ``n`` scenes (``key``:
+    as ``_cuboid_split``'s)."""
+    specs = []
+    for i in range(n):
+        rng = _rng(seed, key or split, i)
+        bodies = _try_place(
+            rng, "pillar", r,
+            lambda g, d=density, v=viscosity: [_eval_body(g, "dambreak", d, v)],
+            ["wall"],
+        )  # fmt: skip
+        tags = {"density": density, "viscosity": viscosity, "body": "dambreak"}
+        specs.append(spec(split, i, "pillar", bodies, tags))
+    return specs
+
+
 def eval_set_specs(
     preset: GeneratePreset, seed: int, two_fluids: bool = True
 ) -> dict[str, list[SceneSpec]]:
@@ -146,53 +206,14 @@ def eval_set_specs(
     the pillar box), and ``twofluid_observed`` / ``twofluid_geometry``."""
     r, n, frames = preset.particle_radius, preset.eval_per_set, preset.eval_frames
     out: dict[str, list[SceneSpec]] = {}
-
-    def spec(split, i, container, bodies, tags):
-        return SceneSpec(
-            name=f"{split}_{i:04d}",
-            container=container,
-            particle_radius=r,
-            bodies=bodies,
-            n_frames=frames,
-            fps=preset.fps,
-            seed=seed,
-            tags={"split": split, "index": i, **tags},
-        )
-
+    spec = _spec_maker(preset, seed, frames)
     for density, viscosity in EVAL_PROPERTY_SETS:
         tag = _prop_tag(density, viscosity)
-        props = {"density": density, "viscosity": viscosity}
-        cub = BodyPlacement("cuboid", make_body("cuboid").params(), viscosity, density)
-        place_bodies(_rng(seed, f"cuboid_{tag}", 0), "box", [cub], r, ["centre"], max_bottom=0.5)
-        out[f"cuboid_{tag}"] = [spec(f"cuboid_{tag}", 0, "box", [cub], props)]
-
+        out[f"cuboid_{tag}"] = _cuboid_split(spec, seed, f"cuboid_{tag}", r, density, viscosity)
         split = f"geometry_{tag}"
-        specs = []
-        for i in range(n):
-            rng = _rng(seed, split, i)
-            name = ("bunny", "sphere", "dambreak")[int(rng.integers(3))]
-            mode = "wall" if name == "dambreak" else "air"
-
-            def draw(g, nm=name, d=density, v=viscosity):
-                return [_eval_body(g, nm, d, v)]
-
-            bodies = _try_place(rng, "box", r, draw, [mode], max_bottom=1.0)
-            specs.append(spec(split, i, "box", bodies, {**props, "body": name}))
-        out[split] = specs
-
+        out[split] = _geometry_split(spec, seed, split, r, n, density, viscosity)
         split = f"boundary_{tag}"
-        specs = []
-        for i in range(n):
-            rng = _rng(seed, split, i)
-            bodies = _try_place(
-                rng,
-                "pillar",
-                r,
-                lambda g, d=density, v=viscosity: [_eval_body(g, "dambreak", d, v)],
-                ["wall"],  # it collapses towards the pillar in the centre
-            )
-            specs.append(spec(split, i, "pillar", bodies, {**props, "body": "dambreak"}))
-        out[split] = specs
+        out[split] = _boundary_split(spec, seed, split, r, n, density, viscosity)
 
     if two_fluids:
         (rho_a, nu_a), (rho_b, nu_b) = TWO_FLUID_PROPERTIES
@@ -320,4 +341,47 @@ def response_specs(
         s.bodies[0].translation = [a + d for a, d in zip(b.translation, t["shift"], strict=True)]
         shifted.append(s)
     out["shifted"] = shifted
+    return out
+
+
+# Issue 25's identification benchmark from video.
+IDENTIFY_VISCOSITIES = (0.01, 0.03, 0.08, 0.2, 0.4)
+IDENTIFY_THROWN_VELOCITY = (1.2, 2.0, -0.8)
+"""m/s: the thrown Sphere's first velocity (a video that matches no training scene)."""
+
+
+def identify_specs(
+    preset: GeneratePreset, seed: int, per_set: int = 10, frames: int | None = None
+) -> dict[str, list[SceneSpec]]:
+    """The identification benchmark (``liphys generate identify``): at every viscosity of
+    ``IDENTIFY_VISCOSITIES`` (density ``RESPONSE_DENSITY``, which alone does not change a
+    fluid's motion) the observed scenes ``cuboid_nu<ν>`` (the Cuboid dropped from the
+    centre) and ``thrown_nu<ν>`` (a Sphere thrown at ``IDENTIFY_THROWN_VELOCITY`` from low
+    in the box: no training scene starts moving), and the scenes a learned fluid is then
+    run in, ``geometry_nu<ν>`` and ``boundary_nu<ν>`` (``per_set`` each, as the paper's
+    evaluation sets); and the Cuboid of each of the paper's three property sets,
+    ``cuboid_<props>``. Every split at one ν holds the same starts as at any other."""
+    if per_set < 1:
+        raise ConfigError(f"--per-set must be at least 1, got {per_set}")
+    r = preset.particle_radius
+    frames = preset.eval_frames if frames is None else int(frames)
+    if frames < 4:
+        raise ConfigError(f"an identification scene needs at least 4 frames, got {frames}")
+    spec = _spec_maker(preset, seed, frames)
+    out: dict[str, list[SceneSpec]] = {}
+    for nu in IDENTIFY_VISCOSITIES:
+        d, tag = RESPONSE_DENSITY, f"nu{nu:g}"
+        # one seed key for every ν: the same starts, only the fluid differs
+        out[f"cuboid_{tag}"] = _cuboid_split(spec, seed, f"cuboid_{tag}", r, d, nu, "cuboid")
+        rng = _rng(seed, "thrown", 0)
+        ball = _eval_body(rng, "sphere", d, nu, scale=(0.6, 0.6))
+        ball.velocity = list(IDENTIFY_THROWN_VELOCITY)
+        place_bodies(rng, "box", [ball], r, ["air"], max_bottom=0.4)
+        tags = {"density": d, "viscosity": nu, "velocity": list(ball.velocity)}
+        out[f"thrown_{tag}"] = [spec(f"thrown_{tag}", 0, "box", [ball], tags)]
+        for kind, make in (("geometry", _geometry_split), ("boundary", _boundary_split)):
+            out[f"{kind}_{tag}"] = make(spec, seed, f"{kind}_{tag}", r, per_set, d, nu, kind)
+    for density, viscosity in EVAL_PROPERTY_SETS:
+        split = f"cuboid_{_prop_tag(density, viscosity)}"
+        out[split] = _cuboid_split(spec, seed, split, r, density, viscosity)
     return out
