@@ -342,7 +342,8 @@ class StageATrainer:
         samples = self.draw()
         t0 = time.perf_counter()
         self.model.train()
-        terms = self.net(samples, self.latent_rng, pushforward=self.config.sizes.pushforward)
+        w = self.config.sizes.pushforward
+        terms = self.net(samples, self.latent_rng, **({"pushforward": w} if w else {}))
         total = terms["total"]
         values = {k: float(v.detach()) for k, v in terms.items()}
         if not self._all_finite(values["total"]):
