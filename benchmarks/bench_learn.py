@@ -14,8 +14,10 @@ the fluid's bounds from random directions, with random target colours. Each case
 its own process, after a one-step warm-up (kernels loaded); peak memory is the peak
 resident set size during the measured iterations minus the resident size before them.
 Modes: Stage B with full backpropagation through time, the same with per-step
-recomputation of the transition and the renderer, Stage B detached (Algorithm 1), and
-Stage C.
+recomputation of the transition and the renderer, Stage B detached (Algorithm 1), the
+same as one batched step over all frames (``gradients="batched"``), and Stage C.
+``--loss silhouette`` replaces PhysNeRF by the silhouette loss (Gaussian splats of the
+particles in 5 views at 64 px against fixed random masks, every pixel of every frame).
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ import torch
 
 from bench_ops import _reset_peak, _status_mib
 
-MODES = ("B full", "B full, recompute", "B detached", "C")
+MODES = ("B full", "B full, recompute", "B detached", "B batched", "C")
 
 
 def _models(size: str):
@@ -85,7 +87,26 @@ def _photometric(rend, frames, positions, bg, recompute=False):
     return torch.stack(terms).mean()
 
 
-def _case(size, mode, steps, rays, repeats, out) -> None:
+def _silhouette_loss(r: float, steps: int):
+    """A loss over ``steps`` frames of splat silhouettes against fixed random masks."""
+    from liphys.models.splat import silhouettes
+    from liphys.presets import get_visual_preset
+    from liphys.render.video import rig_for
+
+    rig = get_visual_preset("small", n_views=5, width=64, height=64)
+    cams, intr = rig_for((np.array([-1.2, 0.0, -0.8]), np.array([1.2, 2.0, 0.8])), rig, seed=0)
+    g = torch.Generator().manual_seed(2)
+    targets = [torch.rand(len(cams), 64, 64, generator=g) for _ in range(steps)]
+
+    def loss(positions):
+        terms = [((silhouettes(p, cams, intr, r) - t) ** 2).mean()
+                 for p, t in zip(positions, targets[: len(positions)], strict=True)]  # fmt: skip
+        return torch.stack(terms).mean()
+
+    return loss
+
+
+def _case(size, mode, steps, rays, repeats, loss_kind, out) -> None:
     from liphys.models.simulator import kl_diag_gaussians
     from liphys.stages.stage_b import VisualPosterior, rollout_with_posterior
     from liphys.stages.stage_c import PriorLearner, rollout_with_prior
@@ -96,6 +117,13 @@ def _case(size, mode, steps, rays, repeats, out) -> None:
     v0 = torch.zeros_like(x0)
     bg = torch.ones(3)
     gen = torch.Generator().manual_seed(0)
+    sil = _silhouette_loss(r, steps) if loss_kind == "silhouette" else None
+
+    def observe(pos, recompute=False):
+        if sil is not None:
+            return sil(pos[: len(frames)])
+        return _photometric(rend, frames, pos, bg, recompute)
+
     if mode == "C":
         psi = PriorLearner(sim)
         for p in psi.parameters():
@@ -106,19 +134,19 @@ def _case(size, mode, steps, rays, repeats, out) -> None:
         def iteration():
             pos, priors = rollout_with_prior(sim, batch, x0, v0, len(frames), gen)
             kl = torch.stack([kl_diag_gaussians(mu_hat, std_hat, m, s).mean() for m, s in priors])
-            loss = _photometric(rend, frames, pos, bg) + 0.01 * kl.mean()
+            loss = observe(pos) + 0.01 * kl.mean()
             psi.zero_grad()
             loss.backward()
     else:
         post = VisualPosterior(len(x0), sim.config.latent_dim)
-        grads = "detached" if "detached" in mode else "full"
+        grads = next((g for g in ("detached", "batched") if g in mode), "full")
 
         def iteration():
             pos = rollout_with_posterior(
                 sim, batch, x0, v0, post, len(frames), grads, gen, recompute="recompute" in mode
             )
             post.zero_grad()
-            _photometric(rend, frames, pos, bg, "recompute" in mode).backward()
+            observe(pos, "recompute" in mode).backward()
 
     # Warm-up on a one-step rollout (kernels loaded), so that the measured iteration's
     # memory is its own and not held over from a full iteration before it.
@@ -136,6 +164,7 @@ def _case(size, mode, steps, rays, repeats, out) -> None:
         {
             "size": size,
             "mode": mode,
+            "loss": loss_kind,
             "particles": len(x0),
             "s_per_iteration": min(times),
             "peak_mib": _status_mib("VmHWM") - base,
@@ -162,16 +191,18 @@ def main() -> None:
     ap.add_argument("--rays", type=int, default=32, help="rays per frame")
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--modes", nargs="+", default=list(MODES))
+    ap.add_argument("--loss", choices=("photometric", "silhouette"), default="photometric")
     ap.add_argument("--json", default=None, help="also write the rows here")
     args = ap.parse_args()
     rows = []
-    print(f"{args.rays} rays per frame, one thread, best of {args.repeats}")
+    what = f"{args.rays} rays per frame" if args.loss == "photometric" else "silhouettes"
+    print(f"{what}, one thread, best of {args.repeats}")
     print("| size | particles | steps | mode | s / iteration | peak MiB |")
     print("|---|---:|---:|---|---:|---:|")
     for size in args.sizes:
         for steps in args.steps:
             for mode in args.modes:
-                r = run_case(size, mode, steps, args.rays, args.repeats)
+                r = run_case(size, mode, steps, args.rays, args.repeats, args.loss)
                 rows.append({**r, "steps": steps})
                 print(
                     f"| {size} | {r['particles']} | {steps} | {mode} "

@@ -200,6 +200,35 @@ def test_stage_b_recompute_gives_the_same_gradients(visual):
     assert not torch.allclose(detached, full)  # one step detached: another estimator
 
 
+@pytest.mark.parametrize("sample", [True, False])
+def test_batched_stage_b_is_algorithm_1_in_one_step(visual, sample):
+    """``gradients="batched"``: the same frames and the same gradients as the detached
+    update (Algorithm 1), from one batched transition call, with latents drawn or not."""
+    from liphys.stages.renderer import read_particles
+    from liphys.stages.stage_b import StageB, StageBConfig
+
+    video = VideoFolder(visual / "video")
+    x0 = read_particles(visual / "cuboid.h5")[0]
+    got = {}
+    for mode in ("detached", "batched"):
+        cfg = StageBConfig(iterations=1, lr=0.1, gradients=mode, loss="silhouette")
+        b = StageB(_sim(), None, video, x0, cfg)
+        with torch.no_grad():
+            b.posterior.mu.normal_(generator=torch.Generator().manual_seed(3))
+        b.gen.manual_seed(11)
+        frames = b.rollout(sample)
+        loss = b.photometric(frames, {})
+        loss.backward()
+        got[mode] = (torch.stack(frames).detach(), b.posterior.mu.grad.clone(),
+                     b.posterior.raw_std.grad)  # fmt: skip
+    (fd, gd, sd), (fb, gb, sb) = got["detached"], got["batched"]
+    torch.testing.assert_close(fb, fd, rtol=1e-5, atol=1e-6)
+    assert gd.abs().max() > 0
+    torch.testing.assert_close(gb, gd, rtol=1e-4, atol=1e-8)
+    if sample:
+        torch.testing.assert_close(sb, sd, rtol=1e-4, atol=1e-8)
+
+
 def test_simulate_from_a_true_scene_and_bad_requests(tiny_particles, tmp_path):
     sim = _sim(radius=0.08)
     write_adapted(tmp_path / "sim.pt", sim, "untrained", {})

@@ -223,8 +223,10 @@ def _parser_le(sub) -> None:
     le.add_argument("--preset", default="small", help="tiny | small | paper (default: small)")
     le.add_argument("--frames", type=int, default=None, help="video frames to observe (preset: 50)")
     le.add_argument(
-        "--gradients", choices=("full", "detached"), default=None,
-        help="Stage B: through the whole rollout (default) or one step (Algorithm 1)",
+        "--gradients", choices=("full", "detached", "batched"), default=None,
+        help="Stage B: through the whole rollout (default), one step (Algorithm 1), or "
+        "Algorithm 1 as one batched step over every observed frame (the same gradients, "
+        "faster)",
     )  # fmt: skip
     le.add_argument(
         "--recompute", action=argparse.BooleanOptionalAction, default=None,

@@ -17,6 +17,10 @@ Gradients reach ``μ, σ`` through the rollout in one of two ways:
   not with the networks' activations.
 - ``"detached"``: Algorithm 1's update, each step's input state detached, so the error of
   frame ``t`` reaches only the latent drawn at step ``t``.
+- ``"batched"``: the same update as one batch (issue 25): the rollout runs without
+  gradients, then every observed step is taken once more from its (detached) input
+  state as one scene of a single batched transition call, which gives the same frames
+  and the same gradients as ``"detached"`` with one forward and one backward pass.
 
 A run folder holds ``log.csv``, ``checkpoints/`` and, when done, ``metrics.json``; the
 same call again resumes from the newest checkpoint with the same result as an
@@ -40,7 +44,7 @@ from liphys.models import SceneBatch, Simulator
 from liphys.models.simulator import latent_std, raw_for_std
 from liphys.store.checkpoint import latest_checkpoint, load_checkpoint, reopen_log, save_step
 
-GRADIENTS = ("full", "detached")
+GRADIENTS = ("full", "detached", "batched")
 KEEP_CHECKPOINTS = 2
 
 
@@ -184,6 +188,8 @@ def rollout_with_posterior(
 ) -> list[torch.Tensor]:
     """Positions ``x_1 .. x_steps [N, 3]`` of the transition driven by latents drawn
     from ``posterior`` at every step (see the module docstring for ``gradients``)."""
+    if gradients == "batched":
+        return _batched_rollout(sim, batch, x0, v0, posterior, steps, generator, sample)
     p, v = x0, v0
     out = []
     for _ in range(steps):
@@ -193,6 +199,39 @@ def rollout_with_posterior(
         p, v = _step(sim, batch, p, v, z, recompute)
         out.append(p)
     return out
+
+
+def tiled_batch(batch: SceneBatch, copies: int, radius: float) -> SceneBatch:
+    """``copies`` copies of a one-scene batch, side by side, as one batch."""
+    if batch.n_scenes != 1:
+        raise ConfigError(f"tiling needs a one-scene batch, got {batch.n_scenes} scenes")
+    item = {"box": batch.box, "box_normals": batch.box_normals,
+            "viscosity": batch.viscosity, "density": batch.density}  # fmt: skip
+    return SceneBatch.from_samples([item] * copies, radius, batch.box.device)
+
+
+def _batched_rollout(sim, batch, x0, v0, posterior, steps, generator, sample):
+    """``gradients="batched"``: see the module docstring."""
+    n = len(x0)
+    eps = [
+        torch.randn(posterior.mu.shape, generator=generator, dtype=posterior.mu.dtype)
+        if sample else None
+        for _ in range(steps)
+    ]  # fmt: skip
+
+    def z(e):
+        return posterior.mu if e is None else posterior.mu + posterior.std * e
+
+    p, v, inputs = x0, v0, []
+    with torch.no_grad():
+        for e in eps:
+            inputs.append((p, v))
+            p, v = _step(sim, batch, p, v, z(e), False)
+    tiled = tiled_batch(batch, steps, sim.config.radius)
+    pos = torch.cat([a for a, _ in inputs])
+    vel = torch.cat([b for _, b in inputs])
+    q, _, _ = sim.transition(pos, vel, torch.cat([z(e) for e in eps]), tiled, sim.gravity)
+    return list(torch.split(q, n))
 
 
 def frame_error(renderer, rays, positions, background, recompute: bool = False):
