@@ -539,6 +539,14 @@ def test_learn_with_the_silhouette_loss(visual, learned, tmp_path, capsys):
     b = json.loads((ours / "fluid.json").read_text())["stage_b"]
     assert b["loss_after"] != b["loss_before"]
     assert (ours / "stage_b" / "log.csv").read_text().splitlines()[0].startswith("step,loss")
+    # the stages' sizes from the command line, over the preset's
+    few = tmp_path / "few"
+    assert _learn(visual, few, "--b-iterations", "2", "--c-iterations", "1", "--b-lr", "0.5",
+                  "--gradients", "batched", *reuse) == 0  # fmt: skip
+    req = json.loads((few / "fluid.json").read_text())["request"]
+    assert (req["stage_b"]["iterations"], req["stage_b"]["lr"]) == (2, 0.5)
+    assert (req["stage_c"]["iterations"], req["stage_b"]["gradients"]) == (1, "batched")
+    assert len((few / "stage_b" / "log.csv").read_text().splitlines()) == 3
     # a particle file is fit particle by particle: --loss is refused there
     assert main(["learn", str(visual / "cuboid.h5"), "--simulator", str(tmp_path / "sysid.pt"),
                  "--out", str(tmp_path / "p"), "--loss", "silhouette"]) == 2  # fmt: skip

@@ -3,10 +3,9 @@ fluid, and the fluid in new scenes."""
 
 from __future__ import annotations
 
-import argparse
 from pathlib import Path
 
-from liphys.cli.options import initial_out, visual_preset
+from liphys.cli.options import add_fields, field_values, given, initial_out, visual_preset
 from liphys.errors import ConfigError
 
 
@@ -65,6 +64,7 @@ def _learn_particles(args) -> int:
         seed=args.seed,
         progress=not args.quiet,
         method=args.method,
+        **_stage_overrides(args),
     )
     if args.method == "sysid":
         p = fluid["properties"]
@@ -108,6 +108,7 @@ def _learn(args) -> int:
         initial=args.initial,
         stop_after=args.stop_after,
         loss=args.loss,
+        **_stage_overrides(args),
     )
     if "stopped_after" in fluid:
         what = f"{fluid['n_particles']} particles in the first frame"
@@ -195,6 +196,37 @@ def _parser_es(sub) -> None:
     es.set_defaults(func=_estimate_initial)
 
 
+B_FIELDS = ["iterations", "lr", "rays_per_frame", "init_std", "silhouette_size"]
+"""The ``StageBConfig`` fields ``learn`` takes as ``--b-*`` flags..."""
+C_FIELDS = ["iterations", "lr", "rays_per_frame", "beta"]
+"""...the ``StageCConfig`` ones as ``--c-*``..."""
+SHARED_FIELDS = ["gradients", "recompute", "loss"]
+"""...and the ``StageBConfig`` ones under their own names (``loss`` applies to every stage)."""
+
+
+def _stage_fields(le) -> None:
+    from liphys.stages.learn import LEARN_PRESETS
+    from liphys.stages.stage_b import GRADIENTS, StageBConfig
+    from liphys.stages.stage_c import StageCConfig
+
+    b = {name: lp.stage_b for name, lp in LEARN_PRESETS.items()}
+    c = {name: lp.stage_c for name, lp in LEARN_PRESETS.items()}
+    add_fields(le, StageBConfig, SHARED_FIELDS, presets=b, choices={"gradients": GRADIENTS},
+               metavars={"loss": "NAME=W,..."})  # fmt: skip
+    meta = {"iterations": "N", "lr": "LR", "rays_per_frame": "N", "init_std": "S",
+            "silhouette_size": "PX", "beta": "BETA"}  # fmt: skip
+    add_fields(le, StageBConfig, B_FIELDS, presets=b, prefix="b", metavars=meta)
+    add_fields(le, StageCConfig, C_FIELDS, presets=c, prefix="c", metavars=meta)
+
+
+def _stage_overrides(args) -> dict:
+    """``learn``'s ``stage_b`` and ``stage_c`` overrides from the ``--b-*``/``--c-*`` flags."""
+    return {
+        "stage_b": given(field_values(args, B_FIELDS, "b")),
+        "stage_c": given(field_values(args, C_FIELDS, "c")),
+    }
+
+
 def _parser_le(sub) -> None:
     le = sub.add_parser(
         "learn",
@@ -222,16 +254,7 @@ def _parser_le(sub) -> None:
     )
     le.add_argument("--preset", default="small", help="tiny | small | paper (default: small)")
     le.add_argument("--frames", type=int, default=None, help="video frames to observe (preset: 50)")
-    le.add_argument(
-        "--gradients", choices=("full", "detached", "batched"), default=None,
-        help="Stage B: through the whole rollout (default), one step (Algorithm 1), or "
-        "Algorithm 1 as one batched step over every observed frame (the same gradients, "
-        "faster)",
-    )  # fmt: skip
-    le.add_argument(
-        "--recompute", action=argparse.BooleanOptionalAction, default=None,
-        help="Stage B: recompute each step in the backward pass (less memory)",
-    )  # fmt: skip
+    _stage_fields(le)
     le.add_argument(
         "--method", choices=("ours", "no_stage_b", "neurofluid", "sysid"), default="ours",
         help="ours (Stages B and C, default); no_stage_b (Stage C on the photometric error "
@@ -249,13 +272,6 @@ def _parser_le(sub) -> None:
     le.add_argument(
         "--stop-after", choices=("initial", "renderer"), default=None,
         help="end after the first frame or the renderer warm-up (to --reuse them elsewhere)",
-    )  # fmt: skip
-    le.add_argument(
-        "--loss", default=None, metavar="NAME=W,...",
-        help="a video's observation losses and their weights, e.g. photometric=1,silhouette=1 "
-        "(photometric: PhysNeRF's colours on sampled rays; silhouette: the video's alpha "
-        "against Gaussian splats of the particles, every pixel of every view at 64 px); "
-        "Stages B, C and the baselines (default: photometric alone)",
     )  # fmt: skip
     le.add_argument("--seed", type=int, default=0)
     le.add_argument("--quiet", action="store_true")

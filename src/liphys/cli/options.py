@@ -75,8 +75,11 @@ def add_fields(
     choices: dict[str, tuple] | None = None,
     metavars: dict[str, object] | None = None,
     helps: dict[str, str] | None = None,
+    prefix: str = "",
 ) -> None:
-    """One flag per field of ``names`` (see the module docstring). ``presets``: name ->
+    """One flag per field of ``names`` (see the module docstring); with ``prefix`` it is
+    ``--PREFIX-field`` (parsed into ``PREFIX_field``), for two configs that share a field
+    name. ``presets``: name ->
     instance, whose values the help lists; ``default``: an instance whose value the help
     gives instead, where no preset fills the field; ``helps``: a text to use in place of
     a field's docstring; ``choices``, ``metavars``: argparse's, by field."""
@@ -102,12 +105,18 @@ def add_fields(
             kw["choices"] = choices[name]
         if metavars and name in metavars:
             kw["metavar"] = metavars[name]
-        parser.add_argument("--" + name.replace("_", "-"), **kw)
+        flag = f"{prefix}_{name}" if prefix else name
+        parser.add_argument("--" + flag.replace("_", "-"), **kw)
 
 
-def field_values(args, names: list[str]) -> dict:
+def field_values(args, names: list[str], prefix: str = "") -> dict:
     """The parsed values of ``add_fields``' flags, by field name (None: not given)."""
-    return {n: getattr(args, n) for n in names}
+    return {n: getattr(args, f"{prefix}_{n}" if prefix else n) for n in names}
+
+
+def given(values: dict) -> dict:
+    """The entries of ``field_values`` given on the command line."""
+    return {k: v for k, v in values.items() if v is not None}
 
 
 def visual_preset(args):

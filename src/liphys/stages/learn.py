@@ -21,6 +21,7 @@ command without it goes on from there, and ``--reuse`` takes them into other fol
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import time
@@ -82,6 +83,17 @@ LEARN_PRESETS = {
         sysid=StageBConfig(iterations=10_000, lr=1e-2, rays_per_frame=1024, checkpoint_every=1000),
     ),
 }
+
+
+def _overridden(cfg, fields: dict | None):
+    """``cfg`` with ``fields`` replaced (a ``ConfigError`` for a field it does not have)."""
+    if not fields:
+        return cfg
+    known = {f.name for f in dataclasses.fields(cfg)}
+    bad = sorted(set(fields) - known)
+    if bad:
+        raise ConfigError(f"{type(cfg).__name__} has no {', '.join(bad)}")
+    return replace(cfg, **fields)
 
 
 def learn_preset(name: str) -> LearnPreset:
@@ -202,12 +214,15 @@ def learn(
     initial=None,
     stop_after: str | None = None,
     loss: str | None = None,
+    stage_b: dict | None = None,
+    stage_c: dict | None = None,
 ) -> dict:
     """Run (or resume) every stage; returns ``fluid.json``'s content. ``loss``: the
     observation losses' weights of Stages B, C and the baselines (``stage_b.parse_loss``;
-    None: the photometric loss alone). ``reuse``: another
-    fluid folder of the same video whose first frame and warmed-up renderer are taken
-    as they are (a baseline then fits through exactly the renderer ours did).
+    None: the photometric loss alone). ``stage_b``, ``stage_c``: fields of the preset's
+    ``StageBConfig`` and ``StageCConfig`` to override (``learn --b-iterations 1000``).
+    ``reuse``: another fluid folder of the same video whose first frame and warmed-up
+    renderer are taken as they are (a baseline then fits through exactly the renderer ours did).
     ``initial``: a particle file whose first frame replaces the estimate (Table 6's
     Ours†, the true initial state). ``stop_after``: ``initial`` or ``renderer`` ends
     the call after that stage, with what it made (``{"stopped_after": ...}``) and no
@@ -232,6 +247,7 @@ def learn(
     if recompute is not None:
         b_cfg = replace(b_cfg, recompute=recompute)
     c_cfg = replace(lp.stage_c, seed=seed)
+    b_cfg, c_cfg = _overridden(b_cfg, stage_b), _overridden(c_cfg, stage_c)
     if loss is not None:
         from liphys.stages.stage_b import parse_loss
 
@@ -484,6 +500,8 @@ def learn_particles(
     seed: int = 0,
     progress: bool = True,
     method: str = "ours",
+    stage_b: dict | None = None,
+    stage_c: dict | None = None,
 ) -> dict:
     """``liphys learn PARTICLES.h5``: learn a fluid from one scene's particles instead of
     a video. Its first frame (positions and velocities) starts every rollout; frames
@@ -504,6 +522,7 @@ def learn_particles(
     if gradients is not None:
         b_cfg = replace(b_cfg, gradients=gradients)
     c_cfg = replace(lp.stage_c, seed=seed)
+    b_cfg, c_cfg = _overridden(b_cfg, stage_b), _overridden(c_cfg, stage_c)
     sim, sim_meta = load_simulator(simulator)
     check_simulator(sim, None, _CHECK[method])
     obs = ParticleObservation(particles, scene, frames, at_most=lp.frames)

@@ -53,18 +53,30 @@ class StageBConfig:
     """Sizes of visual posterior inference (Appendix D.2: Adam at 1e-4, cosine, 100k)."""
 
     iterations: int = 200
+    """Stage B's Adam iterations (the paper: 100k)."""
     lr: float = 1e-4
+    """Stage B's initial rate, cosine-annealed to 0 (the paper: 1e-4)."""
     rays_per_frame: int = 512
+    """Pixel rays per observed frame and iteration of the photometric loss."""
     gradients: str = "full"
+    """Stage B's gradients through the rollout: full (backpropagation through time),
+    detached (Algorithm 1: each frame's error reaches its own step's latent only) or
+    batched (Algorithm 1 as one batched step over every observed frame: the same
+    gradients, faster)."""
     recompute: bool = False
+    """Stage B: recompute each step in the backward pass instead of keeping it (less
+    memory, the same gradients)."""
     init_std: float = 1.0
+    """The visual posterior's initial std (its means start at 0)."""
     seed: int = 0
     checkpoint_every: int = 50
     loss: str = ""
-    """Observation losses and their weights, as ``photometric=1,silhouette=1``
-    (``parse_loss``; empty: the photometric loss alone)."""
+    """A video's observation losses and their weights, as photometric=1,silhouette=1
+    (photometric: PhysNeRF's colours on sampled rays; silhouette: the video's alpha
+    against Gaussian splats of the particles, every pixel of every view); for Stages B,
+    C and the baselines (empty: the photometric loss alone)."""
     silhouette_size: int = 0
-    """Pixels across at which the silhouette loss compares masks (0: ``SILHOUETTE_SIZE``)."""
+    """Pixels across at which the silhouette loss compares masks (0: ``SILHOUETTE_SIZE``, 64)."""
 
     def __post_init__(self):
         parse_loss(self.loss)

@@ -32,9 +32,13 @@ class StageCConfig:
     """Sizes of prior adaptation (Appendix D.2: Adam at 1e-4, cosine, 50k; β = 0.01)."""
 
     iterations: int = 100
+    """Stage C's Adam iterations (the paper: 50k)."""
     lr: float = 1e-4
+    """Stage C's initial rate, cosine-annealed to 0 (the paper: 1e-4)."""
     rays_per_frame: int = 512
+    """Pixel rays per observed frame and iteration of the photometric loss."""
     beta: float = 0.01
+    """Weight of the KL term to Stage B's posterior (the paper: 0.01)."""
     seed: int = 0
     checkpoint_every: int = 50
     loss: str = ""
