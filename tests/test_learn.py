@@ -550,3 +550,25 @@ def test_learn_with_the_silhouette_loss(visual, learned, tmp_path, capsys):
     # a particle file is fit particle by particle: --loss is refused there
     assert main(["learn", str(visual / "cuboid.h5"), "--simulator", str(tmp_path / "sysid.pt"),
                  "--out", str(tmp_path / "p"), "--loss", "silhouette"]) == 2  # fmt: skip
+
+
+def test_stage_b_fits_the_first_frames_velocity(visual, learned, tmp_path):
+    """``--fit-velocity``: the fixture's Cuboid falls 4 cm a frame from its first frame on
+    (2 m/s down, not from rest); fitting the body's velocity through the masks moves it
+    down from rest, and Stage C starts from it."""
+    from liphys.stages.renderer import read_particles
+    from liphys.stages.stage_b import StageB, StageBConfig
+
+    video = VideoFolder(visual / "video")
+    x0 = read_particles(visual / "cuboid.h5")[0]
+    cfg = StageBConfig(iterations=8, lr=0.3, loss="silhouette", fit_velocity=True)
+    b = StageB(_sim(), None, video, x0, cfg, run=tmp_path / "b")
+    m = b.fit()
+    assert m["body_velocity"][1] < -0.3 and m["silhouette_after"] < m["silhouette_before"]
+    again = StageB(_sim(), None, video, x0, cfg, run=tmp_path / "b")  # resumes: the same
+    assert again.fit()["body_velocity"] == m["body_velocity"]
+    out = tmp_path / "fluid"
+    flags = ["--fit-velocity", "--loss", "silhouette", "--reuse", str(learned)]
+    assert _learn(visual, out, *flags) == 0
+    info = json.loads((out / "fluid.json").read_text())
+    assert info["stage_b"]["body_velocity"][1] < 0 and info["request"]["stage_b"]["fit_velocity"]

@@ -47,7 +47,8 @@ def _learn_particles(args) -> int:
 
     for flag, value in (("--renderer", args.renderer), ("--container", args.container),
                         ("--initial", args.initial), ("--reuse", args.reuse),
-                        ("--stop-after", args.stop_after), ("--loss", args.loss)):  # fmt: skip
+                        ("--stop-after", args.stop_after), ("--loss", args.loss),
+                        ("--fit-velocity", args.fit_velocity)):  # fmt: skip
         if value is not None:
             raise ConfigError(
                 f"{flag} is for learning from a video; {args.video} is a particle file, whose "
@@ -108,6 +109,7 @@ def _learn(args) -> int:
         initial=args.initial,
         stop_after=args.stop_after,
         loss=args.loss,
+        fit_velocity=args.fit_velocity,
         **_stage_overrides(args),
     )
     if "stopped_after" in fluid:
@@ -200,7 +202,7 @@ B_FIELDS = ["iterations", "lr", "rays_per_frame", "init_std", "silhouette_size"]
 """The ``StageBConfig`` fields ``learn`` takes as ``--b-*`` flags..."""
 C_FIELDS = ["iterations", "lr", "rays_per_frame", "beta"]
 """...the ``StageCConfig`` ones as ``--c-*``..."""
-SHARED_FIELDS = ["gradients", "recompute", "loss"]
+SHARED_FIELDS = ["gradients", "recompute", "loss", "fit_velocity"]
 """...and the ``StageBConfig`` ones under their own names (``loss`` applies to every stage)."""
 
 

@@ -216,11 +216,13 @@ def learn(
     loss: str | None = None,
     stage_b: dict | None = None,
     stage_c: dict | None = None,
+    fit_velocity: bool | None = None,
 ) -> dict:
     """Run (or resume) every stage; returns ``fluid.json``'s content. ``loss``: the
     observation losses' weights of Stages B, C and the baselines (``stage_b.parse_loss``;
     None: the photometric loss alone). ``stage_b``, ``stage_c``: fields of the preset's
     ``StageBConfig`` and ``StageCConfig`` to override (``learn --b-iterations 1000``).
+    ``fit_velocity``: Stage B and the baselines also fit the first frame's velocity.
     ``reuse``: another fluid folder of the same video whose first frame and warmed-up
     renderer are taken as they are (a baseline then fits through exactly the renderer ours did).
     ``initial``: a particle file whose first frame replaces the estimate (Table 6's
@@ -255,6 +257,10 @@ def learn(
         b_cfg, c_cfg = replace(b_cfg, loss=loss), replace(c_cfg, loss=loss)
         lp = replace(lp, sysid=replace(lp.sysid, loss=loss),
                      neurofluid=replace(lp.neurofluid, loss=loss))  # fmt: skip
+    if fit_velocity:  # Stage B's and the baselines' fits (Stage C starts from B's)
+        b_cfg = replace(b_cfg, fit_velocity=True)
+        lp = replace(lp, sysid=replace(lp.sysid, fit_velocity=True),
+                     neurofluid=replace(lp.neurofluid, fit_velocity=True))  # fmt: skip
     sim, sim_meta = load_simulator(simulator)
     check_simulator(sim, None, _CHECK[method])  # the right kind of model, before any work
     given = Path(video)
@@ -429,7 +435,8 @@ def _ours(sim, simulator, rend, v, x0, b_cfg, c_cfg, obs, out, progress):
     b_metrics = StageB(sim, rend, v, x0, b_cfg, obs, run=out / "stage_b").fit(progress)
     sim_c, _ = load_simulator(simulator)
     target = load_posterior(out / "stage_b")
-    sc = StageC(sim_c, rend, v, x0, target, c_cfg, obs, run=out / "stage_c")
+    v0 = b_metrics.get("body_velocity")
+    sc = StageC(sim_c, rend, v, x0, target, c_cfg, obs, run=out / "stage_c", v0=v0)
     return sim_c, {"stage_b": b_metrics, "stage_c": sc.fit(progress)}
 
 

@@ -77,6 +77,10 @@ class StageBConfig:
     C and the baselines (empty: the photometric loss alone)."""
     silhouette_size: int = 0
     """Pixels across at which the silhouette loss compares masks (0: ``SILHOUETTE_SIZE``, 64)."""
+    fit_velocity: bool = False
+    """Also fit the first frame's velocity, one vector for the whole body, from rest (a
+    video whose fluid is thrown, not dropped; Stage C then starts from the fitted
+    velocity, and ``fluid.json`` records it)."""
 
     def __post_init__(self):
         parse_loss(self.loss)
@@ -516,9 +520,10 @@ class VisualFit:
     LOG_FIELDS: tuple[str, ...] = ()
     DESC = ""
 
-    def _setup(self, sim, renderer, video, x0, config, frames, run, stage: str):
+    def _setup(self, sim, renderer, video, x0, config, frames, run, stage: str, v0=None):
         """``video``: a video folder, or a ``ParticleObservation`` (then ``renderer`` is
-        None, ``x0`` its first frame, and the loss is the particle error)."""
+        None, ``x0`` its first frame, and the loss is the particle error). ``v0``: the
+        first frame's velocity ``[3]`` or ``[N, 3]`` (default: at rest, or the record's)."""
         particles = isinstance(video, ParticleObservation)
         if particles:
             self.video = None
@@ -543,14 +548,19 @@ class VisualFit:
         self.gen = torch.Generator().manual_seed(config.seed)
         if particles:
             self.x0 = video.positions[0].clone()
-            self.v0 = video.velocities[0].clone()
+            self._v0 = video.velocities[0].clone()
             self.batch = video.batch(sim)
             self.photometric = ParticleError(video.positions, self.frames)
         else:
             self.x0 = torch.as_tensor(np.asarray(x0), dtype=torch.float32)
-            self.v0 = torch.zeros_like(self.x0)
+            self._v0 = torch.zeros_like(self.x0)
             self.batch = video_batch(self.video, len(self.x0), sim)
             self.photometric = self._observation_loss(config)
+        if v0 is not None:  # a velocity fitted before (Stage B's, for Stage C)
+            self._v0 = torch.as_tensor(v0, dtype=torch.float32).expand_as(self.x0).clone()
+        self.body_velocity = None
+        if getattr(config, "fit_velocity", False):
+            self.body_velocity = nn.Parameter(self._v0.mean(0).clone())
         self.loss_name = getattr(self.photometric, "name", "photometric")
         self.LOG_FIELDS = tuple(self.loss_name if f == "photometric" else f
                                 for f in type(self).LOG_FIELDS)  # fmt: skip
@@ -574,7 +584,17 @@ class VisualFit:
             return next(iter(parts.values()))[1]
         return Mixed(parts)
 
+    @property
+    def v0(self) -> torch.Tensor:
+        """The first frame's velocity ``[N, 3]``: fixed, or the fitted body velocity."""
+        if self.body_velocity is None:
+            return self._v0
+        return self.body_velocity.expand_as(self.x0)
+
     def _optimiser(self, params) -> None:
+        params = list(params)
+        if self.body_velocity is not None:
+            params.append(self.body_velocity)
         self.opt = torch.optim.Adam(params, lr=self.config.lr)
         self.sched = torch.optim.lr_scheduler.CosineAnnealingLR(self.opt, self.config.iterations)
 
@@ -590,7 +610,9 @@ class VisualFit:
             "scheduler": self.sched.state_dict(),
             "rng": self.gen.get_state(),
             "before": self.before,
-        }
+            **({} if self.body_velocity is None else
+               {"body_velocity": self.body_velocity.detach().clone()}),
+        }  # fmt: skip
 
     def load_state(self, ck: dict) -> None:
         mine = self.trained.state_dict()
@@ -606,6 +628,9 @@ class VisualFit:
         self.gen.set_state(ck["rng"])
         self.step = int(ck["step"])
         self.before = ck.get("before")
+        if self.body_velocity is not None and "body_velocity" in ck:
+            with torch.no_grad():
+                self.body_velocity.copy_(ck["body_velocity"])
 
     def save(self) -> Path:
         return save_step(self.run, self.step, self.state(), KEEP_CHECKPOINTS)
@@ -674,6 +699,8 @@ class VisualFit:
         metrics = {f"{k}_before": v for k, v in self.before.items()}
         metrics.update({f"{k}_after": v for k, v in after.items()})
         metrics.update(iterations=self.step, **self.extra_metrics())
+        if self.body_velocity is not None:
+            metrics["body_velocity"] = self.body_velocity.detach().tolist()
         if self.run is None:
             return {**metrics, "rows": rows}
         write_json_atomic(self.run / "metrics.json", metrics)

@@ -88,8 +88,9 @@ class StageC(VisualFit):
     DESC = "stage C"
 
     def __init__(self, sim, renderer, video, x0, target, config: StageCConfig, frames=None,
-                 run=None):  # fmt: skip
-        self._setup(sim, renderer, video, x0, config, frames, run, "C")
+                 run=None, v0=None):  # fmt: skip
+        """``v0``: the first frame's velocity (Stage B's fitted one; default at rest)."""
+        self._setup(sim, renderer, video, x0, config, frames, run, "C", v0=v0)
         mu, std = (torch.as_tensor(t, dtype=torch.float32) for t in target)
         if mu.shape != (len(self.x0), sim.config.latent_dim) or std.shape != mu.shape:
             raise ConfigError(
