@@ -217,13 +217,15 @@ def rollout_with_posterior(
     return out
 
 
-def tiled_batch(batch: SceneBatch, copies: int, radius: float) -> SceneBatch:
-    """``copies`` copies of a one-scene batch, side by side, as one batch."""
+def tiled_batch(batch: SceneBatch, states: list[torch.Tensor], radius: float) -> SceneBatch:
+    """A one-scene batch copied side by side once per state of ``states`` (``[N, 3]``
+    positions each), each copy's walls cropped to what that state can reach."""
     if batch.n_scenes != 1:
         raise ConfigError(f"tiling needs a one-scene batch, got {batch.n_scenes} scenes")
     item = {"box": batch.box, "box_normals": batch.box_normals,
             "viscosity": batch.viscosity, "density": batch.density}  # fmt: skip
-    return SceneBatch.from_samples([item] * copies, radius, batch.box.device)
+    crop = [p[None] for p in states]
+    return SceneBatch.from_samples([item] * len(states), radius, batch.box.device, crop=crop)
 
 
 def _batched_rollout(sim, batch, x0, v0, posterior, steps, generator, sample):
@@ -243,7 +245,7 @@ def _batched_rollout(sim, batch, x0, v0, posterior, steps, generator, sample):
         for e in eps:
             inputs.append((p, v))
             p, v = _step(sim, batch, p, v, z(e), False)
-    tiled = tiled_batch(batch, steps, sim.config.radius)
+    tiled = tiled_batch(batch, [a for a, _ in inputs], sim.config.radius)
     pos = torch.cat([a for a, _ in inputs])
     vel = torch.cat([b for _, b in inputs])
     q, _, _ = sim.transition(pos, vel, torch.cat([z(e) for e in eps]), tiled, sim.gravity)
