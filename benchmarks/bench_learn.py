@@ -89,7 +89,7 @@ def _photometric(rend, frames, positions, bg, recompute=False):
 
 def _silhouette_loss(r: float, steps: int):
     """A loss over ``steps`` frames of splat silhouettes against fixed random masks."""
-    from liphys.models.splat import silhouettes
+    from liphys.models.splat import TRUNCATE, silhouettes
     from liphys.presets import get_visual_preset
     from liphys.render.video import rig_for
 
@@ -99,7 +99,7 @@ def _silhouette_loss(r: float, steps: int):
     targets = [torch.rand(len(cams), 64, 64, generator=g) for _ in range(steps)]
 
     def loss(positions):
-        terms = [((silhouettes(p, cams, intr, r) - t) ** 2).mean()
+        terms = [((silhouettes(p, cams, intr, r, truncate=TRUNCATE) - t) ** 2).mean()
                  for p, t in zip(positions, targets[: len(positions)], strict=True)]  # fmt: skip
         return torch.stack(terms).mean()
 

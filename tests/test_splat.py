@@ -61,3 +61,24 @@ def test_the_splat_passes_gradcheck_and_saturates_inside_a_body():
     assert float(img[16, 16]) > 0.99 and float(img[0, 0]) < 1e-6
     with pytest.raises(ConfigError, match="opacity"):
         splat_silhouette(block, c, intr, 0.025, opacity=1.0)
+
+
+def test_the_windowed_splat_is_the_whole_one_cut_off_and_passes_gradcheck():
+    """Truncated at 4 standard deviations, the splat differs from the exact one by at most
+    the tails it cuts (opacity x exp(-8) per particle), and its gradient is exact."""
+    pts, c2w, intr = _scene(9, seed=3)
+    x, c = torch.tensor(pts), torch.tensor(c2w)
+    for r in (0.02, 0.05, 0.12):
+        whole = splat_silhouette(x, c, intr, r)
+        cut = splat_silhouette(x, c, intr, r, truncate=4.0)
+        assert whole.max() > 0.2
+        assert float((cut - whole).abs().max()) < 9 * 0.5 * math.exp(-8)
+        assert float((cut - whole).abs().max()) > 0 or r == 0.02
+    far = splat_silhouette(x, c, intr, 0.05, truncate=50.0)  # a window past every pixel
+    np.testing.assert_allclose(far.numpy(), splat_silhouette(x, c, intr, 0.05).numpy(),
+                               rtol=1e-10, atol=1e-12)  # fmt: skip
+    q = x.clone().requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda p: splat_silhouette(p, c, intr, 0.08, truncate=4.0),
+                                    (q,))  # fmt: skip
+    nothing = splat_silhouette(x + 100.0, c, intr, 0.05, truncate=4.0)
+    assert float(nothing.abs().max()) == 0.0

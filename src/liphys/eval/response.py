@@ -343,7 +343,7 @@ def silhouette_error(
     and of its true particles, in ``views[0]`` cameras of ``views[1]``² pixels around the
     container, every ``views[2]``-th frame after the given ones: what a perfect mask of
     a video would show (no renderer, no first-frame error)."""
-    from liphys.models.splat import silhouettes
+    from liphys.models.splat import TRUNCATE, silhouettes
     from liphys.presets import get_visual_preset
     from liphys.render.video import rig_for
 
@@ -357,12 +357,18 @@ def silhouette_error(
         frames = list(range(n_given, int(s["pos"].shape[0]), stride))
         setups.append((cams, intr, radius, frames))
         targets.append(
-            torch.stack([silhouettes(s["pos"][t].double(), cams, intr, radius) for t in frames])
+            torch.stack(
+                [
+                    silhouettes(s["pos"][t].double(), cams, intr, radius, truncate=TRUNCATE)
+                    for t in frames
+                ]
+            )  # fmt: skip
         )
 
     def error(pred, i):
         cams, intr, radius, frames = setups[i]
-        got = torch.stack([silhouettes(pred[t].double(), cams, intr, radius) for t in frames])
+        got = torch.stack([silhouettes(pred[t].double(), cams, intr, radius, truncate=TRUNCATE)
+                           for t in frames])  # fmt: skip
         return float(((got - targets[i]) ** 2).mean())
 
     return error

@@ -13,6 +13,8 @@ rendered image's alpha does.
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 from liphys.cameras import Intrinsics
@@ -20,6 +22,9 @@ from liphys.errors import ConfigError
 
 CHUNK = 256
 """Particles splatted at a time (bounds the memory of a ``[chunk, H, W]`` block)."""
+TRUNCATE = 4.0
+"""A particle's Gaussian is cut off this many standard deviations from its centre
+(opacity × exp(-8) ≈ 1.7e-4 there), so each covers a small window of pixels."""
 
 
 def splat_silhouette(
@@ -29,10 +34,14 @@ def splat_silhouette(
     radius: float,
     opacity: float = 0.5,
     scale: float = 1.0,
+    truncate: float | None = None,
 ) -> torch.Tensor:
     """The silhouette ``[H, W]`` in [0, 1] of particles ``points [N, 3]`` seen by the
     camera ``c2w [4, 4]`` (camera to world) with intrinsics ``intr``; pixel (x, y) is
-    sampled at its centre (x + 0.5, y + 0.5). Particles behind the camera add nothing."""
+    sampled at its centre (x + 0.5, y + 0.5). Particles behind the camera add nothing.
+    ``truncate``: each Gaussian covers only the pixels within that many of its standard
+    deviations (a window around it, scattered into the image: memory and time grow with
+    the particles, not with particles × pixels); None: every pixel, exactly."""
     if points.ndim != 2 or points.shape[1] != 3:
         raise ConfigError(f"points must have shape [N, 3], got {tuple(points.shape)}")
     if not 0 < opacity < 1:
@@ -46,6 +55,8 @@ def splat_silhouette(
     v = intr.cy - intr.fl_y * p[:, 1] / zs
     inv2s2 = 0.5 * (zs / (intr.fl_x * scale * radius)) ** 2  # 1 / (2 s^2), s in pixels
     amp = opacity * front.to(points.dtype)
+    if truncate is not None:
+        return _windowed(u, v, inv2s2, amp, intr, truncate)
     xs = torch.arange(intr.w, dtype=points.dtype, device=points.device) + 0.5
     ys = torch.arange(intr.h, dtype=points.dtype, device=points.device) + 0.5
     log_t = torch.zeros(intr.h, intr.w, dtype=points.dtype, device=points.device)
@@ -56,6 +67,37 @@ def splat_silhouette(
         cover = amp[sl, None, None] * gy[:, :, None] * gx[:, None, :]  # [n, H, W]
         log_t = log_t + torch.log1p(-cover).sum(0)
     return 1.0 - torch.exp(log_t)
+
+
+def _windowed(u, v, inv2s2, amp, intr: Intrinsics, truncate: float) -> torch.Tensor:
+    """``splat_silhouette`` with each Gaussian cut off at ``truncate`` standard deviations."""
+    sigma = torch.sqrt(0.5 / inv2s2.detach())
+    on = (
+        (amp.detach() > 0)
+        & (u.detach() + truncate * sigma > 0)
+        & (v.detach() + truncate * sigma > 0)
+    )
+    on &= (u.detach() - truncate * sigma < intr.w) & (v.detach() - truncate * sigma < intr.h)
+    log_t = torch.zeros(intr.h * intr.w, dtype=u.dtype, device=u.device)
+    if not bool(on.any()):
+        return torch.zeros(intr.h, intr.w, dtype=u.dtype, device=u.device)
+    u, v, inv2s2, amp, sigma = u[on], v[on], inv2s2[on], amp[on], sigma[on]
+    k = int(math.ceil(truncate * float(sigma.max()))) + 1
+    off = torch.arange(-k, k + 1, device=u.device)
+    px = torch.floor(u.detach()).long()[:, None] + off[None, :]  # [n, 2k+1]
+    py = torch.floor(v.detach()).long()[:, None] + off[None, :]
+    gx = torch.exp(-((px + 0.5 - u[:, None]) ** 2) * inv2s2[:, None])
+    gy = torch.exp(-((py + 0.5 - v[:, None]) ** 2) * inv2s2[:, None])
+    cover = amp[:, None, None] * gy[:, :, None] * gx[:, None, :]  # [n, 2k+1, 2k+1]
+    cut = (truncate * sigma[:, None, None]) ** 2
+    d2 = (px + 0.5 - u[:, None].detach())[:, None, :] ** 2 + (py + 0.5 - v[:, None].detach())[
+        :, :, None
+    ] ** 2
+    inside = (d2 <= cut) & (px[:, None, :] >= 0) & (px[:, None, :] < intr.w)
+    inside &= (py[:, :, None] >= 0) & (py[:, :, None] < intr.h)
+    flat = (py[:, :, None] * intr.w + px[:, None, :])[inside]
+    log_t = log_t.index_add(0, flat, torch.log1p(-cover[inside]))
+    return 1.0 - torch.exp(log_t).reshape(intr.h, intr.w)
 
 
 def silhouettes(

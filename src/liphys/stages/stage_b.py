@@ -334,11 +334,10 @@ class Silhouette:
 
     def masks(self, positions: torch.Tensor, t: int) -> torch.Tensor:
         """``[V, h, w]``: the splat silhouettes of one state in frame ``t``'s views."""
-        from liphys.models.splat import splat_silhouette
+        from liphys.models.splat import TRUNCATE, splat_silhouette
 
-        return torch.stack(
-            [splat_silhouette(positions, c2w, intr, self.radius) for c2w, intr in self.views[t]]
-        )
+        return torch.stack([splat_silhouette(positions, c2w, intr, self.radius, truncate=TRUNCATE)
+                            for c2w, intr in self.views[t]])  # fmt: skip
 
     def __call__(self, positions: list[torch.Tensor], flats: dict) -> torch.Tensor:
         """``positions[t-1]`` is frame ``t``."""
