@@ -9,7 +9,7 @@ demo: setup
 
 test: setup
 	$(PY) -m ruff check src tests benchmarks experiments
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n 2 --dist loadfile
 
 lint:
 	$(PY) -m ruff check src tests benchmarks experiments
