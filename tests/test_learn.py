@@ -572,3 +572,50 @@ def test_stage_b_fits_the_first_frames_velocity(visual, learned, tmp_path):
     assert _learn(visual, out, *flags) == 0
     info = json.loads((out / "fluid.json").read_text())
     assert info["stage_b"]["body_velocity"][1] < 0 and info["request"]["stage_b"]["fit_velocity"]
+
+
+def _rgb_copy(src, dst, background, noise=0.0):
+    """The video's images flattened onto ``background`` as RGB (no alpha), with noise."""
+    import shutil
+
+    import imageio.v3 as iio
+
+    from liphys.data.video import over_background
+
+    shutil.copytree(src, dst)
+    rng = np.random.default_rng(0)
+    for png in (dst / "images").glob("*.png"):
+        rgba = iio.imread(png).astype(np.float32) / 255.0
+        rgb = over_background(rgba, np.asarray(background, np.float32))
+        rgb = np.clip(rgb + noise * rng.standard_normal(rgb.shape), 0, 1)
+        iio.imwrite(png, (rgb * 255 + 0.5).astype(np.uint8))
+    return dst
+
+
+def test_a_video_without_alpha_is_keyed_on_its_background_or_refused(visual, tmp_path):
+    """Masks from a video with no alpha: keyed on its plain background (a bare folder's
+    colour found from its image borders); images with neither alpha nor a plain
+    background are refused by name before any work."""
+    from liphys.errors import DatasetError
+
+    video = VideoFolder(visual / "video")
+    alpha = video.masks(1)
+    assert alpha.shape == video.images(1).shape[:3]
+    green = [0.1, 0.7, 0.2]
+    keyed_dir = _rgb_copy(visual / "video", tmp_path / "rgb", green)
+    scene = json.loads((keyed_dir / "scene.json").read_text())
+    (keyed_dir / "scene.json").write_text(json.dumps({**scene, "background": green}))
+    keyed = VideoFolder(keyed_dir).masks(1)
+    fluid = alpha > 0.5
+    assert keyed[fluid].mean() > 0.8 and keyed[alpha < 0.01].mean() < 0.05
+    noisy = _rgb_copy(visual / "video", tmp_path / "noisy", green, noise=0.2)
+    with pytest.raises(DatasetError, match="no alpha"):
+        VideoFolder(noisy).masks(1)
+    # a bare RGB folder: learn finds the background from the borders and keys on it
+    (keyed_dir / "scene.json").unlink()
+    argv = ["learn", str(keyed_dir), "--simulator", str(visual / "sim.pt"), "--renderer",
+            str(visual / "renderer"), "--preset", "tiny", "--quiet", "--container", "box",
+            "--loss", "silhouette", "--stop-after", "initial"]  # fmt: skip
+    assert main([*argv, "--out", str(tmp_path / "f")]) == 0
+    derived = json.loads((tmp_path / "f" / "video" / "scene.json").read_text())
+    assert derived["background"] == pytest.approx(green, abs=0.01)

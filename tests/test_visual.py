@@ -549,7 +549,7 @@ def test_compare_to_truth_is_one_for_the_same_set():
     assert c2["iou"] < 0.5 and c2["est_to_true_mm"] > 50
 
 
-def test_initial_state_needs_a_transparent_background(cuboid_video, tmp_path):
+def test_initial_state_needs_a_mask_from_alpha_or_a_plain_background(cuboid_video, tmp_path):
     import imageio.v3 as iio
 
     from liphys.stages.initial_state import estimate_initial
@@ -559,7 +559,7 @@ def test_initial_state_needs_a_transparent_background(cuboid_video, tmp_path):
         im = iio.imread(p)
         im[..., 3] = 255
         iio.imwrite(p, im)
-    with pytest.raises(DatasetError, match="no transparent background"):
+    with pytest.raises(DatasetError, match="no alpha|show no background"):
         estimate_initial(dst, get_visual_preset("tiny"), progress=False)
     with pytest.raises(ConfigError, match="no frame 9"):
         estimate_initial(cuboid_video, get_visual_preset("tiny"), frame=9, progress=False)

@@ -106,6 +106,11 @@ def _image_size(path: Path) -> tuple[int, int]:
         raise DatasetError(f"{path}: not a readable image ({e})") from e
 
 
+MASK_TOLERANCE = 0.06
+"""How far (max over RGB, in [0, 1]) a pixel's colour may lie from a plain background
+and still be background, when a video's images have no alpha (``VideoFolder.masks``)."""
+
+
 def over_background(rgba, background):
     """Straight-alpha RGBA ``[..., 4]`` composited over a plain RGB background (numpy
     arrays or torch tensors, both of one kind)."""
@@ -291,6 +296,30 @@ class VideoFolder:
                 f"pixel of {', '.join(v.path.name for v in self.frames[t][:3])}... is transparent)"
             )
         return arr
+
+    def masks(self, t: int, tol: float = MASK_TOLERANCE) -> np.ndarray:
+        """The fluid's mask ``[V, h, w]`` in [0, 1] in frame ``t``: the images' alpha
+        where they have one; otherwise keyed on the video's plain background (a pixel is
+        fluid as far as its colour lies over ``tol`` from the background, over a ramp of
+        ``tol``). Images with neither, whose border is not the background colour, are
+        refused by name: nothing says there which pixels are fluid."""
+        rgba = self.images(t)
+        alpha = rgba[..., 3]
+        if np.any(alpha < 1.0 - 1e-6):
+            return alpha
+        d = np.abs(rgba[..., :3] - self.background).max(-1)
+        border = np.concatenate([d[:, 0, :], d[:, -1, :], d[:, :, 0], d[:, :, -1]], axis=1)
+        plain = float(np.mean(border <= tol))
+        if plain < 0.9:
+            bg = [round(float(x), 3) for x in self.background]
+            raise DatasetError(
+                f"{self.frames[t][0].path.parent}: the images of frame {t} have no alpha and "
+                f"only {plain:.0%} of their border is the background colour {bg}, so no mask "
+                "of the fluid can be keyed from them; give RGBA images (alpha 0 off the "
+                "fluid), or set scene.json's background to the plain colour behind it, or "
+                "learn with --loss photometric"
+            )
+        return np.clip((d - tol) / tol, 0.0, 1.0).astype(np.float32)
 
     def composite(self, t: int) -> np.ndarray:
         """RGB ``[V, h, w, 3]`` of frame ``t`` over the video's plain background."""

@@ -205,11 +205,15 @@ def estimate_initial(
     gen = torch.Generator().manual_seed(seed)
     torch.manual_seed(seed)
     images = video.images(frame)
-    if np.all(images[..., 3] > 0.99):
-        raise DatasetError(
-            f"{video.path}: the images of frame {frame} have no transparent background; "
-            "initial-state estimation needs RGBA images whose alpha marks the fluid"
-        )
+    if np.all(images[..., 3] > 0.99):  # no alpha: key the mask on the plain background
+        images = images.copy()
+        images[..., 3] = video.masks(frame)  # refused by name where it is not plain
+        if np.all(images[..., 3] > 0.99):
+            raise DatasetError(
+                f"{video.path}: the images of frame {frame} show no background, in alpha or "
+                "in the background colour; initial-state estimation needs to see where the "
+                "fluid is not"
+            )
     lo, h, shape = voxel_grid(*video.bounds, preset.grid_cells)
     hull = visual_hull(video, frame, lo, h, shape, images)
     if not hull.any():

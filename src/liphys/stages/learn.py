@@ -28,6 +28,7 @@ import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from liphys.data.files import write_json_atomic
@@ -143,7 +144,9 @@ def prepared_video(video, out: Path, sim, container: str) -> Path:
     """The video folder the stages read for a bare one (``_bare``): ``FLUID/video/``, links
     to its files and a ``scene.json`` derived from what the user gave, the particle
     radius from the simulator, the bounds and walls from ``--container``, the frame rate
-    from the simulator's step (or ``transforms.json``'s ``fps``), a white background."""
+    from the simulator's step (or ``transforms.json``'s ``fps``), a white background, or,
+    where the images have no alpha, the median colour of the first frame's image borders
+    (what ``VideoFolder.masks`` keys the fluid's mask on)."""
     import os
 
     from liphys.scenes import make_container
@@ -167,6 +170,13 @@ def prepared_video(video, out: Path, sim, container: str) -> Path:
         "derived_by": "liphys learn: the video came without scene.json",
     }
     write_json_atomic(dst / "scene.json", scene)
+    rgba = VideoFolder(dst).images(0)
+    if not np.any(rgba[..., 3] < 1.0 - 1e-6):  # no alpha: the plain colour behind the fluid
+        rim = np.concatenate([rgba[:, 0, :, :3], rgba[:, -1, :, :3], rgba[:, :, 0, :3],
+                              rgba[:, :, -1, :3]], axis=1).reshape(-1, 3)  # fmt: skip
+        scene["background"] = [round(float(x), 4) for x in np.median(rim, axis=0)]
+        scene["background_from"] = "the median colour of frame 0's image borders (no alpha)"
+        write_json_atomic(dst / "scene.json", scene)
     return dst
 
 

@@ -305,7 +305,8 @@ def scaled_intrinsics(intr, width: int):
 
 
 class Silhouette:
-    """The video's masks (its alpha) against Gaussian-splat silhouettes of the particle
+    """The video's masks (its alpha, or keyed on its plain background: ``VideoFolder.masks``)
+    against Gaussian-splat silhouettes of the particle
     states (``models.splat``), every pixel of every view of every observed frame at
     ``size`` pixels across (issue 25): a loss that sees the whole image each iteration,
     where the photometric one sees a few rays. The mean squared difference, in [0, 1]."""
@@ -320,7 +321,7 @@ class Silhouette:
         self.views, self.targets = {}, {}
         for t in frames:
             views = video.frames[t]
-            alpha = torch.from_numpy(np.ascontiguousarray(video.images(t)[..., 3]))
+            alpha = torch.from_numpy(np.ascontiguousarray(video.masks(t)))
             cams = [(torch.from_numpy(np.asarray(v.c2w, np.float32)),
                      scaled_intrinsics(v.intr, size)) for v in views]  # fmt: skip
             self.views[t] = cams
