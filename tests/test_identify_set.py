@@ -131,3 +131,41 @@ def test_evaluate_identify_reports_fits_ranks_and_the_transfer_table(tiny_partic
                  str(tmp_path / "o2")]) == 2  # fmt: skip
     assert main(["evaluate", "identify", str(fluids[0]), "--data", str(tmp_path / "videos"),
                  "--out", str(tmp_path / "o3")]) == 2  # fmt: skip
+
+
+def test_generate_learn_and_evaluate_identify_end_to_end(tmp_path, cache_dir):
+    """The benchmark at tiny sizes: two fluids' videos, a renderer trained on one, each
+    video learned by Sys-ID through its masks, then the report."""
+    import json
+
+    import torch
+
+    from liphys.models import build_simulator
+    from liphys.stages.learn import write_adapted
+    from test_stage_a import _config
+
+    data = tmp_path / "ident"
+    gen = ["generate", "identify", "--preset", "tiny", "--out", str(data), "--per-set", "1",
+           "--frames", "4", "--workers", "2", "--cache", str(cache_dir), "--quiet",
+           "--videos", "cuboid_nu0.01", "cuboid_nu0.4"]  # fmt: skip
+    assert main(gen) == 0
+    videos = data / "videos"
+    assert (videos / "cuboid_nu0.4.particles.h5").is_file()
+    rend = ["train", "renderer", str(videos / "cuboid_nu0.01"), "--out", str(tmp_path / "r")]
+    assert main([*rend, "--preset", "tiny", "--quiet"]) == 0
+    torch.manual_seed(0)
+    write_adapted(tmp_path / "sysid.pt", build_simulator(_config("sysid")), "untrained", {})
+    fluids = []
+    for nu in ("0.01", "0.4"):
+        out = tmp_path / f"f{nu}"
+        argv = ["learn", str(videos / f"cuboid_nu{nu}"), "--method", "sysid", "--loss",
+                "silhouette", "--simulator", str(tmp_path / "sysid.pt"), "--renderer",
+                str(tmp_path / "r"), "--preset", "tiny", "--quiet", "--out", str(out)]  # fmt: skip
+        assert main(argv) == 0
+        fluids.append(str(out))
+    ev = ["evaluate", "identify", *fluids, "--data", str(data), "--out", str(tmp_path / "e")]
+    assert main([*ev, "--quiet"]) == 0
+    rep = json.loads((tmp_path / "e" / "identify.json").read_text())
+    assert [r["true_viscosity"] for r in rep["fluids"]] == [0.01, 0.4]
+    assert all(r["fitted_viscosity"] is not None for r in rep["fluids"])
+    assert len(rep["fluids"][0]["transfer"]["one_mm"]) == 5  # every ν of the benchmark

@@ -50,7 +50,7 @@ def fluid_truth(fluid: Path) -> tuple[str, float]:
     nus = np.unique(np.asarray(rec.viscosity, np.float64))
     if len(nus) != 1:
         raise DatasetError(f"{truth}: {len(nus)} fluids in one video; the benchmark has one")
-    return str(info["request"].get("method", "ours")), float(nus[0])
+    return str(info["request"].get("method", "ours")), float(f"{nus[0]:.6g}")  # float32 on disk
 
 
 def fitted_viscosity(fluid: Path) -> float | None:
