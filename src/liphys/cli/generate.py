@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from liphys.cli.options import visual_preset
+from liphys.cli.options import add_fields, field_values, visual_preset
 from liphys.errors import ConfigError
 
 
@@ -39,23 +39,14 @@ def _generate(args) -> int:
         preset = get_preset(args.preset, particle_radius=args.radius)
         specs = response_specs(preset, args.seed, starts=args.starts, frames=args.frames)
     elif args.what == "particles":
-        preset = get_preset(
-            args.preset,
-            particle_radius=args.radius,
-            n_frames=args.frames,
-            n_train=args.train,
-            n_test=args.test,
-            viscosity_range=tuple(args.viscosity) if args.viscosity else None,
-            density_range=tuple(args.density) if args.density else None,
-        )
+        fields = field_values(args, PARTICLE_FIELDS, flags=PARTICLE_FLAGS)
+        fields = {k: tuple(v) if isinstance(v, list) else v for k, v in fields.items()}
+        preset = get_preset(args.preset, particle_radius=args.radius, n_frames=args.frames,
+                            **fields)  # fmt: skip
         specs = particle_dataset_specs(preset, args.seed, two_fluids=args.two_fluids)
     else:
-        preset = get_preset(
-            args.preset,
-            particle_radius=args.radius,
-            eval_frames=args.frames,
-            eval_per_set=args.per_set,
-        )
+        preset = get_preset(args.preset, particle_radius=args.radius, eval_frames=args.frames,
+                            **field_values(args, ["eval_per_set"], flags=PER_SET))  # fmt: skip
         specs = eval_set_specs(preset, args.seed, two_fluids=not args.no_two_fluids)
     summary = generate(
         args.out,
@@ -131,27 +122,26 @@ def _parser_gen(sub) -> None:
     _parser_gv(gsub)
 
 
+PARTICLE_FIELDS = ["n_train", "n_test", "viscosity_range", "density_range"]
+"""The ``GeneratePreset`` fields ``generate particles`` takes as flags, named by
+``PARTICLE_FLAGS``."""
+PARTICLE_FLAGS = {"n_train": "train", "n_test": "test", "viscosity_range": "viscosity",
+                  "density_range": "density"}  # fmt: skip
+
+
+PER_SET = {"eval_per_set": "per_set"}
+"""``generate eval-sets --per-set``: ``GeneratePreset.eval_per_set``."""
+
+
 def _parser_gp(gsub) -> None:
+    from liphys.presets import PRESETS, GeneratePreset
+
     gp = gsub.add_parser("particles", help="the particle dataset (train and test splits)")
     _add_common(gp)
-    gp.add_argument("--train", type=int, default=None, help="override the number of train scenes")
-    gp.add_argument("--test", type=int, default=None, help="override the number of test scenes")
-    gp.add_argument(
-        "--viscosity",
-        type=float,
-        nargs=2,
-        metavar=("LOW", "HIGH"),
-        default=None,
-        help="viscosity sampling range (default 0.01 0.4)",
-    )
-    gp.add_argument(
-        "--density",
-        type=float,
-        nargs=2,
-        metavar=("LOW", "HIGH"),
-        default=None,
-        help="density sampling range, kg/m^3 (default 500 2000)",
-    )
+    low_high = {"viscosity_range": ("LOW", "HIGH"), "density_range": ("LOW", "HIGH"),
+                "n_train": "N", "n_test": "N"}  # fmt: skip
+    add_fields(gp, GeneratePreset, PARTICLE_FIELDS, presets=PRESETS, flags=PARTICLE_FLAGS,
+               metavars=low_high)  # fmt: skip
     gp.add_argument(
         "--two-fluids",
         type=float,
@@ -170,11 +160,12 @@ def _parser_gp(gsub) -> None:
 
 
 def _parser_ge(gsub) -> None:
+    from liphys.presets import PRESETS, GeneratePreset
+
     ge = gsub.add_parser("eval-sets", help="the evaluation sets of Appendix C.3 and Section 5.3")
     _add_common(ge)
-    ge.add_argument(
-        "--per-set", type=int, default=None, help="override sequences per property set (paper: 50)"
-    )
+    add_fields(ge, GeneratePreset, ["eval_per_set"], presets=PRESETS, flags=PER_SET,
+               metavars={"eval_per_set": "N"})  # fmt: skip
     ge.add_argument("--no-two-fluids", action="store_true", help="skip the two-fluid sets")
     ge.add_argument("--report", action="store_true", help="also run the sensitivity report")
     ge.set_defaults(func=_generate)

@@ -58,7 +58,7 @@ def _kind(annotation: str):
 
 def _value(v) -> str:
     if isinstance(v, tuple):
-        return " ".join(map(str, v))
+        return " ".join(map(_value, v))
     if isinstance(v, bool):
         return "on" if v else "off"
     if v == "":
@@ -76,10 +76,12 @@ def add_fields(
     metavars: dict[str, object] | None = None,
     helps: dict[str, str] | None = None,
     prefix: str = "",
+    flags: dict[str, str] | None = None,
 ) -> None:
     """One flag per field of ``names`` (see the module docstring); with ``prefix`` it is
     ``--PREFIX-field`` (parsed into ``PREFIX_field``), for two configs that share a field
-    name. ``presets``: name ->
+    name; ``flags``: field -> another flag name (``n_train`` -> ``train``: ``--train``,
+    parsed into ``train``). ``presets``: name ->
     instance, whose values the help lists; ``default``: an instance whose value the help
     gives instead, where no preset fills the field; ``helps``: a text to use in place of
     a field's docstring; ``choices``, ``metavars``: argparse's, by field."""
@@ -105,13 +107,17 @@ def add_fields(
             kw["choices"] = choices[name]
         if metavars and name in metavars:
             kw["metavar"] = metavars[name]
-        flag = f"{prefix}_{name}" if prefix else name
-        parser.add_argument("--" + flag.replace("_", "-"), **kw)
+        parser.add_argument("--" + _dest(name, prefix, flags).replace("_", "-"), **kw)
 
 
-def field_values(args, names: list[str], prefix: str = "") -> dict:
+def _dest(name: str, prefix: str = "", flags: dict[str, str] | None = None) -> str:
+    flag = (flags or {}).get(name, name)
+    return f"{prefix}_{flag}" if prefix else flag
+
+
+def field_values(args, names: list[str], prefix: str = "", flags=None) -> dict:
     """The parsed values of ``add_fields``' flags, by field name (None: not given)."""
-    return {n: getattr(args, f"{prefix}_{n}" if prefix else n) for n in names}
+    return {n: getattr(args, _dest(n, prefix, flags)) for n in names}
 
 
 def given(values: dict) -> dict:
