@@ -619,3 +619,27 @@ def test_a_video_without_alpha_is_keyed_on_its_background_or_refused(visual, tmp
     assert main([*argv, "--out", str(tmp_path / "f")]) == 0
     derived = json.loads((tmp_path / "f" / "video" / "scene.json").read_text())
     assert derived["background"] == pytest.approx(green, abs=0.01)
+
+
+def test_reuse_takes_the_first_frame_of_another_video_that_starts_alike(visual, learned, tmp_path):
+    """--reuse across videos: allowed where the other video's first frame is the same
+    (cameras and pixels: another fluid from the same start), refused by name otherwise."""
+    import shutil
+
+    import imageio.v3 as iio
+
+    same = tmp_path / "same"
+    shutil.copytree(visual / "video", same)
+    argv = ["learn", str(same), "--simulator", str(visual / "sim.pt"), "--renderer",
+            str(visual / "renderer"), "--preset", "tiny", "--quiet"]  # fmt: skip
+    argv += ["--reuse", str(learned)]
+    assert main([*argv, "--out", str(tmp_path / "a")]) == 0
+    other = tmp_path / "other"
+    shutil.copytree(visual / "video", other)
+    png = sorted((other / "images").glob("f000_*.png"))[0]
+    im = iio.imread(png)
+    im[0, 0] = 255 - im[0, 0]
+    iio.imwrite(png, im)
+    argv[1] = str(other)
+    assert main([*argv, "--out", str(tmp_path / "b")]) == 2
+    assert _written(tmp_path / "b") == []

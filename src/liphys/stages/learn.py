@@ -392,8 +392,26 @@ def _check_reuse(reuse: Path, video: Path) -> None:
             "run liphys learn there first"
         )
     theirs = json.loads(path.read_text())["video"]
-    if theirs != str(video.resolve()):
-        raise ConfigError(f"--reuse {reuse} learned from {theirs}, not from {video.resolve()}")
+    if theirs != str(video.resolve()) and not _same_first_frame(Path(theirs), video):
+        raise ConfigError(
+            f"--reuse {reuse} learned from {theirs}, not from {video.resolve()}, and the two "
+            "videos' first frames differ; learn this video's first frame itself"
+        )
+
+
+def _same_first_frame(a: Path, b: Path) -> bool:
+    """Whether two video folders show the same first frame: the same cameras and, image by
+    image, the same pixels (another fluid dropped from the same start, say)."""
+    try:
+        va, vb = VideoFolder(a), VideoFolder(b)
+    except Exception:  # noqa: BLE001 - not a readable video: not the same first frame
+        return False
+    fa, fb = va.frames[0], vb.frames[0]
+    if len(fa) != len(fb) or va.radius != vb.radius:
+        return False
+    if any(not np.allclose(x.c2w, y.c2w) or x.intr != y.intr for x, y in zip(fa, fb, strict=True)):
+        return False
+    return bool(np.array_equal(va.images(0), vb.images(0)))
 
 
 def _first_frame_and_renderer(v, video, given, renderer, out, preset, seed, progress,
