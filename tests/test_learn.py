@@ -643,3 +643,23 @@ def test_reuse_takes_the_first_frame_of_another_video_that_starts_alike(visual, 
     argv[1] = str(other)
     assert main([*argv, "--out", str(tmp_path / "b")]) == 2
     assert _written(tmp_path / "b") == []
+
+
+def test_sysid_by_search_through_the_masks(visual, learned, tmp_path):
+    """``--sysid-fit search``: ν from a bracketing search on the observation loss, the
+    loss at the fit no worse than at the range's middle, resumable (metrics kept)."""
+    write_adapted(tmp_path / "sysid.pt", _sim("sysid"), "untrained", {})
+    out = tmp_path / "s"
+    argv = ["learn", str(visual / "video"), "--renderer", str(visual / "renderer"), "--method",
+            "sysid", "--loss", "silhouette", "--simulator", str(tmp_path / "sysid.pt"),
+            "--preset", "tiny", "--quiet", "--reuse", str(learned), "--sysid-fit"]  # fmt: skip
+    argv.append("search")
+    assert main([*argv, "--out", str(out)]) == 0
+    info = json.loads((out / "fluid.json").read_text())
+    m = info["sysid"]
+    assert m["fit"] == "search" and m["silhouette_after"] <= m["silhouette_before"] + 1e-12
+    assert 0.01 <= info["properties"]["viscosity"] <= 0.4
+    assert info["request"]["sysid_fit"] == "search"
+    assert main([*argv, "--out", str(out)]) == 0  # the same command again: done, kept
+    with pytest.raises(SystemExit):  # argparse refuses a fit it does not know
+        main([*argv[:-1], "bogus", "--out", str(tmp_path / "b")])

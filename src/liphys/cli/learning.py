@@ -110,6 +110,7 @@ def _learn(args) -> int:
         stop_after=args.stop_after,
         loss=args.loss,
         fit_velocity=args.fit_velocity,
+        sysid_fit=args.sysid_fit,
         **_stage_overrides(args),
     )
     if "stopped_after" in fluid:
@@ -274,6 +275,12 @@ def _parser_le(sub) -> None:
     le.add_argument(
         "--stop-after", choices=("initial", "renderer"), default=None,
         help="end after the first frame or the renderer warm-up (to --reuse them elsewhere)",
+    )  # fmt: skip
+    le.add_argument(
+        "--sysid-fit", choices=("search", "gradient"), default="gradient",
+        help="--method sysid from a video: gradient (Adam on log nu, log rho through the "
+        "rollout, default) or search (a bracketing search of nu on the observation loss, "
+        "rollouts without gradients)",
     )  # fmt: skip
     le.add_argument("--seed", type=int, default=0)
     le.add_argument("--quiet", action="store_true")

@@ -93,3 +93,58 @@ class SysIDFit(_Rollout, VisualFit):
     def extra_metrics(self) -> dict:
         nu, rho = self.trained.values()
         return {"viscosity": float(nu), "density": float(rho)}
+
+
+SYSID_FITS = ("search", "gradient")
+"""How ``learn --method sysid`` fits ν: ``search`` (a bracketing search over the model's
+range, ``stages.identify.identify_viscosity``, on the observation loss) or ``gradient``
+(Adam on log ν and log ρ through the rollout, ``SysIDFit``)."""
+
+
+def sysid_search(sim, renderer, video, x0, config, frames=None, run=None, progress=False):
+    """The viscosity a frozen Sys-ID model needs for its rollout from the first frame to
+    match the video best by the observation loss of ``config`` (``config.loss``; the
+    photometric one on fixed rays): the search of ``identify_viscosity`` (13 log-spaced
+    values over the model's range, 7 around the best, a parabola through the best three),
+    rollouts without gradients, density at the middle of its range. Returns the metrics
+    (``<loss>_before`` at the range's middle, ``<loss>_after`` at the fit, ``viscosity``,
+    ``density``, ``fit: "search"``), written as ``run/metrics.json`` when ``run`` is given."""
+    import json
+    from pathlib import Path
+
+    from liphys.data.files import write_json_atomic
+    from liphys.stages.identify import identify_viscosity
+
+    if run is not None and (Path(run) / "metrics.json").is_file():
+        return json.loads((Path(run) / "metrics.json").read_text())
+    fit = SysIDFit(sim, renderer, video, x0, config, frames, run=None)
+    obs = fit.photometric
+    flats = obs.sample(2048, torch.Generator().manual_seed(1))  # fixed rays, as evaluate()
+    n, steps = len(fit.x0), max(fit.frames)
+    item = {
+        "pos": fit.x0[None].expand(steps + 1, n, 3),
+        "vel": fit.v0.detach()[None].expand(steps + 1, n, 3),
+        "box": fit.batch.box, "box_normals": fit.batch.box_normals,
+        "viscosity": torch.zeros(n), "density": torch.zeros(n),
+        "particle_radius": sim.config.particle_radius,
+        "body_index": torch.zeros(n, dtype=torch.long), "scene": "video",
+    }  # fmt: skip
+
+    def error(pred, i):
+        with torch.no_grad():
+            return float(obs([pred[t] for t in range(1, steps + 1)], flats))
+
+    mid = math.sqrt(sim.config.viscosity_range[0] * sim.config.viscosity_range[1])
+    rho = math.sqrt(sim.config.density_range[0] * sim.config.density_range[1])
+    (nu,) = identify_viscosity(sim, [item], n_given=1, error=error, density=rho)
+    losses = {}
+    for key, value in (("before", mid), ("after", nu)):
+        with torch.no_grad():
+            batch = replace(fit.batch, viscosity=torch.full((n,), value),
+                            density=torch.full((n,), rho))  # fmt: skip
+            losses[f"{fit.loss_name}_{key}"] = float(obs(fit.rollout_states(batch), flats))
+    metrics = {**losses, "viscosity": nu, "density": rho, "fit": "search"}
+    if run is not None:
+        Path(run).mkdir(parents=True, exist_ok=True)
+        write_json_atomic(Path(run) / "metrics.json", metrics)
+    return metrics

@@ -227,12 +227,14 @@ def learn(
     stage_b: dict | None = None,
     stage_c: dict | None = None,
     fit_velocity: bool | None = None,
+    sysid_fit: str = "gradient",
 ) -> dict:
     """Run (or resume) every stage; returns ``fluid.json``'s content. ``loss``: the
     observation losses' weights of Stages B, C and the baselines (``stage_b.parse_loss``;
     None: the photometric loss alone). ``stage_b``, ``stage_c``: fields of the preset's
     ``StageBConfig`` and ``StageCConfig`` to override (``learn --b-iterations 1000``).
     ``fit_velocity``: Stage B and the baselines also fit the first frame's velocity.
+    ``sysid_fit``: how ``--method sysid`` fits ν (``baselines.SYSID_FITS``).
     ``reuse``: another fluid folder of the same video whose first frame and warmed-up
     renderer are taken as they are (a baseline then fits through exactly the renderer ours did).
     ``initial``: a particle file whose first frame replaces the estimate (Table 6's
@@ -244,6 +246,10 @@ def learn(
 
     if method not in METHODS:
         raise ConfigError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
+    from liphys.stages.baselines import SYSID_FITS
+
+    if sysid_fit not in SYSID_FITS:
+        raise ConfigError(f"--sysid-fit {sysid_fit!r}: choose one of {', '.join(SYSID_FITS)}")
     if stop_after is not None and stop_after not in STOP_AFTER:
         raise ConfigError(f"--stop-after {stop_after!r}: choose one of {', '.join(STOP_AFTER)}")
     if stop_after is not None and reuse is not None:
@@ -283,6 +289,8 @@ def learn(
     if reuse is not None and initial is not None:
         raise ConfigError("--reuse takes the other fluid's first frame; do not give --initial")
     request.update(method=method, reuse=None if reuse is None else str(Path(reuse).resolve()))
+    if method == "sysid":
+        request["sysid_fit"] = sysid_fit
     if initial is not None:
         request["initial"] = str(Path(initial).resolve())
     if _bare(given):  # the derived view is written into FLUID: claim it first
@@ -323,7 +331,8 @@ def learn(
     elif method == "no_stage_b":
         learned, result = _no_stage_b(sim, rend, v, x0, c_cfg, obs, out, progress)
     else:
-        learned, result = _baseline(method, sim, rend, v, x0, lp, seed, obs, out, progress)
+        learned, result = _baseline(method, sim, rend, v, x0, lp, seed, obs, out, progress,
+                                    sysid_fit)  # fmt: skip
     times[method] = time.perf_counter() - t0
 
     write_adapted(out / "simulator.pt", learned, simulator, sim_meta)
@@ -478,15 +487,20 @@ def _no_stage_b(sim, rend, v, x0, c_cfg, obs, out, progress):
     return sc.sim, {"stage_c": sc.fit(progress)}
 
 
-def _baseline(method, sim, rend, v, x0, lp, seed, obs, out, progress):
+def _baseline(method, sim, rend, v, x0, lp, seed, obs, out, progress, sysid_fit="gradient"):
     from liphys.stages.baselines import NeuroFluidFit, SysIDFit
 
     cfg = replace(lp.neurofluid if method == "neurofluid" else lp.sysid, seed=seed)
-    cls = NeuroFluidFit if method == "neurofluid" else SysIDFit
-    fit = cls(sim, rend, v, x0, cfg, obs, run=out / method)
-    metrics = fit.fit(progress)
-    if method == "neurofluid":
-        return fit.sim, {method: metrics}
+    if method == "sysid" and sysid_fit == "search":
+        from liphys.stages.baselines import sysid_search
+
+        metrics = sysid_search(sim, rend, v, x0, cfg, obs, run=out / method, progress=progress)
+    else:
+        cls = NeuroFluidFit if method == "neurofluid" else SysIDFit
+        fit = cls(sim, rend, v, x0, cfg, obs, run=out / method)
+        metrics = fit.fit(progress)
+        if method == "neurofluid":
+            return fit.sim, {method: metrics}
     props = (float(metrics["viscosity"]), float(metrics["density"]))
     learned = type(sim)(replace(sim.config, fixed_properties=props))
     learned.load_state_dict(sim.state_dict())
