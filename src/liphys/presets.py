@@ -134,7 +134,7 @@ class SimulatorPreset:
     """...and the frames predicted after them (the paper: 190)."""
     short_stride: int = 10
     """Start frames of the short-term (d_{t+1}, d_{t+2}) windows are this far apart."""
-    # -- the training recipe (docs/RESULTS.md's ablation says what each lever does) --
+    # -- the training recipe (docs/studies/stage-a-recipe.md: what each lever does) --
     init: str = ""
     """Warm start of the transition network: ``dlf`` (DeepLagrangianFluids' published
     weights; needs widths 32, 64, 64, 3), a Sys-ID model (a shipped name such as
