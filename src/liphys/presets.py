@@ -69,6 +69,13 @@ def _resolve(registry: dict, name: str, overrides: dict):
         p = registry[name]
     except KeyError:
         raise ConfigError(f"unknown preset {name!r}; choose one of {', '.join(registry)}") from None
+    return overridden(p, overrides)
+
+
+def overridden(p, overrides: dict | None):
+    """The dataclass ``p`` with ``overrides`` applied (``None`` values are ignored);
+    unknown fields fail loudly."""
+    overrides = overrides or {}
     known = {f.name for f in fields(p)}
     bad = set(overrides) - known
     if bad:

@@ -111,6 +111,11 @@ MASK_TOLERANCE = 0.06
 and still be background, when a video's images have no alpha (``VideoFolder.masks``)."""
 
 
+def image_border(images: np.ndarray) -> np.ndarray:
+    """The outermost ring of pixels of images ``[V, h, w, ...]``, as ``[V, 2(h + w), ...]``."""
+    return np.concatenate([images[:, 0], images[:, -1], images[:, :, 0], images[:, :, -1]], axis=1)
+
+
 def over_background(rgba, background):
     """Straight-alpha RGBA ``[..., 4]`` composited over a plain RGB background (numpy
     arrays or torch tensors, both of one kind)."""
@@ -297,18 +302,19 @@ class VideoFolder:
             )
         return arr
 
-    def masks(self, t: int, tol: float = MASK_TOLERANCE) -> np.ndarray:
+    def masks(self, t: int, tol: float = MASK_TOLERANCE, rgba=None) -> np.ndarray:
         """The fluid's mask ``[V, h, w]`` in [0, 1] in frame ``t``: the images' alpha
         where they have one; otherwise keyed on the video's plain background (a pixel is
         fluid as far as its colour lies over ``tol`` from the background, over a ramp of
         ``tol``). Images with neither, whose border is not the background colour, are
-        refused by name: nothing says there which pixels are fluid."""
-        rgba = self.images(t)
+        refused by name: nothing says there which pixels are fluid. ``rgba``: frame
+        ``t``'s images, where the caller has read them already."""
+        rgba = self.images(t) if rgba is None else rgba
         alpha = rgba[..., 3]
         if np.any(alpha < 1.0 - 1e-6):
             return alpha
         d = np.abs(rgba[..., :3] - self.background).max(-1)
-        border = np.concatenate([d[:, 0, :], d[:, -1, :], d[:, :, 0], d[:, :, -1]], axis=1)
+        border = image_border(d)
         plain = float(np.mean(border <= tol))
         if plain < 0.9:
             bg = [round(float(x), 3) for x in self.background]

@@ -53,15 +53,17 @@ def fluid_truth(fluid: Path) -> tuple[str, float]:
     return str(info["request"].get("method", "ours")), float(f"{nus[0]:.6g}")  # float32 on disk
 
 
-def fitted_viscosity(fluid: Path) -> float | None:
-    """The viscosity a fluid folder was fitted to (see the module docstring)."""
+def fitted_viscosity(fluid: Path, model=None) -> float | None:
+    """The viscosity a fluid folder was fitted to (see the module docstring); ``model``:
+    its simulator, where the caller has loaded it."""
     from liphys.stages import load_simulator
     from liphys.stages.stage_b import load_posterior
 
     info = json.loads((Path(fluid) / "fluid.json").read_text())
     if "properties" in info:
         return float(info["properties"]["viscosity"])
-    model, _ = load_simulator(fluid)
+    if model is None:
+        model, _ = load_simulator(fluid)
     if not getattr(model, "reads_viscosity", False) or not (Path(fluid) / "stage_b").is_dir():
         return None
     mu, _ = load_posterior(Path(fluid) / "stage_b")
@@ -102,10 +104,11 @@ def evaluate_identify(
         method, truth = fluid_truth(f)
         rows.append({"fluid": str(f), "method": method, "true_viscosity": truth})
     for r in rows:
-        nu = fitted_viscosity(Path(r["fluid"]))
+        model, _ = load_simulator(r["fluid"])
+        nu = fitted_viscosity(Path(r["fluid"]), model)
         r["fitted_viscosity"] = nu
         r["abs_dlog10"] = None if nu is None else abs(math.log10(nu / r["true_viscosity"]))
-        model, _ = load_simulator(r["fluid"])
+        sample = model.config.kind in ("probabilistic", "global_latent") and samples > 1
         table = {"dbar_mm": [], "one_mm": []}
         for nu_j in nus:
             got = {"dbar_mm": [], "one_mm": []}
@@ -114,7 +117,6 @@ def evaluate_identify(
                 n = split_frames(split)
                 settings = EvalSettings(scenes=scenes or 10**9, samples=samples, n_given=1,
                                         rollout_steps=n - 1, short_stride=10)  # fmt: skip
-                sample = model.config.kind in ("probabilistic", "global_latent") and samples > 1
                 res, _ = evaluate_particles([("fluid", r["fluid"], model, sample)], split,
                                             settings, None, 0, progress, workers)  # fmt: skip
                 got["dbar_mm"].append(res[0]["dbar_mm"])

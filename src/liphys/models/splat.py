@@ -78,7 +78,6 @@ def _windowed(u, v, inv2s2, amp, intr: Intrinsics, truncate: float) -> torch.Ten
         & (v.detach() + truncate * sigma > 0)
     )
     on &= (u.detach() - truncate * sigma < intr.w) & (v.detach() - truncate * sigma < intr.h)
-    log_t = torch.zeros(intr.h * intr.w, dtype=u.dtype, device=u.device)
     if not bool(on.any()):
         return torch.zeros(intr.h, intr.w, dtype=u.dtype, device=u.device)
     u, v, inv2s2, amp, sigma = u[on], v[on], inv2s2[on], amp[on], sigma[on]
@@ -96,6 +95,7 @@ def _windowed(u, v, inv2s2, amp, intr: Intrinsics, truncate: float) -> torch.Ten
     inside = (d2 <= cut) & (px[:, None, :] >= 0) & (px[:, None, :] < intr.w)
     inside &= (py[:, :, None] >= 0) & (py[:, :, None] < intr.h)
     flat = (py[:, :, None] * intr.w + px[:, None, :])[inside]
+    log_t = torch.zeros(intr.h * intr.w, dtype=u.dtype, device=u.device)
     log_t = log_t.index_add(0, flat, torch.log1p(-cover[inside]))
     return 1.0 - torch.exp(log_t).reshape(intr.h, intr.w)
 

@@ -101,7 +101,7 @@ range, ``stages.identify.identify_viscosity``, on the observation loss) or ``gra
 (Adam on log ν and log ρ through the rollout, ``SysIDFit``)."""
 
 
-def sysid_search(sim, renderer, video, x0, config, frames=None, run=None, progress=False):
+def sysid_search(sim, renderer, video, x0, config, frames=None, run=None):
     """The viscosity a frozen Sys-ID model needs for its rollout from the first frame to
     match the video best by the observation loss of ``config`` (``config.loss``; the
     photometric one on fixed rays): the search of ``identify_viscosity`` (13 log-spaced

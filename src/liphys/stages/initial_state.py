@@ -207,7 +207,7 @@ def estimate_initial(
     images = video.images(frame)
     if np.all(images[..., 3] > 0.99):  # no alpha: key the mask on the plain background
         images = images.copy()
-        images[..., 3] = video.masks(frame)  # refused by name where it is not plain
+        images[..., 3] = video.masks(frame, rgba=images)  # refused where it is not plain
         if np.all(images[..., 3] > 0.99):
             raise DatasetError(
                 f"{video.path}: the images of frame {frame} show no background, in alpha or "

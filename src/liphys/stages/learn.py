@@ -21,7 +21,6 @@ command without it goes on from there, and ``--reuse`` takes them into other fol
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 import time
@@ -32,8 +31,9 @@ import numpy as np
 import torch
 
 from liphys.data.files import write_json_atomic
-from liphys.data.video import VideoFolder
+from liphys.data.video import VideoFolder, image_border
 from liphys.errors import ConfigError, DatasetError
+from liphys.presets import overridden
 from liphys.stages.stage_b import StageBConfig
 from liphys.stages.stage_c import StageCConfig
 
@@ -84,17 +84,6 @@ LEARN_PRESETS = {
         sysid=StageBConfig(iterations=10_000, lr=1e-2, rays_per_frame=1024, checkpoint_every=1000),
     ),
 }
-
-
-def _overridden(cfg, fields: dict | None):
-    """``cfg`` with ``fields`` replaced (a ``ConfigError`` for a field it does not have)."""
-    if not fields:
-        return cfg
-    known = {f.name for f in dataclasses.fields(cfg)}
-    bad = sorted(set(fields) - known)
-    if bad:
-        raise ConfigError(f"{type(cfg).__name__} has no {', '.join(bad)}")
-    return replace(cfg, **fields)
 
 
 def learn_preset(name: str) -> LearnPreset:
@@ -172,8 +161,7 @@ def prepared_video(video, out: Path, sim, container: str) -> Path:
     write_json_atomic(dst / "scene.json", scene)
     rgba = VideoFolder(dst).images(0)
     if not np.any(rgba[..., 3] < 1.0 - 1e-6):  # no alpha: the plain colour behind the fluid
-        rim = np.concatenate([rgba[:, 0, :, :3], rgba[:, -1, :, :3], rgba[:, :, 0, :3],
-                              rgba[:, :, -1, :3]], axis=1).reshape(-1, 3)  # fmt: skip
+        rim = image_border(rgba[..., :3]).reshape(-1, 3)
         scene["background"] = [round(float(x), 4) for x in np.median(rim, axis=0)]
         scene["background_from"] = "the median colour of frame 0's image borders (no alpha)"
         write_json_atomic(dst / "scene.json", scene)
@@ -265,18 +253,18 @@ def learn(
     if recompute is not None:
         b_cfg = replace(b_cfg, recompute=recompute)
     c_cfg = replace(lp.stage_c, seed=seed)
-    b_cfg, c_cfg = _overridden(b_cfg, stage_b), _overridden(c_cfg, stage_c)
+    b_cfg, c_cfg = overridden(b_cfg, stage_b), overridden(c_cfg, stage_c)
+    shared = {}  # what Stage B's config and the baselines' share
     if loss is not None:
         from liphys.stages.stage_b import parse_loss
 
-        loss = ",".join(f"{k}={w:g}" for k, w in parse_loss(loss).items())
-        b_cfg, c_cfg = replace(b_cfg, loss=loss), replace(c_cfg, loss=loss)
-        lp = replace(lp, sysid=replace(lp.sysid, loss=loss),
-                     neurofluid=replace(lp.neurofluid, loss=loss))  # fmt: skip
-    if fit_velocity:  # Stage B's and the baselines' fits (Stage C starts from B's)
-        b_cfg = replace(b_cfg, fit_velocity=True)
-        lp = replace(lp, sysid=replace(lp.sysid, fit_velocity=True),
-                     neurofluid=replace(lp.neurofluid, fit_velocity=True))  # fmt: skip
+        shared["loss"] = ",".join(f"{k}={w:g}" for k, w in parse_loss(loss).items())
+        c_cfg = replace(c_cfg, loss=shared["loss"])
+    if fit_velocity:  # Stage C starts from Stage B's fitted velocity
+        shared["fit_velocity"] = True
+    b_cfg = replace(b_cfg, **shared)
+    lp = replace(lp, sysid=replace(lp.sysid, **shared),
+                 neurofluid=replace(lp.neurofluid, **shared))  # fmt: skip
     sim, sim_meta = load_simulator(simulator)
     check_simulator(sim, None, _CHECK[method])  # the right kind of model, before any work
     given = Path(video)
@@ -494,7 +482,7 @@ def _baseline(method, sim, rend, v, x0, lp, seed, obs, out, progress, sysid_fit=
     if method == "sysid" and sysid_fit == "search":
         from liphys.stages.baselines import sysid_search
 
-        metrics = sysid_search(sim, rend, v, x0, cfg, obs, run=out / method, progress=progress)
+        metrics = sysid_search(sim, rend, v, x0, cfg, obs, run=out / method)
     else:
         cls = NeuroFluidFit if method == "neurofluid" else SysIDFit
         fit = cls(sim, rend, v, x0, cfg, obs, run=out / method)
@@ -571,7 +559,7 @@ def learn_particles(
     if gradients is not None:
         b_cfg = replace(b_cfg, gradients=gradients)
     c_cfg = replace(lp.stage_c, seed=seed)
-    b_cfg, c_cfg = _overridden(b_cfg, stage_b), _overridden(c_cfg, stage_c)
+    b_cfg, c_cfg = overridden(b_cfg, stage_b), overridden(c_cfg, stage_c)
     sim, sim_meta = load_simulator(simulator)
     check_simulator(sim, None, _CHECK[method])
     obs = ParticleObservation(particles, scene, frames, at_most=lp.frames)
