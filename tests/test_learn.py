@@ -366,8 +366,10 @@ def test_baselines_fit_through_the_same_renderer(visual, learned, tmp_path):
     assert [r["viscosity"] for r in curve["rows"]] == [0.02, 0.2]
     assert curve["rows"][0]["photometric"] != curve["rows"][1]["photometric"]
     nf = tmp_path / "nf"
-    run = [*argv, "neurofluid", "--simulator", str(tmp_path / "cconv.pt"), "--out", str(nf)]
-    assert main([*run, *reuse]) == 0
+    bare = [a for a in argv if a not in ("--renderer", str(visual / "renderer"))]
+    run = [*bare, "neurofluid", "--simulator", str(tmp_path / "cconv.pt"), "--out", str(nf)]
+    assert main([*run, *reuse]) == 0  # no --renderer: the reused folder's
+    assert json.loads((nf / "request.json").read_text())["renderer"] == str(visual / "renderer")
     tuned, _ = load_simulator(nf)
     base = _sim("cconv")
     changed = [k for k, v in tuned.state_dict().items() if not torch.equal(v, base.state_dict()[k])]
@@ -663,3 +665,23 @@ def test_sysid_by_search_through_the_masks(visual, learned, tmp_path):
     assert main([*argv, "--out", str(out)]) == 0  # the same command again: done, kept
     with pytest.raises(SystemExit):  # argparse refuses a fit it does not know
         main([*argv[:-1], "bogus", "--out", str(tmp_path / "b")])
+
+
+def test_a_run_from_before_a_new_stage_setting_still_resumes(tmp_path):
+    """A fluid folder whose request predates a Stage B/C setting is the same run when the
+    command asks for that setting's default, and another run when it asks for more."""
+    from dataclasses import asdict
+
+    from liphys.stages.learn import _claim
+    from liphys.stages.stage_b import StageBConfig
+    from liphys.stages.stage_c import StageCConfig
+
+    request = {"video": "v", "stage_b": asdict(StageBConfig()), "stage_c": asdict(StageCConfig())}
+    old = json.loads(json.dumps(request))
+    del old["stage_b"]["latent_search"]
+    tmp_path.joinpath("request.json").write_text(json.dumps(old))
+    _claim(tmp_path, request)  # resumes
+    asked = json.loads(json.dumps(request))
+    asked["stage_b"]["latent_search"] = True
+    with pytest.raises(ConfigError, match="latent_search"):
+        _claim(tmp_path, asked)

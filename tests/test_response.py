@@ -225,3 +225,43 @@ def test_a_latent_that_reads_viscosity_is_pinned_and_learned(response_set, tmp_p
     assert len(list((out / "learned").glob("*/start_00_nu*/fluid.json"))) == 6
     with pytest.raises(ConfigError, match="sph_viscosity"):
         build_simulator(_config("probabilistic", 0.08)).pinned_viscosity(0.1).__enter__()
+
+
+def test_the_latent_search_reads_each_fluid_before_the_fit(response_set, tmp_path):
+    """--b-latent-search sets latent dimension 0 of Stage B's posterior to the viscosity
+    whose rollout fits best before Adam starts: on the model's own rollouts at a pinned
+    reading it finds that reading again, through learn its figures land in fluid.json,
+    and a model whose latent reads no viscosity is refused by name."""
+    from liphys.models.simulator import to_unit
+    from liphys.stages.identify import bracket_search
+    from liphys.stages.stage_b import ParticleError, ParticleObservation, StageB, StageBConfig
+
+    x, tried = bracket_search(lambda u: (u - 0.3) ** 2, -1.0, 1.0)
+    assert x == pytest.approx(0.3, abs=1e-9) and tried[-1][0] == x and len(tried) == 21
+    torch.manual_seed(0)
+    cfg = _config("probabilistic", 0.08, integrator="ballistic", transition="sph_viscosity")
+    sim = build_simulator(cfg)
+    obs = ParticleObservation(response_set / "nu0.1.h5", "start_00", frames=12)
+    read = []
+    for nu in (0.03, 0.2):
+        fit = StageB(sim, None, obs, None, StageBConfig(iterations=1, latent_search=True))
+        with torch.no_grad():
+            fit.posterior.mu[:, 0] = float(to_unit(nu, cfg.viscosity_range))
+            own = torch.stack([obs.positions[0], *fit.rollout(sample=False)])
+            fit.posterior.mu.zero_()
+        fit.photometric = ParticleError(own, fit.frames)  # the model's own rollout at nu
+        fit.start()
+        read.append(fit.searched["viscosity"])
+        assert fit.searched["particle"] < 1e-3  # metres: back on its own rollout
+    assert read == pytest.approx([0.03, 0.2], rel=0.15)
+    write_adapted(tmp_path / "prob.pt", sim, "untrained", {})
+    common = ["--preset", "tiny", "--quiet", "--scene-name", "start_00", "--frames", "8"]
+    out = tmp_path / "fluid"
+    argv = ["learn", str(response_set / "nu0.4.h5"), "--out", str(out), *common]
+    assert main([*argv, "--simulator", str(tmp_path / "prob.pt"), "--b-latent-search"]) == 0
+    searched = json.loads((out / "fluid.json").read_text())["stage_b"]["latent_search"]
+    assert 0.01 <= searched["viscosity"] <= 0.4 and len(searched["tried"]) == 21
+    write_adapted(tmp_path / "plain.pt", _sim("probabilistic"), "untrained", {})
+    bad = ["learn", str(response_set / "nu0.4.h5"), "--out", str(tmp_path / "bad"), *common]
+    assert main([*bad, "--simulator", str(tmp_path / "plain.pt"), "--b-latent-search"]) == 2
+    assert not (tmp_path / "bad").exists()

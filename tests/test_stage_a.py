@@ -868,3 +868,34 @@ def test_pushforward_trains_on_the_models_own_drifted_state(tiny_particles):
     assert float(pushed["kl"].detach()) == pytest.approx(float(whole["kl"].detach()))
     with pytest.raises(ConfigError, match="pushforward -1"):
         make_config(tiny_particles, "cconv", "tiny", pushforward=-1)
+
+
+def test_a_drawn_pushforward_compares_the_frames_after_it(tiny_particles, monkeypatch):
+    """Under ``pushforward_draw uniform`` each iteration rolls out a drawn 0..W frames and
+    compares the window_out frames after them; the draw comes from the batch stream, so
+    two trainers with one seed draw alike, and W = 0 windows start from the truth."""
+    from liphys.stages.stage_a import StageATrainer
+
+    cfg = make_config(
+        tiny_particles, "sysid", "tiny", window=(2, 2), pushforward=3, pushforward_draw="uniform"
+    )
+    seen = []
+    a = StageATrainer("/nonexistent-run-never-written", cfg)
+    b = StageATrainer("/nonexistent-run-never-written", cfg)
+    orig = a.model.loss
+
+    def spy(samples, generator=None, pushforward=0):
+        seen.append((pushforward, samples[0]["pos_out"].shape[0]))
+        return orig(samples, generator, pushforward=pushforward)
+
+    monkeypatch.setattr(a.model, "loss", spy)
+    rows = [a.train_step() for _ in range(12)]
+    drawn = [r["pushforward"] for r in rows]
+    assert set(drawn) <= {0, 1, 2, 3} and len(set(drawn)) > 1
+    assert [w for w, _ in seen] == drawn
+    assert all(m == w + 2 for w, m in seen)  # always the 2 compared frames after w
+    for _ in range(12):  # the same stream: the same draws
+        b.draw()
+        assert b.pushforward_now() == drawn.pop(0)
+    with pytest.raises(ConfigError, match="pushforward-draw"):
+        make_config(tiny_particles, "sysid", "tiny", pushforward_draw="sometimes")

@@ -195,6 +195,11 @@ class SimulatorPreset:
     drifted states (GNS's pushforward trick, DMCF's warm-up; a latent model draws those
     frames' latents from its posterior as in the compared ones, and their KL terms count;
     0: from the true given frames, as the paper)."""
+    pushforward_draw: str = "fixed"
+    """How many of the ``pushforward`` frames a window rolls out first: ``fixed`` (all
+    of them, every iteration) or ``uniform`` (a number drawn each iteration from 0 to
+    ``pushforward``, so some windows still start from the true given frames and the
+    one-step error d_t+1 keeps its own signal; GNS draws its noise likewise)."""
 
 
 SIMULATOR_PRESETS = {

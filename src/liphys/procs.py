@@ -78,7 +78,8 @@ def holds_files(folder: Path) -> bool:
 class FolderLock:
     """Exclusive use of an output folder by one command (a context manager).
 
-    The folder is created if missing. A second command on the same folder gets
+    The folder is created if missing (and removed again when the command leaves nothing
+    in it but the lock). A second command on the same folder gets
     :class:`FolderBusyError` naming the holder's pid and command; a lock left by a
     killed command is free (the kernel released it) and is taken over.
     """
@@ -95,6 +96,7 @@ class FolderLock:
     def acquire(self) -> FolderLock:
         if self.folder.exists() and not self.folder.is_dir():
             raise LiphysError(f"{self.folder} exists and is not a folder; choose another --out")
+        self._made = not self.folder.exists()
         self.folder.mkdir(parents=True, exist_ok=True)
         fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
         try:
@@ -127,6 +129,11 @@ class FolderLock:
                 fcntl.flock(self._fd, fcntl.LOCK_UN)
             os.close(self._fd)
             self._fd = None
+            if getattr(self, "_made", False):  # a refused command leaves no folder behind
+                with contextlib.suppress(OSError):
+                    if [p.name for p in self.folder.iterdir()] == [LOCK_NAME]:
+                        self.path.unlink()
+                        self.folder.rmdir()
 
     def __enter__(self) -> FolderLock:
         return self.acquire()

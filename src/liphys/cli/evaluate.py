@@ -98,6 +98,7 @@ def _evaluate_response(args) -> int:
         rep = learned_report(
             name, args.data, folder, args.learn, args.learn_frames, args.given,
             preset=args.preset, progress=not args.quiet,
+            stage_b={"latent_search": True} if args.learn_latent_search else None,
         )  # fmt: skip
         report["models"][name]["learned"] = rep
         md += "\n" + learned_markdown(rep)
@@ -201,6 +202,12 @@ def _parser_eR(esub) -> None:
         type=int,
         default=25,
         help="frames a learned fluid observes (default 25)",
+    )
+    eR.add_argument(
+        "--learn-latent-search",
+        action="store_true",
+        help="--learn's Stage B first searches the viscosity its latents read (learn "
+        "--b-latent-search)",
     )
     eR.add_argument(
         "--preset",

@@ -88,6 +88,10 @@ def _learn(args) -> int:
 
     if is_particle_file(args.video):
         return _learn_particles(args)
+    if args.renderer is None and args.reuse is not None:
+        from liphys.stages.learn import reused_renderer
+
+        args.renderer = reused_renderer(args.reuse)  # the one its warm-up started from
     if args.renderer is None:
         raise ConfigError("learning from a video needs --renderer (a renderer run folder)")
     if args.scene_name is not None:
@@ -199,7 +203,7 @@ def _parser_es(sub) -> None:
     es.set_defaults(func=_estimate_initial)
 
 
-B_FIELDS = ["iterations", "lr", "rays_per_frame", "init_std", "silhouette_size"]
+B_FIELDS = ["iterations", "lr", "rays_per_frame", "init_std", "silhouette_size", "latent_search"]
 """The ``StageBConfig`` fields ``learn`` takes as ``--b-*`` flags..."""
 C_FIELDS = ["iterations", "lr", "rays_per_frame", "beta"]
 """...the ``StageCConfig`` ones as ``--c-*``..."""

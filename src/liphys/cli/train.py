@@ -78,7 +78,7 @@ def _parser_tr(sub) -> None:
 PRESET_FIELDS = [
     "iterations", "batch_size", "lr", "window", "init", "noise", "rotate", "position_grad",
     "integrator", "transition", "conserve_momentum", "velocity_input", "latent_std",
-    "max_start", "latent_lr", "freeze_transition", "pushforward",
+    "max_start", "latent_lr", "freeze_transition", "pushforward", "pushforward_draw",
 ]  # fmt: skip
 """The ``SimulatorPreset`` fields ``train simulator`` takes as flags."""
 MODEL_FIELDS = ["beta", "kl_floor", "burn_in"]
@@ -93,6 +93,7 @@ def _parser_ts(tsub) -> None:
         SimulatorConfig,
     )
     from liphys.presets import SIMULATOR_PRESETS, SimulatorPreset
+    from liphys.stages.stage_a import PUSHFORWARD_DRAWS
 
     ts = tsub.add_parser("simulator", help="Stage A on a particle dataset; resumable")
     ts.add_argument("--data", type=Path, default=None, help="particle dataset folder (train.h5)")
@@ -107,7 +108,8 @@ def _parser_ts(tsub) -> None:
         "--preset", default="small", help=f"{' | '.join(SIMULATOR_PRESETS)} (default: small)"
     )
     choices = {"integrator": INTEGRATORS, "transition": TRANSITIONS,
-               "velocity_input": VELOCITY_INPUTS}  # fmt: skip
+               "velocity_input": VELOCITY_INPUTS,
+               "pushforward_draw": PUSHFORWARD_DRAWS}  # fmt: skip
     metavars = {"window": ("GIVEN", "PREDICTED"), "max_start": "F", "freeze_transition": "N",
                 "pushforward": "W",
                 "burn_in": "B"}  # fmt: skip

@@ -414,6 +414,7 @@ def learned_report(
     n_given: int = 2,
     preset: str = "small",
     progress: bool = True,
+    stage_b: dict | None = None,
 ) -> dict:
     """``liphys learn PARTICLES`` (the method, ``ours``) with the probabilistic
     ``simulator`` on each of the first ``n_starts`` starts of a response set at every
@@ -445,7 +446,7 @@ def learned_report(
                 fluid = out / f"{starts[a]}_{sp}"
                 learn_particles(
                     Path(data) / f"{sp}.h5", simulator, fluid, scene=starts[a], preset=preset,
-                    frames=frames, progress=False,
+                    frames=frames, progress=False, stage_b=stage_b,
                 )  # fmt: skip
                 model, _ = load_simulator(fluid)
                 model.eval()
@@ -482,6 +483,7 @@ def learned_report(
     return {
         "simulator": str(simulator),
         "frames": frames,
+        "stage_b": dict(stage_b or {}),
         "n_given": n_given,
         "starts": rows,
         "spearman_min": min(sp) if sp else None,

@@ -78,13 +78,35 @@ def identify_viscosity(
             else:
                 errs = np.array([float(error(preds[k + j], i)) for j in range(len(cs))])
             k += len(cs)
-            j = int(errs.argmin())
-            x = float(cs[j])
-            if round_ == 1 and 0 < j < len(cs) - 1:
-                y0, y1, y2 = errs[j - 1 : j + 2]
-                den = y0 - 2 * y1 + y2
-                if den > 0:
-                    h = float(cs[j + 1] - cs[j])
-                    x = float(np.clip(x + 0.5 * h * (y0 - y2) / den, cs[j - 1], cs[j + 1]))
-            best.append(x)
+            best.append(_best_point(cs, errs, parabola=round_ == 1))
     return [math.exp(x) for x in best]
+
+
+def _best_point(xs, errs, parabola: bool) -> float:
+    """The ``xs`` of the lowest ``errs``; with ``parabola``, moved to the vertex of the
+    parabola through it and its two neighbours (kept between them)."""
+    j = int(np.argmin(errs))
+    x = float(xs[j])
+    if parabola and 0 < j < len(xs) - 1:
+        y0, y1, y2 = errs[j - 1 : j + 2]
+        den = y0 - 2 * y1 + y2
+        if den > 0:
+            h = float(xs[j + 1] - xs[j])
+            x = float(np.clip(x + 0.5 * h * (y0 - y2) / den, xs[j - 1], xs[j + 1]))
+    return x
+
+
+def bracket_search(f, lo: float, hi: float, grid: int = 13, refine: int = 7):
+    """The minimum of a scalar ``f`` over [lo, hi] by ``identify_viscosity``'s search:
+    ``grid`` even values, ``refine`` more around the best, a parabola through the best
+    three. Returns ``(x, [(x, f(x)), ...])``, every point tried, the result last."""
+    xs = np.linspace(lo, hi, grid)
+    tried = [(float(x), float(f(float(x)))) for x in xs]
+    x = _best_point(xs, np.array([e for _, e in tried]), parabola=False)
+    width = (hi - lo) / (grid - 1)
+    xs = np.clip(np.linspace(x - width, x + width, refine), lo, hi)
+    errs = np.array([float(f(float(c))) for c in xs])
+    tried += list(zip(xs.tolist(), errs.tolist(), strict=True))
+    x = _best_point(xs, errs, parabola=True)
+    tried.append((x, float(f(x))))
+    return x, tried

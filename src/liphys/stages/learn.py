@@ -112,7 +112,7 @@ def _claim(out: Path, request: dict) -> None:
 
     path = out / "request.json"
     if path.is_file():
-        saved = json.loads(path.read_text())
+        saved = _with_new_defaults(json.loads(path.read_text()), request)
         diff = config_differences(saved, request)
         if diff:
             raise ConfigError(
@@ -122,6 +122,22 @@ def _claim(out: Path, request: dict) -> None:
         return
     out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(path, request)
+
+
+def _with_new_defaults(saved: dict, request: dict) -> dict:
+    """``saved`` with the stage settings an older liphys did not have yet filled in where
+    ``request`` asks for their defaults, so such a run still resumes."""
+    from liphys.stages.stage_b import StageBConfig
+    from liphys.stages.stage_c import StageCConfig
+
+    for key, cls in (("stage_b", StageBConfig), ("stage_c", StageCConfig)):
+        old, new = saved.get(key), request.get(key)
+        if isinstance(old, dict) and isinstance(new, dict):
+            defaults = asdict(cls())
+            for k, v in new.items():
+                if k not in old and k in defaults and v == defaults[k]:
+                    old[k] = v
+    return saved
 
 
 def _bare(video: Path) -> bool:
@@ -230,7 +246,7 @@ def learn(
     the call after that stage, with what it made (``{"stopped_after": ...}``) and no
     ``fluid.json``."""
     from liphys.stages.stage_a import load_simulator
-    from liphys.stages.stage_b import check_simulator, observed_frames
+    from liphys.stages.stage_b import check_latent_search, check_simulator, observed_frames
 
     if method not in METHODS:
         raise ConfigError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
@@ -267,6 +283,8 @@ def learn(
                  neurofluid=replace(lp.neurofluid, **shared))  # fmt: skip
     sim, sim_meta = load_simulator(simulator)
     check_simulator(sim, None, _CHECK[method])  # the right kind of model, before any work
+    if method == "ours":
+        check_latent_search(sim, b_cfg)
     given = Path(video)
     if _bare(given) and container is None:
         raise ConfigError(
@@ -378,6 +396,15 @@ def fluid_inputs(fluid) -> tuple[dict, Path, object, object]:
     src = Path(req["reuse"]) if req.get("reuse") else fluid
     x0 = read_particles(src / "initial" / "initial.h5")[0]
     return info, video, x0, load_renderer(src / "renderer")
+
+
+def reused_renderer(reuse) -> str | None:
+    """The renderer a ``--reuse`` folder's warm-up started from (its request), so a
+    command that reuses it need not name it again; None when the folder has no request."""
+    try:
+        return json.loads((Path(reuse) / "request.json").read_text()).get("renderer")
+    except (OSError, ValueError):
+        return None
 
 
 def _check_reuse(reuse: Path, video: Path) -> None:
@@ -549,7 +576,7 @@ def learn_particles(
     (``stages.identify.identify_viscosity``, a bracketing search over its training
     range). Resumable like ``learn``; returns ``fluid.json``'s content."""
     from liphys.stages.stage_a import load_simulator
-    from liphys.stages.stage_b import ParticleObservation, check_simulator
+    from liphys.stages.stage_b import ParticleObservation, check_latent_search, check_simulator
 
     if method not in PARTICLE_METHODS:
         raise ConfigError(f"unknown method {method!r}; choose one of {', '.join(PARTICLE_METHODS)}")
@@ -562,6 +589,8 @@ def learn_particles(
     b_cfg, c_cfg = overridden(b_cfg, stage_b), overridden(c_cfg, stage_c)
     sim, sim_meta = load_simulator(simulator)
     check_simulator(sim, None, _CHECK[method])
+    if method == "ours":
+        check_latent_search(sim, b_cfg)
     obs = ParticleObservation(particles, scene, frames, at_most=lp.frames)
     obs.check(sim)
     request = {

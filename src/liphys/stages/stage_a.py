@@ -49,6 +49,7 @@ from liphys.store.loading import load_simulator
 from liphys.store.registry import DLF_CHANNELS, dlf_state_dict, dlf_weights_path
 
 LOG_FIELDS = ("step", "total", "position", "kl", "lr", "windows", "particles", "seconds")
+PUSHFORWARD_DRAWS = ("fixed", "uniform")
 KEEP_CHECKPOINTS = 3
 CHECKPOINT_SECONDS = 300.0
 """A single-process run also checkpoints when this much wall time passed since the last."""
@@ -143,6 +144,11 @@ def make_config(
         raise ConfigError(f"--burn-in: a {kind} model has no latent chains to burn in")
     if sizes.pushforward < 0:
         raise ConfigError(f"--pushforward {sizes.pushforward}: give 0 or more frames")
+    if sizes.pushforward_draw not in PUSHFORWARD_DRAWS:
+        raise ConfigError(
+            f"--pushforward-draw {sizes.pushforward_draw!r}: choose one of "
+            + ", ".join(PUSHFORWARD_DRAWS)
+        )
     paths = _split_paths(data)
     sizes = replace(sizes, window=window)
     ds = ParticleWindows(paths, k=window[0], m=window[1])
@@ -340,9 +346,14 @@ class StageATrainer:
             for p in self.model.transition.parameters():
                 p.requires_grad_(not frozen)
         samples = self.draw()
+        w = self.pushforward_now()
+        if w < self.config.sizes.pushforward:  # compare the window_out frames after w
+            keep = w + self.config.window_out
+            samples = [
+                dict(s, pos_out=s["pos_out"][:keep], vel_out=s["vel_out"][:keep]) for s in samples
+            ]
         t0 = time.perf_counter()
         self.model.train()
-        w = self.config.sizes.pushforward
         terms = self.net(samples, self.latent_rng, **({"pushforward": w} if w else {}))
         total = terms["total"]
         values = {k: float(v.detach()) for k, v in terms.items()}
@@ -361,8 +372,18 @@ class StageATrainer:
             "windows": len(samples),
             "particles": sum(int(s["pos_in"].shape[1]) for s in samples),
             "seconds": time.perf_counter() - t0,
+            "pushforward": w,
             **values,
         }
+
+    def pushforward_now(self) -> int:
+        """This iteration's pushforward: the preset's, or under ``pushforward_draw
+        uniform`` a number from 0 to it drawn from the batch stream (so a resumed run
+        draws the same ones)."""
+        sizes = self.config.sizes
+        if not sizes.pushforward or sizes.pushforward_draw == "fixed":
+            return sizes.pushforward
+        return int(torch.randint(sizes.pushforward + 1, (), generator=self.batch_rng))
 
     def _all_finite(self, value: float) -> bool:
         """Whether the loss is finite on every rank (all ranks stop together)."""

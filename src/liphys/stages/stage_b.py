@@ -29,6 +29,7 @@ uninterrupted run (the rays and latent draws come from saved generators).
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -81,6 +82,12 @@ class StageBConfig:
     """Also fit the first frame's velocity, one vector for the whole body, from rest (a
     video whose fluid is thrown, not dropped; Stage C then starts from the fitted
     velocity, and ``fluid.json`` records it)."""
+    latent_search: bool = False
+    """Before Adam, set every particle's latent dimension 0 to the one viscosity reading
+    whose rollout (posterior means) fits the observation best, by the Sys-ID search
+    (13 log-spaced ν, 7 around the best, a parabola): a global start for the
+    per-particle fit. Only for a model whose latent reads viscosity (``--transition
+    sph_viscosity``)."""
 
     def __post_init__(self):
         parse_loss(self.loss)
@@ -109,6 +116,15 @@ class VisualPosterior(nn.Module):
             return self.mu
         eps = torch.randn(self.mu.shape, generator=generator, dtype=self.mu.dtype)
         return self.mu + self.std * eps
+
+
+def check_latent_search(sim: Simulator, config: StageBConfig) -> None:
+    """Refuse ``latent_search`` for a simulator whose latent reads no viscosity."""
+    if config.latent_search and not getattr(sim, "reads_viscosity", False):
+        raise ConfigError(
+            "--b-latent-search sets the latent dimension that reads viscosity; this "
+            "simulator's does not (train one with --transition sph_viscosity), so drop it"
+        )
 
 
 def check_simulator(sim: Simulator, video: VideoFolder | None, stage: str) -> None:
@@ -640,6 +656,9 @@ class VisualFit:
     def extra_metrics(self) -> dict:
         return {}
 
+    def start(self) -> None:
+        """What a fresh run does after measuring ``before`` and before its first step."""
+
     def train_step(self) -> dict:
         """One Adam step on the photometric error of a rollout (``self.rollout()``)."""
         flats = self.photometric.sample(self.config.rays_per_frame, self.gen)
@@ -675,6 +694,7 @@ class VisualFit:
             log_fh, log = reopen_log(self.run / "log.csv", self.LOG_FIELDS, self.step)
         if self.before is None:
             self.before = self.evaluate()
+            self.start()
         rows = []
         bar = tqdm(total=cfg.iterations, initial=self.step, desc=self.DESC, disable=not progress)
         try:
@@ -717,10 +737,39 @@ class StageB(VisualFit):
     DESC = "stage B"
 
     def __init__(self, sim, renderer, video, x0, config: StageBConfig, frames=None, run=None):
+        check_latent_search(sim, config)
         self._setup(sim, renderer, video, x0, config, frames, run, "B")
         self.posterior = VisualPosterior(len(self.x0), sim.config.latent_dim, config.init_std)
         self.trained = self.posterior
+        self.searched: dict | None = None
         self._optimiser(self.posterior.parameters())
+
+    def start(self) -> None:
+        """``latent_search``: the posterior means' dimension 0 set to the best reading."""
+        if not self.config.latent_search:
+            return
+        from liphys.models.simulator import to_unit
+        from liphys.stages.identify import bracket_search
+
+        rng = self.sim.config.viscosity_range
+
+        def loss_at(log_nu: float) -> float:
+            with torch.no_grad():
+                self.posterior.mu[:, 0] = float(to_unit(math.exp(log_nu), rng))
+            return self.evaluate()[self.loss_name]
+
+        x, tried = bracket_search(loss_at, *(math.log(v) for v in rng))
+        with torch.no_grad():
+            self.posterior.mu[:, 0] = float(to_unit(math.exp(x), rng))
+        self.searched = {"viscosity": math.exp(x), f"{self.loss_name}": tried[-1][1],
+                         "tried": [[math.exp(a), e] for a, e in tried]}  # fmt: skip
+
+    def state(self) -> dict:
+        return {**super().state(), "searched": self.searched}
+
+    def load_state(self, ck: dict) -> None:
+        super().load_state(ck)
+        self.searched = ck.get("searched")
 
     def rollout(self, sample: bool = True) -> list[torch.Tensor]:
         return rollout_with_posterior(
@@ -732,6 +781,7 @@ class StageB(VisualFit):
         return {
             "latent_mean": self.posterior.mu.detach().mean(0).tolist(),
             "latent_std": self.posterior.std.detach().mean(0).tolist(),
+            **({} if self.searched is None else {"latent_search": self.searched}),
         }
 
 
