@@ -1,5 +1,16 @@
+import os
+
 import numpy as np
 import pytest
+
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    # make test runs one pytest worker per core: one thread each for torch and for the
+    # processes the tests start (torch's default, a thread per core in every worker,
+    # oversubscribes the cores and makes the suite several times slower).
+    import torch
+
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    torch.set_num_threads(int(os.environ["OMP_NUM_THREADS"]))
 
 
 @pytest.fixture(scope="session")

@@ -1,4 +1,5 @@
 """The command line, run in-process the way a user runs it."""
+import os
 
 import pytest
 
@@ -191,3 +192,19 @@ def test_a_changed_preset_default_shows_in_help(monkeypatch, capsys):
         main(["train", "simulator", "--help"])
     out = " ".join(capsys.readouterr().out.split())
     assert "small 1234" in out and "small 0.0007" in out
+
+
+def test_threads_sets_the_commands_cpu_threads(monkeypatch, capsys):
+    """liphys --threads N runs the command with N torch threads and hands N on to the
+    processes it starts; 0 is refused by name."""
+    import torch
+
+    monkeypatch.setenv("OMP_NUM_THREADS", "7")
+    before = torch.get_num_threads()
+    try:
+        assert main(["--threads", "1", "models"]) == 0
+        assert torch.get_num_threads() == 1 and os.environ["OMP_NUM_THREADS"] == "1"
+    finally:
+        torch.set_num_threads(before)
+    assert main(["--threads", "0", "models"]) == 2
+    assert "--threads 0" in capsys.readouterr().err

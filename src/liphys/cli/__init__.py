@@ -90,8 +90,20 @@ def main(argv: list[str] | None = None) -> int:
         return _main(args)
 
 
+def _threads(n: int | None) -> None:
+    if n is None:
+        return
+    if n < 1:
+        raise LiphysError(f"--threads {n}: give 1 or more")
+    import torch
+
+    os.environ["OMP_NUM_THREADS"] = str(n)  # for the processes the command starts
+    torch.set_num_threads(n)
+
+
 def _main(args) -> int:
     try:
+        _threads(args.threads)
         return _run(args)
     except LiphysError as e:
         print(f"liphys: error: {e}", file=sys.stderr)
@@ -117,6 +129,15 @@ def _main(args) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="liphys", description=__doc__.split("\n\n")[0])
+    ap.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        metavar="N",
+        help="CPU threads for this command and the processes it starts (default: torch's, "
+        "one per core; give 1 to each of two commands that share a machine, or they "
+        "oversubscribe its cores and both run several times slower)",
+    )
     sub = ap.add_subparsers(dest="cmd", required=True)
 
     generate.add_parsers(sub)
