@@ -15,7 +15,10 @@ its own process, after a one-step warm-up (kernels loaded); peak memory is the p
 resident set size during the measured iterations minus the resident size before them.
 Modes: Stage B with full backpropagation through time, the same with per-step
 recomputation of the transition and the renderer, Stage B detached (Algorithm 1), the
-same as one batched step over all frames (``gradients="batched"``), and Stage C.
+same as one batched step over all frames (``gradients="batched"``), ``B K frames,
+refresh R`` (``--b-frames-per-step K --b-refresh-every R``: K drawn frames a step, each
+one batched step from a rollout without gradients rerun every R iterations; the mean
+over R iterations, the rerun included) and Stage C.
 ``--loss silhouette`` replaces PhysNeRF by the silhouette loss (Gaussian splats of the
 particles in 5 views at 64 px against fixed random masks, every pixel of every frame).
 """
@@ -25,6 +28,7 @@ from __future__ import annotations
 import argparse
 import json
 import multiprocessing as mp
+import re
 import time
 
 import numpy as np
@@ -32,7 +36,7 @@ import torch
 
 from bench_ops import _reset_peak, _status_mib
 
-MODES = ("B full", "B full, recompute", "B detached", "B batched", "C")
+MODES = ("B full", "B full, recompute", "B detached", "B batched", "B 8 frames, refresh 5", "C")
 
 
 def _models(size: str):
@@ -80,10 +84,11 @@ def _scene(sim, r: float, steps: int, rays: int):
     return x0, batch, frames
 
 
-def _photometric(rend, frames, positions, bg, recompute=False):
+def _photometric(rend, frames, positions, bg, recompute=False, chosen=None):
     from liphys.stages.stage_b import frame_error
 
-    terms = [frame_error(rend, f, p, bg, recompute) for f, p in zip(frames, positions, strict=True)]
+    ts = range(1, len(frames) + 1) if chosen is None else chosen
+    terms = [frame_error(rend, frames[t - 1], positions[t - 1], bg, recompute) for t in ts]
     return torch.stack(terms).mean()
 
 
@@ -98,9 +103,10 @@ def _silhouette_loss(r: float, steps: int):
     g = torch.Generator().manual_seed(2)
     targets = [torch.rand(len(cams), 64, 64, generator=g) for _ in range(steps)]
 
-    def loss(positions):
-        terms = [((silhouettes(p, cams, intr, r, truncate=TRUNCATE) - t) ** 2).mean()
-                 for p, t in zip(positions, targets[: len(positions)], strict=True)]  # fmt: skip
+    def loss(positions, chosen=None):
+        ts = range(1, len(positions) + 1) if chosen is None else chosen
+        terms = [((silhouettes(positions[t - 1], cams, intr, r, truncate=TRUNCATE)
+                   - targets[t - 1]) ** 2).mean() for t in ts]  # fmt: skip
         return torch.stack(terms).mean()
 
     return loss
@@ -119,10 +125,12 @@ def _case(size, mode, steps, rays, repeats, loss_kind, out) -> None:
     gen = torch.Generator().manual_seed(0)
     sil = _silhouette_loss(r, steps) if loss_kind == "silhouette" else None
 
-    def observe(pos, recompute=False):
+    def observe(pos, recompute=False, chosen=None):
         if sil is not None:
-            return sil(pos[: len(frames)])
-        return _photometric(rend, frames, pos, bg, recompute)
+            return sil(pos[: len(frames)], chosen)
+        return _photometric(rend, frames, pos, bg, recompute, chosen)
+
+    few = _few_frames(mode)
 
     if mode == "C":
         psi = PriorLearner(sim)
@@ -137,6 +145,22 @@ def _case(size, mode, steps, rays, repeats, loss_kind, out) -> None:
             loss = observe(pos) + 0.01 * kl.mean()
             psi.zero_grad()
             loss.backward()
+    elif few:
+        from liphys.stages.stage_b import rollout_states, steps_from
+
+        post = VisualPosterior(len(x0), sim.config.latent_dim)
+        k, every = few
+        held = {"i": 0, "states": None}
+
+        def iteration():
+            if held["i"] % every == 0:
+                held["states"] = rollout_states(sim, batch, x0, v0, post, len(frames), gen)
+            held["i"] += 1
+            n = len(held["states"])
+            chosen = sorted((torch.randperm(n, generator=gen)[:k] + 1).tolist())
+            pos = steps_from(sim, batch, held["states"], chosen, post, gen)
+            post.zero_grad()
+            observe(pos, chosen=chosen).backward()
     else:
         post = VisualPosterior(len(x0), sim.config.latent_dim)
         grads = next((g for g in ("detached", "batched") if g in mode), "full")
@@ -158,8 +182,9 @@ def _case(size, mode, steps, rays, repeats, loss_kind, out) -> None:
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
-        iteration()
-        times.append(time.perf_counter() - t0)
+        for _ in range(few[1] if few else 1):  # a few-frame mode: one whole refresh cycle
+            iteration()
+        times.append((time.perf_counter() - t0) / (few[1] if few else 1))
     out.put(
         {
             "size": size,
@@ -170,6 +195,12 @@ def _case(size, mode, steps, rays, repeats, loss_kind, out) -> None:
             "peak_mib": _status_mib("VmHWM") - base,
         }
     )
+
+
+def _few_frames(mode: str) -> tuple[int, int] | None:
+    """``(K, R)`` of a mode ``B K frames, refresh R``; None for the others."""
+    m = re.fullmatch(r"B (\d+) frames, refresh (\d+)", mode)
+    return (int(m.group(1)), int(m.group(2))) if m else None
 
 
 def run_case(*args) -> dict:

@@ -1,4 +1,5 @@
 """The command line, run in-process the way a user runs it."""
+
 import os
 
 import pytest

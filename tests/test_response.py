@@ -261,7 +261,59 @@ def test_the_latent_search_reads_each_fluid_before_the_fit(response_set, tmp_pat
     assert main([*argv, "--simulator", str(tmp_path / "prob.pt"), "--b-latent-search"]) == 0
     searched = json.loads((out / "fluid.json").read_text())["stage_b"]["latent_search"]
     assert 0.01 <= searched["viscosity"] <= 0.4 and len(searched["tried"]) == 21
+    from liphys.cli.options import field_pairs
+
+    pairs = ["latent_search=true", "frames_per_step=8", "lr=0.5", "gradients=batched"]
+    got = field_pairs(StageBConfig, pairs, "--learn-b")
+    assert got == {"latent_search": True, "frames_per_step": 8, "lr": 0.5, "gradients": "batched"}
+    for wrong in (["latent_search=maybe"], ["frames_per_step=eight"], ["speed=3"], ["lr"]):
+        with pytest.raises(ConfigError, match="--learn-b"):
+            field_pairs(StageBConfig, wrong, "--learn-b")
     write_adapted(tmp_path / "plain.pt", _sim("probabilistic"), "untrained", {})
     bad = ["learn", str(response_set / "nu0.4.h5"), "--out", str(tmp_path / "bad"), *common]
     assert main([*bad, "--simulator", str(tmp_path / "plain.pt"), "--b-latent-search"]) == 2
     assert not (tmp_path / "bad").exists()
+
+
+def test_stage_b_on_a_few_frames_a_step_fits_and_resumes(response_set, tmp_path, monkeypatch):
+    """--b-frames-per-step K --b-refresh-every R: each iteration compares K drawn frames,
+    each one batched step from a rollout rerun every R iterations; the fit moves the
+    error down, a run killed after a checkpoint resumes to the uninterrupted result, and
+    settings that cannot work are refused by name."""
+    from liphys.stages.stage_b import ParticleObservation, StageB, StageBConfig
+
+    torch.manual_seed(0)
+    sim = build_simulator(_config("probabilistic", 0.08, integrator="ballistic"))
+    obs = ParticleObservation(response_set / "nu0.1.h5", "start_00", frames=10)
+    cfg = StageBConfig(iterations=8, lr=0.05, gradients="batched", frames_per_step=3,
+                       refresh_every=2, checkpoint_every=2)  # fmt: skip
+    calls = []
+    real = sim.transition.forward
+    monkeypatch.setattr(
+        sim.transition, "forward", lambda p, *a, **k: calls.append(len(p)) or real(p, *a, **k)
+    )
+    whole = StageB(sim, None, obs, None, cfg, run=tmp_path / "a").fit()
+    n = len(obs.positions[0])
+    assert n * 3 in calls  # the compared frames: one batched step of 3 copies
+    assert whole["particle_after"] < whole["particle_before"]
+    fit = StageB(sim, None, obs, None, cfg, run=tmp_path / "b")
+    steps = iter(range(100))
+    orig = fit.train_step
+
+    def killed():
+        if next(steps) == 5:
+            raise KeyboardInterrupt
+        return orig()
+
+    monkeypatch.setattr(fit, "train_step", killed)
+    with pytest.raises(KeyboardInterrupt):
+        fit.fit()
+    again = StageB(sim, None, obs, None, cfg, run=tmp_path / "b").fit()
+    assert again["particle_after"] == whole["particle_after"]
+    from liphys.stages.stage_b import load_posterior
+
+    assert torch.equal(load_posterior(tmp_path / "a")[0], load_posterior(tmp_path / "b")[0])
+    with pytest.raises(ConfigError, match="gradients batched"):
+        StageBConfig(frames_per_step=3)
+    with pytest.raises(ConfigError, match="refresh"):
+        StageBConfig(gradients="batched", frames_per_step=3, refresh_every=3, checkpoint_every=10)

@@ -70,6 +70,7 @@ def _evaluate_transfer(args) -> int:
 
 
 def _evaluate_response(args) -> int:
+    from liphys.cli.options import field_pairs
     from liphys.data.files import write_bytes_atomic, write_json_atomic
     from liphys.eval.response import (
         evaluate_response,
@@ -78,8 +79,10 @@ def _evaluate_response(args) -> int:
         response_markdown,
     )
     from liphys.stages import load_simulator
+    from liphys.stages.stage_b import StageBConfig
     from liphys.viz import response_figure
 
+    stage_b = field_pairs(StageBConfig, args.learn_b, "--learn-b")
     models = []
     for name in args.models:
         model, _ = load_simulator(name, args.device)
@@ -98,7 +101,7 @@ def _evaluate_response(args) -> int:
         rep = learned_report(
             name, args.data, folder, args.learn, args.learn_frames, args.given,
             preset=args.preset, progress=not args.quiet,
-            stage_b={"latent_search": True} if args.learn_latent_search else None,
+            stage_b=stage_b or None,
         )  # fmt: skip
         report["models"][name]["learned"] = rep
         md += "\n" + learned_markdown(rep)
@@ -204,10 +207,12 @@ def _parser_eR(esub) -> None:
         help="frames a learned fluid observes (default 25)",
     )
     eR.add_argument(
-        "--learn-latent-search",
-        action="store_true",
-        help="--learn's Stage B first searches the viscosity its latents read (learn "
-        "--b-latent-search)",
+        "--learn-b",
+        nargs="+",
+        default=None,
+        metavar="FIELD=VALUE",
+        help="Stage B settings of --learn, as learn's --b-* flags name them (e.g. "
+        "latent_search=true gradients=batched frames_per_step=8 refresh_every=5)",
     )
     eR.add_argument(
         "--preset",

@@ -203,7 +203,16 @@ def _parser_es(sub) -> None:
     es.set_defaults(func=_estimate_initial)
 
 
-B_FIELDS = ["iterations", "lr", "rays_per_frame", "init_std", "silhouette_size", "latent_search"]
+B_FIELDS = [
+    "iterations",
+    "lr",
+    "rays_per_frame",
+    "init_std",
+    "silhouette_size",
+    "latent_search",
+    "frames_per_step",
+    "refresh_every",
+]
 """The ``StageBConfig`` fields ``learn`` takes as ``--b-*`` flags..."""
 C_FIELDS = ["iterations", "lr", "rays_per_frame", "beta"]
 """...the ``StageCConfig`` ones as ``--c-*``..."""
@@ -221,7 +230,8 @@ def _stage_fields(le) -> None:
     add_fields(le, StageBConfig, SHARED_FIELDS, presets=b, choices={"gradients": GRADIENTS},
                metavars={"loss": "NAME=W,..."})  # fmt: skip
     meta = {"iterations": "N", "lr": "LR", "rays_per_frame": "N", "init_std": "S",
-            "silhouette_size": "PX", "beta": "BETA"}  # fmt: skip
+            "silhouette_size": "PX", "beta": "BETA", "frames_per_step": "K",
+            "refresh_every": "R"}  # fmt: skip
     add_fields(le, StageBConfig, B_FIELDS, presets=b, prefix="b", metavars=meta)
     add_fields(le, StageCConfig, C_FIELDS, presets=c, prefix="c", metavars=meta)
 

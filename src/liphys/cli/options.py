@@ -142,3 +142,32 @@ def visual_preset(args):
 def initial_out(video) -> Path:
     """``estimate-initial``'s default output folder: ``VIDEO.initial`` beside the video."""
     return Path(video).with_name(Path(video).name + ".initial")
+
+
+def field_pairs(cls, pairs: list[str] | None, flag: str) -> dict:
+    """``NAME=VALUE`` strings as fields of the dataclass ``cls``, each value read by its
+    field's type (a bool from true/false, 1/0, yes/no); a name or value that does not
+    fit is refused, naming ``flag``."""
+    from liphys.errors import ConfigError
+
+    known = {f.name: f for f in dataclasses.fields(cls)}
+    out = {}
+    for pair in pairs or ():
+        name, sep, text = pair.partition("=")
+        if not sep or name not in known:
+            raise ConfigError(
+                f"{flag} {pair!r}: give NAME=VALUE with NAME one of {', '.join(sorted(known))}"
+            )
+        t, nargs, is_bool = _kind(str(known[name].type))
+        try:
+            if is_bool:
+                if text.lower() not in ("true", "false", "1", "0", "yes", "no"):
+                    raise ValueError(text)
+                out[name] = text.lower() in ("true", "1", "yes")
+            elif nargs is not None:
+                out[name] = tuple(t(x) for x in text.split(","))
+            else:
+                out[name] = t(text)
+        except ValueError:
+            raise ConfigError(f"{flag} {pair!r}: {text!r} is not a {known[name].type}") from None
+    return out

@@ -89,10 +89,35 @@ class StageBConfig:
     per-particle fit. Only for a model whose latent reads viscosity (``--transition
     sph_viscosity``)."""
 
+    frames_per_step: int = 0
+    """Observed frames each Stage B iteration compares, drawn at random (0: all of them).
+    Each is one batched step from the rollout's state before it (Algorithm 1's update, so
+    it needs ``gradients=batched``), and the rollout without gradients that gives those
+    states is rerun every ``refresh_every`` iterations: a cheaper iteration."""
+    refresh_every: int = 1
+    """With ``frames_per_step``: iterations between reruns of the rollout whose states
+    the steps start from (a checkpoint falls on a rerun, so a resume matches)."""
+
     def __post_init__(self):
         parse_loss(self.loss)
         if self.gradients not in GRADIENTS:
             raise ConfigError(f"gradients must be one of {GRADIENTS}, got {self.gradients!r}")
+        if self.frames_per_step < 0 or self.refresh_every < 1:
+            raise ConfigError(
+                f"frames_per_step {self.frames_per_step} and refresh_every "
+                f"{self.refresh_every}: give 0 or more frames and 1 or more iterations"
+            )
+        if self.frames_per_step and self.gradients != "batched":
+            raise ConfigError(
+                "--b-frames-per-step takes each frame one step from the rollout's state "
+                "(Algorithm 1's update): give --gradients batched with it"
+            )
+        if self.frames_per_step and self.checkpoint_every % self.refresh_every:
+            raise ConfigError(
+                f"checkpoint_every {self.checkpoint_every} is not a multiple of "
+                f"--b-refresh-every {self.refresh_every}, so a resume would start between "
+                "two reruns of the rollout; choose a refresh that divides it"
+            )
         if self.iterations < 1 or self.rays_per_frame < 1 or not self.lr > 0:
             raise ConfigError("Stage B needs iterations, rays per frame and lr above zero")
         if self.checkpoint_every < 1 or not self.init_std > 0:
@@ -268,6 +293,32 @@ def _batched_rollout(sim, batch, x0, v0, posterior, steps, generator, sample):
     return list(torch.split(q, n))
 
 
+def rollout_states(sim, batch, x0, v0, posterior, steps: int, generator) -> list[tuple]:
+    """``(p, v)`` before each of ``steps`` steps of a rollout without gradients, latents
+    drawn from ``posterior``: the states ``steps_from`` starts from."""
+    out, p, v = [], x0, v0
+    with torch.no_grad():
+        for _ in range(steps):
+            out.append((p, v))
+            p, v = _step(sim, batch, p, v, posterior.draw(generator), False)
+    return out
+
+
+def steps_from(sim, batch, states, chosen: list[int], posterior, generator) -> list:
+    """Frames ``chosen`` (1-based) each one step from its state before (``states[t-1]``),
+    as one batched transition call with freshly drawn latents: a list over frames 1 ..
+    max with the chosen ones filled (``StageBConfig.frames_per_step``)."""
+    starts = [states[t - 1] for t in chosen]
+    tiled = tiled_batch(batch, [a for a, _ in starts], sim.config.radius)
+    z = torch.cat([posterior.draw(generator) for _ in chosen])
+    pos, vel = torch.cat([a for a, _ in starts]), torch.cat([b for _, b in starts])
+    q, _, _ = sim.transition(pos, vel, z, tiled, sim.gravity)
+    out: list = [None] * max(chosen)
+    for t, x in zip(chosen, torch.split(q, len(states[0][0])), strict=True):
+        out[t - 1] = x
+    return out
+
+
 def frame_error(renderer, rays, positions, background, recompute: bool = False):
     """Mean squared colour error of one frame's rays ``(o, d, near, far, hit, target)``
     rendered from ``positions``; with ``recompute`` the renderer's activations are
@@ -295,13 +346,13 @@ class Photometric:
     def sample(self, n: int, gen: torch.Generator) -> dict:
         return {t: self.rays[t].sample(n, gen) for t in self.frames}
 
-    def __call__(self, positions: list[torch.Tensor], flats: dict) -> torch.Tensor:
-        """Mean squared colour error over the given rays of every frame; ``positions[t-1]``
-        is frame ``t``."""
+    def __call__(self, positions: list[torch.Tensor], flats: dict, frames=None) -> torch.Tensor:
+        """Mean squared colour error over the given rays of every frame (or of
+        ``frames``); ``positions[t-1]`` is frame ``t``."""
         terms = [
             frame_error(self.renderer, self.rays[t].rays(flats[t]), positions[t - 1],
                         self.background, self.recompute)
-            for t in self.frames
+            for t in (self.frames if frames is None else frames)
         ]  # fmt: skip
         return torch.stack(terms).mean()
 
@@ -356,10 +407,10 @@ class Silhouette:
         return torch.stack([splat_silhouette(positions, c2w, intr, self.radius, truncate=TRUNCATE)
                             for c2w, intr in self.views[t]])  # fmt: skip
 
-    def __call__(self, positions: list[torch.Tensor], flats: dict) -> torch.Tensor:
-        """``positions[t-1]`` is frame ``t``."""
+    def __call__(self, positions: list[torch.Tensor], flats: dict, frames=None) -> torch.Tensor:
+        """``positions[t-1]`` is frame ``t``; ``frames``: only those (default: all)."""
         terms = [((self.masks(positions[t - 1], t) - self.targets[t]) ** 2).mean()
-                 for t in self.frames]  # fmt: skip
+                 for t in (self.frames if frames is None else frames)]  # fmt: skip
         return torch.stack(terms).mean()
 
 
@@ -404,8 +455,8 @@ class Mixed:
     def sample(self, n: int, gen: torch.Generator) -> dict:
         return {k: obs.sample(n, gen) for k, (_, obs) in self.parts.items()}
 
-    def __call__(self, positions: list[torch.Tensor], flats: dict) -> torch.Tensor:
-        return sum(w * obs(positions, flats[k]) for k, (w, obs) in self.parts.items())
+    def __call__(self, positions: list[torch.Tensor], flats: dict, frames=None) -> torch.Tensor:
+        return sum(w * obs(positions, flats[k], frames) for k, (w, obs) in self.parts.items())
 
 
 class ParticleObservation:
@@ -500,10 +551,10 @@ class ParticleError:
     def sample(self, n: int, gen: torch.Generator) -> dict:
         return {}
 
-    def __call__(self, positions: list[torch.Tensor], flats: dict) -> torch.Tensor:
+    def __call__(self, positions: list[torch.Tensor], flats: dict, frames=None) -> torch.Tensor:
         terms = [
             torch.sqrt(((positions[t - 1] - self.truth[t]) ** 2).sum(1) + 1e-12).mean()
-            for t in self.frames
+            for t in (self.frames if frames is None else frames)
         ]
         return torch.stack(terms).mean()
 
@@ -742,7 +793,30 @@ class StageB(VisualFit):
         self.posterior = VisualPosterior(len(self.x0), sim.config.latent_dim, config.init_std)
         self.trained = self.posterior
         self.searched: dict | None = None
+        self._states: list | None = None  # frames_per_step: the rollout's cached states
         self._optimiser(self.posterior.parameters())
+
+    def train_step(self) -> dict:
+        if not self.config.frames_per_step:
+            return super().train_step()
+        cfg, post = self.config, self.posterior
+        if self._states is None or self.step % cfg.refresh_every == 0:
+            self._states = rollout_states(
+                self.sim, self.batch, self.x0, self.v0.detach(), post, max(self.frames), self.gen
+            )
+        k = min(cfg.frames_per_step, len(self.frames))
+        pick = torch.randperm(len(self.frames), generator=self.gen)[:k].sort().values
+        chosen = [self.frames[int(i)] for i in pick]
+        flats = self.photometric.sample(cfg.rays_per_frame, self.gen)
+        states = list(self._states)
+        if self.body_velocity is not None:  # frame 1 steps from the fitted v0 itself
+            states[0] = (self.x0, self.v0)
+        positions = steps_from(self.sim, self.batch, states, chosen, post, self.gen)
+        loss = self.photometric(positions, flats, chosen)
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        self.opt.step()
+        return {self.loss_name: loss.item()}
 
     def start(self) -> None:
         """``latent_search``: the posterior means' dimension 0 set to the best reading."""
