@@ -106,7 +106,8 @@ def sysid_search(sim, renderer, video, x0, config, frames=None, run=None):
     match the video best by the observation loss of ``config`` (``config.loss``; the
     photometric one on fixed rays): the search of ``identify_viscosity`` (13 log-spaced
     values over the model's range, 7 around the best, a parabola through the best three),
-    rollouts without gradients, density at the middle of its range. Returns the metrics
+    rollouts without gradients, density at the middle of its range; a photometric loss
+    on ``stage_b.SEARCH_RAYS`` fixed rays a frame. Returns the metrics
     (``<loss>_before`` at the range's middle, ``<loss>_after`` at the fit, ``viscosity``,
     ``density``, ``fit: "search"``), written as ``run/metrics.json`` when ``run`` is given."""
     import json
@@ -119,7 +120,11 @@ def sysid_search(sim, renderer, video, x0, config, frames=None, run=None):
         return json.loads((Path(run) / "metrics.json").read_text())
     fit = SysIDFit(sim, renderer, video, x0, config, frames, run=None)
     obs = fit.photometric
-    flats = obs.sample(2048, torch.Generator().manual_seed(1))  # fixed rays, as evaluate()
+    from liphys.stages.stage_b import SEARCH_RAYS
+
+    # fixed rays: the search's fewer, the reported losses' as evaluate()'s
+    flats = obs.sample(SEARCH_RAYS, torch.Generator().manual_seed(1))
+    report = obs.sample(2048, torch.Generator().manual_seed(1))
     n, steps = len(fit.x0), max(fit.frames)
     item = {
         "pos": fit.x0[None].expand(steps + 1, n, 3),
@@ -142,7 +147,7 @@ def sysid_search(sim, renderer, video, x0, config, frames=None, run=None):
         with torch.no_grad():
             batch = replace(fit.batch, viscosity=torch.full((n,), value),
                             density=torch.full((n,), rho))  # fmt: skip
-            losses[f"{fit.loss_name}_{key}"] = float(obs(fit.rollout_states(batch), flats))
+            losses[f"{fit.loss_name}_{key}"] = float(obs(fit.rollout_states(batch), report))
     metrics = {**losses, "viscosity": nu, "density": rho, "fit": "search"}
     if run is not None:
         Path(run).mkdir(parents=True, exist_ok=True)

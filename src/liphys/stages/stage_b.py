@@ -46,6 +46,10 @@ from liphys.models.simulator import latent_std, raw_for_std
 from liphys.store.checkpoint import latest_checkpoint, load_checkpoint, reopen_log, save_step
 
 GRADIENTS = ("full", "detached", "batched")
+SEARCH_RAYS = 256
+"""Fixed rays a frame on which a search (``latent_search``, the Sys-ID search) weighs the
+photometric loss: each of its 21 rollouts renders them in every observed frame, and at
+2048 (what ``evaluate`` reports on) one search took over 10 minutes at ``small``."""
 KEEP_CHECKPOINTS = 2
 
 
@@ -830,7 +834,7 @@ class StageB(VisualFit):
         def loss_at(log_nu: float) -> float:
             with torch.no_grad():
                 self.posterior.mu[:, 0] = float(to_unit(math.exp(log_nu), rng))
-            return self.evaluate()[self.loss_name]
+            return self.evaluate(rays_per_frame=SEARCH_RAYS)[self.loss_name]
 
         x, tried = bracket_search(loss_at, *(math.log(v) for v in rng))
         with torch.no_grad():
