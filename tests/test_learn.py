@@ -346,7 +346,7 @@ def test_baselines_fit_through_the_same_renderer(visual, learned, tmp_path):
     argv += ["--preset", "tiny", "--quiet", "--method"]
     sysid = tmp_path / "sysid"
     run = [*argv, "sysid", "--simulator", str(tmp_path / "sysid.pt"), "--out", str(sysid)]
-    assert main([*run, *reuse]) == 0
+    assert main([*run, *reuse, "--sysid-fit", "gradient"]) == 0  # Adam on log nu, log rho
     info = json.loads((sysid / "fluid.json").read_text())
     nu, rho = info["properties"]["viscosity"], info["properties"]["density"]
     assert 0.01 <= nu <= 0.4 and 500 <= rho <= 2000
@@ -648,15 +648,15 @@ def test_reuse_takes_the_first_frame_of_another_video_that_starts_alike(visual, 
 
 
 def test_sysid_by_search_through_the_masks(visual, learned, tmp_path):
-    """``--sysid-fit search``: ν from a bracketing search on the observation loss, the
-    loss at the fit no worse than at the range's middle, resumable (metrics kept)."""
+    """``--sysid-fit search`` (the default): ν from a bracketing search on the observation
+    loss, the loss at the fit no worse than at the range's middle, resumable (metrics kept)."""
     write_adapted(tmp_path / "sysid.pt", _sim("sysid"), "untrained", {})
     out = tmp_path / "s"
     argv = ["learn", str(visual / "video"), "--renderer", str(visual / "renderer"), "--method",
             "sysid", "--loss", "silhouette", "--simulator", str(tmp_path / "sysid.pt"),
-            "--preset", "tiny", "--quiet", "--reuse", str(learned), "--sysid-fit"]  # fmt: skip
-    argv.append("search")
+            "--preset", "tiny", "--quiet", "--reuse", str(learned)]  # fmt: skip
     assert main([*argv, "--out", str(out)]) == 0
+    argv += ["--sysid-fit", "search"]  # the same run, named
     info = json.loads((out / "fluid.json").read_text())
     m = info["sysid"]
     assert m["fit"] == "search" and m["silhouette_after"] <= m["silhouette_before"] + 1e-12

@@ -291,10 +291,11 @@ def _parser_le(sub) -> None:
         help="end after the first frame or the renderer warm-up (to --reuse them elsewhere)",
     )  # fmt: skip
     le.add_argument(
-        "--sysid-fit", choices=("search", "gradient"), default="gradient",
-        help="--method sysid from a video: gradient (Adam on log nu, log rho through the "
-        "rollout, default) or search (a bracketing search of nu on the observation loss, "
-        "rollouts without gradients)",
+        "--sysid-fit", choices=("search", "gradient"), default="search",
+        help="--method sysid from a video: search (a bracketing search of nu on the "
+        "observation loss, rollouts without gradients; default: it ranked the five "
+        "identify videos right, see docs/RESULTS.md) or gradient (Adam on log nu, log rho "
+        "through the rollout)",
     )  # fmt: skip
     le.add_argument("--seed", type=int, default=0)
     le.add_argument("--quiet", action="store_true")

@@ -231,7 +231,7 @@ def learn(
     stage_b: dict | None = None,
     stage_c: dict | None = None,
     fit_velocity: bool | None = None,
-    sysid_fit: str = "gradient",
+    sysid_fit: str = "search",
 ) -> dict:
     """Run (or resume) every stage; returns ``fluid.json``'s content. ``loss``: the
     observation losses' weights of Stages B, C and the baselines (``stage_b.parse_loss``;
@@ -502,7 +502,7 @@ def _no_stage_b(sim, rend, v, x0, c_cfg, obs, out, progress):
     return sc.sim, {"stage_c": sc.fit(progress)}
 
 
-def _baseline(method, sim, rend, v, x0, lp, seed, obs, out, progress, sysid_fit="gradient"):
+def _baseline(method, sim, rend, v, x0, lp, seed, obs, out, progress, sysid_fit="search"):
     from liphys.stages.baselines import NeuroFluidFit, SysIDFit
 
     cfg = replace(lp.neurofluid if method == "neurofluid" else lp.sysid, seed=seed)
