@@ -899,3 +899,23 @@ def test_a_drawn_pushforward_compares_the_frames_after_it(tiny_particles, monkey
         assert b.pushforward_now() == drawn.pop(0)
     with pytest.raises(ConfigError, match="pushforward-draw"):
         make_config(tiny_particles, "sysid", "tiny", pushforward_draw="sometimes")
+
+
+def test_a_run_saved_before_a_new_field_resumes_at_its_default(tmp_path, tiny_particles):
+    """A run whose config.json predates a preset or model field is the same run for the
+    command that asks for that field's default, and another run for one that asks for
+    something else (the shared ``config_differences(defaults=...)``)."""
+    import json
+
+    from liphys.cli import main
+
+    run = tmp_path / "run"
+    argv = ["train", "simulator", "--data", str(tiny_particles), "--out", str(run)]
+    argv += ["--model", "sysid", "--preset", "tiny", "--iterations", "2", "--quiet"]
+    assert main(argv) == 0
+    info = json.loads((run / "config.json").read_text())
+    del info["config"]["sizes"]["pushforward_draw"]
+    del info["config"]["model"]["velocity_input"]
+    (run / "config.json").write_text(json.dumps(info))
+    assert main(argv) == 0  # the same command: the same run, done
+    assert main([*argv, "--pushforward-draw", "uniform"]) == 2  # not what that run ran with

@@ -88,6 +88,7 @@ class FolderLock:
         self.folder = Path(folder)
         self.command = command or " ".join(sys.argv)
         self._fd: int | None = None
+        self._made = False  # whether acquire() created the folder
 
     @property
     def path(self) -> Path:
@@ -129,7 +130,7 @@ class FolderLock:
                 fcntl.flock(self._fd, fcntl.LOCK_UN)
             os.close(self._fd)
             self._fd = None
-            if getattr(self, "_made", False):  # a refused command leaves no folder behind
+            if self._made:  # a refused command leaves no folder behind
                 with contextlib.suppress(OSError):
                     if [p.name for p in self.folder.iterdir()] == [LOCK_NAME]:
                         self.path.unlink()

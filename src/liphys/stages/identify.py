@@ -55,9 +55,7 @@ def identify_viscosity(
     centres = [np.linspace(lo, hi, grid) for _ in seqs]
     best = []
     for round_, width in enumerate((None, (hi - lo) / (grid - 1))):
-        cands = centres if round_ == 0 else [
-            np.clip(np.linspace(c - width, c + width, refine), lo, hi) for c in best
-        ]  # fmt: skip
+        cands = centres if round_ == 0 else [_around(c, width, refine, lo, hi) for c in best]
         items = []
         for s, cs in zip(seqs, cands, strict=True):
             for c in cs:
@@ -82,6 +80,11 @@ def identify_viscosity(
     return [math.exp(x) for x in best]
 
 
+def _around(x: float, width: float, n: int, lo: float, hi: float) -> np.ndarray:
+    """The refining round's ``n`` points from ``x - width`` to ``x + width``, in [lo, hi]."""
+    return np.clip(np.linspace(x - width, x + width, n), lo, hi)
+
+
 def _best_point(xs, errs, parabola: bool) -> float:
     """The ``xs`` of the lowest ``errs``; with ``parabola``, moved to the vertex of the
     parabola through it and its two neighbours (kept between them)."""
@@ -103,8 +106,7 @@ def bracket_search(f, lo: float, hi: float, grid: int = 13, refine: int = 7):
     xs = np.linspace(lo, hi, grid)
     tried = [(float(x), float(f(float(x)))) for x in xs]
     x = _best_point(xs, np.array([e for _, e in tried]), parabola=False)
-    width = (hi - lo) / (grid - 1)
-    xs = np.clip(np.linspace(x - width, x + width, refine), lo, hi)
+    xs = _around(x, (hi - lo) / (grid - 1), refine, lo, hi)
     errs = np.array([float(f(float(c))) for c in xs])
     tried += list(zip(xs.tolist(), errs.tolist(), strict=True))
     x = _best_point(xs, errs, parabola=True)

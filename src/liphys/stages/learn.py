@@ -108,12 +108,13 @@ def _request(video, simulator, renderer, preset, container, b, c, frames) -> dic
 
 def _claim(out: Path, request: dict) -> None:
     """Write ``request.json``, or refuse a folder that holds another learning run."""
-    from liphys.store.checkpoint import config_differences
+    from liphys.store.checkpoint import config_differences, field_defaults
 
     path = out / "request.json"
     if path.is_file():
-        saved = _with_new_defaults(json.loads(path.read_text()), request)
-        diff = config_differences(saved, request)
+        saved = json.loads(path.read_text())
+        new = {"stage_b": field_defaults(StageBConfig), "stage_c": field_defaults(StageCConfig)}
+        diff = config_differences(saved, request, defaults=new)
         if diff:
             raise ConfigError(
                 f"{out} holds another learning run ({'; '.join(diff[:4])}); use another "
@@ -122,22 +123,6 @@ def _claim(out: Path, request: dict) -> None:
         return
     out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(path, request)
-
-
-def _with_new_defaults(saved: dict, request: dict) -> dict:
-    """``saved`` with the stage settings an older liphys did not have yet filled in where
-    ``request`` asks for their defaults, so such a run still resumes."""
-    from liphys.stages.stage_b import StageBConfig
-    from liphys.stages.stage_c import StageCConfig
-
-    for key, cls in (("stage_b", StageBConfig), ("stage_c", StageCConfig)):
-        old, new = saved.get(key), request.get(key)
-        if isinstance(old, dict) and isinstance(new, dict):
-            defaults = asdict(cls())
-            for k, v in new.items():
-                if k not in old and k in defaults and v == defaults[k]:
-                    old[k] = v
-    return saved
 
 
 def _bare(video: Path) -> bool:

@@ -38,6 +38,7 @@ from liphys.models.simulator import input_columns, raw_for_std
 from liphys.presets import SimulatorPreset, get_simulator_preset
 from liphys.progress import tqdm
 from liphys.store.checkpoint import (
+    field_defaults,
     latest_checkpoint,
     load_checkpoint,
     read_run_config,
@@ -676,7 +677,7 @@ def start_or_resume(run, config: TrainConfig, progress: bool = True) -> Path:
             saved = read_run_config(run).get("config", {})
         except (LiphysError, ValueError):
             saved = {}
-        if not run_differences(saved, config.to_dict()):
+        if not run_differences(saved, config.to_dict(), _field_defaults()):
             return resume(run, progress=progress)  # the same run, killed before a checkpoint
         # another command on a run that saved nothing: the corrected command replaces it
         (run / "log.csv").unlink(missing_ok=True)
@@ -687,8 +688,14 @@ def start_or_resume(run, config: TrainConfig, progress: bool = True) -> Path:
         config.to_dict(),
         "run",
         f"resume that run with liphys train simulator --resume {run}",
+        _field_defaults(),
     )
     return resume(run, progress=progress)
+
+
+def _field_defaults() -> dict:
+    """What a run saved before a preset or model field existed ran with."""
+    return {"sizes": field_defaults(SimulatorPreset), "model": field_defaults(SimulatorConfig)}
 
 
 def _start(run: Path, config: TrainConfig, progress: bool, until: int | None) -> Path:

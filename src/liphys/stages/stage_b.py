@@ -586,8 +586,9 @@ class VisualFit:
 
     A subclass names its ``KIND`` and ``LOG_FIELDS`` and the module it trains
     (``self.trained``), and implements ``rollout(sample=True)`` (the positions of frames
-    1, 2, ...); ``train_step() -> dict`` (the logged values) and ``evaluate() -> dict``
-    (fixed rays, no sampling) fit the photometric error unless it overrides them."""
+    1, 2, ...); ``train_step() -> dict`` (the logged values: an Adam step on
+    ``step_loss()``) and ``evaluate() -> dict`` (fixed rays, no sampling) fit the
+    photometric error of that rollout unless it overrides them."""
 
     KIND = ""
     LOG_FIELDS: tuple[str, ...] = ()
@@ -714,10 +715,15 @@ class VisualFit:
     def start(self) -> None:
         """What a fresh run does after measuring ``before`` and before its first step."""
 
-    def train_step(self) -> dict:
-        """One Adam step on the photometric error of a rollout (``self.rollout()``)."""
+    def step_loss(self) -> torch.Tensor:
+        """This iteration's observation loss: of a rollout (``self.rollout()``) on
+        freshly sampled rays."""
         flats = self.photometric.sample(self.config.rays_per_frame, self.gen)
-        loss = self.photometric(self.rollout(), flats)
+        return self.photometric(self.rollout(), flats)
+
+    def train_step(self) -> dict:
+        """One Adam step on ``step_loss``."""
+        loss = self.step_loss()
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         self.opt.step()
@@ -800,9 +806,11 @@ class StageB(VisualFit):
         self._states: list | None = None  # frames_per_step: the rollout's cached states
         self._optimiser(self.posterior.parameters())
 
-    def train_step(self) -> dict:
+    def step_loss(self) -> torch.Tensor:
+        """``frames_per_step``: the loss of a few drawn frames, each one batched step from
+        the cached rollout's state before it (rerun every ``refresh_every`` iterations)."""
         if not self.config.frames_per_step:
-            return super().train_step()
+            return super().step_loss()
         cfg, post = self.config, self.posterior
         if self._states is None or self.step % cfg.refresh_every == 0:
             self._states = rollout_states(
@@ -816,11 +824,7 @@ class StageB(VisualFit):
         if self.body_velocity is not None:  # frame 1 steps from the fitted v0 itself
             states[0] = (self.x0, self.v0)
         positions = steps_from(self.sim, self.batch, states, chosen, post, self.gen)
-        loss = self.photometric(positions, flats, chosen)
-        self.opt.zero_grad(set_to_none=True)
-        loss.backward()
-        self.opt.step()
-        return {self.loss_name: loss.item()}
+        return self.photometric(positions, flats, chosen)
 
     def start(self) -> None:
         """``latent_search``: the posterior means' dimension 0 set to the best reading."""

@@ -9,6 +9,7 @@ torn file; the newest checkpoint is the one with the highest step.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import io
 import json
 import math
@@ -136,31 +137,51 @@ def read_run_config(run: Path) -> dict:
     return json.loads(p.read_text())
 
 
-def config_differences(saved: dict, requested: dict, prefix: str = "") -> list[str]:
-    """The keys (dotted) whose values differ between two JSON-like configs."""
+def _as_list(x):
+    return list(x) if isinstance(x, (list, tuple)) else x
+
+
+def field_defaults(cls) -> dict:
+    """A dataclass's fields that have a default, by name: what a config saved before a
+    field existed ran with (``config_differences``'s ``defaults``)."""
+    return {f.name: _as_list(f.default) for f in dataclasses.fields(cls)
+            if f.default is not dataclasses.MISSING}  # fmt: skip
+
+
+def config_differences(
+    saved: dict, requested: dict, prefix: str = "", defaults: dict | None = None
+) -> list[str]:
+    """The keys (dotted) whose values differ between two JSON-like configs. ``defaults``
+    (the same nesting, e.g. ``{"sizes": field_defaults(SimulatorPreset)}``): a key the
+    saved config does not have yet (an older liphys wrote it) is no difference when the
+    request asks for its default, which is what that run ran with."""
+    defaults = defaults if isinstance(defaults, dict) else {}
     out = []
     for k in sorted(set(saved) | set(requested)):
         a, b = saved.get(k), requested.get(k)
+        if k not in saved and k in defaults and _as_list(b) == defaults[k]:
+            continue
         if isinstance(a, dict) and isinstance(b, dict):
-            out += config_differences(a, b, f"{prefix}{k}.")
-        elif (list(a) if isinstance(a, (list, tuple)) else a) != (
-            list(b) if isinstance(b, (list, tuple)) else b
-        ):
+            out += config_differences(a, b, f"{prefix}{k}.", defaults.get(k))
+        elif _as_list(a) != _as_list(b):
             out.append(f"{prefix}{k}: {a!r} in the run, {b!r} asked")
     return out
 
 
-def run_differences(saved: dict, asked: dict) -> list[str]:
+def run_differences(saved: dict, asked: dict, defaults: dict | None = None) -> list[str]:
     """``config_differences`` between a run folder's saved config (JSON) and the config
     a command asks for, taken through JSON as the saved one was (tuples become lists)."""
-    return config_differences(saved, json.loads(json.dumps(asked)))
+    return config_differences(saved, json.loads(json.dumps(asked)), defaults=defaults)
 
 
-def refuse_other_run(run: Path, saved: dict, asked: dict, what: str, resume: str) -> None:
+def refuse_other_run(
+    run: Path, saved: dict, asked: dict, what: str, resume: str, defaults: dict | None = None
+) -> None:
     """A ``ConfigError`` naming the differing keys when the run folder ``run`` holds a run
     (``saved``) other than the one ``asked`` for; nothing when they are the same, so the
-    same command run again resumes. ``resume`` says how to go on with the saved run."""
-    diff = run_differences(saved, asked)
+    same command run again resumes. ``resume`` says how to go on with the saved run;
+    ``defaults`` as for ``config_differences``."""
+    diff = run_differences(saved, asked, defaults)
     if diff:
         raise ConfigError(
             f"{run} holds another {what} ({'; '.join(diff[:4])}); choose another --out, or {resume}"
@@ -247,8 +268,6 @@ def _plain(x):
     """``x`` with every object the safe unpickler refuses turned into plain data: numpy
     arrays into tensors, numpy scalars and ``str`` subclasses into Python values,
     dataclasses into dicts. Anything else unknown is an error."""
-    import dataclasses
-
     import numpy as np
 
     if isinstance(x, torch.Tensor) or x is None or type(x) in (bool, int, float, str):
