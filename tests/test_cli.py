@@ -209,3 +209,24 @@ def test_threads_sets_the_commands_cpu_threads(monkeypatch, capsys):
         torch.set_num_threads(before)
     assert main(["--threads", "0", "models"]) == 2
     assert "--threads 0" in capsys.readouterr().err
+
+
+def test_cli_modules_stay_small_and_parsers_short():
+    """Issue 26: each command-group module is at most 300 lines and no parser function
+    (``_parser_*``, ``add_parsers``, ``build_parser``) is longer than about 60 lines."""
+    import ast
+    from pathlib import Path
+
+    import liphys.cli
+
+    folder = Path(liphys.cli.__file__).parent
+    for f in sorted(folder.glob("*.py")):
+        text = f.read_text()
+        assert len(text.splitlines()) <= 300, f"{f.name}: {len(text.splitlines())} lines"
+        for node in ast.walk(ast.parse(text)):
+            parser = isinstance(node, ast.FunctionDef) and (
+                node.name.startswith("_parser") or node.name in ("add_parsers", "build_parser")
+            )
+            if parser:
+                n = node.end_lineno - node.lineno + 1
+                assert n <= 65, f"{f.name}:{node.name} is {n} lines"

@@ -1,5 +1,7 @@
 """The paper's particle metrics on examples small enough to compute by hand."""
 
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -40,3 +42,19 @@ def test_bad_shapes():
         nearest_distance(np.zeros((0, 3)), np.zeros((4, 3)))
     with pytest.raises(ConfigError, match="same T"):
         mean_nearest_distance(np.zeros((2, 3, 3)), np.zeros((3, 3, 3)))
+
+
+def test_spearman_ties_readings_that_differ_by_float_noise():
+    """A learned fluid's constant reading (0.371 at every ν, up to float noise) has no
+    order: argsort's ranks of the noise gave it a Spearman of 0.94 (issue 24)."""
+    from liphys.eval.response import RESPONSE_VISCOSITIES, _ranked, spearman
+
+    noisy = [0.3710001, 0.3710004, 0.3710002, 0.3710006, 0.3710005, 0.3710007]
+    assert math.isnan(spearman(noisy, RESPONSE_VISCOSITIES))
+    assert _ranked(spearman(noisy, RESPONSE_VISCOSITIES)) == 0.0
+    assert spearman([0.01, 0.02, 0.06, 0.1, 0.2, 0.3], RESPONSE_VISCOSITIES) == 1.0
+    # one neighbouring pair swapped
+    assert abs(spearman([0.02, 0.01, 0.05, 0.1, 0.2, 0.4], RESPONSE_VISCOSITIES) - 0.943) < 1e-3
+    # two values that tie share their rank
+    tied = spearman([0.01, 0.05, 0.05, 0.1, 0.2, 0.4], RESPONSE_VISCOSITIES)
+    assert 0.94 < tied < 1.0

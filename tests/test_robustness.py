@@ -21,9 +21,7 @@ from liphys.procs import LOCK_NAME, FolderBusyError, FolderLock
 TINY = ("--preset", "tiny", "--quiet")
 
 
-def test_generate_and_train_killed_at_random_reach_the_uninterrupted_result(
-    tmp_path, tiny_particles
-):
+def test_generation_killed_at_random_reaches_the_uninterrupted_result(tmp_path):
     gen = kill_and_rerun(
         "particles",
         lambda o, c: liphys_argv(
@@ -46,6 +44,10 @@ def test_generate_and_train_killed_at_random_reach_the_uninterrupted_result(
         seed=3,
     )
     assert gen.ok, gen.line()
+    assert gen.kills  # the kills happened, mid-run
+
+
+def test_training_killed_at_random_reaches_the_uninterrupted_result(tmp_path, tiny_particles):
     sim = kill_and_rerun(
         "simulator",
         lambda o, c: liphys_argv(
@@ -56,7 +58,7 @@ def test_generate_and_train_killed_at_random_reach_the_uninterrupted_result(
         seed=4,
     )
     assert sim.ok, sim.line()
-    assert len(gen.kills) + len(sim.kills) >= 3  # the kills happened, mid-run
+    assert sim.kills  # the kills happened, mid-run
     assert (tmp_path / "simulator.killed" / "checkpoints").is_dir()
 
 
@@ -296,12 +298,25 @@ def test_a_log_killed_before_its_header_reached_the_disk_is_started_again(tmp_pa
     assert lines[0] == ",".join(LOG_FIELDS) and len(lines) == 7
 
 
-def test_video_renderer_and_first_frame_killed_reach_the_uninterrupted_result(
-    tmp_path, tiny_particles
-):
+SMALL_VIDEO = ("--preset", "tiny", "--quiet", "--frames", "2", "--views", "3", "--size", "24")
+
+
+@pytest.fixture(scope="module")
+def tiny_video_and_renderer(tmp_path_factory, tiny_particles):
+    """A tiny video and a renderer trained on it, made once, uninterrupted: the inputs of
+    the renderer's, the first frame's, learn's and simulate's kill tests (each kill test
+    compares its own killed run with its own uninterrupted one)."""
+    root = tmp_path_factory.mktemp("visual-inputs")
+    video, renderer = root / "video", root / "renderer"
+    base = ("--data", tiny_particles, "--out", video, *SMALL_VIDEO, "--variant", "scalar_rgb")
+    assert main(["generate", "video", *map(str, base)]) in (0, None)
+    assert main(["train", "renderer", str(video), "--out", str(renderer), *TINY]) in (0, None)
+    return video, renderer
+
+
+def test_video_generation_killed_reaches_the_uninterrupted_result(tmp_path, tiny_particles):
     """The visual side's long commands, one kill each (the soak,
-    benchmarks/kill_rerun.py, kills each several times)."""
-    small = ("--preset", "tiny", "--quiet", "--frames", "2", "--views", "3", "--size", "24")
+    benchmarks/kill_rerun.py, kills each several times): the video first."""
     video = kill_and_rerun(
         "video",
         lambda o, c: liphys_argv(
@@ -311,7 +326,7 @@ def test_video_renderer_and_first_frame_killed_reach_the_uninterrupted_result(
             tiny_particles,
             "--out",
             o,
-            *small,
+            *SMALL_VIDEO,
             "--workers",
             2,
             "--variant",
@@ -323,7 +338,12 @@ def test_video_renderer_and_first_frame_killed_reach_the_uninterrupted_result(
         beside=(".particles.h5",),
     )
     assert video.ok, video.line()
-    src = tmp_path / "video.reference"
+
+
+def test_renderer_and_first_frame_killed_reach_the_uninterrupted_result(
+    tmp_path, tiny_video_and_renderer
+):
+    src, _ = tiny_video_and_renderer
     renderer = kill_and_rerun(
         "renderer",
         lambda o, c: liphys_argv("train", "renderer", src, "--out", o, *TINY),
@@ -340,24 +360,22 @@ def test_video_renderer_and_first_frame_killed_reach_the_uninterrupted_result(
         seed=7,
     )
     assert first.ok, first.line()
-    # learn (first frame, renderer fine-tune, Stages B and C) and simulate (issue 28, 4)
+
+
+def test_learn_and_simulate_killed_reach_the_uninterrupted_result(
+    tmp_path, tiny_particles, tiny_video_and_renderer
+):
+    """learn (first frame, renderer fine-tune, Stages B and C) and simulate (issue 28, 4)."""
     from liphys.stages import make_config, train_simulator
 
+    src, trained = tiny_video_and_renderer
     sim = tmp_path / "sim"
     train_simulator(sim, make_config(tiny_particles, "probabilistic", "tiny", iterations=2), False)
     learned = kill_and_rerun(
         "learn",
         lambda o, c: liphys_argv(
-            "learn",
-            src,
-            "--simulator",
-            sim,
-            "--renderer",
-            tmp_path / "renderer.reference",
-            "--out",
-            o,
-            *TINY,
-        ),  # fmt: skip
+            "learn", src, "--simulator", sim, "--renderer", trained, "--out", o, *TINY
+        ),
         tmp_path,
         kills=1,
         seed=8,

@@ -15,7 +15,7 @@ import threading
 import warnings
 from pathlib import Path
 
-from liphys.cli import evaluate, generate, learning, models, tools, train
+from liphys.cli import evaluate, generate, learning, models, simulate, tools, train
 from liphys.cli.options import initial_out
 from liphys.errors import LiphysError, LiphysWarning
 
@@ -143,6 +143,7 @@ def build_parser() -> argparse.ArgumentParser:
     generate.add_parsers(sub)
     train.add_parsers(sub)
     learning.add_parsers(sub)
+    simulate.add_parsers(sub)
     evaluate.add_parsers(sub)
     tools.add_parsers(sub)
     models.add_parsers(sub)

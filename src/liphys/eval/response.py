@@ -323,12 +323,34 @@ def response_markdown(report: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+TIE_DECIMALS = 3
+"""Values whose log10 agree to this many decimals (0.23 % apart) tie in ``spearman``."""
+
+
 def spearman(a, b) -> float:
-    ra = np.argsort(np.argsort(a)).astype(float)
-    rb = np.argsort(np.argsort(b)).astype(float)
+    """Spearman's rank correlation, with values within 0.23 % of each other tied (their
+    average rank): a reading that is constant but for float noise has no order, not a
+    random one. NaN where either side has a single rank (nothing ranks)."""
+    from scipy.stats import rankdata
+
+    def ranks(x):
+        x = np.asarray(x, dtype=float)
+        key = np.round(np.log10(x), TIE_DECIMALS) if (x > 0).all() else x
+        return rankdata(key)
+
+    ra, rb = ranks(a), ranks(b)
     if ra.std() == 0 or rb.std() == 0:
         return float("nan")
     return float(np.corrcoef(ra, rb)[0, 1])
+
+
+def _unranked(rho) -> bool:
+    return rho is not None and math.isnan(rho)
+
+
+def _ranked(rho: float) -> float:
+    """A per-start Spearman for the minimum and the mean: no order (NaN) counts as 0."""
+    return 0.0 if math.isnan(rho) else rho
 
 
 SILHOUETTE_VIEWS = (5, 48, 2)
@@ -400,8 +422,9 @@ def identification_report(
         "fitted": fitted.tolist(),
         "within_1.3x": float(within.mean()),
         "spearman": sp,
-        "spearman_min": float(np.nanmin(sp)),
-        "spearman_mean": float(np.nanmean(sp)),
+        "spearman_min": float(np.min([_ranked(x) for x in sp])),
+        "spearman_mean": float(np.mean([_ranked(x) for x in sp])),
+        "unranked_starts": sum(1 for x in sp if _unranked(x)),
     }
 
 
@@ -472,7 +495,9 @@ def learned_report(
             })  # fmt: skip
     finally:
         bar.close()
-    sp = [r["spearman"] for r in rows if r["spearman"] is not None]
+    # A start whose readings do not rank (all tied) has no order: 0 in the minimum and
+    # the mean, not skipped.
+    sp = [_ranked(r["spearman"]) for r in rows if r["spearman"] is not None]
     read = [r["viscosity_read"] for r in rows if r["viscosity_read"]]
     true = np.log10(RESPONSE_VISCOSITIES)
     within = [
@@ -486,8 +511,9 @@ def learned_report(
         "stage_b": dict(stage_b or {}),
         "n_given": n_given,
         "starts": rows,
-        "spearman_min": min(sp) if sp else None,
+        "spearman_min": float(np.min(sp)) if sp else None,
         "spearman_mean": float(np.mean(sp)) if sp else None,
+        "unranked_starts": sum(1 for r in rows if _unranked(r["spearman"])),
         "within_1.3x": float(np.mean(within)) if within else None,
         "diagonal_lowest_min": min(r["diagonal_lowest"] for r in rows),
     }
@@ -508,7 +534,8 @@ def learned_markdown(rep: dict) -> str:
         read = (
             "-" if not r["viscosity_read"] else ", ".join(f"{x:.3g}" for x in r["viscosity_read"])
         )
-        sp = "-" if r["spearman"] is None else f"{r['spearman']:.2f}"
+        sp = r["spearman"]
+        sp = "-" if sp is None else "none (the readings tie)" if math.isnan(sp) else f"{sp:.2f}"
         lines.append(
             f"| {r['start']} | {read} | {sp} | {r['transfer_to']} | {r['diagonal_lowest']} of "
             f"{len(r['transfer_mm'])} |"
