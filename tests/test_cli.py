@@ -230,3 +230,43 @@ def test_cli_modules_stay_small_and_parsers_short():
             if parser:
                 n = node.end_lineno - node.lineno + 1
                 assert n <= 65, f"{f.name}:{node.name} is {n} lines"
+
+
+def test_evaluate_options_take_their_defaults_from_the_library_signature(tmp_path, monkeypatch):
+    """Issue 26: an evaluate option is declared once, by the keyword of the function it
+    fills; a changed default there shows in --help and is what the command runs."""
+    import argparse
+    import inspect
+    import sys
+
+    from liphys.cli import build_parser
+    from liphys.cli.options import add_params, params, signature_defaults
+    from liphys.eval.transfer import evaluate_transfer
+
+    args = build_parser().parse_args(["evaluate", "transfer", "--fluid", "a=b", "--eval", "e",
+                                      "--out", "o"])  # fmt: skip
+    sig = inspect.signature(evaluate_transfer).parameters
+    for key in ("samples", "scenes", "future_given", "unadapted", "workers"):
+        assert getattr(args, key) == sig[key].default, key
+    (tmp_path / "fake_lib.py").write_text(
+        "def fit(x, steps: int = 7, fast: bool = True):\n    pass\n"
+    )
+    monkeypatch.syspath_prepend(str(tmp_path))
+    helps = {"steps": "iterations", "fast": "the slow path"}
+
+    def parse(argv):
+        p = argparse.ArgumentParser()
+        add_params(p, "fake_lib:fit", helps)
+        return p, p.parse_args(argv)
+
+    p, got = parse([])
+    assert params(got, helps) == {"steps": 7, "fast": True}
+    assert "(default 7)" in p.format_help() and "--no-fast" in p.format_help()
+    assert params(parse(["--steps", "3", "--no-fast"])[1], helps) == {"steps": 3, "fast": False}
+    (tmp_path / "fake_lib.py").write_text(
+        "def fit(x, steps: int = 9, fast: bool = True):\n    pass\n"
+    )
+    signature_defaults.cache_clear()
+    sys.modules.pop("fake_lib", None)
+    p, got = parse([])
+    assert got.steps == 9 and "(default 9)" in p.format_help()

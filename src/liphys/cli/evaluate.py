@@ -11,30 +11,21 @@ from liphys.errors import ConfigError
 
 
 def _evaluate(args) -> int:
+    from liphys.cli.options import params
     from liphys.eval import evaluate_runs
 
     _, md = evaluate_runs(
-        args.runs,
-        data=args.data,
-        preset=args.preset,
-        out=args.out,
-        constant_velocity=not args.no_constant_velocity,
-        latent_means=args.latent_means,
-        clamped=args.clamped,
-        device=args.device,
-        keep_rollouts=args.rollouts,
-        progress=not args.quiet,
-        scenes=args.scenes,
-        samples=args.samples,
-        rollout_steps=args.steps,
-        workers=args.workers,
-    )
+        args.runs, data=args.data, preset=args.preset, out=args.out, progress=not args.quiet,
+        scenes=args.scenes, samples=args.samples, rollout_steps=args.steps,
+        **params(args, EP_PARAMS),
+    )  # fmt: skip
     print(md, end="")
     print(f"wrote {args.out / 'table2.md'}, table2.csv, table2.json and rollouts/")
     return 0
 
 
 def _evaluate_transfer(args) -> int:
+    from liphys.cli.options import params
     from liphys.eval.transfer import evaluate_transfer, table_markdown
 
     fluids = {}
@@ -55,13 +46,9 @@ def _evaluate_transfer(args) -> int:
         args.eval,
         args.out,
         baselines=tuple(args.baseline or ["small-cconv"]),
-        samples=args.samples,
-        scenes=args.scenes,
-        future_given=args.future_given,
-        unadapted=not args.no_unadapted,
-        workers=args.workers,
         progress=not args.quiet,
         also=also,
+        **params(args, ET_PARAMS),
     )
     for name, rows in tables.items():
         print(f"{name}:\n{table_markdown(rows)}")
@@ -90,7 +77,7 @@ def _evaluate_response(args) -> int:
     if args.learn and args.out is None:
         raise ConfigError("--learn keeps the fluids it learns under --out; give --out")
     report = evaluate_response(
-        models, args.data, args.given, identify=not args.no_identify, progress=not args.quiet,
+        models, args.data, args.n_given, identify=not args.no_identify, progress=not args.quiet,
         identify_by=tuple(args.identify_by or ["particles"]), identify_starts=args.identify_starts,
     )  # fmt: skip
     md = response_markdown(report)
@@ -99,7 +86,7 @@ def _evaluate_response(args) -> int:
             continue
         folder = args.out / "learned" / re.sub(r"[^A-Za-z0-9_.-]+", "_", name).strip("_")
         rep = learned_report(
-            name, args.data, folder, args.learn, args.learn_frames, args.given,
+            name, args.data, folder, args.learn, args.frames, args.n_given,
             preset=args.preset, progress=not args.quiet,
             stage_b=stage_b or None,
         )  # fmt: skip
@@ -127,41 +114,44 @@ def _parser_ev(sub) -> None:
     diagnose._parser_er(esub)
 
 
+EP = "liphys.eval.particles:evaluate_runs"
+EP_PARAMS = {
+    "keep_rollouts": "scenes whose rollouts are saved",
+    "constant_velocity": "leave out the no-learning baseline",
+    "latent_means": "also run latent models on their latent means (no sampling)",
+    "clamped": "also rows whose rollouts are pushed back into the container (a diagnostic)",
+    "device": "cpu or cuda",
+    "workers": "scenes evaluated in parallel, one process and thread each (CPU; same numbers)",
+}
+EP_FLAGS = {"keep_rollouts": "rollouts"}
+EP_FIELDS = {"eval_scenes": "scenes", "eval_samples": "samples", "rollout_steps": "steps"}
+"""The ``SimulatorPreset`` fields ``evaluate particles`` overrides, and their flags."""
+
+
 def _parser_ep(esub) -> None:
+    from liphys.cli.options import add_fields, add_params
+    from liphys.presets import SIMULATOR_PRESETS, SimulatorPreset
+
     ep = esub.add_parser("particles", help="particle-space errors on the held-out test scenes")
     ep.add_argument("runs", type=Path, nargs="*", help="run folders of liphys train simulator")
     ep.add_argument("--data", type=Path, default=None, help="dataset (default: the first run's)")
     ep.add_argument("--out", type=Path, required=True, help="folder for the table and rollouts")
     ep.add_argument("--preset", default=None, help="evaluation sizes (default: the run's)")
-    ep.add_argument("--scenes", type=int, default=None, help="override test scenes evaluated")
-    ep.add_argument("--samples", type=int, default=None, help="override latent samples")
-    ep.add_argument("--steps", type=int, default=None, help="override predicted frames (190)")
-    ep.add_argument("--rollouts", type=int, default=2, help="scenes whose rollouts are saved")
-    ep.add_argument(
-        "--no-constant-velocity", action="store_true", help="leave out the no-learning baseline"
-    )
-    ep.add_argument(
-        "--latent-means",
-        action="store_true",
-        help="also run latent models on their latent means (no sampling)",
-    )
-    ep.add_argument(
-        "--clamped",
-        action="store_true",
-        help="also rows whose rollouts are pushed back into the container (a diagnostic)",
-    )
-    ep.add_argument("--device", default="cpu")
-    ep.add_argument(
-        "--workers",
-        type=int,
-        default=1,
-        help="scenes evaluated in parallel, one process and thread each (CPU; same numbers)",
-    )
+    add_fields(ep, SimulatorPreset, list(EP_FIELDS), presets=SIMULATOR_PRESETS, flags=EP_FIELDS,
+               helps={"eval_scenes": "test scenes evaluated", "eval_samples": "latent samples",
+                      "rollout_steps": "predicted frames"})  # fmt: skip
+    add_params(ep, EP, EP_PARAMS, flags=EP_FLAGS)
     ep.add_argument("--quiet", action="store_true")
     ep.set_defaults(func=_evaluate)
 
 
+ER = "liphys.eval.response:evaluate_response"
+ER_LEARN = "liphys.eval.response:learned_report"
+
+
 def _parser_eR(esub) -> None:
+    from liphys.cli.options import add_params
+
     eR = esub.add_parser(
         "response",
         help="one-to-one error beside what viscosity does, and the response to viscosity, on "
@@ -170,7 +160,7 @@ def _parser_eR(esub) -> None:
     eR.add_argument("models", nargs="+", help="run folders, checkpoints or shipped names")
     eR.add_argument("--data", type=Path, required=True, help="liphys generate response folder")
     eR.add_argument("--out", type=Path, default=None, help="folder for response.json/.md/.png")
-    eR.add_argument("--given", type=int, default=2, help="given frames of a rollout (default 2)")
+    add_params(eR, ER, {"n_given": "given frames of a rollout"}, flags={"n_given": "given"})
     eR.add_argument(
         "--no-identify",
         action="store_true",
@@ -185,12 +175,8 @@ def _parser_eR(esub) -> None:
         "Gaussian-splat silhouettes of the true particles, perfect masks from 5 cameras "
         "(repeatable)",
     )
-    eR.add_argument(
-        "--identify-starts",
-        type=int,
-        default=None,
-        help="identify on the first N starts only (default: all)",
-    )
+    add_params(eR, ER, {"identify_starts": "identify on the first N starts only (default: all)"},
+               metavars={"identify_starts": "N"})  # fmt: skip
     eR.add_argument(
         "--learn",
         type=int,
@@ -200,12 +186,8 @@ def _parser_eR(esub) -> None:
         "starts at every viscosity (liphys learn PARTICLES, kept under OUT/learned), read "
         "the viscosity from its latents and transfer it to the next start (default 0: none)",
     )
-    eR.add_argument(
-        "--learn-frames",
-        type=int,
-        default=25,
-        help="frames a learned fluid observes (default 25)",
-    )
+    add_params(eR, ER_LEARN, {"frames": "frames a learned fluid observes"},
+               flags={"frames": "learn-frames"})  # fmt: skip
     eR.add_argument(
         "--learn-b",
         nargs="+",
@@ -214,17 +196,26 @@ def _parser_eR(esub) -> None:
         help="Stage B settings of --learn, as learn's --b-* flags name them (e.g. "
         "latent_search=true gradients=batched frames_per_step=8 refresh_every=5)",
     )
-    eR.add_argument(
-        "--preset",
-        default="small",
-        help="the learn preset of --learn: tiny | small | paper (default small)",
-    )
+    add_params(eR, ER_LEARN, {"preset": "the learn preset of --learn: tiny | small | paper"})
     eR.add_argument("--device", default="cpu")
     eR.add_argument("--quiet", action="store_true")
     eR.set_defaults(func=_evaluate_response)
 
 
+ET = "liphys.eval.transfer:evaluate_transfer"
+ET_PARAMS = {
+    "samples": "samples of latent models",
+    "scenes": "scenes per set (default: all)",
+    "future_given": "Table 4: true frames given before the rollout (default: five sixths of "
+    "the cuboid scene's frames, the paper's 50 of 60)",
+    "unadapted": "skip the unadapted Stage A row",
+    "workers": "scenes evaluated in parallel, one process each",
+}
+
+
 def _parser_et(esub) -> None:
+    from liphys.cli.options import add_params
+
     et = esub.add_parser(
         "transfer",
         help="Tables 3 and 4: learned fluids on novel geometries, boundaries and the future",
@@ -244,28 +235,18 @@ def _parser_et(esub) -> None:
         help="a row that differs by property set, e.g. 'Sys-ID:rho1000_nu0.08=FLUID' "
         "(repeat for each set)",
     )  # fmt: skip
-    et.add_argument("--samples", type=int, default=10, help="samples of latent models")
-    et.add_argument("--scenes", type=int, default=None, help="scenes per set (default all)")
-    et.add_argument(
-        "--future-given",
-        type=int,
-        default=None,
-        help="Table 4: true frames given before the rollout (default: five sixths of the "
-        "cuboid scene's frames, the paper's 50 of 60)",
-    )
-    et.add_argument("--no-unadapted", action="store_true", help="skip the unadapted Stage A row")
-    et.add_argument("--workers", type=int, default=1)
+    add_params(et, ET, ET_PARAMS)
     et.add_argument("--out", type=Path, required=True)
     et.add_argument("--quiet", action="store_true")
     et.set_defaults(func=_evaluate_transfer)
 
 
 def _evaluate_identify(args) -> int:
+    from liphys.cli.options import params
     from liphys.eval.identify import evaluate_identify
 
-    rep = evaluate_identify(args.fluids, args.data, args.out, scenes=args.scenes,
-                            samples=args.samples, workers=args.workers,
-                            progress=not args.quiet)  # fmt: skip
+    rep = evaluate_identify(args.fluids, args.data, args.out, progress=not args.quiet,
+                            **params(args, EI_PARAMS))  # fmt: skip
     for m, s in rep["methods"].items():
         fit = "no viscosity read" if s["mean_abs_dlog10"] is None else (
             f"mean |dlog10 nu| {s['mean_abs_dlog10']:.3f}, Spearman {s['spearman']}"
@@ -276,7 +257,17 @@ def _evaluate_identify(args) -> int:
     return 0
 
 
+EI = "liphys.eval.identify:evaluate_identify"
+EI_PARAMS = {
+    "scenes": "scenes per set (default: all)",
+    "samples": "latent samples (1: the means)",
+    "workers": "scenes evaluated in parallel, one process each",
+}
+
+
 def _parser_ei(esub) -> None:
+    from liphys.cli.options import add_params
+
     ei = esub.add_parser(
         "identify",
         help="the identification benchmark from video: fitted against true viscosity, and "
@@ -285,9 +276,7 @@ def _parser_ei(esub) -> None:
     ei.add_argument("fluids", type=Path, nargs="+", help="fluid folders (liphys learn VIDEO)")
     ei.add_argument("--data", type=Path, required=True, help="liphys generate identify folder")
     ei.add_argument("--out", type=Path, required=True, help="folder for identify.md/.json/.png")
-    ei.add_argument("--scenes", type=int, default=None, help="scenes per set (default all)")
-    ei.add_argument("--samples", type=int, default=1, help="latent samples (default 1: means)")
-    ei.add_argument("--workers", type=int, default=1)
+    add_params(ei, EI, EI_PARAMS)
     ei.add_argument("--quiet", action="store_true")
     ei.set_defaults(func=_evaluate_identify)
 

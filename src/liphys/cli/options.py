@@ -110,6 +110,75 @@ def add_fields(
         parser.add_argument("--" + _dest(name, prefix, flags).replace("_", "-"), **kw)
 
 
+@functools.cache
+def signature_defaults(module: str, func: str) -> dict[str, tuple[str, object]]:
+    """Keyword -> (annotation as written, default) of ``module.func``, read from its source
+    without importing it (a library function's defaults, for ``add_params``; importing
+    would load torch to build a parser). Only literal defaults are kept."""
+    import importlib.util
+
+    origin = importlib.util.find_spec(module).origin
+    tree = ast.parse(Path(origin).read_text())
+    node = next(
+        n for n in tree.body if isinstance(n, ast.FunctionDef | ast.AsyncFunctionDef)
+        and n.name == func
+    )  # fmt: skip
+    a = node.args
+    pos = a.posonlyargs + a.args
+    pairs = list(zip(pos[len(pos) - len(a.defaults) :], a.defaults, strict=True))
+    pairs += [(k, d) for k, d in zip(a.kwonlyargs, a.kw_defaults, strict=True) if d is not None]
+    out = {}
+    for arg, d in pairs:
+        try:
+            value = ast.literal_eval(d)
+        except ValueError:
+            continue
+        out[arg.arg] = (ast.unparse(arg.annotation) if arg.annotation else "", value)
+    return out
+
+
+def add_params(
+    parser: argparse.ArgumentParser,
+    func: str,
+    helps: dict[str, str],
+    flags: dict[str, str] | None = None,
+    metavars: dict[str, object] | None = None,
+) -> None:
+    """One flag per keyword of the library function ``func`` (``module:function``) named
+    in ``helps``, whose default and type come from the function's signature: a changed
+    default there shows in ``--help`` and is what the command runs. A bool defaulting to
+    True becomes ``--no-NAME``, one defaulting to False ``--NAME``; ``flags``: keyword ->
+    another flag name (parsed under the keyword); a default of None is left to the help
+    text to explain. ``params`` reads them back."""
+    module, _, name = func.partition(":")
+    sig = signature_defaults(module, name)
+    for key, text in helps.items():
+        annotation, value = sig[key]
+        flag = (flags or {}).get(key, key).replace("_", "-")
+        text = text.replace("%", "%%")
+        if isinstance(value, bool):
+            action = "store_false" if value else "store_true"
+            parser.add_argument(
+                f"--no-{flag}" if value else f"--{flag}", dest=key, action=action, help=text
+            )
+            continue
+        typ, nargs, _ = _kind(annotation) if annotation else (type(value), None, False)
+        # A default of None means something only the help can say ("default: all").
+        shown = "" if value is None else f" (default {_value(value)})"
+        kw: dict = {"dest": key, "type": typ, "default": value, "help": text + shown,
+                    "metavar": flag.upper().replace("-", "_")}  # fmt: skip
+        if nargs is not None:
+            kw["nargs"] = nargs
+        if metavars and key in metavars:
+            kw["metavar"] = metavars[key]
+        parser.add_argument(f"--{flag}", **kw)
+
+
+def params(args, helps: dict[str, str]) -> dict:
+    """The parsed values of ``add_params``' flags, by keyword."""
+    return {k: getattr(args, k) for k in helps}
+
+
 def _dest(name: str, prefix: str = "", flags: dict[str, str] | None = None) -> str:
     flag = (flags or {}).get(name, name)
     return f"{prefix}_{flag}" if prefix else flag

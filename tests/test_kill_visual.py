@@ -1,0 +1,116 @@
+"""Safe to kill, the visual side: video generation, the renderer, the first frame,
+learn and simulate, each killed at random and rerun, reach the uninterrupted result (in
+its own file so that the test workers run it beside test_robustness.py's kill tests)."""
+
+from pathlib import Path
+
+import pytest
+
+from liphys.cli import main
+from liphys.killtest import kill_and_rerun, liphys_argv
+
+TINY = ("--preset", "tiny", "--quiet")
+
+SMALL_VIDEO = ("--preset", "tiny", "--quiet", "--frames", "2", "--views", "3", "--size", "24")
+
+
+@pytest.fixture(scope="module")
+def tiny_video_and_renderer(tmp_path_factory, tiny_particles):
+    """A tiny video and a renderer trained on it, made once, uninterrupted: the inputs of
+    the renderer's, the first frame's, learn's and simulate's kill tests (each kill test
+    compares its own killed run with its own uninterrupted one)."""
+    root = tmp_path_factory.mktemp("visual-inputs")
+    video, renderer = root / "video", root / "renderer"
+    base = ("--data", tiny_particles, "--out", video, *SMALL_VIDEO, "--variant", "scalar_rgb")
+    assert main(["generate", "video", *map(str, base)]) in (0, None)
+    assert main(["train", "renderer", str(video), "--out", str(renderer), *TINY]) in (0, None)
+    return video, renderer
+
+
+def test_video_generation_killed_reaches_the_uninterrupted_result(tmp_path, tiny_particles):
+    """The visual side's long commands, one kill each (the soak,
+    benchmarks/kill_rerun.py, kills each several times): the video first."""
+    video = kill_and_rerun(
+        "video",
+        lambda o, c: liphys_argv(
+            "generate",
+            "video",
+            "--data",
+            tiny_particles,
+            "--out",
+            o,
+            *SMALL_VIDEO,
+            "--workers",
+            2,
+            "--variant",
+            "scalar_rgb",
+        ),  # fmt: skip
+        tmp_path,
+        kills=1,
+        seed=5,
+        beside=(".particles.h5",),
+    )
+    assert video.ok, video.line()
+
+
+def test_renderer_and_first_frame_killed_reach_the_uninterrupted_result(
+    tmp_path, tiny_video_and_renderer
+):
+    src, _ = tiny_video_and_renderer
+    renderer = kill_and_rerun(
+        "renderer",
+        lambda o, c: liphys_argv("train", "renderer", src, "--out", o, *TINY),
+        tmp_path,
+        kills=1,
+        seed=6,
+    )
+    assert renderer.ok, renderer.line()
+    first = kill_and_rerun(
+        "initial",
+        lambda o, c: liphys_argv("estimate-initial", src, "--out", o, *TINY),
+        tmp_path,
+        kills=1,
+        seed=7,
+    )
+    assert first.ok, first.line()
+
+
+def test_learn_and_simulate_killed_reach_the_uninterrupted_result(
+    tmp_path, tiny_particles, tiny_video_and_renderer
+):
+    """learn (first frame, renderer fine-tune, Stages B and C) and simulate (issue 28, 4)."""
+    from liphys.stages import make_config, train_simulator
+
+    src, trained = tiny_video_and_renderer
+    sim = tmp_path / "sim"
+    train_simulator(sim, make_config(tiny_particles, "probabilistic", "tiny", iterations=2), False)
+    learned = kill_and_rerun(
+        "learn",
+        lambda o, c: liphys_argv(
+            "learn", src, "--simulator", sim, "--renderer", trained, "--out", o, *TINY
+        ),
+        tmp_path,
+        kills=1,
+        seed=8,
+    )
+    assert learned.ok, learned.line()
+    assert (tmp_path / "learn.killed" / "initial" / "initial.png").is_file()
+    fluid = tmp_path / "learn.reference"
+    simulated = kill_and_rerun(
+        "simulate",
+        lambda o, c: liphys_argv(
+            "simulate",
+            fluid,
+            "--body",
+            "sphere",
+            "--frames",
+            6,
+            "--out",
+            Path(o) / "s.h5",
+            "--quiet",
+        ),
+        tmp_path,
+        kills=1,
+        seed=9,
+    )
+    assert simulated.ok, simulated.line()
