@@ -54,6 +54,13 @@ SHIPPED = {"simulator": "small-probabilistic", "baseline": "small-cconv",
 """The models the demo uses at the ``demo`` and ``small`` presets (particle radius 0.05 m)."""
 
 
+LATENT_STRUCTURE = {"integrator": "ballistic", "transition": "sph_viscosity",
+                    "conserve_momentum": True, "velocity_input": "relative"}  # fmt: skip
+"""The tiny demo simulator's structure: the exact free-fall step, SPlisHSPlasH's viscosity
+term driven by latent dimension 0 (so the learned fluid's latents read a viscosity),
+momentum kept, relative velocities (the shipped models' recipe, docs/RESULTS.md)."""
+
+
 def tiny_models(out: Path, seed: int, workers: int, cache, progress: bool) -> dict[str, Path]:
     """Models for the ``tiny`` preset's particle radius (0.08 m), which no shipped model
     has: a tiny particle dataset, a probabilistic simulator and a CConv trained on it,
@@ -73,7 +80,10 @@ def tiny_models(out: Path, seed: int, workers: int, cache, progress: bool) -> di
     models = {}
     for key, kind in (("simulator", "probabilistic"), ("baseline", "cconv")):
         models[key] = out / kind
-        start_or_resume(models[key], make_config(data, kind, "tiny", seed=seed), progress)
+        # the simulator with the structure of issue 24 (its latent reads a viscosity)
+        structure = LATENT_STRUCTURE if kind == "probabilistic" else {}
+        cfg = make_config(data, kind, "tiny", seed=seed, **structure)
+        start_or_resume(models[key], cfg, progress)
     vp = get_visual_preset("tiny")
     video = out / "train_video"
     if not (video / "transforms.json").is_file():
@@ -148,8 +158,12 @@ def run_demo(
          (sims["cconv"], "CConv (no video)")],
         out / "demo.gif",
     )  # fmt: skip
+    from liphys.eval.identify import fitted_viscosity
+
     result = {
         "hidden_properties": {"density": PROPERTIES[0], "viscosity": PROPERTIES[1]},
+        # None where the simulator's latents do not read a viscosity (an older transition)
+        "viscosity_read": fitted_viscosity(fluid),
         "observed_frames": info["observed_frames"],
         "particles_estimated": info["n_particles"],
         "stage_b": {k: info["stage_b"][k] for k in ("photometric_before", "photometric_after")},
@@ -168,6 +182,15 @@ def _t(a: np.ndarray):
     return torch.from_numpy(np.asarray(a, np.float32))
 
 
+def _reading(result: dict) -> str:
+    truth = result["hidden_properties"]["viscosity"]
+    nu = result.get("viscosity_read")
+    if nu is None:
+        return (f"the simulator's latents do not read a viscosity (hidden truth {truth:g}); "
+                "a model trained with --transition sph_viscosity reads one")  # fmt: skip
+    return f"viscosity read from the learned latents {nu:.3g}, the hidden truth {truth:g}"
+
+
 def summary_lines(result: dict) -> list[str]:
     d = result["dbar_mm"]
     b, c = result["stage_b"], result["stage_c"]
@@ -178,6 +201,7 @@ def summary_lines(result: dict) -> list[str]:
         f"{c['kl_before']:.3f} -> {c['kl_after']:.3f}",
         f"{result['novel_scene']}, d-bar against the DFSPH truth: ours {d['ours']:.1f} mm, "
         f"CConv {d['cconv']:.1f} mm ({d['ours'] / d['cconv']:.2f}x)",
+        _reading(result),
         f"wrote {result['gif']} (truth | ours | CConv) and demo.json",
         json.dumps(result["hidden_properties"]),
     ]
