@@ -270,3 +270,18 @@ def test_evaluate_options_take_their_defaults_from_the_library_signature(tmp_pat
     sys.modules.pop("fake_lib", None)
     p, got = parse([])
     assert got.steps == 9 and "(default 9)" in p.format_help()
+
+
+def test_help_does_not_load_torch():
+    """Building the command line reads the configs' torch-free modules (models.config,
+    stages.configs) and the evaluate functions' sources, so `liphys --help` and every
+    subcommand's help start in a fraction of a second (5 s when they loaded torch)."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys; from liphys.cli import build_parser; build_parser(); "
+        "print(sorted(m for m in ('torch', 'mitsuba', 'h5py') if m in sys.modules))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]", out.stdout

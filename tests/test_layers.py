@@ -8,7 +8,7 @@ SRC = Path(__file__).resolve().parents[1] / "src"
 
 LAYERS = [
     {"liphys.errors"},
-    {"liphys", "liphys.progress", "liphys.procs", "liphys.cameras"},
+    {"liphys", "liphys.progress", "liphys.procs", "liphys.cameras", "liphys.lazy"},
     {"liphys.scenes", "liphys.ops", "liphys.killtest"},
     {"liphys.presets", "liphys.sph", "liphys.data"},
     {"liphys.models", "liphys.render", "liphys.generate"},

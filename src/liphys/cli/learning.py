@@ -191,9 +191,7 @@ SHARED_FIELDS = ["gradients", "recompute", "loss", "fit_velocity"]
 
 
 def _stage_fields(le) -> None:
-    from liphys.stages.learn import LEARN_PRESETS
-    from liphys.stages.stage_b import GRADIENTS, StageBConfig
-    from liphys.stages.stage_c import StageCConfig
+    from liphys.stages.configs import GRADIENTS, LEARN_PRESETS, StageBConfig, StageCConfig
 
     b = {name: lp.stage_b for name, lp in LEARN_PRESETS.items()}
     c = {name: lp.stage_c for name, lp in LEARN_PRESETS.items()}

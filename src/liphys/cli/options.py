@@ -110,15 +110,25 @@ def add_fields(
         parser.add_argument("--" + _dest(name, prefix, flags).replace("_", "-"), **kw)
 
 
+def _module_file(module: str) -> Path:
+    """The source file of ``module`` without importing it or its parent packages (which
+    ``importlib.util.find_spec`` would: ``liphys.eval``'s ``__init__`` loads torch)."""
+    import importlib.util
+
+    top, *rest = module.split(".")
+    origin = Path(importlib.util.find_spec(top).origin)
+    if not rest:
+        return origin
+    path = origin.parent.joinpath(*rest)
+    return path / "__init__.py" if path.is_dir() else path.with_suffix(".py")
+
+
 @functools.cache
 def signature_defaults(module: str, func: str) -> dict[str, tuple[str, object]]:
     """Keyword -> (annotation as written, default) of ``module.func``, read from its source
     without importing it (a library function's defaults, for ``add_params``; importing
     would load torch to build a parser). Only literal defaults are kept."""
-    import importlib.util
-
-    origin = importlib.util.find_spec(module).origin
-    tree = ast.parse(Path(origin).read_text())
+    tree = ast.parse(_module_file(module).read_text())
     node = next(
         n for n in tree.body if isinstance(n, ast.FunctionDef | ast.AsyncFunctionDef)
         and n.name == func

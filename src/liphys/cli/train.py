@@ -86,14 +86,9 @@ MODEL_FIELDS = ["beta", "kl_floor", "burn_in"]
 
 
 def _parser_ts(tsub) -> None:
-    from liphys.models.simulator import (
-        INTEGRATORS,
-        TRANSITIONS,
-        VELOCITY_INPUTS,
-        SimulatorConfig,
-    )
+    from liphys.models.config import INTEGRATORS, TRANSITIONS, VELOCITY_INPUTS, SimulatorConfig
     from liphys.presets import SIMULATOR_PRESETS, SimulatorPreset
-    from liphys.stages.stage_a import PUSHFORWARD_DRAWS
+    from liphys.stages.configs import PUSHFORWARD_DRAWS
 
     ts = tsub.add_parser("simulator", help="Stage A on a particle dataset; resumable")
     ts.add_argument("--data", type=Path, default=None, help="particle dataset folder (train.h5)")

@@ -26,179 +26,23 @@ from __future__ import annotations
 import abc
 import math
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 
 import torch
 from torch import nn
 
 from liphys.errors import ConfigError
 from liphys.models.cconv_net import CConvNet, Neighbourhoods, SceneBatch, VerletNeighbourhoods
+from liphys.models.config import (  # noqa: F401 - KINDS re-exported, with the torch-free config
+    INTEGRATORS,
+    KINDS,
+    TRANSITIONS,
+    VELOCITY_INPUTS,
+    SimulatorConfig,
+)
 
 ROLLOUT_SKIN = 0.5
 """Default Verlet skin of a rollout's neighbour lists, in particle radii."""
-
-KINDS = ("probabilistic", "global_latent", "cconv", "sysid", "constant_velocity")
-
-TRANSITIONS = ("cconv", "sph_viscosity")
-"""What moves particles besides gravity before the network's correction
-(``SimulatorConfig.transition``)."""
-
-INTEGRATORS = ("dlf", "ballistic")
-"""How a transition moves particles before the network's correction and what it calls
-their velocity (``SimulatorConfig.integrator``)."""
-
-VELOCITY_INPUTS = ("absolute", "relative")
-"""What the transition network is told of the velocities (``SimulatorConfig.velocity_input``)."""
-
-
-@dataclass(frozen=True)
-class SimulatorConfig:
-    """Everything that fixes a simulator's architecture; saved in every checkpoint."""
-
-    kind: str = "probabilistic"
-    """One of ``KINDS``."""
-    particle_radius: float = 0.025
-    """Fluid particle radius the model is built for, m; data must match."""
-    radius_scale: float = 4.5
-    """Neighbourhood radius in particle radii (Table 7: 4.5)."""
-    dt: float = 0.02
-    """Time between frames, s."""
-    gravity: tuple[float, float, float] = (0.0, -9.81, 0.0)
-    """m/s^2, y up as in the datasets."""
-    channels: tuple[int, ...] = (32, 64, 64, 3)
-    """Transition network block widths (4 CConv blocks; last is the correction)."""
-    encoder_channels: tuple[int, ...] = (32, 64, 64)
-    """Shared feature encoder block widths (3 CConv blocks)."""
-    latent_dim: int = 8
-    """Gaussian latent dimension (Table 7: 8)."""
-    gru_hidden: int = 64
-    """Hidden size of the prior and posterior GRUs (one layer each)."""
-    kernel_size: int = 4
-    """CConv kernel resolution per axis."""
-    correction_scale: float = 1.0 / 128
-    """Scale of the transition's output (DeepLagrangianFluids)."""
-    gamma: float = 0.5
-    """Exponent of the position error (Eq. 2)."""
-    beta: float = 0.1
-    """Weight of the KL term (Eq. 2)."""
-    kl_floor: float = 0.0
-    """Free bits: the KL term (nats per particle and step, averaged over the batch) is
-    not pushed below this, so the posterior is not driven onto the prior before the
-    transition has learned to read the latent (0: Eq. 2 as written)."""
-    burn_in: int = 0
-    """Training: the first ``burn_in`` given frames of a window are read by the prior and
-    posterior chains without gradient and without KL terms, so the chains start the
-    window with a longer history (the paper's posterior reads x_{1:t}) at the cost of
-    forward passes only (0: every given frame is trained on)."""
-    neighbor_scale: float = 40.0
-    """c of w_i = exp(-n_i / c): about the mean neighbour count at 4.5 radii."""
-    viscosity_range: tuple[float, float] = (0.01, 0.4)
-    """Sys-ID: viscosity is mapped from this range to [-1, 1]."""
-    density_range: tuple[float, float] = (500.0, 2000.0)
-    """Sys-ID: density is mapped from this range to [-1, 1]."""
-    fixed_properties: tuple[float, float] | None = None
-    """Sys-ID: the viscosity and density every particle is given whatever the scene
-    says (fitted to a video by the Sys-ID baseline of ``liphys learn``); None: the
-    scene's own."""
-    backend: str = "auto"
-    """CConv backend (see ``liphys.ops.ContinuousConv``)."""
-    position_grad: bool = True
-    """Whether gradients flow through the neighbourhood geometry of the positions a
-    step starts from (off: as DeepLagrangianFluids trains; the correction still adds
-    to the positions, so the loss of step k reaches step k-1 through them)."""
-    transition: str = "cconv"
-    """``cconv``: the paper's transition, gravity and then the CConv network's correction.
-    ``sph_viscosity``: SPlisHSPlasH's Standard viscosity term (``models.sph_viscosity``, a
-    backward-Euler step) acts on the velocity after gravity, before the move and the
-    network, with each particle's ν read from the first extra input mapped back from
-    [-1, 1] onto ``viscosity_range`` (clamped): a Sys-ID model's true ν, a latent model's
-    ν_i = g(z_i) from latent dimension 0, so that dimension acts as viscosity by
-    construction (and a Sys-ID warm start wires it to where the Sys-ID model read ν)."""
-    conserve_momentum: bool = False
-    """Remove from the network's correction the linear and angular momentum change of
-    every fluid body that no wall reaches (``models.momentum``): internal forces cannot
-    move a free body's centre of mass off its parabola or spin it."""
-    integrator: str = "dlf"
-    """``dlf``: DeepLagrangianFluids' step, p' = p + dt (v + v')/2 with v' = v + g dt, the
-    new velocity the finite difference (p'' - p)/dt; with finite-difference velocities a
-    free body falls only half of g dt^2 a step more than it did the step before, and the
-    network must learn the other half. ``ballistic``: the same move, but the velocity of
-    a frame is (p_t - p_{t-1})/dt + g dt/2, the end velocity of a step under gravity
-    alone, in training, rollout and every given frame after the first; a free body
-    then follows its parabola exactly with a zero correction."""
-    velocity_input: str = "absolute"
-    """What the transition network reads of each particle's velocity v_i besides the
-    constant 1. ``absolute``: v_i (DeepLagrangianFluids'). ``relative``: v_i - v̄_i and
-    γ_i v̄_i, where v̄_i is the mean velocity of the particle's fluid neighbourhood
-    (itself included) under the network's window (1 - d²/R²)³, and γ_i ∈ [0, 1] the same
-    window summed over the wall particles within reach, capped at 1 (``velocity_features``).
-    Where walls are near (γ = 1) the two inputs add up to v_i and the network reads what
-    it did before; in a body no wall reaches (γ = 0) it reads velocities relative to the
-    neighbourhood only, so a body flying at any speed is corrected as one at rest."""
-
-    def __post_init__(self):
-        if self.kind not in KINDS:
-            raise ConfigError(f"unknown simulator kind {self.kind!r}; choose one of {KINDS}")
-        if not self.particle_radius > 0:
-            raise ConfigError(f"particle radius must be positive, got {self.particle_radius}")
-        if not (isinstance(self.burn_in, int) and self.burn_in >= 0):
-            raise ConfigError(f"burn_in must be a count of frames >= 0, got {self.burn_in!r}")
-        if self.transition not in TRANSITIONS:
-            raise ConfigError(
-                f"unknown transition {self.transition!r}; choose one of {TRANSITIONS}"
-            )
-        if self.transition == "sph_viscosity" and self.kind in ("cconv", "constant_velocity"):
-            raise ConfigError(
-                f"the sph_viscosity transition reads each particle's viscosity from a Sys-ID "
-                f"input or a latent; a {self.kind!r} model has neither"
-            )
-        if self.integrator not in INTEGRATORS:
-            raise ConfigError(
-                f"unknown integrator {self.integrator!r}; choose one of {INTEGRATORS}"
-            )
-        if self.velocity_input not in VELOCITY_INPUTS:
-            raise ConfigError(
-                f"unknown velocity input {self.velocity_input!r}; choose one of {VELOCITY_INPUTS}"
-            )
-        if self.channels[-1] != 3:
-            raise ConfigError(f"the transition's last block must have 3 channels: {self.channels}")
-        fp = self.fixed_properties
-        if fp is not None and (
-            self.kind != "sysid"
-            or len(fp) != 2
-            or not all(isinstance(x, (int, float)) and math.isfinite(x) and x > 0 for x in fp)
-        ):
-            raise ConfigError(
-                f"fixed_properties must be (viscosity, density), two positive numbers, on a "
-                f"sysid model; got {fp!r} on a {self.kind!r} one"
-            )
-
-    @property
-    def radius(self) -> float:
-        return self.radius_scale * self.particle_radius
-
-    @property
-    def velocity_channels(self) -> int:
-        """Input channels the transition network gives the velocity (3 or 6)."""
-        return 3 if self.velocity_input == "absolute" else 6
-
-    def fits_radius(self, r: float) -> bool:
-        """Whether data of particle radius ``r`` (m) is what the model was built for."""
-        return abs(float(r) - self.particle_radius) <= 1e-6 * self.particle_radius
-
-    def to_dict(self) -> dict:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict) -> SimulatorConfig:
-        d = dict(d)
-        for k in (
-            "gravity", "channels", "encoder_channels", "viscosity_range", "density_range",
-            "fixed_properties",
-        ):  # fmt: skip
-            if d.get(k) is not None:
-                d[k] = tuple(d[k])
-        return cls(**d)
 
 
 @dataclass

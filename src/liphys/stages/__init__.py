@@ -1,27 +1,24 @@
-"""Training stages. Stage A trains the particle simulators (``stage_a``)."""
+"""Training stages. Stage A trains the particle simulators (``stage_a``).
 
-from liphys.stages.stage_a import (
-    StageATrainer,
-    TrainConfig,
-    TrainingError,
-    load_simulator,
-    make_config,
-    resume,
-    start_or_resume,
-    train_simulator,
-)
-from liphys.store.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
+The names below load on first use (PEP 562), so that ``liphys.stages.configs``, which
+the command line reads to build its flags, comes without torch."""
 
-__all__ = [
-    "StageATrainer",
-    "TrainConfig",
-    "TrainingError",
-    "latest_checkpoint",
-    "load_checkpoint",
-    "load_simulator",
-    "make_config",
-    "resume",
-    "start_or_resume",
-    "save_checkpoint",
-    "train_simulator",
-]
+from liphys.lazy import lazy_names
+
+_WHERE = {
+    "StageATrainer": "liphys.stages.stage_a",
+    "TrainConfig": "liphys.stages.stage_a",
+    "TrainingError": "liphys.stages.stage_a",
+    "load_simulator": "liphys.stages.stage_a",
+    "make_config": "liphys.stages.stage_a",
+    "resume": "liphys.stages.stage_a",
+    "start_or_resume": "liphys.stages.stage_a",
+    "train_simulator": "liphys.stages.stage_a",
+    "latest_checkpoint": "liphys.store.checkpoint",
+    "load_checkpoint": "liphys.store.checkpoint",
+    "save_checkpoint": "liphys.store.checkpoint",
+}
+
+__all__ = sorted(_WHERE)
+
+__getattr__, __dir__ = lazy_names(__name__, _WHERE, globals())

@@ -24,7 +24,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
@@ -34,56 +34,9 @@ from liphys.data.files import write_json_atomic
 from liphys.data.video import VideoFolder, image_border
 from liphys.errors import ConfigError, DatasetError
 from liphys.presets import overridden
-from liphys.stages.stage_b import StageBConfig
-from liphys.stages.stage_c import StageCConfig
+from liphys.stages.configs import LEARN_PRESETS, LearnPreset, StageBConfig, StageCConfig  # noqa: F401
 
 FLUID_FORMAT = "liphys.fluid"
-
-
-@dataclass(frozen=True)
-class LearnPreset:
-    """Sizes of Stages B and C, and how many video frames they observe."""
-
-    stage_b: StageBConfig
-    stage_c: StageCConfig
-    frames: int | None
-    """Observed frames (the paper: 50 of 60, the last 10 kept for future prediction)."""
-    neurofluid: StageBConfig = StageBConfig(iterations=100, lr=1e-4, rays_per_frame=32)
-    """The NeuroFluid baseline (all of T_θ through the renderer)."""
-    sysid: StageBConfig = StageBConfig(iterations=100, lr=0.05, rays_per_frame=32)
-    """The Sys-ID baseline (log ν and log ρ through the renderer)."""
-
-
-# The paper's rate (1e-4) moves a per-particle latent by about 1e-4 an iteration, which
-# needs its 100k iterations; the smaller presets take larger steps.
-LEARN_PRESETS = {
-    "tiny": LearnPreset(
-        StageBConfig(iterations=12, lr=0.2, rays_per_frame=64, checkpoint_every=4),
-        StageCConfig(iterations=6, lr=1e-2, rays_per_frame=64, checkpoint_every=3),
-        frames=None,
-        neurofluid=StageBConfig(iterations=6, lr=1e-3, rays_per_frame=64, checkpoint_every=3),
-        sysid=StageBConfig(iterations=6, lr=0.2, rays_per_frame=64, checkpoint_every=3),
-    ),
-    "small": LearnPreset(
-        StageBConfig(iterations=100, lr=2e-2, rays_per_frame=32, checkpoint_every=10),
-        StageCConfig(iterations=60, lr=1e-3, rays_per_frame=32, checkpoint_every=10),
-        frames=50,
-    ),
-    "demo": LearnPreset(  # make demo: the small models on a 30-frame, 8-view video
-        StageBConfig(iterations=40, lr=2e-2, rays_per_frame=32, checkpoint_every=10),
-        StageCConfig(iterations=25, lr=1e-3, rays_per_frame=32, checkpoint_every=10),
-        frames=30,
-    ),
-    "paper": LearnPreset(
-        StageBConfig(iterations=100_000, lr=1e-4, rays_per_frame=1024, checkpoint_every=1000),
-        StageCConfig(iterations=50_000, lr=1e-4, rays_per_frame=1024, checkpoint_every=1000),
-        frames=50,
-        neurofluid=StageBConfig(
-            iterations=100_000, lr=1e-4, rays_per_frame=1024, checkpoint_every=1000
-        ),  # fmt: skip
-        sysid=StageBConfig(iterations=10_000, lr=1e-2, rays_per_frame=1024, checkpoint_every=1000),
-    ),
-}
 
 
 def learn_preset(name: str) -> LearnPreset:

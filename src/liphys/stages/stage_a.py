@@ -37,6 +37,7 @@ from liphys.models.cconv_net import remap_fluid_inputs
 from liphys.models.simulator import input_columns, raw_for_std
 from liphys.presets import SimulatorPreset, get_simulator_preset
 from liphys.progress import tqdm
+from liphys.stages.configs import PUSHFORWARD_DRAWS
 from liphys.store.checkpoint import (
     field_defaults,
     latest_checkpoint,
@@ -50,7 +51,6 @@ from liphys.store.loading import load_simulator
 from liphys.store.registry import DLF_CHANNELS, dlf_state_dict, dlf_weights_path
 
 LOG_FIELDS = ("step", "total", "position", "kl", "lr", "windows", "particles", "seconds")
-PUSHFORWARD_DRAWS = ("fixed", "uniform")
 KEEP_CHECKPOINTS = 3
 CHECKPOINT_SECONDS = 300.0
 """A single-process run also checkpoints when this much wall time passed since the last."""

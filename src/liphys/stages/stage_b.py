@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -43,89 +43,19 @@ from liphys.data.video import VideoFolder
 from liphys.errors import ConfigError
 from liphys.models import SceneBatch, Simulator
 from liphys.models.simulator import latent_std, raw_for_std
+from liphys.stages.configs import (  # noqa: F401 - re-exported
+    GRADIENTS,
+    LOSSES,
+    StageBConfig,
+    parse_loss,
+)
 from liphys.store.checkpoint import latest_checkpoint, load_checkpoint, reopen_log, save_step
 
-GRADIENTS = ("full", "detached", "batched")
 SEARCH_RAYS = 256
 """Fixed rays a frame on which a search (``latent_search``, the Sys-ID search) weighs the
 photometric loss: each of its 21 rollouts renders them in every observed frame, and at
 2048 (what ``evaluate`` reports on) one search took over 10 minutes at ``small``."""
 KEEP_CHECKPOINTS = 2
-
-
-@dataclass(frozen=True)
-class StageBConfig:
-    """Sizes of visual posterior inference (Appendix D.2: Adam at 1e-4, cosine, 100k)."""
-
-    iterations: int = 200
-    """Stage B's Adam iterations (the paper: 100k)."""
-    lr: float = 1e-4
-    """Stage B's initial rate, cosine-annealed to 0 (the paper: 1e-4)."""
-    rays_per_frame: int = 512
-    """Pixel rays per observed frame and iteration of the photometric loss."""
-    gradients: str = "full"
-    """Stage B's gradients through the rollout: full (backpropagation through time),
-    detached (Algorithm 1: each frame's error reaches its own step's latent only) or
-    batched (Algorithm 1 as one batched step over every observed frame: the same
-    gradients, faster)."""
-    recompute: bool = False
-    """Stage B: recompute each step in the backward pass instead of keeping it (less
-    memory, the same gradients)."""
-    init_std: float = 1.0
-    """The visual posterior's initial std (its means start at 0)."""
-    seed: int = 0
-    checkpoint_every: int = 50
-    loss: str = ""
-    """A video's observation losses and their weights, as photometric=1,silhouette=1
-    (photometric: PhysNeRF's colours on sampled rays; silhouette: the video's alpha
-    against Gaussian splats of the particles, every pixel of every view); for Stages B,
-    C and the baselines (empty: the photometric loss alone)."""
-    silhouette_size: int = 0
-    """Pixels across at which the silhouette loss compares masks (0: ``SILHOUETTE_SIZE``, 64)."""
-    fit_velocity: bool = False
-    """Also fit the first frame's velocity, one vector for the whole body, from rest (a
-    video whose fluid is thrown, not dropped; Stage C then starts from the fitted
-    velocity, and ``fluid.json`` records it)."""
-    latent_search: bool = False
-    """Before Adam, set every particle's latent dimension 0 to the one viscosity reading
-    whose rollout (posterior means) fits the observation best, by the Sys-ID search
-    (13 log-spaced ν, 7 around the best, a parabola): a global start for the
-    per-particle fit. Only for a model whose latent reads viscosity (``--transition
-    sph_viscosity``)."""
-
-    frames_per_step: int = 0
-    """Observed frames each Stage B iteration compares, drawn at random (0: all of them).
-    Each is one batched step from the rollout's state before it (Algorithm 1's update, so
-    it needs ``gradients=batched``), and the rollout without gradients that gives those
-    states is rerun every ``refresh_every`` iterations: a cheaper iteration."""
-    refresh_every: int = 1
-    """With ``frames_per_step``: iterations between reruns of the rollout whose states
-    the steps start from (a checkpoint falls on a rerun, so a resume matches)."""
-
-    def __post_init__(self):
-        parse_loss(self.loss)
-        if self.gradients not in GRADIENTS:
-            raise ConfigError(f"gradients must be one of {GRADIENTS}, got {self.gradients!r}")
-        if self.frames_per_step < 0 or self.refresh_every < 1:
-            raise ConfigError(
-                f"frames_per_step {self.frames_per_step} and refresh_every "
-                f"{self.refresh_every}: give 0 or more frames and 1 or more iterations"
-            )
-        if self.frames_per_step and self.gradients != "batched":
-            raise ConfigError(
-                "--b-frames-per-step takes each frame one step from the rollout's state "
-                "(Algorithm 1's update): give --gradients batched with it"
-            )
-        if self.frames_per_step and self.checkpoint_every % self.refresh_every:
-            raise ConfigError(
-                f"checkpoint_every {self.checkpoint_every} is not a multiple of "
-                f"--b-refresh-every {self.refresh_every}, so a resume would start between "
-                "two reruns of the rollout; choose a refresh that divides it"
-            )
-        if self.iterations < 1 or self.rays_per_frame < 1 or not self.lr > 0:
-            raise ConfigError("Stage B needs iterations, rays per frame and lr above zero")
-        if self.checkpoint_every < 1 or not self.init_std > 0:
-            raise ConfigError("checkpoint_every and init_std must be positive")
 
 
 class VisualPosterior(nn.Module):
@@ -416,36 +346,6 @@ class Silhouette:
         terms = [((self.masks(positions[t - 1], t) - self.targets[t]) ** 2).mean()
                  for t in (self.frames if frames is None else frames)]  # fmt: skip
         return torch.stack(terms).mean()
-
-
-LOSSES = ("photometric", "silhouette")
-"""The observation losses ``learn --loss`` weighs."""
-
-
-def parse_loss(text: str | dict | None) -> dict[str, float]:
-    """``photometric=1,silhouette=0.5`` (or a dict) as ``{name: weight}``: names from
-    ``LOSSES``, weights ≥ 0, at least one above 0; a bare name weighs 1. None: the
-    photometric loss alone."""
-    if text is None or text == "":
-        return {"photometric": 1.0}
-    items = text.items() if isinstance(text, dict) else (
-        (part.split("=", 1) + ["1"])[:2] for part in str(text).split(",") if part.strip()
-    )  # fmt: skip
-    out = {}
-    for name, w in items:
-        name = str(name).strip()
-        if name not in LOSSES:
-            raise ConfigError(f"--loss: no loss {name!r}; choose from {', '.join(LOSSES)}")
-        try:
-            weight = float(w)
-        except ValueError:
-            raise ConfigError(f"--loss: {name}={w!r} is not a number") from None
-        if not weight >= 0 or weight == float("inf"):
-            raise ConfigError(f"--loss: {name}'s weight must be a finite number >= 0, got {w}")
-        out[name] = weight
-    if not any(w > 0 for w in out.values()):
-        raise ConfigError("--loss: give at least one loss a weight above 0")
-    return {k: v for k, v in out.items() if v > 0}
 
 
 class Mixed:

@@ -17,43 +17,13 @@ particle identities.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import torch
 from torch import nn
 
 from liphys.errors import ConfigError
 from liphys.models.simulator import kl_diag_gaussians
+from liphys.stages.configs import StageCConfig  # noqa: F401 - re-exported
 from liphys.stages.stage_b import VisualFit
-
-
-@dataclass(frozen=True)
-class StageCConfig:
-    """Sizes of prior adaptation (Appendix D.2: Adam at 1e-4, cosine, 50k; β = 0.01)."""
-
-    iterations: int = 100
-    """Stage C's Adam iterations (the paper: 50k)."""
-    lr: float = 1e-4
-    """Stage C's initial rate, cosine-annealed to 0 (the paper: 1e-4)."""
-    rays_per_frame: int = 512
-    """Pixel rays per observed frame and iteration of the photometric loss."""
-    beta: float = 0.01
-    """Weight of the KL term to Stage B's posterior (the paper: 0.01)."""
-    seed: int = 0
-    checkpoint_every: int = 50
-    loss: str = ""
-    """Observation losses and their weights, as in ``StageBConfig.loss``."""
-    silhouette_size: int = 0
-    """As ``StageBConfig.silhouette_size``."""
-
-    def __post_init__(self):
-        from liphys.stages.stage_b import parse_loss
-
-        parse_loss(self.loss)
-        if self.iterations < 1 or self.rays_per_frame < 1 or not self.lr > 0:
-            raise ConfigError("Stage C needs iterations, rays per frame and lr above zero")
-        if not self.beta >= 0 or self.checkpoint_every < 1:
-            raise ConfigError("beta must be >= 0 and checkpoint_every positive")
 
 
 def rollout_with_prior(sim, batch, x0, v0, steps: int, generator=None, sample: bool = True):

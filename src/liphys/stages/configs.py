@@ -1,0 +1,193 @@
+"""The stages' settings: Stage A's pushforward draws, ``StageBConfig``, ``StageCConfig``
+and the learn presets. Torch-free, so that building the command line (whose ``train``
+and ``learn`` flags come from these fields) does not load torch."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from liphys.errors import ConfigError
+
+PUSHFORWARD_DRAWS = ("fixed", "uniform")
+"""How each Stage A window's pushforward is drawn (``SimulatorPreset.pushforward_draw``)."""
+
+LOSSES = ("photometric", "silhouette")
+"""The observation losses ``learn --loss`` weighs."""
+
+
+def parse_loss(text: str | dict | None) -> dict[str, float]:
+    """``photometric=1,silhouette=0.5`` (or a dict) as ``{name: weight}``: names from
+    ``LOSSES``, weights ≥ 0, at least one above 0; a bare name weighs 1. None: the
+    photometric loss alone."""
+    if text is None or text == "":
+        return {"photometric": 1.0}
+    items = text.items() if isinstance(text, dict) else (
+        (part.split("=", 1) + ["1"])[:2] for part in str(text).split(",") if part.strip()
+    )  # fmt: skip
+    out = {}
+    for name, w in items:
+        name = str(name).strip()
+        if name not in LOSSES:
+            raise ConfigError(f"--loss: no loss {name!r}; choose from {', '.join(LOSSES)}")
+        try:
+            weight = float(w)
+        except ValueError:
+            raise ConfigError(f"--loss: {name}={w!r} is not a number") from None
+        if not weight >= 0 or weight == float("inf"):
+            raise ConfigError(f"--loss: {name}'s weight must be a finite number >= 0, got {w}")
+        out[name] = weight
+    if not any(w > 0 for w in out.values()):
+        raise ConfigError("--loss: give at least one loss a weight above 0")
+    return {k: v for k, v in out.items() if v > 0}
+
+
+GRADIENTS = ("full", "detached", "batched")
+"""How Stage B takes its gradients (``StageBConfig.gradients``)."""
+
+
+@dataclass(frozen=True)
+class StageBConfig:
+    """Sizes of visual posterior inference (Appendix D.2: Adam at 1e-4, cosine, 100k)."""
+
+    iterations: int = 200
+    """Stage B's Adam iterations (the paper: 100k)."""
+    lr: float = 1e-4
+    """Stage B's initial rate, cosine-annealed to 0 (the paper: 1e-4)."""
+    rays_per_frame: int = 512
+    """Pixel rays per observed frame and iteration of the photometric loss."""
+    gradients: str = "full"
+    """Stage B's gradients through the rollout: full (backpropagation through time),
+    detached (Algorithm 1: each frame's error reaches its own step's latent only) or
+    batched (Algorithm 1 as one batched step over every observed frame: the same
+    gradients, faster)."""
+    recompute: bool = False
+    """Stage B: recompute each step in the backward pass instead of keeping it (less
+    memory, the same gradients)."""
+    init_std: float = 1.0
+    """The visual posterior's initial std (its means start at 0)."""
+    seed: int = 0
+    checkpoint_every: int = 50
+    loss: str = ""
+    """A video's observation losses and their weights, as photometric=1,silhouette=1
+    (photometric: PhysNeRF's colours on sampled rays; silhouette: the video's alpha
+    against Gaussian splats of the particles, every pixel of every view); for Stages B,
+    C and the baselines (empty: the photometric loss alone)."""
+    silhouette_size: int = 0
+    """Pixels across at which the silhouette loss compares masks (0: ``SILHOUETTE_SIZE``, 64)."""
+    fit_velocity: bool = False
+    """Also fit the first frame's velocity, one vector for the whole body, from rest (a
+    video whose fluid is thrown, not dropped; Stage C then starts from the fitted
+    velocity, and ``fluid.json`` records it)."""
+    latent_search: bool = False
+    """Before Adam, set every particle's latent dimension 0 to the one viscosity reading
+    whose rollout (posterior means) fits the observation best, by the Sys-ID search
+    (13 log-spaced ν, 7 around the best, a parabola): a global start for the
+    per-particle fit. Only for a model whose latent reads viscosity (``--transition
+    sph_viscosity``)."""
+
+    frames_per_step: int = 0
+    """Observed frames each Stage B iteration compares, drawn at random (0: all of them).
+    Each is one batched step from the rollout's state before it (Algorithm 1's update, so
+    it needs ``gradients=batched``), and the rollout without gradients that gives those
+    states is rerun every ``refresh_every`` iterations: a cheaper iteration."""
+    refresh_every: int = 1
+    """With ``frames_per_step``: iterations between reruns of the rollout whose states
+    the steps start from (a checkpoint falls on a rerun, so a resume matches)."""
+
+    def __post_init__(self):
+        parse_loss(self.loss)
+        if self.gradients not in GRADIENTS:
+            raise ConfigError(f"gradients must be one of {GRADIENTS}, got {self.gradients!r}")
+        if self.frames_per_step < 0 or self.refresh_every < 1:
+            raise ConfigError(
+                f"frames_per_step {self.frames_per_step} and refresh_every "
+                f"{self.refresh_every}: give 0 or more frames and 1 or more iterations"
+            )
+        if self.frames_per_step and self.gradients != "batched":
+            raise ConfigError(
+                "--b-frames-per-step takes each frame one step from the rollout's state "
+                "(Algorithm 1's update): give --gradients batched with it"
+            )
+        if self.frames_per_step and self.checkpoint_every % self.refresh_every:
+            raise ConfigError(
+                f"checkpoint_every {self.checkpoint_every} is not a multiple of "
+                f"--b-refresh-every {self.refresh_every}, so a resume would start between "
+                "two reruns of the rollout; choose a refresh that divides it"
+            )
+        if self.iterations < 1 or self.rays_per_frame < 1 or not self.lr > 0:
+            raise ConfigError("Stage B needs iterations, rays per frame and lr above zero")
+        if self.checkpoint_every < 1 or not self.init_std > 0:
+            raise ConfigError("checkpoint_every and init_std must be positive")
+
+
+@dataclass(frozen=True)
+class StageCConfig:
+    """Sizes of prior adaptation (Appendix D.2: Adam at 1e-4, cosine, 50k; β = 0.01)."""
+
+    iterations: int = 100
+    """Stage C's Adam iterations (the paper: 50k)."""
+    lr: float = 1e-4
+    """Stage C's initial rate, cosine-annealed to 0 (the paper: 1e-4)."""
+    rays_per_frame: int = 512
+    """Pixel rays per observed frame and iteration of the photometric loss."""
+    beta: float = 0.01
+    """Weight of the KL term to Stage B's posterior (the paper: 0.01)."""
+    seed: int = 0
+    checkpoint_every: int = 50
+    loss: str = ""
+    """Observation losses and their weights, as in ``StageBConfig.loss``."""
+    silhouette_size: int = 0
+    """As ``StageBConfig.silhouette_size``."""
+
+    def __post_init__(self):
+        parse_loss(self.loss)
+        if self.iterations < 1 or self.rays_per_frame < 1 or not self.lr > 0:
+            raise ConfigError("Stage C needs iterations, rays per frame and lr above zero")
+        if not self.beta >= 0 or self.checkpoint_every < 1:
+            raise ConfigError("beta must be >= 0 and checkpoint_every positive")
+
+
+@dataclass(frozen=True)
+class LearnPreset:
+    """Sizes of Stages B and C, and how many video frames they observe."""
+
+    stage_b: StageBConfig
+    stage_c: StageCConfig
+    frames: int | None
+    """Observed frames (the paper: 50 of 60, the last 10 kept for future prediction)."""
+    neurofluid: StageBConfig = StageBConfig(iterations=100, lr=1e-4, rays_per_frame=32)
+    """The NeuroFluid baseline (all of T_θ through the renderer)."""
+    sysid: StageBConfig = StageBConfig(iterations=100, lr=0.05, rays_per_frame=32)
+    """The Sys-ID baseline (log ν and log ρ through the renderer)."""
+
+
+# The paper's rate (1e-4) moves a per-particle latent by about 1e-4 an iteration, which
+# needs its 100k iterations; the smaller presets take larger steps.
+LEARN_PRESETS = {
+    "tiny": LearnPreset(
+        StageBConfig(iterations=12, lr=0.2, rays_per_frame=64, checkpoint_every=4),
+        StageCConfig(iterations=6, lr=1e-2, rays_per_frame=64, checkpoint_every=3),
+        frames=None,
+        neurofluid=StageBConfig(iterations=6, lr=1e-3, rays_per_frame=64, checkpoint_every=3),
+        sysid=StageBConfig(iterations=6, lr=0.2, rays_per_frame=64, checkpoint_every=3),
+    ),
+    "small": LearnPreset(
+        StageBConfig(iterations=100, lr=2e-2, rays_per_frame=32, checkpoint_every=10),
+        StageCConfig(iterations=60, lr=1e-3, rays_per_frame=32, checkpoint_every=10),
+        frames=50,
+    ),
+    "demo": LearnPreset(  # make demo: the small models on a 30-frame, 8-view video
+        StageBConfig(iterations=40, lr=2e-2, rays_per_frame=32, checkpoint_every=10),
+        StageCConfig(iterations=25, lr=1e-3, rays_per_frame=32, checkpoint_every=10),
+        frames=30,
+    ),
+    "paper": LearnPreset(
+        StageBConfig(iterations=100_000, lr=1e-4, rays_per_frame=1024, checkpoint_every=1000),
+        StageCConfig(iterations=50_000, lr=1e-4, rays_per_frame=1024, checkpoint_every=1000),
+        frames=50,
+        neurofluid=StageBConfig(
+            iterations=100_000, lr=1e-4, rays_per_frame=1024, checkpoint_every=1000
+        ),  # fmt: skip
+        sysid=StageBConfig(iterations=10_000, lr=1e-2, rays_per_frame=1024, checkpoint_every=1000),
+    ),
+}
