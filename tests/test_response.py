@@ -317,3 +317,26 @@ def test_stage_b_on_a_few_frames_a_step_fits_and_resumes(response_set, tmp_path,
         StageBConfig(frames_per_step=3)
     with pytest.raises(ConfigError, match="refresh"):
         StageBConfig(gradients="batched", frames_per_step=3, refresh_every=3, checkpoint_every=10)
+
+
+def test_the_posterior_can_start_at_the_priors_mean_latents(response_set):
+    """--b-latent-init prior: Stage B's posterior means start at each particle's mean of
+    the prior's latent means over the model's own rollout (no observation)."""
+    from liphys.stages.stage_b import ParticleObservation, StageB, StageBConfig
+    from liphys.stages.stage_c import rollout_with_prior
+
+    torch.manual_seed(0)
+    sim = build_simulator(_config("probabilistic", 0.08, transition="sph_viscosity"))
+    obs = ParticleObservation(response_set / "nu0.1.h5", "start_00", frames=6)
+    fit = StageB(sim, None, obs, None, StageBConfig(iterations=1, latent_init="prior"))
+    assert float(fit.posterior.mu.detach().abs().max()) == 0.0
+    fit.start()
+    with torch.no_grad():
+        _, priors = rollout_with_prior(
+            sim, fit.batch, fit.x0, fit.v0, max(fit.frames), sample=False
+        )
+    want = torch.stack([mu for mu, _ in priors]).mean(0)
+    assert torch.allclose(fit.posterior.mu, want.reshape(fit.posterior.mu.shape))
+    assert float(fit.posterior.mu.detach().abs().max()) > 0
+    with pytest.raises(ConfigError, match="latent_init"):
+        StageBConfig(latent_init="posterior")

@@ -180,6 +180,7 @@ B_FIELDS = [
     "init_std",
     "silhouette_size",
     "latent_search",
+    "latent_init",
     "frames_per_step",
     "refresh_every",
 ]
@@ -191,7 +192,13 @@ SHARED_FIELDS = ["gradients", "recompute", "loss", "fit_velocity"]
 
 
 def _stage_fields(le) -> None:
-    from liphys.stages.configs import GRADIENTS, LEARN_PRESETS, StageBConfig, StageCConfig
+    from liphys.stages.configs import (
+        GRADIENTS,
+        LATENT_INITS,
+        LEARN_PRESETS,
+        StageBConfig,
+        StageCConfig,
+    )
 
     b = {name: lp.stage_b for name, lp in LEARN_PRESETS.items()}
     c = {name: lp.stage_c for name, lp in LEARN_PRESETS.items()}
@@ -200,7 +207,8 @@ def _stage_fields(le) -> None:
     meta = {"iterations": "N", "lr": "LR", "rays_per_frame": "N", "init_std": "S",
             "silhouette_size": "PX", "beta": "BETA", "frames_per_step": "K",
             "refresh_every": "R"}  # fmt: skip
-    add_fields(le, StageBConfig, B_FIELDS, presets=b, prefix="b", metavars=meta)
+    add_fields(le, StageBConfig, B_FIELDS, presets=b, prefix="b", metavars=meta,
+               choices={"latent_init": LATENT_INITS})  # fmt: skip
     add_fields(le, StageCConfig, C_FIELDS, presets=c, prefix="c", metavars=meta)
 
 

@@ -42,6 +42,8 @@ def parse_loss(text: str | dict | None) -> dict[str, float]:
 
 
 GRADIENTS = ("full", "detached", "batched")
+LATENT_INITS = ("zero", "prior")
+"""Where Stage B's posterior means start (``StageBConfig.latent_init``)."""
 """How Stage B takes its gradients (``StageBConfig.gradients``)."""
 
 
@@ -84,6 +86,13 @@ class StageBConfig:
     (13 log-spaced ν, 7 around the best, a parabola): a global start for the
     per-particle fit. Only for a model whose latent reads viscosity (``--transition
     sph_viscosity``)."""
+    latent_init: str = "zero"
+    """Where the posterior's means start. ``zero``: 0, the standard normal's mean.
+    ``prior``: each particle's mean of the prior's latent means over the model's own
+    rollout from the first frame (no observation; as many frames as are observed), the
+    latents the transition reads when nothing is observed, so that a search or a fit
+    starts where the transition was trained rather than at 0. Before ``latent_search``,
+    which then sets dimension 0."""
 
     frames_per_step: int = 0
     """Observed frames each Stage B iteration compares, drawn at random (0: all of them).
@@ -96,6 +105,10 @@ class StageBConfig:
 
     def __post_init__(self):
         parse_loss(self.loss)
+        if self.latent_init not in LATENT_INITS:
+            raise ConfigError(
+                f"latent_init must be one of {LATENT_INITS}, got {self.latent_init!r}"
+            )
         if self.gradients not in GRADIENTS:
             raise ConfigError(f"gradients must be one of {GRADIENTS}, got {self.gradients!r}")
         if self.frames_per_step < 0 or self.refresh_every < 1:

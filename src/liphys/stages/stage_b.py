@@ -727,7 +727,10 @@ class StageB(VisualFit):
         return self.photometric(positions, flats, chosen)
 
     def start(self) -> None:
-        """``latent_search``: the posterior means' dimension 0 set to the best reading."""
+        """``latent_init``, then ``latent_search``: the posterior means' dimension 0 set
+        to the best reading."""
+        if self.config.latent_init == "prior":
+            self.init_from_prior()
         if not self.config.latent_search:
             return
         from liphys.models.simulator import to_unit
@@ -745,6 +748,21 @@ class StageB(VisualFit):
             self.posterior.mu[:, 0] = float(to_unit(math.exp(x), rng))
         self.searched = {"viscosity": math.exp(x), f"{self.loss_name}": tried[-1][1],
                          "tried": [[math.exp(a), e] for a, e in tried]}  # fmt: skip
+
+    def init_from_prior(self) -> None:
+        """``latent_init="prior"``: the posterior's means set to each particle's mean of
+        the prior's latent means over the model's own rollout from the first frame."""
+        from liphys.stages.stage_c import rollout_with_prior
+
+        with torch.no_grad():
+            _, priors = rollout_with_prior(
+                self.sim, self.batch, self.x0, self.v0, max(self.frames), sample=False
+            )
+            means = [mu.reshape(self.posterior.mu.shape) for mu, _ in
+                     (p for p in priors if p is not None)]  # fmt: skip
+            if not means:
+                raise ConfigError("--b-latent-init prior: this simulator has no prior")
+            self.posterior.mu.copy_(torch.stack(means).mean(0))
 
     def state(self) -> dict:
         return {**super().state(), "searched": self.searched}
