@@ -309,6 +309,28 @@ class VisualPreset:
     out; 0.05 leaves 4-7 % out, with the best volume overlap."""
 
 
+_SMALL_VISUAL = VisualPreset(
+    96,
+    96,
+    n_views=10,
+    n_frames=60,
+    spp=16,
+    nerf_width=128,
+    nerf_depth=4,
+    n_coarse=32,
+    n_fine=64,
+    renderer_iterations=2000,
+    finetune_iterations=500,
+    rays_per_batch=512,
+    renderer_lr=1e-3,
+    finetune_lr=1e-3,
+    renderer_checkpoint_every=250,
+    grid_cells=64,
+    grid_iterations=600,
+    grid_rays=2048,
+)
+"""The ``small`` visual preset, which ``demo`` shrinks."""
+
 VISUAL_PRESETS = {
     "tiny": VisualPreset(
         16,
@@ -330,45 +352,19 @@ VISUAL_PRESETS = {
         grid_iterations=150,
         grid_rays=512,
     ),
-    "small": VisualPreset(
-        96,
-        96,
-        n_views=10,
-        n_frames=60,
-        spp=16,
-        nerf_width=128,
-        nerf_depth=4,
-        n_coarse=32,
-        n_fine=64,
-        renderer_iterations=2000,
-        finetune_iterations=500,
-        rays_per_batch=512,
-        renderer_lr=1e-3,
-        finetune_lr=1e-3,
-        renderer_checkpoint_every=250,
-        grid_cells=64,
-        grid_iterations=600,
-        grid_rays=2048,
-    ),
-    "demo": VisualPreset(
-        64,
-        64,
+    "small": _SMALL_VISUAL,
+    # make demo: fewer, smaller images of 30 frames, a shorter fine-tune
+    "demo": replace(
+        _SMALL_VISUAL,
+        width=64,
+        height=64,
         n_views=8,
         n_frames=30,
         spp=8,
-        nerf_width=128,
-        nerf_depth=4,
-        n_coarse=32,
-        n_fine=64,
-        renderer_iterations=2000,
         finetune_iterations=150,
-        rays_per_batch=512,
-        renderer_lr=1e-3,
-        finetune_lr=1e-3,
         renderer_checkpoint_every=50,
         grid_cells=48,
         grid_iterations=300,
-        grid_rays=2048,
     ),
     "paper": VisualPreset(400, 400, n_views=20, n_frames=60, spp=64),
 }

@@ -42,6 +42,13 @@ def _estimate_initial(args) -> int:
     return 0
 
 
+def _common(args) -> dict:
+    """What ``learn`` takes alike from a video and from a particle file."""
+    return dict(preset=args.preset, frames=args.frames, gradients=args.gradients,
+                seed=args.seed, progress=not args.quiet, method=args.method,
+                **_stage_overrides(args))  # fmt: skip
+
+
 def _learn_particles(args) -> int:
     from liphys.stages.learn import learn_particles
 
@@ -55,17 +62,7 @@ def _learn_particles(args) -> int:
                 "first frame, container and walls are its own"
             )
     fluid = learn_particles(
-        args.video,
-        args.simulator,
-        args.out,
-        scene=args.scene_name,
-        preset=args.preset,
-        frames=args.frames,
-        gradients=args.gradients,
-        seed=args.seed,
-        progress=not args.quiet,
-        method=args.method,
-        **_stage_overrides(args),
+        args.video, args.simulator, args.out, scene=args.scene_name, **_common(args)
     )
     if args.method == "sysid":
         p = fluid["properties"]
@@ -101,21 +98,15 @@ def _learn(args) -> int:
         args.simulator,
         args.renderer,
         args.out,
-        preset=args.preset,
         container=args.container,
-        frames=args.frames,
-        gradients=args.gradients,
         recompute=args.recompute,
-        seed=args.seed,
-        progress=not args.quiet,
-        method=args.method,
         reuse=args.reuse,
         initial=args.initial,
         stop_after=args.stop_after,
         loss=args.loss,
         fit_velocity=args.fit_velocity,
         sysid_fit=args.sysid_fit,
-        **_stage_overrides(args),
+        **_common(args),
     )
     if "stopped_after" in fluid:
         what = f"{fluid['n_particles']} particles in the first frame"
