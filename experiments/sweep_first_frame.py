@@ -16,7 +16,7 @@ import argparse
 import json
 from pathlib import Path
 
-from liphys.stages.baselines import sysid_sweep
+from liphys.stages.learn import sysid_sweep
 from liphys.stages.learn import learn
 
 

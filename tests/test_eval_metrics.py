@@ -55,6 +55,10 @@ def test_spearman_ties_readings_that_differ_by_float_noise():
     assert spearman([0.01, 0.02, 0.06, 0.1, 0.2, 0.3], RESPONSE_VISCOSITIES) == 1.0
     # one neighbouring pair swapped
     assert abs(spearman([0.02, 0.01, 0.05, 0.1, 0.2, 0.4], RESPONSE_VISCOSITIES) - 0.943) < 1e-3
+    # noise about a value whose log10 sits on a rounding edge ties too (a gap, not a bin)
+    edge = 10**-0.4305
+    jitter = [edge * (1 + 1e-7 * k) for k in (3, -2, 1, -1, 2, 0)]
+    assert math.isnan(spearman(jitter, RESPONSE_VISCOSITIES))
     # two values that tie share their rank
     tied = spearman([0.01, 0.05, 0.05, 0.1, 0.2, 0.4], RESPONSE_VISCOSITIES)
     assert 0.94 < tied < 1.0

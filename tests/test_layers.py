@@ -32,6 +32,16 @@ def _modules() -> dict[str, Path]:
     return out
 
 
+def _lazy_table(node) -> bool:
+    """``_WHERE = {"Name": "liphys.module", ...}``: a package's lazily imported names."""
+    return (
+        isinstance(node, ast.Assign)
+        and [getattr(t, "id", None) for t in node.targets] == ["_WHERE"]
+        and isinstance(node.value, ast.Dict)
+        and all(isinstance(v, ast.Constant) and isinstance(v.value, str) for v in node.value.values)
+    )
+
+
 def _graph() -> dict[str, set[str]]:
     mods = _modules()
 
@@ -46,6 +56,8 @@ def _graph() -> dict[str, set[str]]:
         for node in ast.walk(ast.parse(p.read_text())):
             if isinstance(node, ast.Import):
                 names = [a.name for a in node.names]
+            elif _lazy_table(node):  # liphys.lazy: names imported on first use, by string
+                names = [v.value for v in node.value.values]
             elif isinstance(node, ast.ImportFrom):
                 base = node.module or ""
                 if node.level:

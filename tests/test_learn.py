@@ -388,12 +388,17 @@ def test_demo_runs_the_pipeline_on_tiny_sizes(tmp_path, cache_dir, capsys):
     assert main([*argv, "--cache", str(cache_dir)]) == 0
     out_text = capsys.readouterr().out
     assert "d-bar against the DFSPH truth" in out_text
-    assert {p.name for p in (out / "models").iterdir()} >= {"probabilistic", "cconv", "renderer"}
+    assert {p.name for p in (out / "models").iterdir()} >= {
+        "probabilistic_visc",
+        "cconv",
+        "renderer",
+    }
     result = json.loads((out / "demo.json").read_text())
     assert set(result["dbar_mm"]) == {"ours", "cconv"}
     # the tiny simulator's latent reads a viscosity, printed beside the hidden truth
     assert 0.01 <= result["viscosity_read"] <= 0.4
-    assert "the hidden truth 0.08" in out_text
+    nu = result["viscosity_read"]
+    assert f"read from the learned latents {nu:.3g}, the hidden truth 0.08" in out_text
     assert all(np.isfinite(v) and v > 0 for v in result["dbar_mm"].values())
     import imageio.v3 as iio
 

@@ -322,8 +322,7 @@ def test_stage_b_on_a_few_frames_a_step_fits_and_resumes(response_set, tmp_path,
 def test_the_posterior_can_start_at_the_priors_mean_latents(response_set):
     """--b-latent-init prior: Stage B's posterior means start at each particle's mean of
     the prior's latent means over the model's own rollout (no observation)."""
-    from liphys.stages.stage_b import ParticleObservation, StageB, StageBConfig
-    from liphys.stages.stage_c import rollout_with_prior
+    from liphys.stages.stage_b import ParticleObservation, StageB, StageBConfig, rollout_with_prior
 
     torch.manual_seed(0)
     sim = build_simulator(_config("probabilistic", 0.08, transition="sph_viscosity"))

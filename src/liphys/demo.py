@@ -79,7 +79,9 @@ def tiny_models(out: Path, seed: int, workers: int, cache, progress: bool) -> di
              workers=workers, cache_dir=cache, progress=progress)  # fmt: skip
     models = {}
     for key, kind in (("simulator", "probabilistic"), ("baseline", "cconv")):
-        models[key] = out / kind
+        # a folder of its own for the simulator with issue 24's structure, so a demo
+        # folder from before it resumes rather than refusing the changed config
+        models[key] = out / ("probabilistic_visc" if kind == "probabilistic" else kind)
         # the simulator with the structure of issue 24 (its latent reads a viscosity)
         structure = LATENT_STRUCTURE if kind == "probabilistic" else {}
         cfg = make_config(data, kind, "tiny", seed=seed, **structure)

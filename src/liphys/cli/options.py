@@ -130,9 +130,11 @@ def signature_defaults(module: str, func: str) -> dict[str, tuple[str, object]]:
     would load torch to build a parser). Only literal defaults are kept."""
     tree = ast.parse(_module_file(module).read_text())
     node = next(
-        n for n in tree.body if isinstance(n, ast.FunctionDef | ast.AsyncFunctionDef)
-        and n.name == func
+        (n for n in tree.body if isinstance(n, ast.FunctionDef | ast.AsyncFunctionDef)
+         and n.name == func), None,
     )  # fmt: skip
+    if node is None:  # a maintainer's slip: name the module that defines it
+        raise LookupError(f"{module} defines no function {func!r} (a re-export is not read)")
     a = node.args
     pos = a.posonlyargs + a.args
     pairs = list(zip(pos[len(pos) - len(a.defaults) :], a.defaults, strict=True))

@@ -323,22 +323,33 @@ def response_markdown(report: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-TIE_DECIMALS = 3
-"""Values whose log10 agree to this many decimals (0.23 % apart) tie in ``spearman``."""
+TIE_LOG10 = 0.001
+"""Readings whose log10 are closer than this (0.23 %), one after the other in order, tie
+in ``spearman``."""
+
+
+def tied_ranks(x) -> np.ndarray:
+    """Ranks from 1 (average ranks for ties) of ``x``, where neighbours in sorted order
+    whose log10 differ by less than ``TIE_LOG10`` tie (a chain of such neighbours is one
+    tie); with a value ≤ 0 only equal values tie."""
+    x = np.asarray(x, dtype=float)
+    order = np.argsort(x, kind="stable")
+    key = np.log10(x[order]) if (x > 0).all() else x[order]
+    gap = TIE_LOG10 if (x > 0).all() else 0.0
+    ranks = np.empty(len(x))
+    start = 0
+    for i in range(1, len(x) + 1):
+        if i == len(x) or not key[i] - key[i - 1] <= gap:
+            ranks[order[start:i]] = (start + i + 1) / 2  # the average of ranks start+1..i
+            start = i
+    return ranks
 
 
 def spearman(a, b) -> float:
-    """Spearman's rank correlation, with values within 0.23 % of each other tied (their
-    average rank): a reading that is constant but for float noise has no order, not a
-    random one. NaN where either side has a single rank (nothing ranks)."""
-    from scipy.stats import rankdata
-
-    def ranks(x):
-        x = np.asarray(x, dtype=float)
-        key = np.round(np.log10(x), TIE_DECIMALS) if (x > 0).all() else x
-        return rankdata(key)
-
-    ra, rb = ranks(a), ranks(b)
+    """Spearman's rank correlation, with neighbouring values within 0.23 % of each other
+    tied (``tied_ranks``): a reading that is constant but for float noise has no order,
+    not a random one. NaN where either side has a single rank (nothing ranks)."""
+    ra, rb = tied_ranks(a), tied_ranks(b)
     if ra.std() == 0 or rb.std() == 0:
         return float("nan")
     return float(np.corrcoef(ra, rb)[0, 1])

@@ -20,8 +20,7 @@ from dataclasses import replace
 import torch
 from torch import nn
 
-from liphys.stages.stage_b import VisualFit
-from liphys.stages.stage_c import rollout_with_prior
+from liphys.stages.stage_b import VisualFit, rollout_with_prior
 
 
 class _Rollout:

@@ -42,9 +42,9 @@ def parse_loss(text: str | dict | None) -> dict[str, float]:
 
 
 GRADIENTS = ("full", "detached", "batched")
+"""How Stage B takes its gradients (``StageBConfig.gradients``)."""
 LATENT_INITS = ("zero", "prior")
 """Where Stage B's posterior means start (``StageBConfig.latent_init``)."""
-"""How Stage B takes its gradients (``StageBConfig.gradients``)."""
 
 
 @dataclass(frozen=True)
@@ -92,7 +92,7 @@ class StageBConfig:
     rollout from the first frame (no observation; as many frames as are observed), the
     latents the transition reads when nothing is observed, so that a search or a fit
     starts where the transition was trained rather than at 0. Before ``latent_search``,
-    which then sets dimension 0."""
+    which then sets dimension 0; the stage's ``before`` is still measured at 0."""
 
     frames_per_step: int = 0
     """Observed frames each Stage B iteration compares, drawn at random (0: all of them).

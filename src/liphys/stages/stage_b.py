@@ -165,6 +165,22 @@ def _step(sim: Simulator, batch: SceneBatch, p, v, z, recompute: bool):
     return _recomputed(f, p, v, z, recompute=recompute)
 
 
+def rollout_with_prior(sim, batch, x0, v0, steps: int, generator=None, sample: bool = True):
+    """Positions ``x̂_1 .. x̂_steps`` of the simulator's own rollout from one frame, with
+    autograd (a probabilistic model draws its latents from the prior learner, so the
+    positions are differentiable in ψ), and the prior's ``(μ, σ)`` before each step
+    (``None`` for a model without one)."""
+    state = sim.begin(batch, x0[None], v0[None])
+    state.generator = generator
+    p, v = x0, v0
+    pos, priors = [], []
+    for _ in range(steps):
+        priors.append(state.memory.get("next"))
+        p, v = sim.advance(state, p, v, sample=sample)
+        pos.append(p)
+    return pos, priors
+
+
 def rollout_with_posterior(
     sim: Simulator,
     batch: SceneBatch,
@@ -752,16 +768,12 @@ class StageB(VisualFit):
     def init_from_prior(self) -> None:
         """``latent_init="prior"``: the posterior's means set to each particle's mean of
         the prior's latent means over the model's own rollout from the first frame."""
-        from liphys.stages.stage_c import rollout_with_prior
-
         with torch.no_grad():
             _, priors = rollout_with_prior(
                 self.sim, self.batch, self.x0, self.v0, max(self.frames), sample=False
             )
             means = [mu.reshape(self.posterior.mu.shape) for mu, _ in
                      (p for p in priors if p is not None)]  # fmt: skip
-            if not means:
-                raise ConfigError("--b-latent-init prior: this simulator has no prior")
             self.posterior.mu.copy_(torch.stack(means).mean(0))
 
     def state(self) -> dict:

@@ -23,23 +23,7 @@ from torch import nn
 from liphys.errors import ConfigError
 from liphys.models.simulator import kl_diag_gaussians
 from liphys.stages.configs import StageCConfig  # noqa: F401 - re-exported
-from liphys.stages.stage_b import VisualFit
-
-
-def rollout_with_prior(sim, batch, x0, v0, steps: int, generator=None, sample: bool = True):
-    """Positions ``x̂_1 .. x̂_steps`` of the simulator's own rollout from one frame, with
-    autograd (a probabilistic model draws its latents from the prior learner, so the
-    positions are differentiable in ψ), and the prior's ``(μ, σ)`` before each step
-    (``None`` for a model without one)."""
-    state = sim.begin(batch, x0[None], v0[None])
-    state.generator = generator
-    p, v = x0, v0
-    pos, priors = [], []
-    for _ in range(steps):
-        priors.append(state.memory.get("next"))
-        p, v = sim.advance(state, p, v, sample=sample)
-        pos.append(p)
-    return pos, priors
+from liphys.stages.stage_b import VisualFit, rollout_with_prior
 
 
 class PriorLearner(nn.Module):
