@@ -16,8 +16,7 @@ import argparse
 import json
 from pathlib import Path
 
-from liphys.stages.learn import sysid_sweep
-from liphys.stages.learn import learn
+from liphys.stages.learn import learn, sysid_sweep
 
 
 def main() -> None:
