@@ -78,12 +78,13 @@ def tiny_models(out: Path, seed: int, workers: int, cache, progress: bool) -> di
     generate(data, "particles", "tiny", gp, particle_dataset_specs(gp, seed), seed,
              workers=workers, cache_dir=cache, progress=progress)  # fmt: skip
     models = {}
-    for key, kind in (("simulator", "probabilistic"), ("baseline", "cconv")):
-        # a folder of its own for the simulator with issue 24's structure, so a demo
-        # folder from before it resumes rather than refusing the changed config
-        models[key] = out / ("probabilistic_visc" if kind == "probabilistic" else kind)
-        # the simulator with the structure of issue 24 (its latent reads a viscosity)
-        structure = LATENT_STRUCTURE if kind == "probabilistic" else {}
+    # The simulator has issue 24's structure (its latent reads a viscosity), in a folder
+    # of its own so that a demo folder from before it resumes rather than refusing it.
+    for key, kind, folder, structure in (
+        ("simulator", "probabilistic", "probabilistic_visc", LATENT_STRUCTURE),
+        ("baseline", "cconv", "cconv", {}),
+    ):
+        models[key] = out / folder
         cfg = make_config(data, kind, "tiny", seed=seed, **structure)
         start_or_resume(models[key], cfg, progress)
     vp = get_visual_preset("tiny")
@@ -112,6 +113,7 @@ def run_demo(
     """Run (or resume) the demo into ``out``; returns the figures it prints. Models left
     out are the shipped ones (``SHIPPED``), or at the ``tiny`` preset ones trained on
     the way (``tiny_models``)."""
+    from liphys.eval.identify import fitted_viscosity
     from liphys.eval.metrics import mean_nearest_distance
     from liphys.generate import generate
     from liphys.presets import get_preset, get_visual_preset
@@ -160,8 +162,6 @@ def run_demo(
          (sims["cconv"], "CConv (no video)")],
         out / "demo.gif",
     )  # fmt: skip
-    from liphys.eval.identify import fitted_viscosity
-
     result = {
         "hidden_properties": {"density": PROPERTIES[0], "viscosity": PROPERTIES[1]},
         # None where the simulator's latents do not read a viscosity (an older transition)

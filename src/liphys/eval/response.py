@@ -324,13 +324,13 @@ def response_markdown(report: dict) -> str:
 
 
 TIE_LOG10 = 0.001
-"""Readings whose log10 are closer than this (0.23 %), one after the other in order, tie
-in ``spearman``."""
+"""Readings whose log10 differ by at most this (0.23 %), one after the other in order,
+tie in ``spearman``."""
 
 
 def tied_ranks(x) -> np.ndarray:
     """Ranks from 1 (average ranks for ties) of ``x``, where neighbours in sorted order
-    whose log10 differ by less than ``TIE_LOG10`` tie (a chain of such neighbours is one
+    whose log10 differ by at most ``TIE_LOG10`` tie (a chain of such neighbours is one
     tie); with a value ≤ 0 only equal values tie."""
     x = np.asarray(x, dtype=float)
     order = np.argsort(x, kind="stable")
