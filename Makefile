@@ -9,7 +9,7 @@ demo: setup
 
 test: setup
 	$(PY) -m ruff check src tests benchmarks experiments
-	$(PY) -m pytest -q -n 2 --dist loadfile
+	$(PY) -m pytest -q -n 2 --dist loadfile --no-loadscope-reorder
 
 lint:
 	$(PY) -m ruff check src tests benchmarks experiments

@@ -37,6 +37,17 @@ if [ ! -x .venv/bin/python ]; then
     echo "setup: creating .venv"
     "$PYTHON" -m venv .venv
 fi
+# A venv set up from the same pyproject.toml, this script and the same torch requirement is
+# current: skip pip (its resolve and the editable build cost 10-45 s on every `make test`).
+# The stamp is written only after everything below has succeeded.
+stamp_of() { cat pyproject.toml scripts/setup.sh; echo "$LIPHYS_TORCH"; .venv/bin/python -V; }
+stamp=$(stamp_of | sha256sum | cut -d' ' -f1)
+if [ "$(cat .venv/.liphys-setup 2>/dev/null)" = "$stamp" ] \
+    && .venv/bin/python -c "import liphys, torch" 2>/dev/null; then
+    echo "setup: .venv is current (delete .venv/.liphys-setup to reinstall)"
+    exit 0
+fi
+rm -f .venv/.liphys-setup
 PIP=(.venv/bin/python -m pip --disable-pip-version-check -q)
 "${PIP[@]}" install --upgrade pip >/dev/null
 # torch first, so that the project's range is satisfied by the chosen build and pip
@@ -52,3 +63,4 @@ fi
 .venv/bin/python -c "from liphys.ops import _fused; assert _fused.available()" \
     || echo "setup: fused CConv kernels not built; liphys.ops uses its plain torch path" >&2
 .venv/bin/python -c "import liphys, torch; print(f'setup: liphys {liphys.__version__}, torch {torch.__version__}, CUDA {torch.cuda.is_available()}')"
+echo "$stamp" > .venv/.liphys-setup

@@ -13,6 +13,26 @@ if os.environ.get("PYTEST_XDIST_WORKER"):
     torch.set_num_threads(int(os.environ["OMP_NUM_THREADS"]))
 
 
+FILE_COST_S = {
+    "test_learn.py": 343, "test_kill_visual.py": 224, "test_response.py": 138,
+    "test_stage_a.py": 131, "test_robustness.py": 109, "test_visual.py": 100,
+    "test_identify_set.py": 58, "test_ops_cconv.py": 49, "test_fuzz.py": 34, "test_cli.py": 24,
+}  # fmt: skip
+"""Each long test file's seconds (summed over its tests on a loaded 2-core machine,
+`pytest --junitxml`; the order is what matters, not the figures)."""
+
+
+def pytest_collection_modifyitems(items):
+    """The longest files first: `make test` hands whole files to its two workers in
+    collection order (`--dist loadfile --no-loadscope-reorder`), so the longest go out
+    first and the short ones fill the gaps at the end (longest-first scheduling). Within
+    a file the order is kept."""
+    order = {}
+    for i, item in enumerate(items):
+        order.setdefault(item.path.name, i)
+    items.sort(key=lambda it: (-FILE_COST_S.get(it.path.name, 0), order[it.path.name]))
+
+
 @pytest.fixture(scope="session")
 def cache_dir(tmp_path_factory):
     """One solver cache (volume maps) for the whole test session."""

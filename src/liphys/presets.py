@@ -163,6 +163,12 @@ class SimulatorPreset:
     conserve_momentum: bool = False
     """Project the correction so that a fluid body no wall reaches keeps its linear and
     angular momentum (``SimulatorConfig.conserve_momentum``)."""
+    antisymmetric: bool = False
+    """DMCF's antisymmetric, momentum-conserving last layer in the transition network
+    (``SimulatorConfig.antisymmetric``)."""
+    relax_iterations: int = 0
+    """Density-relaxation iterations after the network's correction
+    (``SimulatorConfig.relax_iterations``; 0: none)."""
     integrator: str = "dlf"
     """The transition's step before the correction (``SimulatorConfig.integrator``):
     ``dlf`` (DeepLagrangianFluids', a free body falls half of g dt^2 a step short) or

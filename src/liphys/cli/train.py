@@ -77,8 +77,9 @@ def _parser_tr(sub) -> None:
 
 PRESET_FIELDS = [
     "iterations", "batch_size", "lr", "window", "init", "noise", "rotate", "position_grad",
-    "integrator", "transition", "conserve_momentum", "velocity_input", "latent_std",
-    "max_start", "latent_lr", "freeze_transition", "pushforward", "pushforward_draw",
+    "integrator", "transition", "conserve_momentum", "antisymmetric", "relax_iterations",
+    "velocity_input", "latent_std", "max_start", "latent_lr", "freeze_transition",
+    "pushforward", "pushforward_draw",
 ]  # fmt: skip
 """The ``SimulatorPreset`` fields ``train simulator`` takes as flags."""
 MODEL_FIELDS = ["beta", "kl_floor", "burn_in"]
@@ -106,6 +107,7 @@ def _parser_ts(tsub) -> None:
                "velocity_input": VELOCITY_INPUTS,
                "pushforward_draw": PUSHFORWARD_DRAWS}  # fmt: skip
     metavars = {"window": ("GIVEN", "PREDICTED"), "max_start": "F", "freeze_transition": "N",
+                "relax_iterations": "N",
                 "pushforward": "W",
                 "burn_in": "B"}  # fmt: skip
     add_fields(ts, SimulatorPreset, PRESET_FIELDS, presets=SIMULATOR_PRESETS,

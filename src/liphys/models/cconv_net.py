@@ -202,6 +202,30 @@ def remap_fluid_inputs(state: dict, columns: list[int | None]) -> dict:
     return out
 
 
+def to_antisymmetric(state: dict, net: CConvNet) -> dict:
+    """A ``CConvNet`` state dict made to fit ``net``: when ``net`` ends in an
+    ``AntisymmetricConv`` and ``state`` in a CConv and dense block, the last block's
+    kernel becomes its odd part (``anti.weight`` = K / 2, so W = (K - K flipped) / 2), its
+    dense layer and bias go (the layer has neither) and the boundary map keeps ``net``'s
+    initial weights. Any other state is returned as it is."""
+    if net.anti is None:
+        if any(k.startswith("anti.") for k in state):
+            raise ConfigError(
+                "the source network ends in an antisymmetric layer and this one does not; "
+                "give --antisymmetric"
+            )
+        return state
+    if "anti.weight" in state:
+        return state
+    last = len(net.convs)
+    out = {k: v for k, v in state.items()
+           if not k.startswith((f"convs.{last}.", f"denses.{last}."))}  # fmt: skip
+    out["anti.weight"] = 0.5 * state[f"convs.{last}.weight"]
+    for k, v in net.anti.box.state_dict().items():
+        out[f"anti.box.{k}"] = v.detach().clone()
+    return out
+
+
 class CConvNet(nn.Module):
     """Fluid features ``[N, C_in]`` at positions ``[N, 3]`` to ``[N, channels[-1]]``.
 
@@ -218,7 +242,10 @@ class CConvNet(nn.Module):
         kernel_size: int = 4,
         activation: str = "relu",
         backend: str = "auto",
+        antisymmetric: bool = False,
     ):
+        """``antisymmetric``: the last block is ``AntisymmetricConv`` (DMCF's layer,
+        momentum-conserving) instead of a CConv plus a dense layer."""
         super().__init__()
         if len(channels) < 2:
             raise ConfigError(f"a CConv network needs at least 2 blocks, got {channels}")
@@ -237,13 +264,18 @@ class CConvNet(nn.Module):
         self.convs = nn.ModuleList()
         self.denses = nn.ModuleList()
         prev = 3 * c0
-        for c in channels[1:]:
+        for c in channels[1 : len(channels) - int(antisymmetric)]:
             self.convs.append(conv(prev, c))
             self.denses.append(nn.Linear(prev, c))
             prev = c
         for d in [self.dense0, *self.denses]:
             nn.init.xavier_uniform_(d.weight)
             nn.init.zeros_(d.bias)
+        self.anti = (
+            AntisymmetricConv(prev, channels[-1], radius, kernel_size, backend)
+            if antisymmetric
+            else None
+        )
 
     def forward(
         self,
@@ -269,4 +301,56 @@ class CConvNet(nn.Module):
             h = act(x)
             y = conv(h, q, q, nbh.fluid, geometry=fluid) + dense(h)
             x = y + x if y.shape == x.shape else y
+        if self.anti is not None:
+            x = self.anti(act(x), q, batch, nbh, fluid, box, act)
         return x
+
+
+class AntisymmetricConv(nn.Module):
+    """DMCF's antisymmetric continuous convolution (Prantl et al. 2022) as the last block:
+
+        out_i = Σ_j (h_i + h_j) W(x_j - x_i),   W(-r) = -W(r),
+
+    over the fluid neighbours j and the boundary particles b (whose features h_b are a
+    learned map of their normals, ``box``). The kernel is a free grid K made odd,
+    W = K - K flipped on every axis (the ball-to-cube mapping is odd, so the flipped
+    grid is W(-r)). What j does to i is then minus what i does to j, so a fluid body no
+    wall reaches gets corrections that sum to zero: its momentum is conserved by
+    construction, and only walls (which do not move) can change it. No bias and no
+    dense term, which would each break the symmetry. The sum splits into a CConv of the
+    features, Σ_j W h_j, and h_i times the per-particle matrix Σ_j W, a CConv of the
+    constant 1 (as DMCF computes it); both reuse the network's shared pair geometry."""
+
+    def __init__(self, in_channels: int, out_channels: int, radius, kernel_size, backend):
+        super().__init__()
+        k = kernel_size
+        self.weight = nn.Parameter(torch.empty(k, k, k, in_channels, out_channels))
+        nn.init.uniform_(self.weight, -0.05, 0.05)
+        self.box = nn.Linear(3, in_channels)
+        # two weightless shells of the CConv op, given the odd kernel on each call
+        self._feat = ContinuousConv(in_channels, out_channels, radius, k, bias=False,
+                                    backend=backend)  # fmt: skip
+        self._ones = ContinuousConv(1, in_channels * out_channels, radius, k, bias=False,
+                                    backend=backend)  # fmt: skip
+        for shell in (self._feat, self._ones):
+            del shell.weight
+            shell.weight = None
+
+    def kernel(self) -> torch.Tensor:
+        """The odd kernel grid ``[K_z, K_y, K_x, C_in, C_out]``."""
+        return self.weight - self.weight.flip(0, 1, 2)
+
+    def forward(self, h, q, batch: SceneBatch, nbh: Neighbourhoods, fluid, box, act):
+        w = self.kernel()
+        c_in, c_out = w.shape[3], w.shape[4]
+        self._feat.weight = w
+        self._ones.weight = w.reshape(*w.shape[:3], 1, c_in * c_out)
+        hb = act(self.box(batch.box_normals))
+        one_f, one_b = h.new_ones(h.shape[0], 1), h.new_ones(hb.shape[0], 1)
+        out = self._feat(h, q, q, nbh.fluid, geometry=fluid) + self._feat(
+            hb, batch.box, q, nbh.boundary, geometry=box
+        )
+        mats = self._ones(one_f, q, q, nbh.fluid, geometry=fluid) + self._ones(
+            one_b, batch.box, q, nbh.boundary, geometry=box
+        )
+        return out + torch.bmm(h[:, None, :], mats.view(-1, c_in, c_out))[:, 0]

@@ -98,6 +98,16 @@ class SimulatorConfig:
     a frame is (p_t - p_{t-1})/dt + g dt/2, the end velocity of a step under gravity
     alone, in training, rollout and every given frame after the first; a free body
     then follows its parabola exactly with a zero correction."""
+    antisymmetric: bool = False
+    """The transition network's last block is DMCF's antisymmetric continuous
+    convolution (``models.cconv_net.AntisymmetricConv``, Prantl et al. 2022) instead of a
+    CConv plus a dense layer: what particle j adds to i's correction is minus what i adds
+    to j's, so a body no wall reaches keeps its momentum by construction."""
+    relax_iterations: int = 0
+    """Density-relaxation iterations after the network's correction (``models.relax``,
+    after Neural SPH): particles a learned step packed closer than the data's rest
+    spacing are pushed apart, pairwise and equal and opposite, so no centre of mass moves
+    and an uncompressed body is left as it is (0: none, the paper's transition)."""
     velocity_input: str = "absolute"
     """What the transition network reads of each particle's velocity v_i besides the
     constant 1. ``absolute``: v_i (DeepLagrangianFluids'). ``relative``: v_i - v̄_i and
@@ -115,6 +125,10 @@ class SimulatorConfig:
             raise ConfigError(f"particle radius must be positive, got {self.particle_radius}")
         if not (isinstance(self.burn_in, int) and self.burn_in >= 0):
             raise ConfigError(f"burn_in must be a count of frames >= 0, got {self.burn_in!r}")
+        if not (isinstance(self.relax_iterations, int) and self.relax_iterations >= 0):
+            raise ConfigError(
+                f"relax_iterations must be a count >= 0, got {self.relax_iterations!r}"
+            )
         if self.transition not in TRANSITIONS:
             raise ConfigError(
                 f"unknown transition {self.transition!r}; choose one of {TRANSITIONS}"

@@ -283,6 +283,7 @@ class _Transition(nn.Module):
             config.kernel_size,
             "relu",
             config.backend,
+            antisymmetric=config.antisymmetric,
         )
 
     def viscosity(self, extra: torch.Tensor) -> torch.Tensor:
@@ -321,6 +322,12 @@ class _Transition(nn.Module):
 
             corr = conserve_free_momentum(corr, pos1, nbh.fluid, nbh.boundary.counts())
         pos2 = pos1 + corr
+        if self.config.relax_iterations:
+            from liphys.models.relax import relax
+
+            pos2 = relax(
+                pos2, self.config.particle_radius, self.config.relax_iterations, batch.offset
+            )
         vel2 = (pos2 - pos) / dt
         if self.config.integrator == "ballistic":
             vel2 = vel2 + (0.5 * dt) * gravity

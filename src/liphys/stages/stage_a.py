@@ -33,7 +33,7 @@ from liphys.data import ParticleWindows
 from liphys.data.files import split_path, write_bytes_atomic, write_json_atomic
 from liphys.errors import ConfigError, DatasetError, LiphysError
 from liphys.models import Simulator, SimulatorConfig, build_simulator
-from liphys.models.cconv_net import remap_fluid_inputs
+from liphys.models.cconv_net import remap_fluid_inputs, to_antisymmetric
 from liphys.models.simulator import input_columns, raw_for_std
 from liphys.presets import SimulatorPreset, get_simulator_preset
 from liphys.progress import tqdm
@@ -165,6 +165,8 @@ def make_config(
         integrator=sizes.integrator,
         transition=sizes.transition,
         conserve_momentum=sizes.conserve_momentum,
+        relax_iterations=sizes.relax_iterations,
+        antisymmetric=sizes.antisymmetric,
         velocity_input=sizes.velocity_input,
         **({} if beta is None else {"beta": beta}),
         **({} if kl_floor is None else {"kl_floor": kl_floor}),
@@ -506,7 +508,8 @@ def warm_start_from_dlf(model) -> None:
         )
     extra = net.conv0_fluid.weight.shape[3] - 1 - cfg.velocity_channels
     columns = input_columns(SimulatorConfig(kind="cconv"), cfg, 0) + [None] * extra
-    net.load_state_dict(remap_fluid_inputs(dlf_state_dict(dlf_weights_path()), columns))
+    state = remap_fluid_inputs(dlf_state_dict(dlf_weights_path()), columns)
+    net.load_state_dict(to_antisymmetric(state, net))
 
 
 def _same_steps(cfg: SimulatorConfig, src: SimulatorConfig) -> bool:
@@ -536,15 +539,14 @@ def fine_tune_from(model: Simulator, source: Simulator, name: str = "the source"
     cfg, src = model.config, source.config
     _same_integrator(cfg, src, name)
     mine, theirs = model.state_dict(), dict(source.state_dict())
+    pre = "transition.net."
+    net = {k[len(pre) :]: v for k, v in theirs.items() if k.startswith(pre)}
     if src.velocity_input != cfg.velocity_input:  # e.g. absolute -> relative
-        net = {
-            k[len("transition.net.") :]: v
-            for k, v in theirs.items()
-            if k.startswith("transition.net.")
-        }
         extra = net["dense0.weight"].shape[1] - 1 - src.velocity_channels
         net = remap_fluid_inputs(net, input_columns(src, cfg, extra))
-        theirs.update({f"transition.net.{k}": v for k, v in net.items()})
+    net = to_antisymmetric(net, model.transition.net)  # e.g. a CConv last block -> DMCF's
+    theirs = {k: v for k, v in theirs.items() if not k.startswith(pre)}
+    theirs.update({f"{pre}{k}": v for k, v in net.items()})
     shapes = {k: tuple(v.shape) for k, v in mine.items()}
     if not _same_steps(cfg, src) or shapes != {k: tuple(v.shape) for k, v in theirs.items()}:
         raise ConfigError(
@@ -614,7 +616,7 @@ def warm_start_from_sysid(model: Simulator, source: Simulator, name: str = "the 
         for j, dim in enumerate(SYSID_LATENT_DIMS[:extra]):
             columns[base + dim] = sysid[j]
     state = remap_fluid_inputs(state, columns)
-    model.transition.net.load_state_dict(state)
+    model.transition.net.load_state_dict(to_antisymmetric(state, model.transition.net))
 
 
 def _fmt(values: dict) -> str:

@@ -1,0 +1,101 @@
+"""Density relaxation after the network's correction (issue 24's physics structure; after
+Neural SPH, Toshev et al. 2024, and position-based fluids, Macklin and Müller 2013).
+
+A learned step may leave particles closer together than the fluid allows: clumps that
+grow over a rollout and carry the fluid away from the truth. A relaxation iteration
+measures each particle's SPH density, normalised by the rest density,
+
+    ρ_i = V (W(0) + Σ_j W(x_ij)),
+
+with SPlisHSPlasH's cubic spline kernel W of support h = 4 r and V = (2r)³, the volume of
+a particle in a grid of spacing 2r, so that such a grid reads 1 inside. That is the
+datasets' rest state: in the DFSPH truth no fluid particle reads more than 1.00 by this
+measure (fluid neighbours only; measured on the response set, every frame), while a
+learned rollout reaches 1.1 in its 99th percentile and 1.5 at worst (docs/studies/
+response.md). A relaxation iteration moves the compressed particles apart along the
+constraint C_i = max(ρ_i - 1, 0):
+
+    λ_i = -C_i / (|∇_i C_i|² + Σ_j |∇_j C_i|² + ε),
+    Δx_i = Σ_j (λ_i + λ_j) V ∇W(x_ij).
+
+Each pair's push is equal and opposite, so Σ Δx_i = 0: the centre of mass of a body does
+not move, and a free body that is nowhere compressed is left exactly as it is (surface
+particles read less than 1). Only fluid particles count; walls neither push nor are
+pushed (the network keeps the fluid in its container). Differentiable in the positions.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from liphys.models.sph_viscosity import SUPPORT, grad_factor, pairs
+
+EPSILON = 1e-3
+"""Added to the constraint's squared gradient (m⁻²), so an almost isolated pair stays
+finite (PBF's relaxation parameter; a compressed particle's is about 10-100 m⁻² at
+r = 0.05 m)."""
+
+
+def kernel(r: torch.Tensor, h: float) -> torch.Tensor:
+    """SPlisHSPlasH's cubic spline kernel ``W(r)`` of support ``h`` (``CubicKernel``)."""
+    q = r / h
+    k = 8.0 / (math.pi * h**3)
+    inner = k * (6.0 * q**3 - 6.0 * q**2 + 1.0)
+    outer = 2.0 * k * (1.0 - q).clamp_min(0) ** 3
+    return torch.where(q <= 0.5, inner, torch.where(q <= 1.0, outer, torch.zeros_like(r)))
+
+
+def _pairs(positions, particle_radius: float, ij):
+    """Support, volume, ``x_ij [M, 3]`` and ``|x_ij| [M]`` of the pairs ``ij``."""
+    i, j = ij
+    x = positions[i] - positions[j]
+    return (
+        SUPPORT * particle_radius,
+        (2 * particle_radius) ** 3,
+        x,
+        torch.sqrt((x * x).sum(1) + 1e-24),
+    )
+
+
+def density(positions: torch.Tensor, particle_radius: float, ij) -> torch.Tensor:
+    """``ρ_i / ρ_0 [N]`` from the fluid pairs ``ij`` (``sph_viscosity.pairs``)."""
+    h, vol, _, r = _pairs(positions, particle_radius, ij)
+    w0 = kernel(torch.zeros((), dtype=positions.dtype, device=positions.device), h)
+    rho = torch.zeros_like(positions[:, 0]).index_add(0, ij[0], kernel(r, h))
+    return vol * (rho + w0)
+
+
+def relax_step(positions: torch.Tensor, particle_radius: float, ij) -> torch.Tensor:
+    """``Δx [N, 3]`` of one relaxation iteration (see the module docstring)."""
+    i, j = ij
+    h, vol, x, r = _pairs(positions, particle_radius, ij)
+    # ∇_i W(x_ij) = -φ x_ij; g_ij = V φ_ij x_ij = ∇_j ρ_i, and ∇_i ρ_i = -Σ_j g_ij
+    g = (vol * grad_factor(r, h))[:, None] * x
+    zeros = torch.zeros_like(positions)
+    grad_self = zeros.index_add(0, i, g)
+    denom = (grad_self * grad_self).sum(1) + zeros[:, 0].index_add(0, i, (g * g).sum(1))
+    rho = density(positions, particle_radius, ij)
+    lam = -(rho - 1.0).clamp_min(0) / (denom + EPSILON)
+    return -zeros.index_add(0, i, (lam[i] + lam[j])[:, None] * g)
+
+
+def relax(
+    positions: torch.Tensor,
+    particle_radius: float,
+    iterations: int,
+    offset: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """The positions after ``iterations`` relaxation iterations. The pairs are searched
+    once, at the given positions (``offset`` keeps a batch's scenes apart, as
+    ``SceneBatch.offset`` does); an iteration moves a particle by a small share of its
+    radius, and a pair that moves out of the support stops pushing (W is zero there)."""
+    if iterations <= 0:
+        return positions
+    ij = pairs(positions, particle_radius, offset)
+    if ij[0].numel() == 0:
+        return positions
+    for _ in range(iterations):
+        positions = positions + relax_step(positions, particle_radius, ij)
+    return positions
