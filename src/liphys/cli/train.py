@@ -98,7 +98,8 @@ def _parser_ts(tsub) -> None:
     ts.add_argument(
         "--model",
         default="probabilistic",
-        help="probabilistic | global_latent | cconv | sysid (default probabilistic)",
+        help="probabilistic | global_latent | cconv | sysid | dpinet | tie | dmcf (default "
+        "probabilistic; dpinet and tie need --init none)",
     )
     ts.add_argument(
         "--preset", default="small", help=f"{' | '.join(SIMULATOR_PRESETS)} (default: small)"

@@ -39,6 +39,9 @@ METHOD_NAMES = {
     "sysid": "Sys-ID CConv (sees true ν, ρ)",
     "global_latent": "Global latent",
     "probabilistic": "Ours (probabilistic)",
+    "dpinet": "DPI-Net (Li et al.)",
+    "tie": "TIE (Shao et al.)",
+    "dmcf": "DMCF (Prantl et al.)",
 }
 
 

@@ -9,7 +9,15 @@ from dataclasses import asdict, dataclass
 
 from liphys.errors import ConfigError
 
-KINDS = ("probabilistic", "global_latent", "cconv", "sysid", "constant_velocity")
+KINDS = (
+    "probabilistic", "global_latent", "cconv", "sysid", "constant_velocity", "dpinet", "tie",
+    "dmcf",
+)  # fmt: skip
+"""Simulator kinds (``train simulator --model``). ``dpinet``, ``tie`` and ``dmcf`` are
+Table 2's network baselines (issue 27): deterministic, like ``cconv``, with the
+transition network of DPI-Net, TIE, or CConv ending in DMCF's antisymmetric layer."""
+BASELINE_NETWORKS = ("dpinet", "tie", "dmcf")
+"""The kinds whose transition network is not the paper's CConv."""
 
 TRANSITIONS = ("cconv", "sph_viscosity")
 """What moves particles besides gravity before the network's correction
@@ -129,11 +137,19 @@ class SimulatorConfig:
             raise ConfigError(
                 f"relax_iterations must be a count >= 0, got {self.relax_iterations!r}"
             )
+        if self.antisymmetric and self.kind in ("dpinet", "tie", "constant_velocity"):
+            raise ConfigError(
+                f"--antisymmetric is a CConv network's last layer; a {self.kind!r} model has none"
+            )
         if self.transition not in TRANSITIONS:
             raise ConfigError(
                 f"unknown transition {self.transition!r}; choose one of {TRANSITIONS}"
             )
-        if self.transition == "sph_viscosity" and self.kind in ("cconv", "constant_velocity"):
+        if self.transition == "sph_viscosity" and self.kind in (
+            "cconv",
+            "constant_velocity",
+            *BASELINE_NETWORKS,
+        ):
             raise ConfigError(
                 f"the sph_viscosity transition reads each particle's viscosity from a Sys-ID "
                 f"input or a latent; a {self.kind!r} model has neither"

@@ -276,15 +276,22 @@ class _Transition(nn.Module):
     def __init__(self, config: SimulatorConfig, extra_channels: int):
         super().__init__()
         self.config = config
-        self.net = CConvNet(
-            1 + config.velocity_channels + extra_channels,
-            config.channels,
-            config.radius,
-            config.kernel_size,
-            "relu",
-            config.backend,
-            antisymmetric=config.antisymmetric,
-        )
+        n_in = 1 + config.velocity_channels + extra_channels
+        if config.kind in ("dpinet", "tie"):
+            from liphys.models.networks import DPINet, TIENet
+
+            net = DPINet if config.kind == "dpinet" else TIENet
+            self.net = net(n_in, config.channels[-1], config.radius)
+        else:
+            self.net = CConvNet(
+                n_in,
+                config.channels,
+                config.radius,
+                config.kernel_size,
+                "relu",
+                config.backend,
+                antisymmetric=config.antisymmetric or config.kind == "dmcf",
+            )
 
     def viscosity(self, extra: torch.Tensor) -> torch.Tensor:
         """ν per particle as the ``sph_viscosity`` transition reads it: the first extra
@@ -349,7 +356,8 @@ def from_unit(u, lo_hi: tuple[float, float]):
 
 class CConvSimulator(Simulator):
     """Deterministic CConv (Ummenhofer et al. 2020); with ``kind="sysid"`` each
-    particle's viscosity and density are extra inputs."""
+    particle's viscosity and density are extra inputs; ``dpinet``, ``tie`` and ``dmcf``
+    swap the transition's network (``models.networks``, ``AntisymmetricConv``)."""
 
     def __init__(self, config: SimulatorConfig):
         super().__init__(config)
@@ -633,6 +641,9 @@ _CLASSES = {
     "cconv": CConvSimulator,
     "sysid": CConvSimulator,
     "constant_velocity": ConstantVelocity,
+    "dpinet": CConvSimulator,
+    "tie": CConvSimulator,
+    "dmcf": CConvSimulator,
 }
 
 

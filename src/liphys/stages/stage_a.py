@@ -500,6 +500,11 @@ def warm_start_from_dlf(model) -> None:
     32, 64, 64, 3); latent or Sys-ID inputs start at zero weight."""
     net = model.transition.net
     cfg = model.config
+    if cfg.kind in ("dpinet", "tie"):
+        raise ConfigError(
+            f"a {cfg.kind} model has no CConv network for DeepLagrangianFluids' weights; "
+            "give --init none"
+        )
     if tuple(cfg.channels) != DLF_CHANNELS or cfg.kernel_size != 4:
         raise ConfigError(
             f"a warm start from the DeepLagrangianFluids weights needs transition widths "
