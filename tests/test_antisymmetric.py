@@ -8,7 +8,7 @@ import torch
 from liphys.data import ParticleSequences
 from liphys.errors import ConfigError
 from liphys.models import SceneBatch, build_simulator
-from liphys.models.cconv_net import Neighbourhoods
+from liphys.models.cconv_net import AntisymmetricConv, Neighbourhoods
 from liphys.stages.stage_a import fine_tune_from
 from test_stage_a import _config
 from test_velocity_input import R, _block, _correction, _item, _pushing
@@ -19,7 +19,7 @@ def sequences(tiny_particles):
     return ParticleSequences(tiny_particles / "test.h5")
 
 
-def _net_inputs(model, seq, pos):
+def _net_inputs(seq, pos):
     batch = SceneBatch.from_samples([_item(seq, pos, torch.zeros_like(pos))], 4.5 * R)
     nbh = Neighbourhoods.search(pos, batch, 4.5 * R)
     return batch, nbh
@@ -33,7 +33,7 @@ def test_the_kernel_is_odd_and_the_layer_is_the_pairwise_sum(sequences):
     anti = model.transition.net.anti
     g = torch.Generator().manual_seed(1)
     pos = 3 * R * torch.rand(12, 3, generator=g) + torch.tensor([0.0, 2.0, 0.0])
-    batch, nbh = _net_inputs(model, sequences[0], pos)
+    batch, nbh = _net_inputs(sequences[0], pos)
     assert nbh.boundary.point_index.numel() == 0 and nbh.fluid.point_index.numel() > 20
     h = torch.rand(12, anti.weight.shape[3], generator=g)
     q = pos + batch.offset
@@ -70,18 +70,18 @@ def test_a_free_body_keeps_its_momentum_whatever_the_weights(sequences):
 
 def test_the_layer_passes_gradcheck(sequences):
     torch.manual_seed(0)
-    model = build_simulator(_config("sysid", antisymmetric=True, backend="plain")).double()
-    anti = model.transition.net.anti
+    anti = AntisymmetricConv(3, 2, 4.5 * R, 4, "plain").double()  # narrow: a fast check
     seq = sequences[0]
     floor = float(seq["box"][:, 1].min())
     pos = _block(2, (0.0, floor + 2 * R, 0.0))  # walls within reach: both sums count
     # off the grid: no pair on a face of the ball-to-cube mapping, where it has a kink
     pos = pos + 0.1 * R * torch.rand(pos.shape, generator=torch.Generator().manual_seed(5))
-    batch, nbh = _net_inputs(model, seq, pos)
+    batch = SceneBatch.from_samples([_item(seq, pos, torch.zeros_like(pos))], 4.5 * R)
+    nbh = Neighbourhoods.search(pos, batch, 4.5 * R)
     assert nbh.boundary.point_index.numel() > 0
     batch.box, batch.box_normals = batch.box.double(), batch.box_normals.double()
     q = (pos + batch.offset).double().requires_grad_()
-    h = torch.rand(8, anti.weight.shape[3], dtype=torch.float64).requires_grad_()
+    h = torch.rand(8, 3, dtype=torch.float64).requires_grad_()
 
     def f(h, q):
         return anti(h, q, batch, nbh, None, None, torch.relu)
