@@ -901,6 +901,32 @@ def test_a_drawn_pushforward_compares_the_frames_after_it(tiny_particles, monkey
         make_config(tiny_particles, "sysid", "tiny", pushforward_draw="sometimes")
 
 
+def test_a_compare_schedule_grows_the_compared_frames(tiny_particles, monkeypatch):
+    """``compare_schedule 1 3`` over 6 iterations compares 1 predicted frame in the first
+    half and 3 in the second, after a drawn pushforward as before; a part longer than
+    the window is refused by name."""
+    from liphys.stages.stage_a import StageATrainer
+
+    cfg = make_config(
+        tiny_particles, "sysid", "tiny", window=(2, 3), iterations=6, pushforward=1,
+        pushforward_draw="uniform", compare_schedule=(1, 3),
+    )  # fmt: skip
+    tr = StageATrainer("/nonexistent-run-never-written", cfg)
+    seen = []
+    orig = tr.model.loss
+
+    def spy(samples, generator=None, pushforward=0):
+        seen.append(samples[0]["pos_out"].shape[0] - pushforward)
+        return orig(samples, generator, pushforward=pushforward)
+
+    monkeypatch.setattr(tr.model, "loss", spy)
+    for _ in range(6):
+        tr.train_step()
+    assert seen == [1, 1, 1, 3, 3, 3]
+    with pytest.raises(ConfigError, match="compare-schedule 2 5"):
+        make_config(tiny_particles, "sysid", "tiny", window=(2, 3), compare_schedule=(2, 5))
+
+
 def test_a_run_saved_before_a_new_field_resumes_at_its_default(tmp_path, tiny_particles):
     """A run whose config.json predates a preset or model field is the same run for the
     command that asks for that field's default, and another run for one that asks for

@@ -206,6 +206,11 @@ class SimulatorPreset:
     of them, every iteration) or ``uniform`` (a number drawn each iteration from 0 to
     ``pushforward``, so some windows still start from the true given frames and the
     one-step error d_t+1 keeps its own signal; GNS draws its noise likewise)."""
+    compare_schedule: tuple[int, ...] = ()
+    """A curriculum of compared frames: the run is cut into as many equal parts as
+    numbers given, and part k compares the k-th number of predicted frames (after the
+    pushforward), e.g. 2 5 10 with ``--window 2 10`` (each at most the window's
+    predicted frames; empty: all of them, every iteration)."""
 
 
 SIMULATOR_PRESETS = {

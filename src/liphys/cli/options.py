@@ -58,7 +58,7 @@ def _kind(annotation: str):
 
 def _value(v) -> str:
     if isinstance(v, tuple):
-        return " ".join(map(_value, v))
+        return " ".join(map(_value, v)) if v else "none"
     if isinstance(v, bool):
         return "on" if v else "off"
     if v == "":

@@ -79,7 +79,7 @@ PRESET_FIELDS = [
     "iterations", "batch_size", "lr", "window", "init", "noise", "rotate", "position_grad",
     "integrator", "transition", "conserve_momentum", "antisymmetric", "relax_iterations",
     "velocity_input", "latent_std", "max_start", "latent_lr", "freeze_transition",
-    "pushforward", "pushforward_draw",
+    "pushforward", "pushforward_draw", "compare_schedule",
 ]  # fmt: skip
 """The ``SimulatorPreset`` fields ``train simulator`` takes as flags."""
 MODEL_FIELDS = ["beta", "kl_floor", "burn_in"]
@@ -109,7 +109,7 @@ def _parser_ts(tsub) -> None:
                "pushforward_draw": PUSHFORWARD_DRAWS}  # fmt: skip
     metavars = {"window": ("GIVEN", "PREDICTED"), "max_start": "F", "freeze_transition": "N",
                 "relax_iterations": "N",
-                "pushforward": "W",
+                "pushforward": "W", "compare_schedule": "M",
                 "burn_in": "B"}  # fmt: skip
     add_fields(ts, SimulatorPreset, PRESET_FIELDS, presets=SIMULATOR_PRESETS,
                choices=choices, metavars=metavars)  # fmt: skip

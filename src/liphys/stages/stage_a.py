@@ -145,6 +145,13 @@ def make_config(
         raise ConfigError(f"--burn-in: a {kind} model has no latent chains to burn in")
     if sizes.pushforward < 0:
         raise ConfigError(f"--pushforward {sizes.pushforward}: give 0 or more frames")
+    bad = [m for m in sizes.compare_schedule if not 1 <= m <= window[1]]
+    if bad:
+        raise ConfigError(
+            f"--compare-schedule {' '.join(map(str, sizes.compare_schedule))}: each part "
+            f"compares 1 to {window[1]} frames (the window's predicted ones); give --window "
+            f"{window[0]} {max(sizes.compare_schedule)} or smaller numbers"
+        )
     if sizes.pushforward_draw not in PUSHFORWARD_DRAWS:
         raise ConfigError(
             f"--pushforward-draw {sizes.pushforward_draw!r}: choose one of "
@@ -350,8 +357,9 @@ class StageATrainer:
                 p.requires_grad_(not frozen)
         samples = self.draw()
         w = self.pushforward_now()
-        if w < self.config.sizes.pushforward:  # compare the window_out frames after w
-            keep = w + self.config.window_out
+        keep = w + self.compared_now()
+        if keep < w + self.config.window_out or w < self.config.sizes.pushforward:
+            # compare this iteration's frames after the w rolled out first
             samples = [
                 dict(s, pos_out=s["pos_out"][:keep], vel_out=s["vel_out"][:keep]) for s in samples
             ]
@@ -378,6 +386,15 @@ class StageATrainer:
             "pushforward": w,
             **values,
         }
+
+    def compared_now(self) -> int:
+        """The predicted frames compared at this step: the window's, or the part of
+        ``compare_schedule`` the step falls in."""
+        sched = self.config.sizes.compare_schedule
+        if not sched:
+            return self.config.window_out
+        part = self.step * len(sched) // max(self.config.sizes.iterations, 1)
+        return sched[min(part, len(sched) - 1)]
 
     def pushforward_now(self) -> int:
         """This iteration's pushforward: the preset's, or under ``pushforward_draw
