@@ -95,6 +95,11 @@ def main() -> None:
     ap.add_argument("--skip-paper", action="store_true")
     ap.add_argument("--rounds", type=int, default=3, help="solver-then-models rounds")
     ap.add_argument("--cache", default=None)
+    ap.add_argument(
+        "--kinds", nargs="+", default=["constant_velocity", "cconv", "probabilistic"],
+        help="models timed (any simulator kind, e.g. add dpinet tie dmcf for Table 2's "
+        "network baselines)",
+    )  # fmt: skip
     args = ap.parse_args()
     torch.manual_seed(0)
     print(
@@ -116,7 +121,7 @@ def main() -> None:
         batch = args.batch if name == "small" else args.paper_batch
         wins = [_window(item, (2 + 3 * i) % (args.frames - 4)) for i in range(batch)]
         models, train = {}, {}
-        for kind in ("constant_velocity", "cconv", "probabilistic"):
+        for kind in args.kinds:
             model = models[kind] = untrained(kind, preset, sizes)
             train[kind] = float("nan")
             if kind != "constant_velocity":
