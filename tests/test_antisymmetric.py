@@ -27,32 +27,41 @@ def _net_inputs(seq, pos):
 
 def test_the_kernel_is_odd_and_the_layer_is_the_pairwise_sum(sequences):
     """W(-r) = -W(r) on the op's own interpolation, and the layer equals
-    Σ_j (h_i + h_j) W(x_j - x_i) written pair by pair (fluid only, no wall in reach)."""
+    Σ_j (h_i + h_j) W(x_j - x_i) written pair by pair, over fluid neighbours and the
+    wall particles in reach (h_b from their normals)."""
     torch.manual_seed(0)
     model = build_simulator(_config("sysid", antisymmetric=True, backend="plain"))
     anti = model.transition.net.anti
     g = torch.Generator().manual_seed(1)
-    pos = 3 * R * torch.rand(12, 3, generator=g) + torch.tensor([0.0, 2.0, 0.0])
+    floor = float(sequences[0]["box"][:, 1].min())
+    pos = 3 * R * torch.rand(12, 3, generator=g) + torch.tensor([0.0, floor + 0.5 * R, 0.0])
     batch, nbh = _net_inputs(sequences[0], pos)
-    assert nbh.boundary.point_index.numel() == 0 and nbh.fluid.point_index.numel() > 20
+    assert nbh.boundary.point_index.numel() > 10 and nbh.fluid.point_index.numel() > 20
     h = torch.rand(12, anti.weight.shape[3], generator=g)
+    hb = torch.relu(anti.box(batch.box_normals)).detach()
     q = pos + batch.offset
-    w = anti.kernel()
+    w = anti.kernel().detach()
     conv = anti._feat
-    conv.weight = w
-    # W(r) for one-hot features at each relative position, both ways round
-    i, j = nbh.fluid.query_index, nbh.fluid.point_index
     want = torch.zeros(12, w.shape[4])
-    for a, b in zip(i.tolist(), j.tolist(), strict=True):
+    pairs = [
+        (a, q[b], h[b])
+        for a, b in zip(nbh.fluid.query_index.tolist(), nbh.fluid.point_index.tolist(), strict=True)
+    ]
+    pairs += [(a, batch.box[b], hb[b]) for a, b in zip(nbh.boundary.query_index.tolist(),
+                                                      nbh.boundary.point_index.tolist(),
+                                                      strict=True)]  # fmt: skip
+    for a, at, hj in pairs:
         kern = []
-        for rel in (q[b] - q[a], q[a] - q[b]):  # b seen from a, and the reverse (-r)
+        for rel in (at - q[a], q[a] - at):  # the partner seen from a, and the reverse (-r)
             x = torch.stack([torch.zeros(3), rel])
             f = torch.zeros(2, w.shape[3])
-            f[1] = h[a] + h[b]
+            f[1] = h[a] + hj
+            conv.weight = w
             kern.append(conv(f, x, x[:1])[0])
         assert torch.allclose(kern[0], -kern[1], atol=1e-6)  # odd
         want[a] += kern[0]
-    got = anti(h, q, batch, nbh, None, None, torch.relu)
+    with torch.no_grad():
+        got = anti(h, q, batch, nbh, None, None, torch.relu)
     assert torch.allclose(got, want, atol=1e-5), float((got - want).abs().max())
 
 

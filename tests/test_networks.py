@@ -6,8 +6,10 @@ import pytest
 import torch
 
 from liphys.data import ParticleSequences
+from liphys.errors import ConfigError
 from liphys.models import build_simulator
 from liphys.models.networks import _TIEBlock
+from liphys.stages.stage_a import fine_tune_from
 from test_stage_a import _config
 from test_velocity_input import _block, _correction, _item
 
@@ -30,7 +32,7 @@ def test_implicit_edges_equal_explicit_ones():
     j = torch.tensor([b for _, b in pairs])
     got = block(h, hb, q, i, j)
     x = block.norm(torch.cat([h, hb]))
-    qry, key, _ = block.qkv(x).chunk(3, 1)
+    qry, key = block.qk(x).chunk(2, 1)
     want = torch.zeros(n, 8, dtype=torch.float64)
     for a in range(n):
         senders = [b for r, b in pairs if r == a]
@@ -69,3 +71,21 @@ def test_networks_are_translation_invariant_and_follow_the_particles(sequences, 
     perm = torch.randperm(pos.shape[0], generator=torch.Generator().manual_seed(2))
     c = _correction(model, _item(seq, pos[perm], vel[perm]))
     assert torch.allclose(a[perm], c, atol=1e-5)
+
+
+@pytest.mark.parametrize("kind", ["dpinet", "tie", "dmcf"])
+def test_a_baseline_fine_tunes_from_its_own_kind(kind):
+    """``--init RUN`` of the same kind copies every weight; a changed velocity input is
+    remapped for DMCF's CConv and refused by name for the others."""
+    torch.manual_seed(0)
+    src = build_simulator(_config(kind, integrator="ballistic"))
+    dst = build_simulator(_config(kind, integrator="ballistic"))
+    fine_tune_from(dst, src)
+    for (k, a), b in zip(src.state_dict().items(), dst.state_dict().values(), strict=True):
+        assert torch.equal(a, b), k
+    rel = build_simulator(_config(kind, integrator="ballistic", velocity_input="relative"))
+    if kind == "dmcf":
+        fine_tune_from(rel, src)
+    else:
+        with pytest.raises(ConfigError, match="cannot be remapped"):
+            fine_tune_from(rel, src)

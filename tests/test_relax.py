@@ -57,13 +57,14 @@ def _brute_force(pos, r):
                 gij = vol * grad_w(pos[i] - pos[j])
                 gi += gij
                 s += gij @ gij
-        lam[i] = -max(rho[i] - 1, 0) / (gi @ gi + s + rx.EPSILON)
+        lam[i] = -max(rho[i] - rx.REST, 0) / (gi @ gi + s + rx.EPSILON)
     dx = np.zeros_like(pos)
     for i in range(n):
         for j in range(n):
             if j != i:
-                dx[i] += (lam[i] + lam[j]) * vol * grad_w(pos[i] - pos[j])
-    return rho, dx
+                dx[i] += rx.OMEGA * (lam[i] + lam[j]) * vol * grad_w(pos[i] - pos[j])
+    largest = np.linalg.norm(dx, axis=1).max()
+    return rho, dx * min(1.0, rx.MAX_STEP * r / largest)
 
 
 def test_density_and_one_step_equal_the_formulas():
@@ -91,11 +92,15 @@ def test_relaxation_decompresses_and_leaves_rest_alone():
     rest = _grid()  # spacing 2r: the data's rest state, density 1 inside
     assert float(rx.density(rest, r, pairs(rest, r)).max()) == pytest.approx(1.0, abs=1e-3)
     assert torch.equal(rx.relax(rest, r, 3), rest)  # nowhere above rest: untouched
-    squeezed = _grid(squeeze=0.85)
-    before = float(rx.density(squeezed, r, pairs(squeezed, r)).max())
-    out = rx.relax(squeezed, r, 3)
-    after = float(rx.density(out, r, pairs(out, r)).max())
+    squeezed = _grid(6, squeeze=0.85)
+    rho0 = rx.density(squeezed, r, pairs(squeezed, r))
+    out = rx.relax(squeezed, r, 6)
+    rho = rx.density(out, r, pairs(out, r))
+    before, after = float(rho0.max()), float(rho.max())
     assert before > 1.5 and after < 1.0 + 0.2 * (before - 1.0), (before, after)
+    assert float(rho.min()) > float(rho0.min()) - 0.05  # no overshoot below where it was
+    steps = [rx.relax(squeezed, r, k) for k in (0, 1)]
+    assert float((steps[1] - steps[0]).norm(dim=1).max()) <= rx.MAX_STEP * r * (1 + 1e-6)
     # pairwise, equal and opposite: the centre of mass and the angular momentum of the
     # displacement stay zero
     dx = out - squeezed

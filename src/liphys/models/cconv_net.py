@@ -208,7 +208,7 @@ def to_antisymmetric(state: dict, net: CConvNet) -> dict:
     kernel becomes its odd part (``anti.weight`` = K / 2, so W = (K - K flipped) / 2), its
     dense layer and bias go (the layer has neither) and the boundary map keeps ``net``'s
     initial weights. Any other state is returned as it is."""
-    if net.anti is None:
+    if getattr(net, "anti", None) is None:
         if any(k.startswith("anti.") for k in state):
             raise ConfigError(
                 "the source network ends in an antisymmetric layer and this one does not; "
@@ -353,4 +353,5 @@ class AntisymmetricConv(nn.Module):
         mats = self._ones(one_f, q, q, nbh.fluid, geometry=fluid) + self._ones(
             one_b, batch.box, q, nbh.boundary, geometry=box
         )
+        self._feat.weight = self._ones.weight = None  # hold no graph between calls
         return out + torch.bmm(h[:, None, :], mats.view(-1, c_in, c_out))[:, 0]

@@ -16,8 +16,8 @@ at this project's budget (``hidden``), not its 150-300.
 edge MLP would cost one evaluation per pair; TIE keeps each edge linear in its two ends,
 e_ij = r_i - s_j, so every pair's message is made of per-particle tokens and attention
 aggregates them: Σ_j a_ij e_ij = r_i - Σ_j a_ij s_j. Here the receiver and sender tokens
-are linear maps of the particle's state and of its position over the radius (so the
-edge holds W (x_i - x_j) / R, and the network stays translation-invariant); the
+are linear maps of the particle's state, and the edge adds W (x_i - x_j) / R (summed
+as Σ_j a_ij (x_i - x_j) per receiver, so the network stays translation-invariant); the
 attention a_ij is a softmax over i's neighbours (fluid and boundary) of q_i · k_j / √d.
 Each block: pre-norm attention with implicit edges, then a pre-norm MLP, both residual.
 TIE's abstract particles (material tokens) are left out: one material per scene here.
@@ -133,7 +133,7 @@ class _TIEBlock(nn.Module):
         super().__init__()
         self.heads = heads
         self.norm = nn.LayerNorm(hidden)
-        self.qkv = nn.Linear(hidden, 3 * hidden)
+        self.qk = nn.Linear(hidden, 2 * hidden)
         self.receiver = nn.Linear(hidden, hidden)
         self.sender = nn.Linear(hidden, hidden)
         self.place = nn.Linear(3, hidden, bias=False)  # W: the edge's offset term
@@ -145,21 +145,27 @@ class _TIEBlock(nn.Module):
         n, d = h.shape
         hh = self.heads
         x = self.norm(torch.cat([h, hb]))
-        qry, key, _ = self.qkv(x).chunk(3, 1)
-        sender = self.sender(x) + self.place(q)  # s_j, with W x_j / R
-        receiver = self.receiver(x[:n]) + self.place(q[:n])  # r_i, with W x_i / R
+        qry, key = self.qk(x).chunk(2, 1)
+        sender = self.sender(x)  # s_j
+        receiver = self.receiver(x[:n])  # r_i
         logits = (qry[i].view(-1, hh, d // hh) * key[j].view(-1, hh, d // hh)).sum(-1)
         logits = logits / math.sqrt(d // hh)  # [M, heads]
         # softmax over each receiver's neighbours (a receiver with none gets nothing)
         top = torch.full((n, hh), -torch.inf, dtype=h.dtype, device=h.device)
-        top = top.scatter_reduce(0, i[:, None].expand(-1, hh), logits, "amax")
+        top = top.scatter_reduce(0, i[:, None].expand(-1, hh), logits.detach(), "amax")
         w = torch.exp(logits - top[i])
         total = torch.zeros(n, hh, dtype=h.dtype, device=h.device).index_add(0, i, w)
         a = w / total[i]
         sent = torch.zeros(n, hh, d // hh, dtype=h.dtype, device=h.device).index_add(
             0, i, a[:, :, None] * sender[j].view(-1, hh, d // hh)
         )
+        # the edges' offset term W (x_i - x_j) / R, summed per pair from relative offsets
+        # (not as W x_i - W x_j: in float32 that would depend on where a scene sits)
+        rel = a[:, :, None] * (q[i] - q[j])[:, None, :]  # [M, heads, 3]
+        arm = torch.zeros(n, hh, 3, dtype=h.dtype, device=h.device).index_add(0, i, rel)
+        place = self.place.weight.view(hh, d // hh, 3)
+        offset = torch.einsum("nhc,hkc->nhk", arm, place)
         has = (total > 0).to(h.dtype)[:, :, None]
-        msg = (receiver.view(n, hh, d // hh) - sent) * has  # Σ_j a_ij (r_i - s_j)
+        msg = (receiver.view(n, hh, d // hh) - sent) * has + offset  # Σ_j a_ij e_ij
         h = h + self.proj(msg.reshape(n, d))
         return h + self.mlp(self.norm2(h))

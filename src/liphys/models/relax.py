@@ -9,19 +9,25 @@ measures each particle's SPH density, normalised by the rest density,
 
 with SPlisHSPlasH's cubic spline kernel W of support h = 4 r and V = (2r)³, the volume of
 a particle in a grid of spacing 2r, so that such a grid reads 1 inside. That is the
-datasets' rest state: in the DFSPH truth no fluid particle reads more than 1.00 by this
-measure (fluid neighbours only; measured on the response set, every frame), while a
-learned rollout reaches 1.1 in its 99th percentile and 1.5 at worst (docs/studies/
-response.md). A relaxation iteration moves the compressed particles apart along the
-constraint C_i = max(ρ_i - 1, 0):
+datasets' rest state: in the DFSPH truth no fluid particle reads more than 1.009 by this
+measure (fluid neighbours only; the response set's ν 0.02 and 0.2 rollouts at five
+frames), while `small-sysid-drift`'s rollouts leave 9.9 % of their particles above 1.01,
+up to 1.50 (docs/studies/response.md). A relaxation iteration moves the particles above
+``REST`` apart along the constraint C_i = max(ρ_i - ``REST``, 0), a position-based step
+under-relaxed by ``OMEGA``:
 
     λ_i = -C_i / (|∇_i C_i|² + Σ_j |∇_j C_i|² + ε),
-    Δx_i = Σ_j (λ_i + λ_j) V ∇W(x_ij).
+    Δx_i = ω Σ_j (λ_i + λ_j) V ∇W(x_ij),
 
-Each pair's push is equal and opposite, so Σ Δx_i = 0: the centre of mass of a body does
-not move, and a free body that is nowhere compressed is left exactly as it is (surface
-particles read less than 1). Only fluid particles count; walls neither push nor are
-pushed (the network keeps the fluid in its container). Differentiable in the positions.
+then scaled down, all particles of the call alike, so that none moves more than
+``MAX_STEP`` particle radii (a strongly compressed body's surface particles would
+otherwise jump a radius or more, and the velocity is the finite difference). Each pair's
+push is equal, opposite and central, and the scale is common, so Σ Δx_i = 0 and
+Σ x_i × Δx_i = 0: a body's centre of mass does not move (nor does it turn, to first
+order), and a free body that is nowhere compressed is left exactly as it is (surface
+particles read less than 1). Only fluid particles count: walls neither push nor are
+pushed, and a particle pushed towards a wall is stopped only by the next step's
+network. Differentiable in the positions.
 """
 
 from __future__ import annotations
@@ -32,6 +38,13 @@ import torch
 
 from liphys.models.sph_viscosity import SUPPORT, grad_factor, pairs
 
+REST = 1.01
+"""Density (over the grid's) above which a particle is relaxed: the truth's highest, 1.009,
+rounded up."""
+OMEGA = 0.5
+"""Under-relaxation of each iteration (1: the full linearised step)."""
+MAX_STEP = 0.2
+"""Largest move of an iteration, in particle radii."""
 EPSILON = 1e-3
 """Added to the constraint's squared gradient (m⁻²), so an almost isolated pair stays
 finite (PBF's relaxation parameter; a compressed particle's is about 10-100 m⁻² at
@@ -77,8 +90,11 @@ def relax_step(positions: torch.Tensor, particle_radius: float, ij) -> torch.Ten
     grad_self = zeros.index_add(0, i, g)
     denom = (grad_self * grad_self).sum(1) + zeros[:, 0].index_add(0, i, (g * g).sum(1))
     rho = density(positions, particle_radius, ij)
-    lam = -(rho - 1.0).clamp_min(0) / (denom + EPSILON)
-    return -zeros.index_add(0, i, (lam[i] + lam[j])[:, None] * g)
+    lam = -(rho - REST).clamp_min(0) / (denom + EPSILON)
+    dx = -OMEGA * zeros.index_add(0, i, (lam[i] + lam[j])[:, None] * g)
+    largest = dx.norm(dim=1).max() if len(dx) else dx.new_zeros(())
+    limit = MAX_STEP * particle_radius
+    return dx * torch.clamp(limit / largest.clamp_min(1e-30), max=1.0)
 
 
 def relax(
@@ -89,8 +105,8 @@ def relax(
 ) -> torch.Tensor:
     """The positions after ``iterations`` relaxation iterations. The pairs are searched
     once, at the given positions (``offset`` keeps a batch's scenes apart, as
-    ``SceneBatch.offset`` does); an iteration moves a particle by a small share of its
-    radius, and a pair that moves out of the support stops pushing (W is zero there)."""
+    ``SceneBatch.offset`` does); an iteration moves no particle more than ``MAX_STEP``
+    radii, and a pair that moves out of the support stops pushing (W is zero there)."""
     if iterations <= 0:
         return positions
     ij = pairs(positions, particle_radius, offset)

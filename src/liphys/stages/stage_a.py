@@ -85,7 +85,7 @@ class TrainConfig:
     def from_dict(cls, d: dict) -> TrainConfig:
         d = dict(d)
         sizes = dict(d["sizes"])
-        for k in ("channels", "encoder_channels", "window"):
+        for k in ("channels", "encoder_channels", "window", "compare_schedule"):
             if k in sizes:
                 sizes[k] = tuple(sizes[k])
         d["sizes"] = SimulatorPreset(**sizes)
@@ -389,7 +389,9 @@ class StageATrainer:
 
     def compared_now(self) -> int:
         """The predicted frames compared at this step: the window's, or the part of
-        ``compare_schedule`` the step falls in."""
+        ``compare_schedule`` the step falls in (parts are shares of the run's
+        iterations, so a resume that extends the run stretches them, as it does the
+        learning-rate schedule)."""
         sched = self.config.sizes.compare_schedule
         if not sched:
             return self.config.window_out
@@ -563,6 +565,11 @@ def fine_tune_from(model: Simulator, source: Simulator, name: str = "the source"
     mine, theirs = model.state_dict(), dict(source.state_dict())
     pre = "transition.net."
     net = {k[len(pre) :]: v for k, v in theirs.items() if k.startswith(pre)}
+    if src.velocity_input != cfg.velocity_input and "dense0.weight" not in net:
+        raise ConfigError(
+            f"--init {name}: a {cfg.kind} network's velocity inputs cannot be remapped; "
+            f"give --velocity-input {src.velocity_input}"
+        )
     if src.velocity_input != cfg.velocity_input:  # e.g. absolute -> relative
         extra = net["dense0.weight"].shape[1] - 1 - src.velocity_channels
         net = remap_fluid_inputs(net, input_columns(src, cfg, extra))
