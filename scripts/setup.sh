@@ -43,7 +43,8 @@ fi
 stamp_of() { cat pyproject.toml scripts/setup.sh; echo "$LIPHYS_TORCH"; .venv/bin/python -V; }
 stamp=$(stamp_of | sha256sum | cut -d' ' -f1)
 if [ "$(cat .venv/.liphys-setup 2>/dev/null)" = "$stamp" ] \
-    && .venv/bin/python -c "import liphys, torch" 2>/dev/null; then
+    && .venv/bin/python -c "import liphys, torch; from liphys.ops import _fused; _fused.available()" 2>/dev/null; then
+    # (the import also builds the fused kernels where torch's cache lost them)
     echo "setup: .venv is current (delete .venv/.liphys-setup to reinstall)"
     exit 0
 fi

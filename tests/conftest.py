@@ -14,11 +14,11 @@ if os.environ.get("PYTEST_XDIST_WORKER"):
 
 
 FILE_COST_S = {
-    "test_learn.py": 343, "test_kill_visual.py": 224, "test_response.py": 138,
-    "test_stage_a.py": 131, "test_robustness.py": 109, "test_visual.py": 100,
-    "test_identify_set.py": 58, "test_ops_cconv.py": 49, "test_fuzz.py": 34, "test_cli.py": 24,
+    "test_learn.py": 142, "test_kill_visual.py": 110, "test_robustness.py": 59,
+    "test_stage_a.py": 54, "test_response.py": 50, "test_identify_set.py": 43,
+    "test_visual.py": 29, "test_fuzz.py": 14, "test_cli.py": 14, "test_ops_cconv.py": 14,
 }  # fmt: skip
-"""Each long test file's seconds (summed over its tests on a loaded 2-core machine,
+"""Each long test file's seconds (summed over its tests, idle 2-core machine, 2026-12-19,
 `pytest --junitxml`; the order is what matters, not the figures)."""
 
 
