@@ -85,8 +85,7 @@ def test_the_layer_passes_gradcheck(sequences):
     pos = _block(2, (0.0, floor + 2 * R, 0.0))  # walls within reach: both sums count
     # off the grid: no pair on a face of the ball-to-cube mapping, where it has a kink
     pos = pos + 0.1 * R * torch.rand(pos.shape, generator=torch.Generator().manual_seed(5))
-    batch = SceneBatch.from_samples([_item(seq, pos, torch.zeros_like(pos))], 4.5 * R)
-    nbh = Neighbourhoods.search(pos, batch, 4.5 * R)
+    batch, nbh = _net_inputs(seq, pos)
     assert nbh.boundary.point_index.numel() > 0
     batch.box, batch.box_normals = batch.box.double(), batch.box_normals.double()
     q = (pos + batch.offset).double().requires_grad_()

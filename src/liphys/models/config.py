@@ -17,7 +17,10 @@ KINDS = (
 Table 2's network baselines (issue 27): deterministic, like ``cconv``, with the
 transition network of DPI-Net, TIE, or CConv ending in DMCF's antisymmetric layer."""
 BASELINE_NETWORKS = ("dpinet", "tie", "dmcf")
-"""The kinds whose transition network is not the paper's CConv."""
+"""Table 2's network baselines (no viscosity input, no latent)."""
+GRAPH_NETWORKS = ("dpinet", "tie")
+"""The kinds whose transition network is not a CConv network (``models.networks``): no
+DeepLagrangianFluids weights, no antisymmetric last layer, no velocity-input remapping."""
 
 TRANSITIONS = ("cconv", "sph_viscosity")
 """What moves particles besides gravity before the network's correction
@@ -137,7 +140,7 @@ class SimulatorConfig:
             raise ConfigError(
                 f"relax_iterations must be a count >= 0, got {self.relax_iterations!r}"
             )
-        if self.antisymmetric and self.kind in ("dpinet", "tie", "constant_velocity"):
+        if self.antisymmetric and self.kind in (*GRAPH_NETWORKS, "constant_velocity"):
             raise ConfigError(
                 f"--antisymmetric is a CConv network's last layer; a {self.kind!r} model has none"
             )

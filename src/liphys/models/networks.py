@@ -110,7 +110,6 @@ class TIENet(nn.Module):
         if hidden % heads:
             raise ValueError(f"hidden width {hidden} must be a multiple of heads {heads}")
         self.radius = float(radius)
-        self.heads = heads
         self.embed_fluid = _mlp(in_channels, hidden, hidden)
         self.embed_box = _mlp(3, hidden, hidden)
         self.blocks = nn.ModuleList(_TIEBlock(hidden, heads) for _ in range(blocks))

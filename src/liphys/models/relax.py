@@ -72,12 +72,16 @@ def _pairs(positions, particle_radius: float, ij):
     )
 
 
+def _density(positions, i, h: float, vol: float, r) -> torch.Tensor:
+    """``ρ_i / ρ_0`` from the pairs' receivers ``i`` and distances ``r``."""
+    w0 = kernel(torch.zeros((), dtype=positions.dtype, device=positions.device), h)
+    return vol * (torch.zeros_like(positions[:, 0]).index_add(0, i, kernel(r, h)) + w0)
+
+
 def density(positions: torch.Tensor, particle_radius: float, ij) -> torch.Tensor:
     """``ρ_i / ρ_0 [N]`` from the fluid pairs ``ij`` (``sph_viscosity.pairs``)."""
     h, vol, _, r = _pairs(positions, particle_radius, ij)
-    w0 = kernel(torch.zeros((), dtype=positions.dtype, device=positions.device), h)
-    rho = torch.zeros_like(positions[:, 0]).index_add(0, ij[0], kernel(r, h))
-    return vol * (rho + w0)
+    return _density(positions, ij[0], h, vol, r)
 
 
 def relax_step(positions: torch.Tensor, particle_radius: float, ij) -> torch.Tensor:
@@ -89,7 +93,7 @@ def relax_step(positions: torch.Tensor, particle_radius: float, ij) -> torch.Ten
     zeros = torch.zeros_like(positions)
     grad_self = zeros.index_add(0, i, g)
     denom = (grad_self * grad_self).sum(1) + zeros[:, 0].index_add(0, i, (g * g).sum(1))
-    rho = density(positions, particle_radius, ij)
+    rho = _density(positions, i, h, vol, r)
     lam = -(rho - REST).clamp_min(0) / (denom + EPSILON)
     dx = -OMEGA * zeros.index_add(0, i, (lam[i] + lam[j])[:, None] * g)
     largest = dx.norm(dim=1).max() if len(dx) else dx.new_zeros(())

@@ -34,6 +34,7 @@ from torch import nn
 from liphys.errors import ConfigError
 from liphys.models.cconv_net import CConvNet, Neighbourhoods, SceneBatch, VerletNeighbourhoods
 from liphys.models.config import (  # noqa: F401 - KINDS re-exported, with the torch-free config
+    GRAPH_NETWORKS,
     INTEGRATORS,
     KINDS,
     TRANSITIONS,
@@ -277,7 +278,7 @@ class _Transition(nn.Module):
         super().__init__()
         self.config = config
         n_in = 1 + config.velocity_channels + extra_channels
-        if config.kind in ("dpinet", "tie"):
+        if config.kind in GRAPH_NETWORKS:
             from liphys.models.networks import DPINet, TIENet
 
             net = DPINet if config.kind == "dpinet" else TIENet

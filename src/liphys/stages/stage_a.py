@@ -34,6 +34,7 @@ from liphys.data.files import split_path, write_bytes_atomic, write_json_atomic
 from liphys.errors import ConfigError, DatasetError, LiphysError
 from liphys.models import Simulator, SimulatorConfig, build_simulator
 from liphys.models.cconv_net import remap_fluid_inputs, to_antisymmetric
+from liphys.models.config import GRAPH_NETWORKS
 from liphys.models.simulator import input_columns, raw_for_std
 from liphys.presets import SimulatorPreset, get_simulator_preset
 from liphys.progress import tqdm
@@ -358,7 +359,7 @@ class StageATrainer:
         samples = self.draw()
         w = self.pushforward_now()
         keep = w + self.compared_now()
-        if keep < w + self.config.window_out or w < self.config.sizes.pushforward:
+        if keep < self.config.window_out + self.config.sizes.pushforward:
             # compare this iteration's frames after the w rolled out first
             samples = [
                 dict(s, pos_out=s["pos_out"][:keep], vel_out=s["vel_out"][:keep]) for s in samples
@@ -519,7 +520,7 @@ def warm_start_from_dlf(model) -> None:
     32, 64, 64, 3); latent or Sys-ID inputs start at zero weight."""
     net = model.transition.net
     cfg = model.config
-    if cfg.kind in ("dpinet", "tie"):
+    if cfg.kind in GRAPH_NETWORKS:
         raise ConfigError(
             f"a {cfg.kind} model has no CConv network for DeepLagrangianFluids' weights; "
             "give --init none"
@@ -565,7 +566,7 @@ def fine_tune_from(model: Simulator, source: Simulator, name: str = "the source"
     mine, theirs = model.state_dict(), dict(source.state_dict())
     pre = "transition.net."
     net = {k[len(pre) :]: v for k, v in theirs.items() if k.startswith(pre)}
-    if src.velocity_input != cfg.velocity_input and "dense0.weight" not in net:
+    if src.velocity_input != cfg.velocity_input and cfg.kind in GRAPH_NETWORKS:
         raise ConfigError(
             f"--init {name}: a {cfg.kind} network's velocity inputs cannot be remapped; "
             f"give --velocity-input {src.velocity_input}"
