@@ -775,6 +775,39 @@ def test_max_start_keeps_the_early_windows(tmp_path, tiny_particles):
         make_config(tiny_particles, "cconv", "tiny", max_start=-1)
 
 
+def test_a_log_viscosity_draw_weights_scenes_by_their_inverse_viscosity(tiny_particles):
+    """``scene_draw log_viscosity`` draws a window with weight mean(1/nu) over its scene's
+    particles: thin fluids are drawn in that proportion more often, from the batch stream
+    (two trainers with one seed draw alike); an unknown draw is refused by name."""
+    import h5py
+
+    from liphys.stages.stage_a import StageATrainer
+
+    path = tiny_particles / "train.h5"
+    data = ParticleWindows(str(path), k=2, m=2)
+    with h5py.File(path) as f:
+        inv = {
+            s: float((1.0 / f[s]["viscosity"][()]).mean()) for s in {s for _, s, _ in data.items}
+        }
+    w = data.log_viscosity_weights()
+    assert w.tolist() == pytest.approx([inv[s] for _, s, _ in data.items])
+    cfg = make_config(tiny_particles, "cconv", "tiny", scene_draw="log_viscosity")
+    a = StageATrainer("/nonexistent-run-never-written", cfg)
+    b = StageATrainer("/nonexistent-run-never-written", cfg)
+    drawn = [s["scene"] for _ in range(150) for s in a.draw()]
+    assert drawn[:40] == [s["scene"] for _ in range(20) for s in b.draw()]
+    per_window = {s: inv[s] for s in inv}
+    windows = {s: sum(1 for _, t, _ in data.items if t == s) for s in inv}
+    total = sum(per_window[s] * windows[s] for s in inv)
+    for s in inv:  # 300 draws: within 4 binomial standard deviations of the weight's share
+        share = per_window[s] * windows[s] / total
+        assert abs(drawn.count(s) - 300 * share) < 4 * (300 * share * (1 - share)) ** 0.5 + 1
+    thinnest = max(inv, key=inv.get)
+    assert drawn.count(thinnest) > 300 * windows[thinnest] / len(data)  # more than uniform
+    with pytest.raises(ConfigError, match="scene-draw"):
+        make_config(tiny_particles, "cconv", "tiny", scene_draw="by_density")
+
+
 def test_burn_in_frames_shape_the_chains_but_take_no_gradient(tiny_particles):
     """With a burn-in the loss still depends on the burnt-in frames (through the chains'
     state), but no gradient reaches them and their KL terms are left out."""

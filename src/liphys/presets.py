@@ -206,6 +206,11 @@ class SimulatorPreset:
     of them, every iteration) or ``uniform`` (a number drawn each iteration from 0 to
     ``pushforward``, so some windows still start from the true given frames and the
     one-step error d_t+1 keeps its own signal; GNS draws its noise likewise)."""
+    scene_draw: str = "uniform"
+    """How training windows are drawn: ``uniform`` (every window alike, as the paper) or
+    ``log_viscosity`` (a window's weight is its scene's mean 1/nu, which makes the drawn
+    viscosities log-uniform on a dataset drawn uniformly in nu: the paper's U(0.01, 0.4)
+    holds 6 of its 540 ``small`` scenes below nu 0.015 and 152 above 0.3)."""
     compare_schedule: tuple[int, ...] = ()
     """A curriculum of compared frames: the run is cut into as many equal parts as
     numbers given, and part k compares the k-th number of predicted frames (after the

@@ -79,7 +79,7 @@ PRESET_FIELDS = [
     "iterations", "batch_size", "lr", "window", "init", "noise", "rotate", "position_grad",
     "integrator", "transition", "conserve_momentum", "antisymmetric", "relax_iterations",
     "velocity_input", "latent_std", "max_start", "latent_lr", "freeze_transition",
-    "pushforward", "pushforward_draw", "compare_schedule",
+    "pushforward", "pushforward_draw", "scene_draw", "compare_schedule",
 ]  # fmt: skip
 """The ``SimulatorPreset`` fields ``train simulator`` takes as flags."""
 MODEL_FIELDS = ["beta", "kl_floor", "burn_in"]
@@ -89,7 +89,7 @@ MODEL_FIELDS = ["beta", "kl_floor", "burn_in"]
 def _parser_ts(tsub) -> None:
     from liphys.models.config import INTEGRATORS, TRANSITIONS, VELOCITY_INPUTS, SimulatorConfig
     from liphys.presets import SIMULATOR_PRESETS, SimulatorPreset
-    from liphys.stages.configs import PUSHFORWARD_DRAWS
+    from liphys.stages.configs import PUSHFORWARD_DRAWS, SCENE_DRAWS
 
     ts = tsub.add_parser("simulator", help="Stage A on a particle dataset; resumable")
     ts.add_argument("--data", type=Path, default=None, help="particle dataset folder (train.h5)")
@@ -106,7 +106,7 @@ def _parser_ts(tsub) -> None:
     )
     choices = {"integrator": INTEGRATORS, "transition": TRANSITIONS,
                "velocity_input": VELOCITY_INPUTS,
-               "pushforward_draw": PUSHFORWARD_DRAWS}  # fmt: skip
+               "pushforward_draw": PUSHFORWARD_DRAWS, "scene_draw": SCENE_DRAWS}  # fmt: skip
     metavars = {"window": ("GIVEN", "PREDICTED"), "max_start": "F", "freeze_transition": "N",
                 "relax_iterations": "N",
                 "pushforward": "W", "compare_schedule": "M",

@@ -94,6 +94,24 @@ class ParticleWindows(Dataset):
     def __len__(self) -> int:
         return len(self.items)
 
+    def log_viscosity_weights(self) -> torch.Tensor:
+        """A drawing weight per window, ``mean(1 / nu)`` over its scene's particles: on a
+        dataset whose viscosities are uniform in [lo, hi] (Appendix C.1) the drawn windows'
+        viscosities are then log-uniform, so every factor of 2 in nu is seen as often."""
+        per_scene: dict[tuple[int, str], float] = {}
+        for fi, scene, _ in self.items:
+            if (fi, scene) not in per_scene:
+                nu = self.files.file(fi).group(scene)["viscosity"][()]
+                if not (np.isfinite(nu).all() and (nu > 0).all()):
+                    raise DatasetError(
+                        f"{self.files.paths[fi]}: scene {scene!r} has a viscosity that is not "
+                        "positive; a log-viscosity draw needs nu > 0 (draw windows uniformly)"
+                    )
+                per_scene[fi, scene] = float(np.mean(1.0 / nu))
+        return torch.tensor(
+            [per_scene[fi, scene] for fi, scene, _ in self.items], dtype=torch.float64
+        )
+
     def n_particles(self, i: int) -> int:
         """Fluid particles of item ``i``'s scene, without reading its frames."""
         fi, scene, _ = self.items[i]

@@ -9,6 +9,7 @@ from dataclasses import dataclass
 from liphys.errors import ConfigError
 
 PUSHFORWARD_DRAWS = ("fixed", "uniform")
+SCENE_DRAWS = ("uniform", "log_viscosity")
 """How each Stage A window's pushforward is drawn (``SimulatorPreset.pushforward_draw``)."""
 
 LOSSES = ("photometric", "silhouette")

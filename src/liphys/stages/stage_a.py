@@ -38,7 +38,7 @@ from liphys.models.config import GRAPH_NETWORKS
 from liphys.models.simulator import input_columns, raw_for_std
 from liphys.presets import SimulatorPreset, get_simulator_preset
 from liphys.progress import tqdm
-from liphys.stages.configs import PUSHFORWARD_DRAWS
+from liphys.stages.configs import PUSHFORWARD_DRAWS, SCENE_DRAWS
 from liphys.store.checkpoint import (
     field_defaults,
     latest_checkpoint,
@@ -153,6 +153,10 @@ def make_config(
             f"compares 1 to {window[1]} frames (the window's predicted ones); give --window "
             f"{window[0]} {max(sizes.compare_schedule)} or smaller numbers"
         )
+    if sizes.scene_draw not in SCENE_DRAWS:
+        raise ConfigError(
+            f"--scene-draw {sizes.scene_draw!r}: choose one of " + ", ".join(SCENE_DRAWS)
+        )
     if sizes.pushforward_draw not in PUSHFORWARD_DRAWS:
         raise ConfigError(
             f"--pushforward-draw {sizes.pushforward_draw!r}: choose one of "
@@ -211,6 +215,9 @@ class StageATrainer:
             m=config.window_out + config.sizes.pushforward,
             max_start=config.sizes.max_start,
         )
+        self._weights = None
+        if config.sizes.scene_draw == "log_viscosity":
+            self._weights = self.data.log_viscosity_weights()
         r = _dataset_radius(self.data)
         if not config.model.fits_radius(r):
             raise DatasetError(
@@ -324,7 +331,10 @@ class StageATrainer:
     def draw(self) -> list[dict]:
         """This process's share of the next batch (all ranks draw the same indices)."""
         b = self.config.sizes.batch_size
-        idx = torch.randint(len(self.data), (b,), generator=self.batch_rng).tolist()
+        if self._weights is None:
+            idx = torch.randint(len(self.data), (b,), generator=self.batch_rng).tolist()
+        else:
+            idx = torch.multinomial(self._weights, b, True, generator=self.batch_rng).tolist()
         sizes, out = self.config.sizes, []
         for j, i in enumerate(idx):
             # Every rank draws every window's augmentation, so the stream stays shared.
