@@ -35,7 +35,13 @@ def pytest_collection_modifyitems(items):
 
 @pytest.fixture(scope="session")
 def cache_dir(tmp_path_factory):
-    """One solver cache (volume maps) for the whole test session."""
+    """One solver cache (volume maps) for the whole test run: under `make test`'s two
+    workers, one folder beside both workers' temporary folders, so a map one builds the
+    other reads (the runner builds each map under a file lock and writes atomically)."""
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        shared = tmp_path_factory.getbasetemp().parent / "liphys-cache"
+        shared.mkdir(exist_ok=True)
+        return shared
     return tmp_path_factory.mktemp("liphys-cache")
 
 

@@ -132,6 +132,16 @@ def test_learn_from_particles(response_set, tmp_path):
     model, _ = load_simulator(out)
     assert model.config.fixed_properties[0] == pytest.approx(fluid["properties"]["viscosity"])
 
+    out = tmp_path / "fluid_pacnerf"  # PAC-NeRF's MPM at the Sys-ID model's sizes
+    argv = ["learn", data, "--simulator", str(tmp_path / "sysid.pt"), "--out", str(out)]
+    assert main([*argv, "--method", "pacnerf", "--frames", "4", *common]) == 0
+    fluid = json.loads((out / "fluid.json").read_text())
+    assert 0.005 <= fluid["pacnerf"]["viscosity"] <= 0.8
+    model, _ = load_simulator(out)
+    assert model.config.kind == "mpm" and model.config.particle_radius == 0.08
+    assert main(["simulate", str(out), "--body", "sphere", "--frames", "3", "--quiet",
+                 "--out", str(tmp_path / "mpm.h5")]) == 0  # fmt: skip
+
     out = tmp_path / "fluid_ours"
     argv = ["learn", data, "--simulator", str(tmp_path / "prob.pt"), "--out", str(out)]
     assert main([*argv, *common]) == 0

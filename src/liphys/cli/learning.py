@@ -64,7 +64,7 @@ def _learn_particles(args) -> int:
     fluid = learn_particles(
         args.video, args.simulator, args.out, scene=args.scene_name, **_common(args)
     )
-    if args.method == "sysid":
+    if args.method in ("sysid", "pacnerf"):
         p = fluid["properties"]
         what = f"fitted viscosity {p['viscosity']:.4f} (density held at {p['density']:.0f})"
     else:
@@ -240,10 +240,12 @@ def _parser_le(sub) -> None:
     le.add_argument("--frames", type=int, default=None, help="video frames to observe (preset: 50)")
     _stage_fields(le)
     le.add_argument(
-        "--method", choices=("ours", "no_stage_b", "neurofluid", "sysid"), default="ours",
+        "--method", choices=("ours", "no_stage_b", "neurofluid", "sysid", "pacnerf"),
+        default="ours",
         help="ours (Stages B and C, default); no_stage_b (Stage C on the photometric error "
         "alone); baselines: neurofluid (fine-tune all of the transition), sysid (fit a "
-        "Sys-ID model's viscosity and density)",
+        "Sys-ID model's viscosity and density), pacnerf (fit the viscosity of a "
+        "differentiable MLS-MPM at --simulator's particle radius, as PAC-NeRF)",
     )  # fmt: skip
     le.add_argument(
         "--initial", type=Path, default=None,

@@ -11,11 +11,13 @@ from liphys.errors import ConfigError
 
 KINDS = (
     "probabilistic", "global_latent", "cconv", "sysid", "constant_velocity", "dpinet", "tie",
-    "dmcf",
+    "dmcf", "mpm",
 )  # fmt: skip
 """Simulator kinds (``train simulator --model``). ``dpinet``, ``tie`` and ``dmcf`` are
 Table 2's network baselines (issue 27): deterministic, like ``cconv``, with the
-transition network of DPI-Net, TIE, or CConv ending in DMCF's antisymmetric layer."""
+transition network of DPI-Net, TIE, or CConv ending in DMCF's antisymmetric layer.
+``mpm`` is PAC-NeRF's simulator, a differentiable MLS-MPM with no weights
+(``models.mpm``): nothing to train, its viscosity fitted by ``learn --method pacnerf``."""
 BASELINE_NETWORKS = ("dpinet", "tie", "dmcf")
 """Table 2's network baselines (no viscosity input, no latent)."""
 GRAPH_NETWORKS = ("dpinet", "tie")
@@ -119,6 +121,13 @@ class SimulatorConfig:
     after Neural SPH): particles a learned step packed closer than the data's rest
     spacing are pushed apart, pairwise and equal and opposite, so no centre of mass moves
     and an uncompressed body is left as it is (0: none, the paper's transition)."""
+    mpm_sound_speed: float = 20.0
+    """``mpm``: the fluid's sound speed c, m/s; the pressure per unit density is
+    c^2 (1/J - 1) (bulk modulus kappa = rho c^2). The DFSPH truth is nearly
+    incompressible; at 20 m/s a fluid falling at 3 m/s compresses by about (3/20)^2."""
+    mpm_substeps: int = 16
+    """``mpm``: MPM substeps a frame (dt / 16 = 1.25 ms at 50 frames a second: under half
+    the sound's crossing time of a grid cell, dx / c = 5 ms at r = 0.05 m)."""
     velocity_input: str = "absolute"
     """What the transition network reads of each particle's velocity v_i besides the
     constant 1. ``absolute``: v_i (DeepLagrangianFluids'). ``relative``: v_i - v̄_i and
@@ -140,7 +149,14 @@ class SimulatorConfig:
             raise ConfigError(
                 f"relax_iterations must be a count >= 0, got {self.relax_iterations!r}"
             )
-        if self.antisymmetric and self.kind in (*GRAPH_NETWORKS, "constant_velocity"):
+        if not (isinstance(self.mpm_substeps, int) and self.mpm_substeps >= 1) or not (
+            self.mpm_sound_speed > 0
+        ):
+            raise ConfigError(
+                f"the MPM needs mpm_substeps >= 1 and a positive mpm_sound_speed, got "
+                f"{self.mpm_substeps!r} and {self.mpm_sound_speed!r}"
+            )
+        if self.antisymmetric and self.kind in (*GRAPH_NETWORKS, "constant_velocity", "mpm"):
             raise ConfigError(
                 f"--antisymmetric is a CConv network's last layer; a {self.kind!r} model has none"
             )
@@ -151,6 +167,7 @@ class SimulatorConfig:
         if self.transition == "sph_viscosity" and self.kind in (
             "cconv",
             "constant_velocity",
+            "mpm",
             *BASELINE_NETWORKS,
         ):
             raise ConfigError(
@@ -169,13 +186,13 @@ class SimulatorConfig:
             raise ConfigError(f"the transition's last block must have 3 channels: {self.channels}")
         fp = self.fixed_properties
         if fp is not None and (
-            self.kind != "sysid"
+            self.kind not in ("sysid", "mpm")
             or len(fp) != 2
             or not all(isinstance(x, (int, float)) and math.isfinite(x) and x > 0 for x in fp)
         ):
             raise ConfigError(
                 f"fixed_properties must be (viscosity, density), two positive numbers, on a "
-                f"sysid model; got {fp!r} on a {self.kind!r} one"
+                f"sysid or mpm model; got {fp!r} on a {self.kind!r} one"
             )
 
     @property

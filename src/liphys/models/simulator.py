@@ -650,4 +650,8 @@ _CLASSES = {
 
 def build_simulator(config: SimulatorConfig) -> Simulator:
     """The model a config describes, freshly initialised."""
+    if config.kind == "mpm":
+        from liphys.models.mpm import MPMSimulator  # it builds on this module
+
+        return MPMSimulator(config)
     return _CLASSES[config.kind](config)

@@ -44,7 +44,7 @@ def identify_viscosity(
     which does not change a single fluid's motion). ``error(pred, i)``: the error of a
     rollout ``pred [T, N, 3]`` of scene ``i`` to minimise instead (default: the
     one-to-one distance over the frames after the given ones)."""
-    if model.config.kind != "sysid":
+    if model.config.kind not in ("sysid", "mpm"):
         raise ConfigError(
             f"identifying a viscosity needs a Sys-ID model (one that reads it), not a "
             f"{model.config.kind!r} one"

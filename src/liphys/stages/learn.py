@@ -134,11 +134,13 @@ def _video(video, container: str | None, sim) -> VideoFolder:
     return v
 
 
-METHODS = ("ours", "no_stage_b", "neurofluid", "sysid")
+METHODS = ("ours", "no_stage_b", "neurofluid", "sysid", "pacnerf")
 """``ours``: Stages B and C; ``no_stage_b``: Table 6's "w/o Stage B", the prior learner
 fine-tuned on the photometric error alone (Stage C with β = 0, no visual posterior);
 ``neurofluid``: all of T_θ fine-tuned through the renderer; ``sysid``: a Sys-ID model's
-viscosity and density fitted through it."""
+viscosity and density fitted through it; ``pacnerf``: PAC-NeRF's, the viscosity of a
+differentiable MLS-MPM (``models.mpm``, at the given simulator's particle radius and
+frame time) fitted the way ``sysid`` fits its model's."""
 STOP_AFTER = ("initial", "renderer")
 """The stages a ``learn`` call may end after (``--stop-after``)."""
 
@@ -146,7 +148,20 @@ PREPARED = "prepared.json"
 """What a ``learn --stop-after`` call leaves in place of ``fluid.json``: the request, the
 observed frames and the first two stages' figures (``fluid_inputs`` reads it)."""
 
-_CHECK = {"ours": "B", "no_stage_b": "C", "neurofluid": "neurofluid", "sysid": "sysid"}
+_CHECK = {"ours": "B", "no_stage_b": "C", "neurofluid": "neurofluid", "sysid": "sysid",
+          "pacnerf": "pacnerf"}  # fmt: skip
+PROPERTY_FITS = ("sysid", "pacnerf")
+"""The methods whose result is a fixed simulator and the fitted viscosity (and density)."""
+
+
+def _method_simulator(sim, method: str):
+    """The simulator a method fits through: PAC-NeRF's MPM at ``sim``'s sizes, else ``sim``."""
+    if method != "pacnerf":
+        return sim
+    from liphys.models import build_simulator
+    from liphys.models.mpm import pacnerf_config
+
+    return build_simulator(pacnerf_config(sim.config))
 
 
 def learn(
@@ -220,6 +235,7 @@ def learn(
     lp = replace(lp, sysid=replace(lp.sysid, **shared),
                  neurofluid=replace(lp.neurofluid, **shared))  # fmt: skip
     sim, sim_meta = load_simulator(simulator)
+    sim = _method_simulator(sim, method)
     check_simulator(sim, None, _CHECK[method])  # the right kind of model, before any work
     if method == "ours":
         check_latent_search(sim, b_cfg)
@@ -233,7 +249,7 @@ def learn(
     if reuse is not None and initial is not None:
         raise ConfigError("--reuse takes the other fluid's first frame; do not give --initial")
     request.update(method=method, reuse=None if reuse is None else str(Path(reuse).resolve()))
-    if method == "sysid":
+    if method in PROPERTY_FITS:
         request["sysid_fit"] = sysid_fit
     if initial is not None:
         request["initial"] = str(Path(initial).resolve())
@@ -444,7 +460,7 @@ def _baseline(method, sim, rend, v, x0, lp, seed, obs, out, progress, sysid_fit=
     from liphys.stages.baselines import NeuroFluidFit, SysIDFit
 
     cfg = replace(lp.neurofluid if method == "neurofluid" else lp.sysid, seed=seed)
-    if method == "sysid" and sysid_fit == "search":
+    if method in PROPERTY_FITS and sysid_fit == "search":
         from liphys.stages.baselines import sysid_search
 
         metrics = sysid_search(sim, rend, v, x0, cfg, obs, run=out / method)
@@ -482,7 +498,7 @@ def write_adapted(path: Path, sim, source, meta: dict) -> Path:
     )
 
 
-PARTICLE_METHODS = ("ours", "no_stage_b", "neurofluid", "sysid")
+PARTICLE_METHODS = ("ours", "no_stage_b", "neurofluid", "sysid", "pacnerf")
 
 
 def is_particle_file(path) -> bool:
@@ -526,6 +542,7 @@ def learn_particles(
     c_cfg = replace(lp.stage_c, seed=seed)
     b_cfg, c_cfg = overridden(b_cfg, stage_b), overridden(c_cfg, stage_c)
     sim, sim_meta = load_simulator(simulator)
+    sim = _method_simulator(sim, method)
     check_simulator(sim, None, _CHECK[method])
     if method == "ours":
         check_latent_search(sim, b_cfg)
@@ -566,7 +583,7 @@ def learn_particles(
         result = {method: fit.fit(progress)}
         learned = fit.sim
     else:
-        learned, result = _identify(sim, obs)
+        learned, result = _identify(sim, obs, method)
     write_adapted(out / "simulator.pt", learned, simulator, sim_meta)
     fluid = {
         "format": FLUID_FORMAT,
@@ -582,8 +599,9 @@ def learn_particles(
     return fluid
 
 
-def _identify(sim, obs) -> tuple:
-    """``--method sysid`` from particles: the fitted viscosity, at the middle density."""
+def _identify(sim, obs, method: str = "sysid") -> tuple:
+    """``--method sysid`` (or ``pacnerf``) from particles: the fitted viscosity, at the
+    middle density."""
     import math
 
     from liphys.stages.identify import identify_viscosity
@@ -593,7 +611,7 @@ def _identify(sim, obs) -> tuple:
     learned = type(sim)(replace(sim.config, fixed_properties=(nu, rho)))
     learned.load_state_dict(sim.state_dict())
     props = {"viscosity": nu, "density": rho}
-    return learned, {"sysid": {"viscosity": nu, "density": rho}, "properties": props}
+    return learned, {method: {"viscosity": nu, "density": rho}, "properties": props}
 
 
 def sysid_sweep(

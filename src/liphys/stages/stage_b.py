@@ -95,7 +95,9 @@ def check_simulator(sim: Simulator, video: VideoFolder | None, stage: str) -> No
             f"the Sys-ID baseline fits the viscosity and density a Sys-ID simulator takes, "
             f"got a {kind!r} model; use small-sysid or a run trained with --model sysid"
         )
-    if stage == "neurofluid" and kind == "constant_velocity":
+    if stage == "pacnerf" and kind != "mpm":
+        raise ConfigError(f"PAC-NeRF fits the viscosity of the MPM, got a {kind!r} model")
+    if stage == "neurofluid" and kind in ("constant_velocity", "mpm"):
         raise ConfigError("the NeuroFluid baseline fine-tunes a learned transition")
     latent = getattr(sim, "probabilistic", False) and not getattr(sim, "global_latent", False)
     if stage in ("B", "C") and not latent:

@@ -1,0 +1,269 @@
+"""PAC-NeRF's simulator: a differentiable MLS-MPM of a weakly compressible Newtonian fluid.
+
+PAC-NeRF (Li et al., ICLR 2023) fits a fluid's viscosity and bulk modulus through a
+differentiable material point method. This is that simulator in PyTorch (its autograd is
+the adjoint; no kernel of our own), behind liphys's ``Simulator`` interface, so that the
+Sys-ID fit, ``simulate`` and ``evaluate transfer`` run it like any other model:
+
+* **Particles.** Each fluid particle of a scene (spacing 2r) becomes 2 x 2 x 2 material
+  points at spacing r, of volume r^3 each, on a grid of spacing ``dx = 2r``: 8 points a
+  cell, as PAC-NeRF samples its fields. A frame's particle is the mean of its 8 points.
+* **Moving least squares MPM** (Hu et al. 2018): quadratic B-spline transfers, APIC
+  affine velocities C, the volume ratio J advanced by tr(C).
+* **The fluid** per unit density (density cancels from a single fluid's motion, as it does
+  in the DFSPH truth): Cauchy stress sigma / rho = nu (C + C^T) - p I with the pressure
+  p / rho = c^2 (1 / J - 1), c the sound speed (``SimulatorConfig.mpm_sound_speed``; the
+  bulk modulus is kappa = rho c^2).
+* **Walls** from the scene's boundary particles: each splats its normal onto the grid
+  nodes within reach (the same B-spline), and a node with a wall normal n loses the
+  velocity component that moves into the wall (separating slip), so any container the
+  learned models see (box, pillar, a mesh) works unchanged.
+
+Every substep is differentiable in the positions, velocities and viscosities; a frame's
+substeps run under ``torch.utils.checkpoint`` when gradients are on, so a rollout keeps
+one frame's graph at a time.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+
+import torch
+from torch.utils.checkpoint import checkpoint
+
+from liphys.errors import ConfigError
+from liphys.models.config import SimulatorConfig
+from liphys.models.simulator import RolloutState, Simulator
+
+STENCIL = torch.tensor(list(itertools.product(range(3), repeat=3)))
+"""The 27 node offsets of a quadratic B-spline stencil, ``[27, 3]``."""
+CHILDREN = torch.tensor(list(itertools.product((-0.5, 0.5), repeat=3)))
+"""Material points of a particle, in particle radii from its centre, ``[8, 3]``."""
+MPM_VISCOSITY_RANGE = (0.005, 0.8)
+"""Where ``learn --method pacnerf`` looks for ν, m^2/s: the DFSPH data's (0.01, 0.4)
+widened by a factor of 2 each way, since a solver, unlike a learned model, has no
+training range to stay inside (the substeps are stable up to about 1.6 at r = 0.05 m)."""
+GRID_PAD = 3
+"""Grid nodes beyond the outermost boundary particle, per side."""
+
+
+def _weights(f: torch.Tensor) -> torch.Tensor:
+    """Quadratic B-spline weights ``[P, 27]`` of a point ``f [P, 3]`` cells from its first
+    node, in ``STENCIL``'s order (the last axis fastest)."""
+    w = torch.stack([0.5 * (1.5 - f) ** 2, 0.75 - (f - 1.0) ** 2, 0.5 * (f - 0.5) ** 2], 1)
+    return (w[:, :, None, None, 0] * w[:, None, :, None, 1] * w[:, None, None, :, 2]).reshape(
+        -1, 27
+    )
+
+
+@dataclass
+class MPMGrid:
+    """The wall field: a uniform grid over every scene of a batch, node (i, j, k) at
+    ``origin + dx (i, j, k)``; ``normal [G, 3]`` the unit wall normal (into the fluid) at
+    each node a wall reaches, else 0. A substep runs on ``crop``'s blocks of it."""
+
+    origin: torch.Tensor
+    shape: tuple[int, int, int]
+    dx: float
+    normal: torch.Tensor
+
+    @classmethod
+    def around(cls, box: torch.Tensor, box_normals: torch.Tensor, dx: float) -> MPMGrid:
+        """The grid over boundary particles ``box [M, 3]`` with their normals, padded by
+        ``GRID_PAD`` nodes; each boundary particle splats its normal onto its stencil."""
+        lo = box.min(0).values - GRID_PAD * dx
+        span = box.max(0).values + GRID_PAD * dx - lo
+        shape = tuple(int(n) for n in torch.ceil(span / dx).long() + 1)
+        X = (box - lo) / dx
+        base = torch.floor(X - 0.5)
+        weight = _weights(X - base)
+        strides = torch.tensor([shape[1] * shape[2], shape[2], 1], device=box.device)
+        flat = (base.long() * strides).sum(1, keepdim=True) + (
+            STENCIL.to(box.device) * strides
+        ).sum(1)
+        acc = torch.zeros(shape[0] * shape[1] * shape[2], 3, dtype=box.dtype, device=box.device)
+        acc.index_add_(
+            0, flat.reshape(-1), (weight[..., None] * box_normals[:, None]).reshape(-1, 3)
+        )
+        norm = acc.norm(dim=1, keepdim=True)
+        normal = torch.where(norm > 1e-6, acc / norm.clamp_min(1e-12), torch.zeros_like(acc))
+        return cls(lo, shape, float(dx), normal)
+
+    def crop(self, x: torch.Tensor, block: torch.Tensor, n_blocks: int, margin: int) -> GridBlocks:
+        """The nodes a substep of points ``x [P, 3]`` needs: per block (a scene, given per
+        point by ``block [P]``) the box of nodes around its points widened by ``margin``
+        nodes each way (within the grid), so the grid work follows the fluid, not the
+        container."""
+        shape = torch.tensor(self.shape, device=x.device)
+        cell = torch.floor((x.detach() - self.origin) / self.dx).long()
+        big = torch.iinfo(torch.long).max
+        idx = block[:, None].expand(-1, 3)
+        lo = torch.full((n_blocks, 3), big, device=x.device).scatter_reduce(0, idx, cell, "amin")
+        hi = torch.full((n_blocks, 3), -1, device=x.device).scatter_reduce(0, idx, cell, "amax")
+        lo = torch.clamp(lo - margin, min=0)
+        hi = torch.minimum(hi + margin, shape - 1)
+        size = hi - lo + 1
+        counts = size.prod(1)
+        start = torch.cumsum(counts, 0) - counts
+        normals = []
+        for b in range(n_blocks):  # each block's nodes, read from the wall field
+            i, j, k = (
+                torch.arange(int(lo[b, a]), int(hi[b, a]) + 1, device=x.device) for a in range(3)
+            )
+            flat = (i[:, None, None] * self.shape[1] + j[None, :, None]) * self.shape[2] + k
+            normals.append(self.normal[flat.reshape(-1)])
+        strides = torch.stack([size[:, 1] * size[:, 2], size[:, 2], torch.ones_like(size[:, 0])], 1)
+        stencil = start[:, None] + (STENCIL.to(x.device)[None] * strides[:, None]).sum(-1)
+        return GridBlocks(
+            dx=self.dx,
+            normal=torch.cat(normals),
+            origin=(self.origin + lo.to(x.dtype) * self.dx)[block],
+            limit=(size - 2)[block],
+            strides=strides[block],
+            nodes=stencil[block],
+        )
+
+
+@dataclass
+class GridBlocks:
+    """Blocks of grid nodes laid end to end (``normal [G, 3]``, the wall normals), and per
+    point its block's first node's position ``origin [P, 3]``, the largest first-node
+    index a point's stencil may have there plus one, ``limit [P, 3]``, the block's index
+    ``strides [P, 3]`` and the flat indices of its block's first 27 nodes ``nodes [P, 27]``
+    (a stencil whose first node is the block's first)."""
+
+    dx: float
+    normal: torch.Tensor
+    origin: torch.Tensor
+    limit: torch.Tensor
+    strides: torch.Tensor
+    nodes: torch.Tensor
+
+    @property
+    def n_nodes(self) -> int:
+        return int(self.normal.shape[0])
+
+    def stencil(self, x: torch.Tensor):
+        """Per point ``x [P, 3]``: its 27 nodes' flat indices ``[P, 27]``, their weights
+        ``[P, 27]`` and its position in cells from its first node ``f [P, 3]`` (the
+        offset of node k from the point is ``(STENCIL[k] - f) dx``)."""
+        X = (x - self.origin) / self.dx
+        base = torch.floor(X - 0.5)
+        f = X - base  # in [0.5, 1.5)
+        base = base.long()
+        if bool(((base < 0) | (base >= self.limit)).any()):
+            raise ConfigError(
+                "a material point left the MPM grid's nodes around the fluid (it moved "
+                "faster than the frame's margin, or through a wall); give the MPM more "
+                "mpm_substeps"
+            )
+        flat = (base * self.strides).sum(1, keepdim=True) + self.nodes
+        return flat, _weights(f), f
+
+
+def mpm_substep(x, v, C, J, nu, grid: GridBlocks, dt: float, volume: float, c2: float, gravity):
+    """One MLS-MPM substep of ``dt`` s for material points ``x, v [P, 3]``, affine
+    velocities ``C [P, 3, 3]``, volume ratios ``J [P]`` and kinematic viscosities
+    ``nu [P]`` (m^2/s), each of rest volume ``volume`` m^3, sound speed^2 ``c2``."""
+    flat, weight, f = grid.stencil(x)
+    s = STENCIL.to(x.device, x.dtype)
+    n = x.shape[0]
+    eye = torch.eye(3, dtype=x.dtype, device=x.device)
+    pressure = c2 * (1.0 / J - 1.0)
+    stress = nu[:, None, None] * (C + C.transpose(1, 2)) - pressure[:, None, None] * eye
+    d_inv = 4.0 / grid.dx**2  # MLS-MPM's inverse inertia tensor for quadratic B-splines
+    affine = (-dt * d_inv * volume) * J[:, None, None] * stress + volume * C
+    # affine @ (node - point) = dx (affine @ STENCIL[k] - affine @ f), as two GEMMs
+    a_s = (affine.reshape(-1, 3) @ s.T).reshape(n, 3, 27).transpose(1, 2)
+    a_f = (affine * f[:, None, :]).sum(-1)
+    momentum = volume * v[:, None, :] + grid.dx * (a_s - a_f[:, None, :])
+    idx = flat.reshape(-1)
+    mv = torch.zeros(grid.n_nodes, 3, dtype=x.dtype, device=x.device)
+    mv = mv.index_add(0, idx, (weight[..., None] * momentum).reshape(-1, 3))
+    m = torch.zeros(grid.n_nodes, dtype=x.dtype, device=x.device)
+    m = m.index_add(0, idx, (weight * volume).reshape(-1))
+    gv = mv / m.clamp_min(1e-12)[:, None] + dt * gravity
+    into_wall = (gv * grid.normal).sum(1, keepdim=True).clamp(max=0.0)
+    gv = gv - into_wall * grid.normal
+    node_v = gv[flat]  # [P, 27, 3]
+    wv = weight[..., None] * node_v
+    v1 = wv.sum(1)
+    wv_s = (wv.transpose(1, 2).reshape(-1, 27) @ s).reshape(n, 3, 3)
+    C1 = (d_inv * grid.dx) * (wv_s - v1[:, :, None] * f[:, None, :])
+    J1 = J * (1.0 + dt * torch.diagonal(C1, dim1=1, dim2=2).sum(1))
+    return x + dt * v1, v1, C1, J1
+
+
+class MPMSimulator(Simulator):
+    """``Simulator`` over ``mpm_substep``: no weights, nothing to train; a scene's
+    viscosity (``SceneBatch.viscosity``, per particle) is the fluid's ν."""
+
+    def loss(self, samples, generator=None):
+        raise ConfigError("the MPM has no weights to train; fit its viscosity with learn")
+
+    @property
+    def dx(self) -> float:
+        return 2.0 * self.config.particle_radius
+
+    def begin(self, batch, pos, vel):
+        r = self.config.particle_radius
+        grid = MPMGrid.around(batch.box, batch.box_normals, self.dx)
+        kids = CHILDREN.to(pos.device, pos.dtype) * r
+        n = pos.shape[1]
+        # scenes of a batch lie side by side: their walls are shifted by their offsets
+        shift = batch.offset.to(pos.dtype)
+        x = ((pos[-1] + shift)[:, None, :] + kids[None]).reshape(-1, 3)
+        v = vel[-1].repeat_interleave(8, 0)
+        C = torch.zeros(8 * n, 3, 3, dtype=pos.dtype, device=pos.device)
+        J = torch.ones(8 * n, dtype=pos.dtype, device=pos.device)
+        nu = batch.viscosity.to(pos.dtype)
+        if self.config.fixed_properties is not None:  # a fitted fluid
+            nu = torch.full_like(nu, float(self.config.fixed_properties[0]))
+        nu = nu.repeat_interleave(8, 0)
+        state = RolloutState(batch)
+        block = batch.scene_index.repeat_interleave(8, 0)
+        state.memory = {"grid": grid, "points": (x, v, C, J), "nu": nu, "shift": shift,
+                        "block": block}  # fmt: skip
+        return state
+
+    def _frame(self, x, v, C, J, nu, grid: GridBlocks):
+        cfg = self.config
+        dt = cfg.dt / cfg.mpm_substeps
+        g = self.gravity.to(x.dtype)
+        for _ in range(cfg.mpm_substeps):
+            x, v, C, J = mpm_substep(
+                x, v, C, J, nu, grid, dt, self.config.particle_radius**3, cfg.mpm_sound_speed**2, g
+            )
+        return x, v, C, J
+
+    def advance(self, state: RolloutState, pos, vel, sample=True):
+        mem = state.memory
+        args = (*mem["points"], mem["nu"])
+        x, v = args[0], args[1]
+        # the nodes this frame can reach: the fluid's, widened by its fastest point's
+        # travel over the frame (and gravity's) plus the stencil
+        reach = (float(v.detach().norm(dim=1).max()) + 1.0) * self.config.dt
+        margin = 3 + int(reach / self.dx) + 1
+        blocks = mem["grid"].crop(x, mem["block"], state.batch.n_scenes, margin)
+        if torch.is_grad_enabled() and any(a.requires_grad for a in args):
+            out = checkpoint(self._frame, *args, blocks, use_reentrant=False)
+        else:
+            out = self._frame(*args, blocks)
+        mem["points"] = out
+        x, v = out[0], out[1]
+        n = x.shape[0] // 8
+        return x.reshape(n, 8, 3).mean(1) - mem["shift"], v.reshape(n, 8, 3).mean(1)
+
+
+def pacnerf_config(like: SimulatorConfig) -> SimulatorConfig:
+    """The MPM for the scenes a learned simulator ``like`` runs: its particle radius, frame
+    time and gravity, the viscosity looked for in ``MPM_VISCOSITY_RANGE``."""
+    return SimulatorConfig(
+        kind="mpm",
+        particle_radius=like.particle_radius,
+        dt=like.dt,
+        gravity=like.gravity,
+        viscosity_range=MPM_VISCOSITY_RANGE,
+        density_range=like.density_range,
+    )
