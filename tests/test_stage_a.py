@@ -808,6 +808,29 @@ def test_a_log_viscosity_draw_weights_scenes_by_their_inverse_viscosity(tiny_par
         make_config(tiny_particles, "cconv", "tiny", scene_draw="by_density")
 
 
+def test_train_simulator_takes_several_datasets(tmp_path, tiny_particles):
+    """``--data A B`` trains on both datasets' training scenes (a second dataset of thin
+    fluids beside the paper's, say): the run records both, its windows are both's."""
+    import json
+    import shutil
+    from pathlib import Path
+
+    from liphys.cli import main
+
+    other = tmp_path / "other"
+    other.mkdir()
+    shutil.copy(tiny_particles / "train.h5", other / "train.h5")
+    run = tmp_path / "run"
+    argv = ["train", "simulator", "--data", str(tiny_particles), str(other), "--out", str(run)]
+    assert (
+        main([*argv, "--model", "cconv", "--preset", "tiny", "--iterations", "1", "--quiet"]) == 0
+    )
+    data = json.loads((run / "config.json").read_text())["config"]["data"]
+    assert [Path(d).parent.name for d in data] == [tiny_particles.name, "other"]
+    one = ParticleWindows(data[:1], k=2, m=2)
+    assert len(ParticleWindows(data, k=2, m=2)) == 2 * len(one)
+
+
 def test_burn_in_frames_shape_the_chains_but_take_no_gradient(tiny_particles):
     """With a burn-in the loss still depends on the burnt-in frames (through the chains'
     state), but no gradient reaches them and their KL terms are left out."""

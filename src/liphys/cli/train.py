@@ -15,7 +15,7 @@ def _train(args) -> int:
         last = resume(args.resume, iterations=args.iterations, progress=not args.quiet)
     else:
         if args.data is None or args.out is None:
-            raise ConfigError("give --data DATASET and --out RUN (or --resume RUN)")
+            raise ConfigError("give --data DATASET... and --out RUN (or --resume RUN)")
         fields = field_values(args, PRESET_FIELDS + MODEL_FIELDS)
         if fields["window"] is not None:
             fields["window"] = tuple(fields["window"])
@@ -92,7 +92,10 @@ def _parser_ts(tsub) -> None:
     from liphys.stages.configs import PUSHFORWARD_DRAWS, SCENE_DRAWS
 
     ts = tsub.add_parser("simulator", help="Stage A on a particle dataset; resumable")
-    ts.add_argument("--data", type=Path, default=None, help="particle dataset folder (train.h5)")
+    ts.add_argument(
+        "--data", type=Path, nargs="+", default=None,
+        help="particle dataset folder (train.h5); several: their training scenes together",
+    )  # fmt: skip
     ts.add_argument("--out", type=Path, default=None, help="new run folder")
     ts.add_argument("--resume", type=Path, default=None, help="go on with this run folder")
     ts.add_argument(
