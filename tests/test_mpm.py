@@ -98,6 +98,23 @@ def test_scenes_of_a_batch_run_as_they_run_alone():
         assert float((got - sim.rollout([s], 1, 8)[0]).abs().max()) < 1e-5
 
 
+def test_density_is_mass_a_heavy_fluid_ends_lower():
+    """Density is the points' mass (the two-fluid scenes' role for it): a block dropped
+    onto another ends further below it when it is the heavier of the two (2000 on 500
+    kg/m^3) than when it is the lighter (500 on 2000)."""
+    top = _scene((0.0, 0.75, 0.0), n=4, nu=0.02)
+    bottom = _scene((0.0, 0.3, 0.0), n=4, nu=0.02)
+    s = dict(top)
+    for k, axis in (("pos", 1), ("vel", 1), ("viscosity", 0), ("body_index", 0)):
+        s[k] = torch.cat([top[k], bottom[k]], axis)
+    below = []
+    for rho_top, rho_bottom in ((2000.0, 500.0), (500.0, 2000.0)):
+        s["density"] = torch.cat([torch.full((64,), rho_top), torch.full((64,), rho_bottom)])
+        y = _mpm().rollout([s], 1, 40)[0][-1][:, 1]
+        below.append(float(y[64:].mean() - y[:64].mean()))  # how far the top block sank
+    assert below[0] > below[1] + 0.1
+
+
 def test_the_pillar_is_a_wall_too():
     """Walls come from the scene's boundary particles: a block dropped beside the pillar
     spreads against it and never enters it."""
@@ -107,7 +124,7 @@ def test_the_pillar_is_a_wall_too():
 
 
 def test_the_substep_passes_gradcheck():
-    """Through positions, velocities, affine velocities, volume ratios and viscosities,
+    """Through positions, velocities, affine velocities, volume ratios, viscosities and densities,
     in float64, on a small grid: one particle's 8 points, one of whose nodes is a wall
     the points move into (the separating slip's active side)."""
     dx = 2 * R
@@ -126,12 +143,13 @@ def test_the_substep_passes_gradcheck():
     C = 0.5 * torch.randn(8, 3, 3, dtype=torch.float64)
     J = 1.0 + 0.02 * torch.randn(8, dtype=torch.float64)
     nu = torch.full((8,), 0.1, dtype=torch.float64)
+    rho = torch.full((8,), 800.0, dtype=torch.float64)
     g = torch.tensor([0.0, -9.81, 0.0], dtype=torch.float64)
-    args = [t.clone().requires_grad_(True) for t in (x, v, C, J, nu)]
+    args = [t.clone().requires_grad_(True) for t in (x, v, C, J, nu, rho)]
 
-    def two(x, v, C, J, nu):
+    def two(x, v, C, J, nu, rho):
         for _ in range(2):
-            x, v, C, J = mpm_substep(x, v, C, J, nu, grid, 1e-3, R**3, 400.0, g)
+            x, v, C, J = mpm_substep(x, v, C, J, nu, rho, grid, 1e-3, R**3, 4e5, g)
         return x, v, C, J
 
     assert torch.autograd.gradcheck(two, args, eps=1e-6, atol=1e-5, rtol=1e-4)

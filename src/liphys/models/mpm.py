@@ -10,10 +10,11 @@ Sys-ID fit, ``simulate`` and ``evaluate transfer`` run it like any other model:
   cell, as PAC-NeRF samples its fields. A frame's particle is the mean of its 8 points.
 * **Moving least squares MPM** (Hu et al. 2018): quadratic B-spline transfers, APIC
   affine velocities C, the volume ratio J advanced by tr(C).
-* **The fluid** per unit density (density cancels from a single fluid's motion, as it does
-  in the DFSPH truth): Cauchy stress sigma / rho = nu (C + C^T) - p I with the pressure
-  p / rho = c^2 (1 / J - 1), c the sound speed (``SimulatorConfig.mpm_sound_speed``; the
-  bulk modulus is kappa = rho c^2).
+* **The fluid**: a point of density rho has the mass rho r^3 and the Cauchy stress
+  sigma = rho nu (C + C^T) - kappa (1 / J - 1) I, with the bulk modulus
+  kappa = 1000 kg/m^3 c^2 (``SimulatorConfig.mpm_sound_speed`` c: the speed of sound in
+  a fluid of water's density). A fluid's density then changes its compressibility
+  (kappa / rho) and how it meets another fluid, not its viscous motion.
 * **Walls** from the scene's boundary particles: each splats its normal onto the grid
   nodes within reach (the same B-spline), and a node with a wall normal n loses the
   velocity component that moves into the wall (separating slip), so any container the
@@ -162,27 +163,36 @@ class GridBlocks:
         return flat, _weights(f), f
 
 
-def mpm_substep(x, v, C, J, nu, grid: GridBlocks, dt: float, volume: float, c2: float, gravity):
+REFERENCE_DENSITY = 1000.0
+"""kg/m^3: ``mpm_sound_speed`` is the speed of sound at this density."""
+
+
+def mpm_substep(
+    x, v, C, J, nu, rho, grid: GridBlocks, dt: float, volume: float, kappa: float, gravity
+):
     """One MLS-MPM substep of ``dt`` s for material points ``x, v [P, 3]``, affine
-    velocities ``C [P, 3, 3]``, volume ratios ``J [P]`` and kinematic viscosities
-    ``nu [P]`` (m^2/s), each of rest volume ``volume`` m^3, sound speed^2 ``c2``."""
+    velocities ``C [P, 3, 3]``, volume ratios ``J [P]``, kinematic viscosities ``nu [P]``
+    (m^2/s) and densities ``rho [P]`` (kg/m^3), each of rest volume ``volume`` m^3, in a
+    fluid of bulk modulus ``kappa`` (Pa)."""
     flat, weight, f = grid.stencil(x)
     s = STENCIL.to(x.device, x.dtype)
     n = x.shape[0]
     eye = torch.eye(3, dtype=x.dtype, device=x.device)
-    pressure = c2 * (1.0 / J - 1.0)
-    stress = nu[:, None, None] * (C + C.transpose(1, 2)) - pressure[:, None, None] * eye
+    pressure = kappa * (1.0 / J - 1.0)
+    mu = rho * nu  # dynamic viscosity
+    stress = mu[:, None, None] * (C + C.transpose(1, 2)) - pressure[:, None, None] * eye
+    mass = rho * volume
     d_inv = 4.0 / grid.dx**2  # MLS-MPM's inverse inertia tensor for quadratic B-splines
-    affine = (-dt * d_inv * volume) * J[:, None, None] * stress + volume * C
+    affine = (-dt * d_inv * volume) * J[:, None, None] * stress + mass[:, None, None] * C
     # affine @ (node - point) = dx (affine @ STENCIL[k] - affine @ f), as two GEMMs
     a_s = (affine.reshape(-1, 3) @ s.T).reshape(n, 3, 27).transpose(1, 2)
     a_f = (affine * f[:, None, :]).sum(-1)
-    momentum = volume * v[:, None, :] + grid.dx * (a_s - a_f[:, None, :])
+    momentum = mass[:, None, None] * v[:, None, :] + grid.dx * (a_s - a_f[:, None, :])
     idx = flat.reshape(-1)
     mv = torch.zeros(grid.n_nodes, 3, dtype=x.dtype, device=x.device)
     mv = mv.index_add(0, idx, (weight[..., None] * momentum).reshape(-1, 3))
     m = torch.zeros(grid.n_nodes, dtype=x.dtype, device=x.device)
-    m = m.index_add(0, idx, (weight * volume).reshape(-1))
+    m = m.index_add(0, idx, (weight * mass[:, None]).reshape(-1))
     gv = mv / m.clamp_min(1e-12)[:, None] + dt * gravity
     into_wall = (gv * grid.normal).sum(1, keepdim=True).clamp(max=0.0)
     gv = gv - into_wall * grid.normal
@@ -217,29 +227,30 @@ class MPMSimulator(Simulator):
         v = vel[-1].repeat_interleave(8, 0)
         C = torch.zeros(8 * n, 3, 3, dtype=pos.dtype, device=pos.device)
         J = torch.ones(8 * n, dtype=pos.dtype, device=pos.device)
-        nu = batch.viscosity.to(pos.dtype)
+        nu, rho = batch.viscosity.to(pos.dtype), batch.density.to(pos.dtype)
         if self.config.fixed_properties is not None:  # a fitted fluid
-            nu = torch.full_like(nu, float(self.config.fixed_properties[0]))
-        nu = nu.repeat_interleave(8, 0)
+            nu, rho = (torch.full_like(nu, float(p)) for p in self.config.fixed_properties)
+        nu, rho = nu.repeat_interleave(8, 0), rho.repeat_interleave(8, 0)
         state = RolloutState(batch)
         block = batch.scene_index.repeat_interleave(8, 0)
-        state.memory = {"grid": grid, "points": (x, v, C, J), "nu": nu, "shift": shift,
+        state.memory = {"grid": grid, "points": (x, v, C, J), "nu": nu, "rho": rho, "shift": shift,
                         "block": block}  # fmt: skip
         return state
 
-    def _frame(self, x, v, C, J, nu, grid: GridBlocks):
+    def _frame(self, x, v, C, J, nu, rho, grid: GridBlocks):
         cfg = self.config
         dt = cfg.dt / cfg.mpm_substeps
         g = self.gravity.to(x.dtype)
+        kappa = REFERENCE_DENSITY * cfg.mpm_sound_speed**2
         for _ in range(cfg.mpm_substeps):
             x, v, C, J = mpm_substep(
-                x, v, C, J, nu, grid, dt, self.config.particle_radius**3, cfg.mpm_sound_speed**2, g
+                x, v, C, J, nu, rho, grid, dt, cfg.particle_radius**3, kappa, g
             )
         return x, v, C, J
 
     def advance(self, state: RolloutState, pos, vel, sample=True):
         mem = state.memory
-        args = (*mem["points"], mem["nu"])
+        args = (*mem["points"], mem["nu"], mem["rho"])
         x, v = args[0], args[1]
         # the nodes this frame can reach: the fluid's, widened by its fastest point's
         # travel over the frame (and gravity's) plus the stencil
