@@ -674,6 +674,17 @@ def test_sysid_by_search_through_the_masks(visual, learned, tmp_path):
     assert main([*argv, "--out", str(out)]) == 0  # the same command again: done, kept
     with pytest.raises(SystemExit):  # argparse refuses a fit it does not know
         main([*argv[:-1], "bogus", "--out", str(tmp_path / "b")])
+    # PAC-NeRF through the same masks: the MPM at the Sys-ID model's sizes, its ν searched
+    from liphys.stages.stage_a import load_simulator
+
+    pac = [*argv[:5], "pacnerf", *argv[6:-2]]
+    assert main([*pac, "--out", str(tmp_path / "p")]) == 0
+    info = json.loads((tmp_path / "p" / "fluid.json").read_text())
+    assert (
+        info["request"]["method"] == "pacnerf" and 0.005 <= info["properties"]["viscosity"] <= 0.8
+    )
+    assert info["pacnerf"]["silhouette_after"] <= info["pacnerf"]["silhouette_before"] + 1e-12
+    assert load_simulator(tmp_path / "p")[0].config.kind == "mpm"
 
 
 def test_a_run_from_before_a_new_stage_setting_still_resumes(tmp_path):
