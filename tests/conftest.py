@@ -16,7 +16,7 @@ if os.environ.get("PYTEST_XDIST_WORKER"):
 FILE_COST_S = {
     "test_learn.py": 142, "test_kill_visual.py": 110, "test_robustness.py": 59,
     "test_stage_a.py": 54, "test_response.py": 50, "test_identify_set.py": 43,
-    "test_visual.py": 29, "test_mpm.py": 25, "test_fuzz.py": 14, "test_cli.py": 14,
+    "test_visual.py": 29, "test_mpm.py": 15, "test_fuzz.py": 14, "test_cli.py": 14,
     "test_ops_cconv.py": 14,
 }  # fmt: skip
 """Each long test file's seconds (summed over its tests, idle 2-core machine, 2026-12-19,

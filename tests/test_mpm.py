@@ -102,16 +102,16 @@ def test_density_is_mass_a_heavy_fluid_ends_lower():
     """Density is the points' mass (the two-fluid scenes' role for it): a block dropped
     onto another ends further below it when it is the heavier of the two (2000 on 500
     kg/m^3) than when it is the lighter (500 on 2000)."""
-    top = _scene((0.0, 0.75, 0.0), n=4, nu=0.02)
-    bottom = _scene((0.0, 0.3, 0.0), n=4, nu=0.02)
+    top = _scene((0.0, 0.75, 0.0), n=3, nu=0.02)
+    bottom = _scene((0.0, 0.3, 0.0), n=3, nu=0.02)
     s = dict(top)
     for k, axis in (("pos", 1), ("vel", 1), ("viscosity", 0), ("body_index", 0)):
         s[k] = torch.cat([top[k], bottom[k]], axis)
     below = []
     for rho_top, rho_bottom in ((2000.0, 500.0), (500.0, 2000.0)):
-        s["density"] = torch.cat([torch.full((64,), rho_top), torch.full((64,), rho_bottom)])
+        s["density"] = torch.cat([torch.full((27,), rho_top), torch.full((27,), rho_bottom)])
         y = _mpm().rollout([s], 1, 40)[0][-1][:, 1]
-        below.append(float(y[64:].mean() - y[:64].mean()))  # how far the top block sank
+        below.append(float(y[27:].mean() - y[:27].mean()))  # how far the top block sank
     assert below[0] > below[1] + 0.1
 
 
