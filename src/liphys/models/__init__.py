@@ -16,7 +16,7 @@ _WHERE = {
     "GlobalLatentSimulator": "liphys.models.simulator",
     "ProbabilisticSimulator": "liphys.models.simulator",
     "Simulator": "liphys.models.simulator",
-    "build_simulator": "liphys.models.simulator",
+    "build_simulator": "liphys.models.build",
     "kl_diag_gaussians": "liphys.models.simulator",
 }
 

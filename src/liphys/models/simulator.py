@@ -648,10 +648,6 @@ _CLASSES = {
 }
 
 
-def build_simulator(config: SimulatorConfig) -> Simulator:
-    """The model a config describes, freshly initialised."""
-    if config.kind == "mpm":
-        from liphys.models.mpm import MPMSimulator  # it builds on this module
-
-        return MPMSimulator(config)
+def build_learned(config: SimulatorConfig) -> Simulator:
+    """A model of this module's kinds, freshly initialised (``models.build`` has every kind)."""
     return _CLASSES[config.kind](config)
