@@ -191,6 +191,38 @@ def test_the_search_recovers_the_viscosity_an_mpm_rollout_was_run_at():
     assert abs(np.log10(nu / 0.1)) < np.log10(1.3)
 
 
+def test_pacnerf_substeps_suit_the_radius():
+    """At r = 0.025 m (the paper's radius) the top of PAC-NeRF's range, ν 0.8, needs 4
+    times the substeps of r = 0.05 m; with them a rollout there stays stable."""
+    from liphys.models.mpm import pacnerf_config
+
+    cfg = pacnerf_config(SimulatorConfig(kind="sysid", particle_radius=0.025))
+    assert cfg.mpm_substeps == 64
+    assert pacnerf_config(SimulatorConfig(kind="sysid", particle_radius=R)).mpm_substeps == 16
+    sim = build_simulator(cfg)
+    g = (np.arange(3) - 1) * 0.05
+    cube = np.stack(np.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3) + [0.0, 0.3, 0.0]
+    box, normals = make_container("box").boundary_particles(0.025)
+    s = {"pos": torch.tensor(cube, dtype=torch.float32)[None], "vel": torch.zeros(1, 27, 3),
+         "box": torch.tensor(box, dtype=torch.float32),
+         "box_normals": torch.tensor(normals, dtype=torch.float32),
+         "viscosity": torch.full((27,), 0.8), "density": torch.full((27,), 1000.0)}  # fmt: skip
+    out = sim.rollout([s], 1, 4)[0]
+    assert bool(torch.isfinite(out).all()) and float(out[-1, :, 1].min()) > 0
+    from dataclasses import replace
+
+    with pytest.raises(ConfigError, match="substeps are too few"):  # r = 0.05 m's 16
+        build_simulator(replace(cfg, mpm_substeps=16)).rollout([s], 1, 4)
+
+
+def test_train_refuses_the_mpm(tiny_particles, tmp_path, capsys):
+    from liphys.cli import main
+
+    argv = ["train", "simulator", "--data", str(tiny_particles), "--out", str(tmp_path / "m")]
+    assert main([*argv, "--model", "mpm", "--preset", "tiny", "--quiet"]) == 2
+    assert "learn --method pacnerf" in capsys.readouterr().err
+
+
 def test_named_errors():
     sim = _mpm()
     with pytest.raises(ConfigError, match="no weights to train"):

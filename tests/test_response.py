@@ -137,6 +137,7 @@ def test_learn_from_particles(response_set, tmp_path):
     assert main([*argv, "--method", "pacnerf", "--frames", "4", *common]) == 0
     fluid = json.loads((out / "fluid.json").read_text())
     assert 0.005 <= fluid["pacnerf"]["viscosity"] <= 0.8
+    assert fluid["pacnerf"]["viscosity"] != pytest.approx((0.005 * 0.8) ** 0.5)  # it searched
     model, _ = load_simulator(out)
     assert model.config.kind == "mpm" and model.config.particle_radius == 0.08
     assert main(["simulate", str(out), "--body", "sphere", "--frames", "3", "--quiet",

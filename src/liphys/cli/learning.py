@@ -224,7 +224,10 @@ def _parser_le(sub) -> None:
         "is observed particle by particle instead",
     )
     le.add_argument(
-        "--simulator", required=True, help="probabilistic Stage A model: run, checkpoint or name"
+        "--simulator",
+        required=True,
+        help="Stage A model: run, checkpoint or name (for --method pacnerf: the model whose "
+        "particle radius and frame time the MPM takes)",
     )
     le.add_argument(
         "--renderer", default=None, help="pretrained renderer run folder (needed for a video)"
@@ -261,7 +264,7 @@ def _parser_le(sub) -> None:
     )  # fmt: skip
     le.add_argument(
         "--sysid-fit", choices=("search", "gradient"), default="search",
-        help="--method sysid from a video: search (a bracketing search of nu on the "
+        help="--method sysid or pacnerf from a video: search (a bracketing search of nu on the "
         "observation loss, rollouts without gradients; default: it ranked the five "
         "identify videos right, see docs/RESULTS.md) or gradient (Adam on log nu, log rho "
         "through the rollout)",

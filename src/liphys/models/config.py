@@ -122,12 +122,14 @@ class SimulatorConfig:
     spacing are pushed apart, pairwise and equal and opposite, so no centre of mass moves
     and an uncompressed body is left as it is (0: none, the paper's transition)."""
     mpm_sound_speed: float = 20.0
-    """``mpm``: the fluid's sound speed c, m/s; the pressure per unit density is
-    c^2 (1/J - 1) (bulk modulus kappa = rho c^2). The DFSPH truth is nearly
-    incompressible; at 20 m/s a fluid falling at 3 m/s compresses by about (3/20)^2."""
+    """``mpm``: the speed of sound c in a fluid of water's density, m/s: the bulk modulus
+    is kappa = 1000 kg/m^3 c^2 and the pressure kappa (1/J - 1), so a fluid of density rho
+    has the sound speed c sqrt(1000 / rho). The DFSPH truth is nearly incompressible; at
+    20 m/s a fluid falling at 3 m/s compresses by about (3/20)^2."""
     mpm_substeps: int = 16
-    """``mpm``: MPM substeps a frame (dt / 16 = 1.25 ms at 50 frames a second: under half
-    the sound's crossing time of a grid cell, dx / c = 5 ms at r = 0.05 m)."""
+    """``mpm``: MPM substeps a frame (dt / 16 = 1.25 ms at 50 frames a second, stable at
+    r = 0.05 m up to nu 1.6; ``models.mpm.stable_substeps`` gives enough for any radius,
+    and ``learn --method pacnerf`` uses it)."""
     velocity_input: str = "absolute"
     """What the transition network reads of each particle's velocity v_i besides the
     constant 1. ``absolute``: v_i (DeepLagrangianFluids'). ``relative``: v_i - v̄_i and

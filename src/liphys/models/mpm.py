@@ -28,6 +28,7 @@ one frame's graph at a time.
 from __future__ import annotations
 
 import itertools
+import math
 from dataclasses import dataclass
 
 import torch
@@ -155,9 +156,10 @@ class GridBlocks:
         base = base.long()
         if bool(((base < 0) | (base >= self.limit)).any()):
             raise ConfigError(
-                "a material point left the MPM grid's nodes around the fluid (it moved "
-                "faster than the frame's margin, or through a wall); give the MPM more "
-                "mpm_substeps"
+                "a material point left the MPM grid's nodes around the fluid: the substeps "
+                "are too few for its viscosity or sound speed (it went unstable) or it went "
+                "through a wall; build the MPM with models.mpm.pacnerf_config, whose "
+                "substeps suit its viscosity range, or raise SimulatorConfig.mpm_substeps"
             )
         flat = (base * self.strides).sum(1, keepdim=True) + self.nodes
         return flat, _weights(f), f
@@ -267,9 +269,28 @@ class MPMSimulator(Simulator):
         return x.reshape(n, 8, 3).mean(1) - mem["shift"], v.reshape(n, 8, 3).mean(1)
 
 
+SOUND_CFL = 0.3
+"""A substep moves sound at most this many grid cells."""
+VISCOUS_LIMIT = 0.1
+"""A substep's nu dt / dx^2 at most (explicit viscosity; measured stable to 0.2 at
+r = 0.05 m, 16 substeps, nu 1.6)."""
+
+
+def stable_substeps(particle_radius: float, dt: float, sound_speed: float, nu_max: float) -> int:
+    """Substeps a frame of ``dt`` s needs on the grid of spacing 2r: sound crosses at most
+    ``SOUND_CFL`` of a cell a substep, and the explicit viscosity of ``nu_max`` stays under
+    ``VISCOUS_LIMIT`` (16 at r = 0.05 m, 50 frames a second, c = 20 m/s, nu up to 0.8; 64
+    at r = 0.025 m)."""
+    dx = 2.0 * particle_radius
+    sub_dt = min(SOUND_CFL * dx / sound_speed, VISCOUS_LIMIT * dx**2 / nu_max)
+    return max(1, math.ceil(dt / sub_dt - 1e-9))
+
+
 def pacnerf_config(like: SimulatorConfig) -> SimulatorConfig:
     """The MPM for the scenes a learned simulator ``like`` runs: its particle radius, frame
-    time and gravity, the viscosity looked for in ``MPM_VISCOSITY_RANGE``."""
+    time and gravity, the viscosity looked for in ``MPM_VISCOSITY_RANGE``, and enough
+    substeps for the top of that range at this radius."""
+    sound = SimulatorConfig.mpm_sound_speed
     return SimulatorConfig(
         kind="mpm",
         particle_radius=like.particle_radius,
@@ -277,4 +298,5 @@ def pacnerf_config(like: SimulatorConfig) -> SimulatorConfig:
         gravity=like.gravity,
         viscosity_range=MPM_VISCOSITY_RANGE,
         density_range=like.density_range,
+        mpm_substeps=stable_substeps(like.particle_radius, like.dt, sound, MPM_VISCOSITY_RANGE[1]),
     )

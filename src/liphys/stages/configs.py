@@ -9,8 +9,9 @@ from dataclasses import dataclass
 from liphys.errors import ConfigError
 
 PUSHFORWARD_DRAWS = ("fixed", "uniform")
-SCENE_DRAWS = ("uniform", "log_viscosity")
 """How each Stage A window's pushforward is drawn (``SimulatorPreset.pushforward_draw``)."""
+SCENE_DRAWS = ("uniform", "log_viscosity")
+"""How Stage A draws its windows from the scenes (``SimulatorPreset.scene_draw``)."""
 
 LOSSES = ("photometric", "silhouette")
 """The observation losses ``learn --loss`` weighs."""

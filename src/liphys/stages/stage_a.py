@@ -102,8 +102,21 @@ def _split_paths(data) -> tuple[str, ...]:
 
 
 def _dataset_radius(ds: ParticleWindows) -> float:
-    fi, scene, _ = ds.files.index[0]
-    return float(ds.files.file(fi).group(scene).attrs["particle_radius"])
+    """The datasets' particle radius, refusing datasets of different radii or frame times
+    (``--data A B``)."""
+    seen = {}
+    for fi, scene, _ in ds.files.index:
+        if fi not in seen:
+            a = ds.files.file(fi).group(scene).attrs
+            seen[fi] = (float(a["particle_radius"]), float(a["dt"]))
+    (r, dt), paths = seen[0], ds.files.paths
+    for fi, (r2, dt2) in seen.items():
+        if abs(r2 - r) > 1e-9 * r or abs(dt2 - dt) > 1e-9 * dt:
+            raise DatasetError(
+                f"{paths[fi]}: particle radius {r2:g} m and frame time {dt2:g} s, but "
+                f"{paths[0]} has {r:g} m and {dt:g} s; train on datasets made alike"
+            )
+    return r
 
 
 def _dist():
@@ -204,6 +217,10 @@ class StageATrainer:
             self.device = torch.device(config.device)
         if config.model.kind == "constant_velocity":
             raise ConfigError("the constant-velocity baseline has nothing to train")
+        if config.model.kind == "mpm":
+            raise ConfigError(
+                "the MPM has no weights to train; fit its viscosity with learn --method pacnerf"
+            )
         if config.sizes.batch_size % self.world:
             raise ConfigError(
                 f"the batch of {config.sizes.batch_size} windows does not split over "
