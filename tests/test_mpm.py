@@ -9,7 +9,7 @@ import torch
 from liphys.errors import ConfigError
 from liphys.models import SimulatorConfig, build_simulator
 from liphys.models.cconv_net import SceneBatch
-from liphys.models.mpm import MPMGrid, mpm_substep
+from liphys.models.mpm import MPMGrid, crop_blocks, mpm_substep
 from liphys.scenes import make_container
 
 R = 0.05
@@ -132,8 +132,11 @@ def test_the_substep_passes_gradcheck():
     normal = torch.zeros(6**3, 3, dtype=torch.float64)
     normal[(2 * 6 + 1) * 6 + 2] = torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64)
     field = MPMGrid(origin, (6, 6, 6), dx, normal)
-    grid = field.crop(
-        torch.full((8, 3), 2.5 * dx, dtype=torch.float64), torch.zeros(8, dtype=torch.long), 1, 6
+    grid = crop_blocks(
+        [field],
+        torch.full((8, 3), 2.5 * dx, dtype=torch.float64),
+        torch.zeros(8, dtype=torch.long),
+        6,
     )
     assert grid.n_nodes == 6**3  # the whole field: its one wall node stays in
     torch.manual_seed(1)

@@ -31,7 +31,7 @@ from liphys.stages import (
     train_simulator,
 )
 
-LEARNED = [k for k in KINDS if k != "constant_velocity"]
+LEARNED = [k for k in KINDS if k not in ("constant_velocity", "mpm")]  # the MPM: test_mpm.py
 TINY = get_simulator_preset("tiny")
 
 

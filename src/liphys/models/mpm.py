@@ -61,9 +61,9 @@ def _weights(f: torch.Tensor) -> torch.Tensor:
 
 @dataclass
 class MPMGrid:
-    """The wall field: a uniform grid over every scene of a batch, node (i, j, k) at
+    """A scene's wall field: a uniform grid over its container, node (i, j, k) at
     ``origin + dx (i, j, k)``; ``normal [G, 3]`` the unit wall normal (into the fluid) at
-    each node a wall reaches, else 0. A substep runs on ``crop``'s blocks of it."""
+    each node a wall reaches, else 0. A substep runs on ``crop_blocks``' blocks of it."""
 
     origin: torch.Tensor
     shape: tuple[int, int, int]
@@ -92,39 +92,56 @@ class MPMGrid:
         normal = torch.where(norm > 1e-6, acc / norm.clamp_min(1e-12), torch.zeros_like(acc))
         return cls(lo, shape, float(dx), normal)
 
-    def crop(self, x: torch.Tensor, block: torch.Tensor, n_blocks: int, margin: int) -> GridBlocks:
-        """The nodes a substep of points ``x [P, 3]`` needs: per block (a scene, given per
-        point by ``block [P]``) the box of nodes around its points widened by ``margin``
-        nodes each way (within the grid), so the grid work follows the fluid, not the
-        container."""
-        shape = torch.tensor(self.shape, device=x.device)
-        cell = torch.floor((x.detach() - self.origin) / self.dx).long()
-        big = torch.iinfo(torch.long).max
-        idx = block[:, None].expand(-1, 3)
-        lo = torch.full((n_blocks, 3), big, device=x.device).scatter_reduce(0, idx, cell, "amin")
-        hi = torch.full((n_blocks, 3), -1, device=x.device).scatter_reduce(0, idx, cell, "amax")
-        lo = torch.clamp(lo - margin, min=0)
-        hi = torch.minimum(hi + margin, shape - 1)
-        size = hi - lo + 1
-        counts = size.prod(1)
-        start = torch.cumsum(counts, 0) - counts
-        normals = []
-        for b in range(n_blocks):  # each block's nodes, read from the wall field
-            i, j, k = (
-                torch.arange(int(lo[b, a]), int(hi[b, a]) + 1, device=x.device) for a in range(3)
-            )
-            flat = (i[:, None, None] * self.shape[1] + j[None, :, None]) * self.shape[2] + k
-            normals.append(self.normal[flat.reshape(-1)])
-        strides = torch.stack([size[:, 1] * size[:, 2], size[:, 2], torch.ones_like(size[:, 0])], 1)
-        stencil = start[:, None] + (STENCIL.to(x.device)[None] * strides[:, None]).sum(-1)
-        return GridBlocks(
-            dx=self.dx,
-            normal=torch.cat(normals),
-            origin=(self.origin + lo.to(x.dtype) * self.dx)[block],
-            limit=(size - 2)[block],
-            strides=strides[block],
-            nodes=stencil[block],
-        )
+
+def crop_blocks(fields: list[MPMGrid], x: torch.Tensor, block: torch.Tensor, margin: int):
+    """The nodes a substep of points ``x [P, 3]`` needs: per block b (a scene, given per
+    point by ``block [P]``), the box of nodes of ``fields[b]`` (that scene's own wall
+    field, so a scene sits on the same grid whatever batch it is in) around its points,
+    widened by ``margin`` nodes each way; the grid work follows the fluid, not the
+    container."""
+    n_blocks = len(fields)
+    dev = x.device
+    origin = torch.stack([f.origin for f in fields]).to(x.dtype)
+    shape = torch.tensor([f.shape for f in fields], device=dev)
+    cell = torch.floor((x.detach() - origin[block]) / fields[0].dx).long()
+    big = torch.iinfo(torch.long).max
+    idx = block[:, None].expand(-1, 3)
+    lo = torch.full((n_blocks, 3), big, device=dev).scatter_reduce(0, idx, cell, "amin")
+    hi = torch.full((n_blocks, 3), -1, device=dev).scatter_reduce(0, idx, cell, "amax")
+    lo = torch.clamp(lo - margin, min=0)
+    hi = torch.minimum(hi + margin, shape - 1)
+    size = hi - lo + 1
+    counts = size.prod(1)
+    start = torch.cumsum(counts, 0) - counts
+    normals = []
+    for b, f in enumerate(fields):  # each block's nodes, read from its scene's wall field
+        i, j, k = (torch.arange(int(lo[b, a]), int(hi[b, a]) + 1, device=dev) for a in range(3))
+        flat = (i[:, None, None] * f.shape[1] + j[None, :, None]) * f.shape[2] + k
+        normals.append(f.normal[flat.reshape(-1)])
+    strides = torch.stack([size[:, 1] * size[:, 2], size[:, 2], torch.ones_like(size[:, 0])], 1)
+    stencil = start[:, None] + (STENCIL.to(dev)[None] * strides[:, None]).sum(-1)
+    return GridBlocks(
+        dx=fields[0].dx,
+        normal=torch.cat(normals),
+        origin=(origin + lo.to(x.dtype) * fields[0].dx)[block],
+        limit=(size - 2)[block],
+        strides=strides[block],
+        nodes=stencil[block],
+    )
+
+
+def scene_fields(batch, dx: float) -> list[MPMGrid]:
+    """One wall field per scene of a batch, each from that scene's own boundary particles
+    (``SceneBatch`` lays the scenes side by side at offsets that are no multiple of the
+    grid's spacing, and an MPM's result depends on where the grid's nodes fall)."""
+    first = torch.cumsum(torch.tensor(batch.counts), 0) - torch.tensor(batch.counts)
+    shift = batch.offset[first.to(batch.offset.device)]
+    lo, hi = batch.lo + shift, batch.hi + shift
+    fields = []
+    for b in range(batch.n_scenes):
+        mine = ((batch.box >= lo[b] - 1e-4) & (batch.box <= hi[b] + 1e-4)).all(1)
+        fields.append(MPMGrid.around(batch.box[mine], batch.box_normals[mine], dx))
+    return fields
 
 
 @dataclass
@@ -220,7 +237,7 @@ class MPMSimulator(Simulator):
 
     def begin(self, batch, pos, vel):
         r = self.config.particle_radius
-        grid = MPMGrid.around(batch.box, batch.box_normals, self.dx)
+        grid = scene_fields(batch, self.dx)
         kids = CHILDREN.to(pos.device, pos.dtype) * r
         n = pos.shape[1]
         # scenes of a batch lie side by side: their walls are shifted by their offsets
@@ -258,7 +275,7 @@ class MPMSimulator(Simulator):
         # travel over the frame (and gravity's) plus the stencil
         reach = (float(v.detach().norm(dim=1).max()) + 1.0) * self.config.dt
         margin = 3 + int(reach / self.dx) + 1
-        blocks = mem["grid"].crop(x, mem["block"], state.batch.n_scenes, margin)
+        blocks = crop_blocks(mem["grid"], x, mem["block"], margin)
         if torch.is_grad_enabled() and any(a.requires_grad for a in args):
             out = checkpoint(self._frame, *args, blocks, use_reentrant=False)
         else:
