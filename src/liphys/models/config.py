@@ -18,6 +18,9 @@ Table 2's network baselines (issue 27): deterministic, like ``cconv``, with the
 transition network of DPI-Net, TIE, or CConv ending in DMCF's antisymmetric layer.
 ``mpm`` is PAC-NeRF's simulator, a differentiable MLS-MPM with no weights
 (``models.mpm``): nothing to train, its viscosity fitted by ``learn --method pacnerf``."""
+VISCOSITY_READERS = ("sysid", "mpm")
+"""The kinds that take each particle's viscosity as given (a Sys-ID model, the MPM): the
+ones whose ν the Sys-ID fit and ``identify_viscosity`` search."""
 BASELINE_NETWORKS = ("dpinet", "tie", "dmcf")
 """Table 2's network baselines (no viscosity input, no latent)."""
 GRAPH_NETWORKS = ("dpinet", "tie")

@@ -44,7 +44,9 @@ def identify_viscosity(
     which does not change a single fluid's motion). ``error(pred, i)``: the error of a
     rollout ``pred [T, N, 3]`` of scene ``i`` to minimise instead (default: the
     one-to-one distance over the frames after the given ones)."""
-    if model.config.kind not in ("sysid", "mpm"):
+    from liphys.models.config import VISCOSITY_READERS
+
+    if model.config.kind not in VISCOSITY_READERS:
         raise ConfigError(
             f"identifying a viscosity needs a Sys-ID model (one that reads it), not a "
             f"{model.config.kind!r} one"

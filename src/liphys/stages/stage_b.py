@@ -90,7 +90,9 @@ def check_simulator(sim: Simulator, video: VideoFolder | None, stage: str) -> No
     """Refuse a simulator Stage B or C cannot use with this video (``None``: any video),
     saying why."""
     kind = sim.config.kind
-    if stage == "sysid" and kind not in ("sysid", "mpm"):  # the MPM reads ν as Sys-ID does
+    from liphys.models.config import VISCOSITY_READERS
+
+    if stage == "sysid" and kind not in VISCOSITY_READERS:
         raise ConfigError(
             f"the Sys-ID baseline fits the viscosity and density a Sys-ID simulator takes, "
             f"got a {kind!r} model; use small-sysid or a run trained with --model sysid"
