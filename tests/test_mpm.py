@@ -237,3 +237,22 @@ def test_named_errors():
     s = _scene((0.0, 2.0, 0.0), n=2, velocity=(0.0, 0.0, 4000.0))  # 5 m a substep
     with pytest.raises(ConfigError, match="left the MPM grid"):
         sim.rollout([s], 1, 2)
+
+
+def test_a_collapsed_fluid_and_an_empty_scene():
+    """Too few substeps for the sound speed collapse the fluid: a named error that says
+    what to raise, not a rollout of NaNs. A scene of a batch with no points in a crop
+    gets no nodes, and the others' nodes are those they get alone."""
+    from liphys.errors import SolverError
+    from liphys.models.mpm import scene_fields
+
+    with pytest.raises(SolverError, match="raise mpm_substeps"):
+        _mpm(mpm_substeps=1).rollout([_scene((0.0, 0.6, 0.0), n=4, nu=0.1)], 1, 10)
+    a, b = _scene((0.0, 0.5, 0.0), n=3), _scene((0.2, 0.7, 0.1), n=3)
+    batch = SceneBatch.from_samples([a, b], 0.1, "cpu")
+    fields = scene_fields(batch, 2 * R)
+    x = a["pos"][0] + batch.offset[:27]
+    alone = crop_blocks(fields[:1], x, torch.zeros(27, dtype=torch.long), 3)
+    both = crop_blocks(fields, x, torch.zeros(27, dtype=torch.long), 3)
+    assert both.n_nodes == alone.n_nodes
+    assert torch.equal(both.nodes, alone.nodes) and torch.equal(both.normal, alone.normal)

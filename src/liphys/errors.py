@@ -14,7 +14,8 @@ class DatasetError(LiphysError):
 
 
 class SolverError(LiphysError):
-    """SPlisHSPlasH failed on a scene (crash, non-finite state, timeout)."""
+    """A solver failed on a scene: SPlisHSPlasH (crash, non-finite state, timeout) or
+    PAC-NeRF's MPM (a collapsed or non-finite state)."""
 
 
 class LiphysWarning(UserWarning):

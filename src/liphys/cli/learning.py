@@ -7,6 +7,7 @@ from pathlib import Path
 
 from liphys.cli.options import add_fields, field_values, given, initial_out, visual_preset
 from liphys.errors import ConfigError
+from liphys.stages.configs import METHODS, PROPERTY_FITS, STOP_AFTER
 
 
 def _estimate_initial(args) -> int:
@@ -64,7 +65,7 @@ def _learn_particles(args) -> int:
     fluid = learn_particles(
         args.video, args.simulator, args.out, scene=args.scene_name, **_common(args)
     )
-    if args.method in ("sysid", "pacnerf"):
+    if args.method in PROPERTY_FITS:
         p = fluid["properties"]
         what = f"fitted viscosity {p['viscosity']:.4f} (density held at {p['density']:.0f})"
     else:
@@ -243,7 +244,7 @@ def _parser_le(sub) -> None:
     le.add_argument("--frames", type=int, default=None, help="video frames to observe (preset: 50)")
     _stage_fields(le)
     le.add_argument(
-        "--method", choices=("ours", "no_stage_b", "neurofluid", "sysid", "pacnerf"),
+        "--method", choices=METHODS,
         default="ours",
         help="ours (Stages B and C, default); no_stage_b (Stage C on the photometric error "
         "alone); baselines: neurofluid (fine-tune all of the transition), sysid (fit a "
@@ -259,7 +260,7 @@ def _parser_le(sub) -> None:
         help="take the first frame and warmed-up renderer of this fluid folder (same video)",
     )  # fmt: skip
     le.add_argument(
-        "--stop-after", choices=("initial", "renderer"), default=None,
+        "--stop-after", choices=STOP_AFTER, default=None,
         help="end after the first frame or the renderer warm-up (to --reuse them elsewhere)",
     )  # fmt: skip
     le.add_argument(

@@ -34,7 +34,7 @@ from dataclasses import dataclass
 import torch
 from torch.utils.checkpoint import checkpoint
 
-from liphys.errors import ConfigError
+from liphys.errors import ConfigError, SolverError
 from liphys.models.config import SimulatorConfig
 from liphys.models.simulator import RolloutState, Simulator
 
@@ -110,6 +110,8 @@ def crop_blocks(fields: list[MPMGrid], x: torch.Tensor, block: torch.Tensor, mar
     hi = torch.full((n_blocks, 3), -1, device=dev).scatter_reduce(0, idx, cell, "amax")
     lo = torch.clamp(lo - margin, min=0)
     hi = torch.minimum(hi + margin, shape - 1)
+    empty = (hi < lo).any(1, keepdim=True)  # a scene with no points gets no nodes
+    lo, hi = torch.where(empty, 0, lo), torch.where(empty, -1, hi)
     size = hi - lo + 1
     counts = size.prod(1)
     start = torch.cumsum(counts, 0) - counts
@@ -192,7 +194,9 @@ def mpm_substep(
     """One MLS-MPM substep of ``dt`` s for material points ``x, v [P, 3]``, affine
     velocities ``C [P, 3, 3]``, volume ratios ``J [P]``, kinematic viscosities ``nu [P]``
     (m^2/s) and densities ``rho [P]`` (kg/m^3), each of rest volume ``volume`` m^3, in a
-    fluid of bulk modulus ``kappa`` (Pa)."""
+    fluid of bulk modulus ``kappa`` (Pa). The scatter to the nodes is ``index_add``: on
+    the CPU it sums in order (bitwise reproducible), on CUDA by atomic adds in any order,
+    so two CUDA rollouts agree to float rounding, not bit for bit."""
     flat, weight, f = grid.stencil(x)
     s = STENCIL.to(x.device, x.dtype)
     n = x.shape[0]
@@ -280,10 +284,22 @@ class MPMSimulator(Simulator):
             out = checkpoint(self._frame, *args, blocks, use_reentrant=False)
         else:
             out = self._frame(*args, blocks)
+        J = out[3].detach()
+        if not (bool(torch.isfinite(out[0]).all()) and (J.numel() == 0 or float(J.min()) > 0.0)):
+            raise SolverError(
+                "the MPM's fluid collapsed (a volume ratio J <= 0 or a non-finite position): "
+                f"{cfg_text(self.config)} is too coarse for this fluid; raise mpm_substeps "
+                "(stable_substeps gives the least stable count) or lower the viscosity"
+            )
         mem["points"] = out
         x, v = out[0], out[1]
         n = x.shape[0] // 8
         return x.reshape(n, 8, 3).mean(1) - mem["shift"], v.reshape(n, 8, 3).mean(1)
+
+
+def cfg_text(cfg: SimulatorConfig) -> str:
+    """A config's MPM step in words, for errors."""
+    return f"{cfg.mpm_substeps} substeps a frame of {cfg.dt} s at r = {cfg.particle_radius} m"
 
 
 SOUND_CFL = 0.3

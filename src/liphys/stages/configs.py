@@ -13,6 +13,19 @@ PUSHFORWARD_DRAWS = ("fixed", "uniform")
 SCENE_DRAWS = ("uniform", "log_viscosity")
 """How Stage A draws its windows from the scenes (``SimulatorPreset.scene_draw``)."""
 
+METHODS = ("ours", "no_stage_b", "neurofluid", "sysid", "pacnerf")
+"""``ours``: Stages B and C; ``no_stage_b``: Table 6's "w/o Stage B", the prior learner
+fine-tuned on the photometric error alone (Stage C with β = 0, no visual posterior);
+``neurofluid``: all of T_θ fine-tuned through the renderer; ``sysid``: a Sys-ID model's
+viscosity and density fitted through it; ``pacnerf``: PAC-NeRF's, the viscosity of a
+differentiable MLS-MPM (``models.mpm``, at the given simulator's particle radius and
+frame time) fitted the way ``sysid`` fits its model's."""
+STOP_AFTER = ("initial", "renderer")
+"""The stages a ``learn`` call may end after (``--stop-after``)."""
+
+PROPERTY_FITS = ("sysid", "pacnerf")
+"""The methods whose result is a fixed simulator and the fitted viscosity (and density)."""
+
 LOSSES = ("photometric", "silhouette")
 """The observation losses ``learn --loss`` weighs."""
 

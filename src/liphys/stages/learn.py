@@ -34,7 +34,15 @@ from liphys.data.files import write_json_atomic
 from liphys.data.video import VideoFolder, image_border
 from liphys.errors import ConfigError, DatasetError
 from liphys.presets import overridden
-from liphys.stages.configs import LEARN_PRESETS, LearnPreset, StageBConfig, StageCConfig  # noqa: F401
+from liphys.stages.configs import (  # noqa: F401 - re-exported
+    LEARN_PRESETS,
+    METHODS,
+    PROPERTY_FITS,
+    STOP_AFTER,
+    LearnPreset,
+    StageBConfig,
+    StageCConfig,
+)
 
 FLUID_FORMAT = "liphys.fluid"
 
@@ -134,24 +142,12 @@ def _video(video, container: str | None, sim) -> VideoFolder:
     return v
 
 
-METHODS = ("ours", "no_stage_b", "neurofluid", "sysid", "pacnerf")
-"""``ours``: Stages B and C; ``no_stage_b``: Table 6's "w/o Stage B", the prior learner
-fine-tuned on the photometric error alone (Stage C with β = 0, no visual posterior);
-``neurofluid``: all of T_θ fine-tuned through the renderer; ``sysid``: a Sys-ID model's
-viscosity and density fitted through it; ``pacnerf``: PAC-NeRF's, the viscosity of a
-differentiable MLS-MPM (``models.mpm``, at the given simulator's particle radius and
-frame time) fitted the way ``sysid`` fits its model's."""
-STOP_AFTER = ("initial", "renderer")
-"""The stages a ``learn`` call may end after (``--stop-after``)."""
-
 PREPARED = "prepared.json"
 """What a ``learn --stop-after`` call leaves in place of ``fluid.json``: the request, the
 observed frames and the first two stages' figures (``fluid_inputs`` reads it)."""
 
 _CHECK = {"ours": "B", "no_stage_b": "C", "neurofluid": "neurofluid", "sysid": "sysid",
           "pacnerf": "pacnerf"}  # fmt: skip
-PROPERTY_FITS = ("sysid", "pacnerf")
-"""The methods whose result is a fixed simulator and the fitted viscosity (and density)."""
 
 
 def _method_simulator(sim, method: str):
@@ -498,9 +494,6 @@ def write_adapted(path: Path, sim, source, meta: dict) -> Path:
     )
 
 
-PARTICLE_METHODS = ("ours", "no_stage_b", "neurofluid", "sysid", "pacnerf")
-
-
 def is_particle_file(path) -> bool:
     """Whether ``learn``'s input is a particle split file rather than a video folder."""
     p = Path(path)
@@ -532,8 +525,8 @@ def learn_particles(
     from liphys.stages.stage_a import load_simulator
     from liphys.stages.stage_b import ParticleObservation, check_latent_search, check_simulator
 
-    if method not in PARTICLE_METHODS:
-        raise ConfigError(f"unknown method {method!r}; choose one of {', '.join(PARTICLE_METHODS)}")
+    if method not in METHODS:
+        raise ConfigError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
     out = Path(out)
     lp = learn_preset(preset)
     b_cfg = replace(lp.stage_b, seed=seed)
