@@ -15,7 +15,8 @@ class DatasetError(LiphysError):
 
 class SolverError(LiphysError):
     """A solver failed on a scene: SPlisHSPlasH (crash, non-finite state, timeout) or
-    PAC-NeRF's MPM (a collapsed or non-finite state)."""
+    PAC-NeRF's MPM (a collapsed or non-finite state; a point that leaves the MPM's grid
+    is a ``ConfigError``, since the step's settings are what let it go that far)."""
 
 
 class LiphysWarning(UserWarning):

@@ -288,7 +288,7 @@ class MPMSimulator(Simulator):
         if not (bool(torch.isfinite(out[0]).all()) and (J.numel() == 0 or float(J.min()) > 0.0)):
             raise SolverError(
                 "the MPM's fluid collapsed (a volume ratio J <= 0 or a non-finite position): "
-                f"{cfg_text(self.config)} is too coarse for this fluid; raise mpm_substeps "
+                f"{_cfg_text(self.config)} is too coarse for this fluid; raise mpm_substeps "
                 "(stable_substeps gives the least stable count) or lower the viscosity"
             )
         mem["points"] = out
@@ -297,7 +297,7 @@ class MPMSimulator(Simulator):
         return x.reshape(n, 8, 3).mean(1) - mem["shift"], v.reshape(n, 8, 3).mean(1)
 
 
-def cfg_text(cfg: SimulatorConfig) -> str:
+def _cfg_text(cfg: SimulatorConfig) -> str:
     """A config's MPM step in words, for errors."""
     return f"{cfg.mpm_substeps} substeps a frame of {cfg.dt} s at r = {cfg.particle_radius} m"
 
