@@ -284,22 +284,18 @@ class MPMSimulator(Simulator):
             out = checkpoint(self._frame, *args, blocks, use_reentrant=False)
         else:
             out = self._frame(*args, blocks)
-        J = out[3].detach()
-        if not (bool(torch.isfinite(out[0]).all()) and (J.numel() == 0 or float(J.min()) > 0.0)):
+        cfg = self.config
+        if not bool(torch.isfinite(out[0].detach()).all() & (out[3].detach() > 0).all()):
             raise SolverError(
                 "the MPM's fluid collapsed (a volume ratio J <= 0 or a non-finite position): "
-                f"{_cfg_text(self.config)} is too coarse for this fluid; raise mpm_substeps "
+                f"{cfg.mpm_substeps} substeps a frame of {cfg.dt} s at r = "
+                f"{cfg.particle_radius} m are too coarse for this fluid; raise mpm_substeps "
                 "(stable_substeps gives the least stable count) or lower the viscosity"
             )
         mem["points"] = out
         x, v = out[0], out[1]
         n = x.shape[0] // 8
         return x.reshape(n, 8, 3).mean(1) - mem["shift"], v.reshape(n, 8, 3).mean(1)
-
-
-def _cfg_text(cfg: SimulatorConfig) -> str:
-    """A config's MPM step in words, for errors."""
-    return f"{cfg.mpm_substeps} substeps a frame of {cfg.dt} s at r = {cfg.particle_radius} m"
 
 
 SOUND_CFL = 0.3
