@@ -13,7 +13,7 @@ from liphys.errors import ConfigError
 from liphys.models import build_simulator
 from liphys.stages.learn import write_adapted
 from test_stage_a import _config
-from test_visual import _cuboid_file
+from test_visual import _cuboid_file, _falling_file
 
 
 def _sim(kind="probabilistic", radius=0.08, seed=0):
@@ -705,3 +705,121 @@ def test_a_run_from_before_a_new_stage_setting_still_resumes(tmp_path):
     asked["stage_b"]["latent_search"] = True
     with pytest.raises(ConfigError, match="latent_search"):
         _claim(tmp_path, asked)
+
+
+# -- two fluids in one video (Section 5.3, issue 27) --------------------------------------
+def _two_cuboid_file(path, n_frames=3, radius=0.08):
+    """Two small Cuboids one above the other, falling straight down; body 0 the upper."""
+    from liphys.scenes.bodies import Cuboid
+
+    x = Cuboid(size=(0.6, 0.5, 0.6)).sample(radius)
+    bodies = [(x + [0.0, 1.6, 0.0], 0.065, 2000.0), (x + [0.0, 0.6, 0.0], 0.2, 500.0)]
+    return _falling_file(path, bodies, n_frames, radius, name="two", split="twofluid")
+
+
+def test_split_bodies_numbers_pieces_from_the_top_and_joins_strays():
+    from liphys.stages.initial_state import split_bodies
+
+    g = np.stack(np.meshgrid(*[np.arange(4) * 0.1] * 3), -1).reshape(-1, 3)
+    x = np.concatenate([g, g + [0.0, 1.0, 0.0], [[0.15, 1.6, 0.15]]])  # a stray above the top
+    lab = split_bodies(x, 2, 0.05)
+    assert lab[:64].tolist() == [1] * 64 and lab[64:].tolist() == [0] * 65
+    assert split_bodies(x, 1, 0.05).tolist() == [0] * len(x)
+    with pytest.raises(ConfigError, match="1 connected body .* not the 2 asked for"):
+        split_bodies(g, 2, 0.05)
+    with pytest.raises(ConfigError, match="1 connected body"):  # a stray is not a body
+        split_bodies(np.concatenate([g, [[2.0, 2.0, 2.0]]]), 2, 0.05)
+
+
+def test_each_body_draws_its_latents_from_its_own_prior_learner(tmp_path):
+    from liphys.data.dataset import ParticleSequences
+    from liphys.models.cconv_net import SceneBatch
+    from liphys.stages.stage_a import load_simulator
+
+    item = ParticleSequences([_two_cuboid_file(tmp_path / "two.h5")])[0]
+    n = len(item["body_index"])
+    sim = _sim()
+    batch = SceneBatch.from_samples([item], sim.config.radius)
+    assert batch.body.tolist() == item["body_index"].tolist()
+    with torch.no_grad():
+        one = sim.begin(batch, item["pos"][:1], item["vel"][:1]).memory["next"][0].clone()
+        sim.add_prior_learners(2)  # the paper's "same initialization": a copy of body 0's
+        assert torch.equal(
+            sim.begin(batch, item["pos"][:1], item["vel"][:1]).memory["next"][0], one
+        )
+        for p in sim.body_learners[0].prior.parameters():
+            p.add_(0.1)
+        two = sim.begin(batch, item["pos"][:1], item["vel"][:1]).memory["next"][0]
+    upper = item["body_index"] == 0
+    assert torch.equal(two[upper], one[upper])  # body 0 reads learner 0 alone
+    assert (two[~upper] - one[~upper]).abs().max() > 1e-3  # body 1 its own learner
+    # Saved and loaded with both learners; a third body has none and is refused by name.
+    write_adapted(tmp_path / "two.pt", sim, "test", {})
+    back, _ = load_simulator(tmp_path / "two.pt")
+    assert back.config.prior_learners == 2
+    for k, v in sim.state_dict().items():
+        assert torch.equal(v, back.state_dict()[k]), k
+    item["body_index"] = torch.where(torch.arange(n) < 3, 2, item["body_index"])
+    with pytest.raises(ConfigError, match="3 fluid bodies, the model 2 prior"):
+        back.rollout([item], 1, 2)
+    with pytest.raises(ConfigError, match="per-particle latents"):
+        from dataclasses import replace
+
+        replace(_sim("cconv").config, prior_learners=2)
+
+
+def test_two_fluids_learned_from_one_video(visual, learned, tmp_path, cache_dir):
+    """``learn --bodies 2``: the first frame split into its two bodies, one prior learner
+    adapted to each, the fluid simulated in a two-body scene and measured on Section 5.3's
+    sets; a video of one body is refused by name after its first frame, which is kept."""
+    from liphys.generate import eval_set_specs, generate
+    from liphys.presets import get_preset
+    from liphys.stages.stage_a import load_simulator
+
+    data = _two_cuboid_file(tmp_path / "two.h5")
+    argv = ["generate", "video", "--data", str(data), "--out", str(tmp_path / "video")]
+    assert main([*argv, "--workers", "1", "--preset", "tiny", "--quiet"]) == 0
+    out = tmp_path / "fluid"
+    argv = ["learn", str(tmp_path / "video"), "--simulator", str(visual / "sim.pt"), "--bodies"]
+    argv += ["2", "--renderer", str(visual / "renderer"), "--out", str(out), "--preset", "tiny"]
+    assert main([*argv, "--quiet"]) == 0
+    info = json.loads((out / "fluid.json").read_text())
+    bodies = info["bodies"]["per_body"]
+    assert [b["body"] for b in bodies] == [0, 1] and info["request"]["bodies"] == 2
+    assert sum(b["particles"] for b in bodies) == info["n_particles"]
+    assert min(b["particles"] for b in bodies) > 0.3 * info["n_particles"]
+    adapted, _ = load_simulator(out)
+    base = _sim()
+    assert adapted.config.prior_learners == 2
+    moved = {  # Stage C moved both learners and nothing else
+        k for k, v in adapted.state_dict().items()
+        if not torch.equal(v, base.state_dict()[k.removeprefix("body_learners.0.")])
+    }  # fmt: skip
+    assert all(k.startswith(("encoder.", "prior.", "body_learners.0.")) for k in moved), moved
+    assert "prior.head.weight" in moved and "body_learners.0.prior.head.weight" in moved
+    a, b = (adapted.state_dict()[f"{k}prior.head.weight"] for k in ("", "body_learners.0."))
+    assert not torch.equal(a, b)  # each adapted to its own body
+    sim_out = tmp_path / "s.h5"
+    argv = ["simulate", str(out), "--scene", str(data), "--frames", "3", "--out", str(sim_out)]
+    assert main([*argv, "--quiet"]) == 0
+    # Section 5.3's table: the new bodies and the observed scene's future.
+    ev, preset = tmp_path / "eval", get_preset("tiny")
+    specs = {k: v for k, v in eval_set_specs(preset, 0, True).items() if "twofluid" in k}
+    generate(ev, "eval-sets", "tiny", preset, specs, 0, 2, cache_dir=cache_dir, progress=False)
+    argv = ["evaluate", "transfer", "--fluid", f"twofluid={out}", "--eval", str(ev)]
+    argv += ["--baseline", str(visual / "cconv.pt"), "--samples", "1", "--out"]
+    assert main([*argv, str(tmp_path / "t"), "--quiet"]) == 0
+    rows = json.loads((tmp_path / "t" / "twofluid.json").read_text())
+    assert {r["set"] for r in rows} == {"geometry"} and len({r["method"] for r in rows}) == 3
+    assert all(np.isfinite(r["dbar_mm"]) for r in rows)
+    assert (tmp_path / "t" / "twofluid_future.md").is_file()
+    # One connected body asked to be two: refused, the first frame kept for the next try.
+    one = tmp_path / "one"
+    assert _learn(visual, one, "--bodies", "2", "--reuse", str(learned)) == 2
+    with pytest.raises(ConfigError, match="connected bod.*not the 2 asked for"):
+        from liphys.stages.learn import learn
+
+        learn(visual / "video", visual / "sim.pt", visual / "renderer", tmp_path / "one2",
+              preset="tiny", progress=False, bodies=2)  # fmt: skip
+    assert (tmp_path / "one2" / "initial" / "initial.h5").is_file()
+    assert _learn(visual, tmp_path / "s", "--bodies", "2", "--method", "sysid") == 2

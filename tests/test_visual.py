@@ -39,22 +39,30 @@ R = 0.08  # the tiny preset's particle radius
 def _cuboid_file(path, n_frames=3, radius=R):
     """A tiny Cuboid falling straight down (positions as the solver would sample them)."""
     x0 = Cuboid().sample(radius) + np.array([0.0, 1.0, 0.0])
+    return _falling_file(path, [(x0, 0.08, 1000.0)], n_frames, radius)
+
+
+def _falling_file(path, bodies, n_frames=3, radius=R, name="cuboid", split="test"):
+    """A scene file of ``bodies`` (``(positions, viscosity, density)`` each, body 0 first)
+    falling straight down together, 4 cm a frame."""
+    x0 = np.concatenate([b[0] for b in bodies])
     pos = np.stack([x0 - [0.0, 0.04 * t, 0.0] for t in range(n_frames)]).astype(np.float32)
-    n = pos.shape[1]
+    sizes = [len(b[0]) for b in bodies]
+    per = lambda j: np.repeat([b[j] for b in bodies], sizes).astype(np.float32)  # noqa: E731
     bp, bn = make_container("box").boundary_particles(radius)
     rec = SceneRecord(
-        name="cuboid",
+        name=name,
         positions=pos,
         velocities=np.zeros_like(pos),
         frame_times=np.arange(n_frames) * 0.02,
-        body_index=np.zeros(n, np.int16),
-        viscosity=np.full(n, 0.08, np.float32),
-        density=np.full(n, 1000.0, np.float32),
+        body_index=np.repeat(np.arange(len(bodies)), sizes).astype(np.int16),
+        viscosity=per(1),
+        density=per(2),
         boundary_positions=bp,
         boundary_normals=bn,
         attrs={"particle_radius": radius, "container": "box", "fps": 50.0, "dt": 0.02},
     )
-    write_scene_file(path, "test", rec)
+    write_scene_file(path, split, rec)
     return path
 
 

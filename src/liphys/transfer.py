@@ -139,6 +139,7 @@ def _item(rec: SceneRecord, given: int) -> dict:
         "box_normals": torch.from_numpy(np.asarray(rec.boundary_normals, np.float32)),
         "viscosity": torch.from_numpy(np.asarray(rec.viscosity, np.float32)),
         "density": torch.from_numpy(np.asarray(rec.density, np.float32)),
+        "body_index": torch.from_numpy(np.asarray(rec.body_index, np.int64)),
     }
 
 

@@ -52,7 +52,8 @@ def _evaluate_transfer(args) -> int:
     )
     for name, rows in tables.items():
         print(f"{name}:\n{table_markdown(rows)}")
-    print(f"wrote {args.out}/table3.md, table4.md (and .csv, .json), one folder per set")
+    names = ", ".join(f"{t}.md" for t, rows in tables.items() if rows)
+    print(f"wrote {args.out}/{names} (and .csv, .json), one folder per set")
     return 0
 
 

@@ -107,6 +107,7 @@ def _learn(args) -> int:
         loss=args.loss,
         fit_velocity=args.fit_velocity,
         sysid_fit=args.sysid_fit,
+        bodies=args.bodies,
         **_common(args),
     )
     if "stopped_after" in fluid:
@@ -132,6 +133,11 @@ def _learn(args) -> int:
         if "properties" in fluid:
             p = fluid["properties"]
             what += f"; fitted viscosity {p['viscosity']:.4f}, density {p['density']:.0f}"
+    for b in fluid.get("bodies", {}).get("per_body", []):
+        nu = b.get("viscosity_read_prior")
+        what += f"; body {b['body']}: {b['particles']} particles" + (
+            f", reads nu {nu:.4f}" if nu is not None else ""
+        )
     print(
         f"wrote {args.out}: {fluid['n_particles']} particles; {what}; simulate it with "
         f"liphys simulate {args.out} --body bunny --out OUT.h5"
@@ -243,6 +249,13 @@ def _parser_le(sub) -> None:
     le.add_argument("--preset", default="small", help="tiny | small | paper (default: small)")
     le.add_argument("--frames", type=int, default=None, help="video frames to observe (preset: 50)")
     _stage_fields(le)
+    _method_args(le)
+    le.add_argument("--seed", type=int, default=0)
+    le.add_argument("--quiet", action="store_true")
+    le.set_defaults(func=_learn)
+
+
+def _method_args(le) -> None:
     le.add_argument(
         "--method", choices=METHODS,
         default="ours",
@@ -270,9 +283,13 @@ def _parser_le(sub) -> None:
         "identify videos right, see docs/RESULTS.md) or gradient (Adam on log nu, log rho "
         "through the rollout)",
     )  # fmt: skip
-    le.add_argument("--seed", type=int, default=0)
-    le.add_argument("--quiet", action="store_true")
-    le.set_defaults(func=_learn)
+    le.add_argument(
+        "--bodies", type=int, default=None,
+        help="fluid bodies in the video (Section 5.3; default: scene.json's \"bodies\", else "
+        "1): with 2, the first frame's particles are split into its two connected bodies "
+        "(numbered from the highest down) and Stage C adapts one prior learner to each, "
+        "sharing the transition (--method ours or no_stage_b)",
+    )  # fmt: skip
 
 
 def add_parsers(sub) -> None:

@@ -11,6 +11,10 @@ eval-sets``:
 - **Table 4** (future prediction on the observed scene): ``cuboid_<props>``, every
   method given the true first ``future_given`` frames (the paper: 50) and predicting the
   rest (the last 10 of 60).
+- **Section 5.3** (two fluids, the property set ``twofluid``): a fluid learned from the
+  ``twofluid_observed`` video with ``learn --bodies 2``, in ``twofluid_geometry`` (new
+  bodies, table ``twofluid``) and the observed scene's future (``twofluid_future``); each
+  particle's body comes from the scene file's ``body_index``.
 
 Rows: each baseline (a Stage A run or shipped name, the same model for every property
 set), the learned fluid's Stage A model without adaptation (Table 6's "w/o Stages B and
@@ -35,6 +39,19 @@ OURS = "Ours (prior adapted to the video)"
 UNADAPTED = "Ours without Stages B and C (the Stage A prior)"
 TABLE_SETS = (("table3", "geometry"), ("table3", "boundary"), ("table4", "cuboid"))
 """The evaluation sets of each table: split ``<set>_<properties>.h5``."""
+TWO_FLUIDS = "twofluid"
+"""The property set of Section 5.3's two fluids, whose splits are named on their own."""
+FUTURE_TABLES = ("table4", "twofluid_future")
+"""Tables that give the true first frames of the observed scene and predict the rest."""
+
+
+def table_sets(tag: str) -> list[tuple[str, str, str]]:
+    """``(table, set, split stem)`` of each evaluation set a fluid of property set ``tag``
+    is measured on."""
+    if tag == TWO_FLUIDS:
+        return [("twofluid", "geometry", "twofluid_geometry"),
+                ("twofluid_future", "observed", "twofluid_observed")]  # fmt: skip
+    return [(table, kind, f"{kind}_{tag}") for table, kind in TABLE_SETS]
 
 
 def _label(source: str, meta: dict) -> str:
@@ -75,15 +92,15 @@ def evaluate_transfer(
     eval_dir, out = Path(eval_dir), Path(out)
     given_of = {}  # every set is checked before the first table is written
     for tag in fluids:
-        for table, kind in TABLE_SETS:
-            split = eval_dir / f"{kind}_{tag}.h5"
+        for table, _, stem in table_sets(tag):
+            split = eval_dir / f"{stem}.h5"
             if not split.is_file():
                 raise DatasetError(
                     f"{split}: no such evaluation set; make them with liphys generate "
                     f"eval-sets --out {eval_dir}"
                 )
             n = split_frames(split)
-            if table == "table3":
+            if table not in FUTURE_TABLES:
                 given = 1
             else:
                 given = n * 5 // 6 if future_given is None else future_given
@@ -109,8 +126,8 @@ def evaluate_transfer(
             if tag in per_set:
                 methods.append((label, str(per_set[tag]), load_simulator(per_set[tag])[0], True))
         methods.append((OURS, str(fluid), ours, True))
-        for table, kind in TABLE_SETS:
-            split = eval_dir / f"{kind}_{tag}.h5"
+        for table, kind, stem in table_sets(tag):
+            split = eval_dir / f"{stem}.h5"
             given, n = given_of[split]
             settings = EvalSettings(
                 scenes=scenes or 10**9, samples=samples, n_given=given, rollout_steps=n - given,
@@ -120,7 +137,7 @@ def evaluate_transfer(
                 methods, split, settings, out / split.stem, 1, progress, workers
             )
             for r in rows:
-                tables[table].append({"set": kind, "properties": tag, **r})
+                tables.setdefault(table, []).append({"set": kind, "properties": tag, **r})
     for name, rows in tables.items():
         _write(out, name, rows)
     return tables

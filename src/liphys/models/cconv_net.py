@@ -35,7 +35,9 @@ class SceneBatch:
     particle; ``offset [N, 3]`` its scene's shift; ``box, box_normals [M, 3]`` all
     scenes' boundary particles, already shifted; ``lo, hi [B, 3]`` each container's
     inner bounds (from its boundary particles); ``extra [N, C]`` per-particle inputs a
-    model may use (viscosity and density for the Sys-ID baseline).
+    model may use (viscosity and density for the Sys-ID baseline). ``body [N]``: each
+    particle's fluid body (0, 1, ...; the scene files' ``body_index``), which of a
+    probabilistic model's prior learners reads it (None: every particle body 0).
     """
 
     counts: list[int]
@@ -47,6 +49,7 @@ class SceneBatch:
     hi: torch.Tensor
     viscosity: torch.Tensor
     density: torch.Tensor
+    body: torch.Tensor | None = None
 
     @property
     def n_scenes(self) -> int:
@@ -91,6 +94,7 @@ class SceneBatch:
             hi=torch.stack(hi).to(device),
             viscosity=torch.cat([s["viscosity"] for s in samples]).float().to(device),
             density=torch.cat([s["density"] for s in samples]).float().to(device),
+            body=_bodies(samples, counts, device),
         )
 
     def split(self, x: torch.Tensor) -> list[torch.Tensor]:
@@ -102,6 +106,17 @@ class SceneBatch:
         out = x.new_zeros(self.n_scenes, x.shape[1]).index_add(0, self.scene_index, x)
         n = torch.tensor(self.counts, dtype=x.dtype, device=x.device).clamp_min(1)
         return out / n[:, None]
+
+
+def _bodies(samples: list[dict], counts: list[int], device) -> torch.Tensor | None:
+    """The batch's ``body [N]`` from its samples' ``body_index`` (None where every particle
+    is body 0, the one-fluid case, so that models that never read it pay nothing)."""
+    parts = [
+        torch.as_tensor(s["body_index"]).long() if "body_index" in s else torch.zeros(n).long()
+        for s, n in zip(samples, counts, strict=True)
+    ]
+    body = torch.cat(parts)
+    return body.to(device) if body.numel() and int(body.max()) > 0 else None
 
 
 @dataclass

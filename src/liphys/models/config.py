@@ -133,6 +133,11 @@ class SimulatorConfig:
     """``mpm``: MPM substeps a frame (dt / 16 = 1.25 ms at 50 frames a second, stable at
     r = 0.05 m up to nu 1.6; ``models.mpm.stable_substeps`` gives enough for any radius,
     and ``learn --method pacnerf`` uses it)."""
+    prior_learners: int = 1
+    """Prior learners ψ of a probabilistic model (Section 5.3): body k of a scene (its
+    particles' ``body_index``) draws its latents from learner k, all sharing the one
+    transition. Stage A trains one; ``learn --bodies 2`` copies it for a video of two
+    fluids and adapts each to its own body."""
     velocity_input: str = "absolute"
     """What the transition network reads of each particle's velocity v_i besides the
     constant 1. ``absolute``: v_i (DeepLagrangianFluids'). ``relative``: v_i - v̄_i and
@@ -164,6 +169,13 @@ class SimulatorConfig:
         if self.antisymmetric and self.kind in (*GRAPH_NETWORKS, "constant_velocity", "mpm"):
             raise ConfigError(
                 f"--antisymmetric is a CConv network's last layer; a {self.kind!r} model has none"
+            )
+        if not (isinstance(self.prior_learners, int) and self.prior_learners >= 1):
+            raise ConfigError(f"prior_learners must be >= 1, got {self.prior_learners!r}")
+        if self.prior_learners > 1 and self.kind != "probabilistic":
+            raise ConfigError(
+                f"several prior learners need a probabilistic model's per-particle latents; "
+                f"a {self.kind!r} model has no per-particle latents"
             )
         if self.transition not in TRANSITIONS:
             raise ConfigError(

@@ -454,6 +454,14 @@ def kl_diag_gaussians(mu_q, std_q, mu_p, std_p) -> torch.Tensor:
     return kl.sum(-1)
 
 
+class _BodyLearner(nn.Module):
+    """One more body's prior learner ψ: its encoder and prior GRU."""
+
+    def __init__(self, encoder: nn.Module, prior: nn.Module):
+        super().__init__()
+        self.encoder, self.prior = encoder, prior
+
+
 class _LatentGRU(nn.Module):
     """One GRU layer and a head giving a diagonal Gaussian (mean, std)."""
 
@@ -477,19 +485,53 @@ class ProbabilisticSimulator(Simulator):
     def __init__(self, config: SimulatorConfig):
         super().__init__(config)
         ld = config.latent_dim
-        self.encoder = CConvNet(
-            4 + ld,
-            config.encoder_channels,
-            config.radius,
-            config.kernel_size,
-            "tanh",
-            config.backend,
-        )
+        self.encoder = self._new_encoder()
         enc = config.encoder_channels[-1]
         self.prior = _LatentGRU(enc, config.gru_hidden, ld)
         self.posterior = _LatentGRU(enc, config.gru_hidden, ld)
         self.transition = _Transition(config, ld)
+        # Bodies 1, 2, ... of a scene (Section 5.3): their own copies of ψ, the encoder
+        # and the prior GRU; body 0 reads ``encoder`` and ``prior``.
+        self.body_learners = nn.ModuleList(
+            _BodyLearner(self._new_encoder(), _LatentGRU(enc, config.gru_hidden, ld))
+            for _ in range(config.prior_learners - 1)
+        )
         self._pinned: float | None = None  # unit-scaled ν for latent dimension 0
+
+    def _new_encoder(self) -> CConvNet:
+        c = self.config
+        return CConvNet(
+            4 + c.latent_dim, c.encoder_channels, c.radius, c.kernel_size, "tanh", c.backend
+        )
+
+    def add_prior_learners(self, k: int) -> ProbabilisticSimulator:
+        """Give the model ``k`` prior learners in all, each new one a copy of body 0's
+        (the paper's "two prior learners with the same initialization"), so that body j of
+        a scene draws its latents from learner j. Returns the model."""
+        import copy
+        from dataclasses import replace
+
+        if self.global_latent:
+            raise ConfigError(
+                "a global-latent model has one latent a scene, so it cannot give two bodies "
+                "of one scene their own prior learners; use a probabilistic model"
+            )
+        if not (isinstance(k, int) and k >= self.config.prior_learners):
+            raise ConfigError(
+                f"the model has {self.config.prior_learners} prior learners; ask for at "
+                f"least as many, got {k!r}"
+            )
+        new = k - self.config.prior_learners
+        for _ in range(new):
+            self.body_learners.append(
+                _BodyLearner(copy.deepcopy(self.encoder), copy.deepcopy(self.prior))
+            )
+        self.config = replace(self.config, prior_learners=k)
+        return self
+
+    def learners(self) -> list[tuple[CConvNet, _LatentGRU]]:
+        """Each body's prior learner ψ, ``(encoder, prior GRU)``, body 0 first."""
+        return [(self.encoder, self.prior)] + [(b.encoder, b.prior) for b in self.body_learners]
 
     @property
     def probabilistic(self) -> bool:
@@ -517,15 +559,16 @@ class ProbabilisticSimulator(Simulator):
         finally:
             self._pinned = None
 
-    def encode(self, pos, vel, mu_prev, batch: SceneBatch, nbh=None) -> torch.Tensor:
+    def encode(self, pos, vel, mu_prev, batch: SceneBatch, nbh=None, encoder=None):
         """Encoder features of a state and the previous latent mean, ``[N or B, C]``.
-        ``nbh``: the state's neighbourhoods, when already searched."""
+        ``nbh``: the state's neighbourhoods, when already searched; ``encoder``: a body's
+        own (default: ``self.encoder``)."""
         if self.global_latent:
             mu_prev = mu_prev[batch.scene_index]
         if nbh is None:
             nbh = Neighbourhoods.search(pos, batch, self.config.radius)
         x = torch.cat([torch.ones_like(pos[:, :1]), vel, mu_prev], 1)
-        e = torch.tanh(self.encoder(x, pos, batch, nbh))
+        e = torch.tanh((encoder or self.encoder)(x, pos, batch, nbh))
         return batch.scene_mean(e) if self.global_latent else e
 
     def _zeros(self, batch: SceneBatch, n: int) -> torch.Tensor:
@@ -542,11 +585,52 @@ class ProbabilisticSimulator(Simulator):
         mem[key] = (h, mu)
         return mu, std
 
+    def _prior_step(self, mem: dict, pos, vel, batch, nbh=None):
+        """The prior chain's step: ``_chain_step`` of ψ, or, with several prior learners,
+        each particle's from its body's learner (every learner reads the whole state, as
+        the bodies see each other)."""
+        if not len(self.body_learners):
+            return self._chain_step(self.prior, mem, "prior", pos, vel, batch, nbh)
+        body = self.bodies(batch)
+        if nbh is None:
+            nbh = Neighbourhoods.search(pos, batch, self.config.radius)
+        h, mu_prev = mem["prior"]
+        out = None
+        for k, (enc, gru) in enumerate(self.learners()):
+            if k and not bool((body == k).any()):
+                continue
+            mu, std, hk = gru(self.encode(pos, vel, mu_prev, batch, nbh, encoder=enc), h)
+            if out is None:
+                out = (mu, std, hk)
+            else:
+                m = (body == k)[:, None]
+                out = tuple(
+                    torch.where(m, new, old) for new, old in zip((mu, std, hk), out, strict=True)
+                )
+        mu, std, h = out
+        mem["prior"] = (h, mu)
+        return mu, std
+
+    def bodies(self, batch: SceneBatch) -> torch.Tensor:
+        """Each particle's body ``[N]`` (all 0 without ``batch.body``), checked against
+        the model's prior learners."""
+        n = sum(batch.counts)
+        if batch.body is None:
+            return torch.zeros(n, dtype=torch.long, device=self.device)
+        top = int(batch.body.max()) if n else 0
+        if top >= self.config.prior_learners:
+            raise ConfigError(
+                f"the scene holds {top + 1} fluid bodies, the model {self.config.prior_learners} "
+                f"prior learner(s); learn a fluid of as many bodies (liphys learn --bodies "
+                f"{top + 1}), or give every particle body_index 0"
+            )
+        return batch.body.long()
+
     def begin(self, batch, pos, vel):
         cfg = self.config
         mem = {"prior": (self._zeros(batch, cfg.gru_hidden), self._zeros(batch, cfg.latent_dim))}
         for t in range(pos.shape[0]):
-            mem["next"] = self._chain_step(self.prior, mem, "prior", pos[t], vel[t], batch)
+            mem["next"] = self._prior_step(mem, pos[t], vel[t], batch)
         return RolloutState(batch, mem)
 
     @staticmethod
@@ -569,7 +653,7 @@ class ProbabilisticSimulator(Simulator):
         p, v, _ = self.transition(pos, vel, self._latent_per_particle(z, b), b, self.gravity, state)
         if not self.global_latent:
             nbh = state.search(p, self.config.radius)
-            mem["next"] = self._chain_step(self.prior, mem, "prior", p, v, b, nbh)
+            mem["next"] = self._prior_step(mem, p, v, b, nbh)
         return p, v
 
     def loss(self, samples, generator=None, pushforward: int = 0):
@@ -587,7 +671,7 @@ class ProbabilisticSimulator(Simulator):
         with torch.no_grad():  # the history before the trained frames: forward passes only
             for t in range(b):
                 self._chain_step(self.posterior, mem, "post", pos_all[t], vel_all[t], batch)
-                self._chain_step(self.prior, mem, "prior", pos_in[t], vel_in[t], batch)
+                self._prior_step(mem, pos_in[t], vel_in[t], batch)
         # The posterior reads the true frames; the prior reads the given frames and then
         # the model's own predictions, as it will in a rollout.
         q_seq = [None] * b + [
@@ -595,8 +679,7 @@ class ProbabilisticSimulator(Simulator):
             for t in range(b, k + m)
         ]
         p_seq = [None] * b + [
-            self._chain_step(self.prior, mem, "prior", pos_in[t], vel_in[t], batch)
-            for t in range(b, k)
+            self._prior_step(mem, pos_in[t], vel_in[t], batch) for t in range(b, k)
         ]
         p, v = pos_in[-1], vel_in[-1]
         pos_terms = []
@@ -623,7 +706,7 @@ class ProbabilisticSimulator(Simulator):
                 if t >= w:
                     pos_terms.append(self.position_error(p, pos_out[t], n))
                 if t + 1 < m:
-                    p_seq.append(self._chain_step(self.prior, mem, "prior", p, v, batch))
+                    p_seq.append(self._prior_step(mem, p, v, batch))
             kl = torch.stack([x.mean() for x in kls]).mean()
         pos_loss = torch.stack(pos_terms).mean()
         kl_term = kl.clamp_min(cfg.kl_floor) if cfg.kl_floor > 0 else kl

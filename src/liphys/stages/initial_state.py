@@ -362,3 +362,55 @@ def write_estimate(est: InitialEstimate, video: VideoFolder, out, truth=None) ->
     # the report last: a rerun after a kill takes it as the sign that all is written
     write_json_atomic(out / "estimate.json", report)
     return report
+
+
+BODY_LINK = 3.0
+"""Particles closer than this many particle radii belong to one body (``split_bodies``):
+1.5 times the ``2 r`` spacing, so a lattice's diagonal neighbours link and a gap of one
+missing particle does not."""
+BODY_MIN_SHARE = 0.05
+"""The least share of the first frame's particles a body may hold; smaller pieces are
+strays of the estimate, joined to the nearest body."""
+
+
+def split_bodies(x0, k: int, radius: float) -> np.ndarray:
+    """Each particle's body ``[N]`` (0 .. k-1) for a first frame of ``k`` fluid bodies:
+    the connected pieces of the particles (``BODY_LINK``), the ``k`` largest kept and
+    numbered from the highest centre down (``twofluid_observed``'s order: the body
+    dropped onto the other is body 0), smaller pieces joined to the nearest body. A
+    first frame with fewer than ``k`` pieces of ``BODY_MIN_SHARE`` each is refused by
+    name: its bodies touch, or it holds fewer."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    x = np.asarray(x0, np.float64)
+    n = len(x)
+    if not (isinstance(k, int) and k >= 1):
+        raise ConfigError(f"--bodies must be a count of fluid bodies >= 1, got {k!r}")
+    if k == 1:
+        return np.zeros(n, np.int64)
+    pairs = cKDTree(x).query_pairs(BODY_LINK * radius, output_type="ndarray")
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    _, piece = connected_components(graph, directed=False)
+    sizes = np.bincount(piece)
+    order = np.argsort(-sizes, kind="stable")
+    big = [int(p) for p in order[:k] if sizes[p] >= BODY_MIN_SHARE * n]
+    if len(big) < k:
+        shown = ", ".join(str(int(sizes[p])) for p in order[: k + 1])
+        raise ConfigError(
+            f"the first frame's {n} particles form {len(big)} connected bod"
+            f"{'y' if len(big) == 1 else 'ies'} of at least {BODY_MIN_SHARE:.0%} each (the "
+            f"largest pieces: {shown} particles), not the {k} asked for; two fluids are told "
+            "apart by the gap between them in the first frame, so learn a video whose "
+            "bodies start apart, or leave out --bodies to learn one fluid"
+        )
+    big.sort(key=lambda p: -float(x[piece == p, 1].mean()))  # highest first
+    label = np.full(n, -1, np.int64)
+    for j, p in enumerate(big):
+        label[piece == p] = j
+    stray = label < 0
+    if stray.any():
+        _, nearest = cKDTree(x[~stray]).query(x[stray])
+        label[stray] = label[~stray][nearest]
+    return label

@@ -181,6 +181,7 @@ def learn(
     stage_c: dict | None = None,
     fit_velocity: bool | None = None,
     sysid_fit: str = "search",
+    bodies: int | None = None,
 ) -> dict:
     """Run (or resume) every stage; returns ``fluid.json``'s content. ``loss``: the
     observation losses' weights of Stages B, C and the baselines (``stage_b.parse_loss``;
@@ -193,7 +194,9 @@ def learn(
     ``initial``: a particle file whose first frame replaces the estimate (Table 6's
     Ours†, the true initial state). ``stop_after``: ``initial`` or ``renderer`` ends
     the call after that stage, with what it made (``{"stopped_after": ...}``) and no
-    ``fluid.json``."""
+    ``fluid.json``. ``bodies``: fluid bodies in the video (default: its ``scene.json``'s
+    ``bodies``, else 1); with more than one, Stage C adapts one prior learner to each
+    (``initial_state.split_bodies`` assigns the first frame's particles)."""
     from liphys.stages.stage_a import load_simulator
     from liphys.stages.stage_b import check_latent_search, check_simulator, observed_frames
 
@@ -254,6 +257,9 @@ def learn(
         video = prepared_video(given, out, sim, container)
     v = _video(video, container, sim)
     check_simulator(sim, v, _CHECK[method])  # radius and frame rate
+    k = _body_count(bodies, v, method)
+    if k > 1:
+        request["bodies"] = k
     obs = observed_frames(v, frames if frames is not None else _default_frames(lp, v))
     if reuse is not None:
         _check_reuse(Path(reuse), given)
@@ -282,10 +288,16 @@ def learn(
     times["initial_and_renderer"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
+    labels = None
+    if k > 1:
+        from liphys.stages.initial_state import split_bodies
+
+        labels = split_bodies(x0, k, v.radius)
     if method == "ours":
-        learned, result = _ours(sim, simulator, rend, v, x0, b_cfg, c_cfg, obs, out, progress)
+        learned, result = _ours(sim, simulator, rend, v, x0, b_cfg, c_cfg, obs, out, progress,
+                                labels)  # fmt: skip
     elif method == "no_stage_b":
-        learned, result = _no_stage_b(sim, rend, v, x0, c_cfg, obs, out, progress)
+        learned, result = _no_stage_b(sim, rend, v, x0, c_cfg, obs, out, progress, labels)
     else:
         learned, result = _baseline(method, sim, rend, v, x0, lp, seed, obs, out, progress,
                                     sysid_fit)  # fmt: skip
@@ -428,8 +440,27 @@ def _first_frame_and_renderer(v, video, given, renderer, out, preset, seed, prog
     return x0, warm, load_renderer(out / "renderer")
 
 
-def _ours(sim, simulator, rend, v, x0, b_cfg, c_cfg, obs, out, progress):
-    """Stage B, then Stage C from the Stage A prior learner each time it starts afresh."""
+def _body_count(bodies, v: VideoFolder, method: str) -> int:
+    """The fluid bodies to learn: ``--bodies``, else the video's ``scene.json``, else 1.
+    Methods with no per-body part (one transition, or one fitted viscosity) learn the
+    scene as one fluid; asking them for more by ``--bodies`` is refused."""
+    said = v.scene.get("bodies")
+    k = bodies if bodies is not None else (said if isinstance(said, int) else 1)
+    if not (isinstance(k, int) and k >= 1):
+        raise ConfigError(f"--bodies must be a count of fluid bodies >= 1, got {k!r}")
+    if k > 1 and method not in ("ours", "no_stage_b"):
+        if bodies is None:
+            return 1  # scene.json's count: this method learns the scene as one fluid
+        raise ConfigError(
+            f"--method {method} learns one fluid for the whole video; --bodies {k} needs "
+            "a prior learner per body (--method ours or no_stage_b)"
+        )
+    return k
+
+
+def _ours(sim, simulator, rend, v, x0, b_cfg, c_cfg, obs, out, progress, labels=None):
+    """Stage B, then Stage C from the Stage A prior learner each time it starts afresh
+    (with ``labels``, each particle's body: one copy of the prior learner a body)."""
     from liphys.stages.stage_a import load_simulator
     from liphys.stages.stage_b import StageB, load_posterior
     from liphys.stages.stage_c import StageC
@@ -438,18 +469,51 @@ def _ours(sim, simulator, rend, v, x0, b_cfg, c_cfg, obs, out, progress):
     sim_c, _ = load_simulator(simulator)
     target = load_posterior(out / "stage_b")
     v0 = b_metrics.get("body_velocity")
-    sc = StageC(sim_c, rend, v, x0, target, c_cfg, obs, run=out / "stage_c", v0=v0)
-    return sim_c, {"stage_b": b_metrics, "stage_c": sc.fit(progress)}
+    sc = StageC(sim_c, rend, v, x0, target, c_cfg, obs, run=out / "stage_c", v0=v0,
+                bodies=labels)  # fmt: skip
+    result = {"stage_b": b_metrics, "stage_c": sc.fit(progress)}
+    if labels is not None:
+        result["bodies"] = _body_report(sc, labels, target)
+    return sim_c, result
 
 
-def _no_stage_b(sim, rend, v, x0, c_cfg, obs, out, progress):
+def _no_stage_b(sim, rend, v, x0, c_cfg, obs, out, progress, labels=None):
     """Stage C without a visual posterior: β = 0 (the KL to N(0, I) is only logged)."""
     from liphys.stages.stage_c import StageC
 
     zeros = torch.zeros(len(x0), sim.config.latent_dim)
     target = (zeros, torch.ones_like(zeros))
-    sc = StageC(sim, rend, v, x0, target, replace(c_cfg, beta=0.0), obs, run=out / "stage_c")
-    return sc.sim, {"stage_c": sc.fit(progress)}
+    sc = StageC(sim, rend, v, x0, target, replace(c_cfg, beta=0.0), obs, run=out / "stage_c",
+                bodies=labels)  # fmt: skip
+    result = {"stage_c": sc.fit(progress)}
+    if labels is not None:
+        result["bodies"] = _body_report(sc, labels)
+    return sc.sim, result
+
+
+def _body_report(sc, labels, target=None) -> dict:
+    """``fluid.json``'s ``bodies``: each body's particles and, for a model that reads
+    viscosity from its latents, the ν its adapted prior learner reads (the mean over the
+    body's particles and the observed frames, on the prior's means) and its Stage B
+    posterior's."""
+    sim = sc.sim
+    reads = getattr(sim, "reads_viscosity", False)
+    lab = torch.as_tensor(np.asarray(labels))
+    with torch.no_grad():
+        _, priors = sc.rollout(sample=False)
+        mu = torch.stack([m for m, _ in priors])  # [T, N, D]
+        per = []
+        for j in range(int(lab.max()) + 1):
+            row: dict = {"body": j, "particles": int((lab == j).sum())}
+            if reads:
+                read = sim.transition.viscosity
+                row["viscosity_read_prior"] = float(read(mu[:, lab == j].flatten(0, 1)).mean())
+                if target is not None:
+                    post = torch.as_tensor(target[0])[lab == j]
+                    row["viscosity_read_stage_b"] = float(read(post).mean())
+            per.append(row)
+    return {"count": len(per), "order": "by the first frame's centre height, highest first",
+            "per_body": per}  # fmt: skip
 
 
 def _baseline(method, sim, rend, v, x0, lp, seed, obs, out, progress, sysid_fit="search"):

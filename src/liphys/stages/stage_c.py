@@ -17,6 +17,7 @@ particle identities.
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -32,6 +33,7 @@ class PriorLearner(nn.Module):
     def __init__(self, sim):
         super().__init__()
         self.encoder, self.prior = sim.encoder, sim.prior
+        self.body_learners = sim.body_learners  # bodies 1, 2, ... (Section 5.3)
 
 
 class StageC(VisualFit):
@@ -42,9 +44,23 @@ class StageC(VisualFit):
     DESC = "stage C"
 
     def __init__(self, sim, renderer, video, x0, target, config: StageCConfig, frames=None,
-                 run=None, v0=None):  # fmt: skip
-        """``v0``: the first frame's velocity (Stage B's fitted one; default at rest)."""
+                 run=None, v0=None, bodies=None):  # fmt: skip
+        """``v0``: the first frame's velocity (Stage B's fitted one; default at rest).
+        ``bodies``: each first-frame particle's fluid body ``[N]`` (0, 1, ...); ``sim`` is
+        given a prior learner per body (``add_prior_learners``), each adapted to its own."""
+        if bodies is not None:
+            k = int(np.max(bodies)) + 1
+            if k > sim.config.prior_learners:
+                sim.add_prior_learners(k)
         self._setup(sim, renderer, video, x0, config, frames, run, "C", v0=v0)
+        if bodies is not None:
+            body = torch.as_tensor(np.asarray(bodies), dtype=torch.long)
+            if body.shape != (len(self.x0),):
+                raise ConfigError(
+                    f"bodies has shape {tuple(body.shape)}, the first frame {len(self.x0)} "
+                    "particles; give one body a particle"
+                )
+            self.batch.body = body
         mu, std = (torch.as_tensor(t, dtype=torch.float32) for t in target)
         if mu.shape != (len(self.x0), sim.config.latent_dim) or std.shape != mu.shape:
             raise ConfigError(
