@@ -334,6 +334,15 @@ def test_transfer_tables_for_a_learned_fluid(visual, learned, tmp_path, cache_di
     assert (out / "geometry_rho1000_nu0.08" / "table2.json").is_file()
     bad = ["evaluate", "transfer", "--fluid", "nothing", "--eval", str(ev), "--out"]
     assert main([*bad, str(tmp_path / "x"), "--quiet"]) == 2
+    # A baseline's fluid makes that baseline's row, with no Stage A row of its own.
+    from liphys.eval.transfer import OURS, fluid_row
+
+    assert fluid_row(fluid) == (OURS, str(visual / "sim.pt"))
+    info = json.loads((fluid / "fluid.json").read_text())
+    info["request"]["method"] = "pacnerf"
+    (tmp_path / "pac").mkdir()
+    (tmp_path / "pac" / "fluid.json").write_text(json.dumps(info))
+    assert fluid_row(tmp_path / "pac") == ("PAC-NeRF (MPM viscosity fitted to the video)", None)
 
 
 def test_baselines_fit_through_the_same_renderer(visual, learned, tmp_path):

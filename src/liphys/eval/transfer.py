@@ -18,9 +18,11 @@ eval-sets``:
 
 Rows: each baseline (a Stage A run or shipped name, the same model for every property
 set), the learned fluid's Stage A model without adaptation (Table 6's "w/o Stages B and
-C"), and the learned fluid itself. The metrics are Table 2's (d_{t+1}, d_{t+2} from true
-windows, d̄ over the rollout), each in its own folder (``<split>/table2.*``), gathered in
-``table3.*`` and ``table4.*``.
+C"; for a latent model only), and the learned fluid itself, labelled by the method that
+learned it (``FLUID_LABELS``: a PAC-NeRF or Sys-ID fluid makes that baseline's row).
+The metrics are Table 2's (d_{t+1}, d_{t+2} from true windows, d̄ over the rollout),
+each in its own folder (``<split>/table2.*``), gathered in ``table3.*`` and
+``table4.*``.
 """
 
 from __future__ import annotations
@@ -37,6 +39,14 @@ from liphys.eval.particles import EvalSettings, evaluate_particles, method_label
 
 OURS = "Ours (prior adapted to the video)"
 UNADAPTED = "Ours without Stages B and C (the Stage A prior)"
+FLUID_LABELS = {
+    "ours": OURS,
+    "no_stage_b": "Ours without Stage B",
+    "neurofluid": "NeuroFluid (transition fine-tuned to the video)",
+    "sysid": "Sys-ID (viscosity fitted to the video)",
+    "pacnerf": "PAC-NeRF (MPM viscosity fitted to the video)",
+}
+"""The learned fluid's row, by the method ``learn`` ran (``fluid.json``'s request)."""
 TABLE_SETS = (("table3", "geometry"), ("table3", "boundary"), ("table4", "cuboid"))
 """The evaluation sets of each table: split ``<set>_<properties>.h5``."""
 TWO_FLUIDS = "twofluid"
@@ -60,12 +70,18 @@ def _label(source: str, meta: dict) -> str:
     return label if meta.get("shipped") else f"{label} ({source})"
 
 
-def _fluid_source(fluid: Path) -> str:
+def fluid_row(fluid: Path) -> tuple[str, str | None]:
+    """A learned fluid's row label (by the method that learned it) and, for a latent
+    model, the Stage A model it was adapted from (the unadapted row's; else None)."""
     path = Path(fluid) / "fluid.json"
     if not path.is_file():
         raise ConfigError(f"{fluid}: not a learned fluid (no fluid.json); run liphys learn")
     d = json.loads(path.read_text())
-    return d.get("request", d)["simulator"]  # liphys before 2026-12-16 kept it at the top
+    req = d.get("request", d)  # liphys before 2026-12-16 kept it at the top
+    method = req.get("method", "ours")
+    return FLUID_LABELS.get(method, OURS), (
+        req["simulator"] if method in ("ours", "no_stage_b") else None
+    )
 
 
 def evaluate_transfer(
@@ -119,13 +135,13 @@ def evaluate_transfer(
     for tag, fluid in fluids.items():
         ours, _ = load_simulator(fluid)
         methods = [(name, src, m, True) for name, src, m in base]
-        if unadapted:
-            src = _fluid_source(fluid)
+        fluid_label, src = fluid_row(fluid)
+        if unadapted and src is not None:  # a latent model's Stage A prior
             methods.append((UNADAPTED, src, load_simulator(src)[0], True))
         for label, per_set in (also or {}).items():
             if tag in per_set:
                 methods.append((label, str(per_set[tag]), load_simulator(per_set[tag])[0], True))
-        methods.append((OURS, str(fluid), ours, True))
+        methods.append((fluid_label, str(fluid), ours, True))
         for table, kind, stem in table_sets(tag):
             split = eval_dir / f"{stem}.h5"
             given, n = given_of[split]
