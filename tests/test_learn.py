@@ -693,7 +693,10 @@ def test_sysid_by_search_through_the_masks(visual, learned, tmp_path):
         info["request"]["method"] == "pacnerf" and 0.005 <= info["properties"]["viscosity"] <= 0.8
     )
     assert info["pacnerf"]["silhouette_after"] <= info["pacnerf"]["silhouette_before"] + 1e-12
-    assert load_simulator(tmp_path / "p")[0].config.kind == "mpm"
+    mpm = load_simulator(tmp_path / "p")[0]
+    assert mpm.config.kind == "mpm"
+    c = mpm.config.mpm_sound_speed * (1000.0 / info["properties"]["density"]) ** 0.5
+    assert info["properties"]["bulk_modulus"] == pytest.approx(1000.0 * c * c)  # κ at ρ 1000
 
 
 def test_a_run_from_before_a_new_stage_setting_still_resumes(tmp_path):

@@ -533,7 +533,20 @@ def _baseline(method, sim, rend, v, x0, lp, seed, obs, out, progress, sysid_fit=
     props = (float(metrics["viscosity"]), float(metrics["density"]))
     learned = type(sim)(replace(sim.config, fixed_properties=props))
     learned.load_state_dict(sim.state_dict())
-    return learned, {method: metrics, "properties": {"viscosity": props[0], "density": props[1]}}
+    return learned, {method: metrics, "properties": fitted_properties(sim, *props)}
+
+
+def fitted_properties(sim, nu: float, rho: float) -> dict:
+    """``fluid.json``'s ``properties`` of a fitted ν and ρ. For the MPM also the bulk
+    modulus they amount to: a single fluid's motion depends on κ and ρ only through
+    κ / ρ (the pressure's acceleration), so fitting ρ under the MPM's fixed κ is fitting
+    κ in log space at water's density, PAC-NeRF's second parameter; ``bulk_modulus`` is
+    that κ (Pa, for ρ = 1000 kg/m³) and ``sound_speed`` its c = sqrt(κ / 1000)."""
+    out = {"viscosity": float(nu), "density": float(rho)}
+    if sim.config.kind == "mpm":
+        c = sim.config.mpm_sound_speed * math.sqrt(1000.0 / float(rho))
+        out.update(bulk_modulus=1000.0 * c * c, sound_speed=c)
+    return out
 
 
 def _default_frames(lp: LearnPreset, v: VideoFolder) -> int:
@@ -667,7 +680,7 @@ def _identify(sim, obs, method: str = "sysid") -> tuple:
     rho = math.sqrt(sim.config.density_range[0] * sim.config.density_range[1])
     learned = type(sim)(replace(sim.config, fixed_properties=(nu, rho)))
     learned.load_state_dict(sim.state_dict())
-    props = {"viscosity": nu, "density": rho}
+    props = fitted_properties(sim, nu, rho)
     return learned, {method: {"viscosity": nu, "density": rho}, "properties": props}
 
 
