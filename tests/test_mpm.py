@@ -256,3 +256,10 @@ def test_a_collapsed_fluid_and_an_empty_scene():
     both = crop_blocks(fields, x, torch.zeros(27, dtype=torch.long), 3)
     assert both.n_nodes == alone.n_nodes
     assert torch.equal(both.nodes, alone.nodes) and torch.equal(both.normal, alone.normal)
+    # A scene of no particles, last or between others, keeps its own wall field.
+    empty = {**b, "pos": b["pos"][:, :0], "vel": b["vel"][:, :0], "viscosity": b["viscosity"][:0],
+             "density": b["density"][:0], "body_index": b["body_index"][:0]}  # fmt: skip
+    for order in ([a, empty], [a, empty, b]):
+        got = scene_fields(SceneBatch.from_samples(order, 0.1, "cpu"), 2 * R)
+        assert torch.equal(got[1].origin, fields[1].origin)  # its own place, not the next's
+        assert torch.equal(got[1].normal, fields[1].normal) and got[1].shape == fields[1].shape

@@ -38,6 +38,8 @@ class SceneBatch:
     model may use (viscosity and density for the Sys-ID baseline). ``body [N]``: each
     particle's fluid body (0, 1, ...; the scene files' ``body_index``), which of a
     probabilistic model's prior learners reads it (None: every particle body 0).
+    ``shifts [B, 3]``: each scene's shift, the same as ``offset`` of its particles, and
+    there for a scene of none.
     """
 
     counts: list[int]
@@ -50,6 +52,7 @@ class SceneBatch:
     viscosity: torch.Tensor
     density: torch.Tensor
     body: torch.Tensor | None = None
+    shifts: torch.Tensor | None = None
 
     @property
     def n_scenes(self) -> int:
@@ -95,6 +98,9 @@ class SceneBatch:
             viscosity=torch.cat([s["viscosity"] for s in samples]).float().to(device),
             density=torch.cat([s["density"] for s in samples]).float().to(device),
             body=_bodies(samples, counts, device),
+            shifts=torch.stack(
+                [torch.tensor([b * spacing, 0.0, 0.0]) for b in range(len(samples))]
+            ).to(device),
         )
 
     def split(self, x: torch.Tensor) -> list[torch.Tensor]:
