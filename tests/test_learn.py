@@ -741,6 +741,8 @@ def test_split_bodies_numbers_pieces_from_the_top_and_joins_strays():
         split_bodies(g, 2, 0.05)
     with pytest.raises(ConfigError, match="1 connected body"):  # a stray is not a body
         split_bodies(np.concatenate([g, [[2.0, 2.0, 2.0]]]), 2, 0.05)
+    with pytest.raises(ConfigError, match="more than 2 bodies"):  # nor is a third body joined
+        split_bodies(np.concatenate([g, g + [0.0, 1.0, 0.0], g + [0.0, 2.0, 0.0]]), 2, 0.05)
 
 
 def test_each_body_draws_its_latents_from_its_own_prior_learner(tmp_path):
@@ -780,7 +782,7 @@ def test_each_body_draws_its_latents_from_its_own_prior_learner(tmp_path):
         replace(_sim("cconv").config, prior_learners=2)
 
 
-def test_two_fluids_learned_from_one_video(visual, learned, tmp_path, cache_dir):
+def test_two_fluids_learned_from_one_video(visual, learned, tmp_path, cache_dir, capsys):
     """``learn --bodies 2``: the first frame split into its two bodies, one prior learner
     adapted to each, the fluid simulated in a two-body scene and measured on Section 5.3's
     sets; a video of one body is refused by name after its first frame, which is kept."""
@@ -792,9 +794,10 @@ def test_two_fluids_learned_from_one_video(visual, learned, tmp_path, cache_dir)
     argv = ["generate", "video", "--data", str(data), "--out", str(tmp_path / "video")]
     assert main([*argv, "--workers", "1", "--preset", "tiny", "--quiet"]) == 0
     out = tmp_path / "fluid"
-    argv = ["learn", str(tmp_path / "video"), "--simulator", str(visual / "sim.pt"), "--bodies"]
-    argv += ["2", "--renderer", str(visual / "renderer"), "--out", str(out), "--preset", "tiny"]
-    assert main([*argv, "--quiet"]) == 0
+    two = ["learn", str(tmp_path / "video"), "--simulator", str(visual / "sim.pt"), "--bodies"]
+    two += ["2", "--renderer", str(visual / "renderer"), "--preset", "tiny", "--quiet", "--out"]
+    # The true first frame (Ours†): the tiny video's 16-pixel estimate breaks into pieces.
+    assert main([*two, str(out), "--initial", str(data)]) == 0
     info = json.loads((out / "fluid.json").read_text())
     bodies = info["bodies"]["per_body"]
     assert [b["body"] for b in bodies] == [0, 1] and info["request"]["bodies"] == 2
@@ -835,3 +838,9 @@ def test_two_fluids_learned_from_one_video(visual, learned, tmp_path, cache_dir)
               preset="tiny", progress=False, bodies=2)  # fmt: skip
     assert (tmp_path / "one2" / "initial" / "initial.h5").is_file()
     assert _learn(visual, tmp_path / "s", "--bodies", "2", "--method", "sysid") == 2
+    bad = json.loads((tmp_path / "video" / "scene.json").read_text())
+    (tmp_path / "video" / "scene.json").write_text(json.dumps({**bad, "bodies": 2.0}))
+    capsys.readouterr()
+    assert main([*two, str(tmp_path / "f2")]) == 2 and "scene.json" in capsys.readouterr().err
+    p = ["learn", str(data), "--simulator", str(visual / "sim.pt"), "--bodies", "2", "--out"]
+    assert main([*p, str(tmp_path / "p"), "--quiet"]) == 2  # a particle file: its own bodies

@@ -51,7 +51,8 @@ def _evaluate_transfer(args) -> int:
         **params(args, ET_PARAMS),
     )
     for name, rows in tables.items():
-        print(f"{name}:\n{table_markdown(rows)}")
+        if rows:
+            print(f"{name}:\n{table_markdown(rows)}")
     names = ", ".join(f"{t}.md" for t, rows in tables.items() if rows)
     print(f"wrote {args.out}/{names} (and .csv, .json), one folder per set")
     return 0
@@ -224,7 +225,8 @@ def _parser_et(esub) -> None:
     et.add_argument(
         "--fluid", action="append", required=True, metavar="PROPS=FLUID",
         help="a learned fluid and the property set of its video, e.g. rho1000_nu0.08=FLUID "
-        "(repeat for each set)",
+        "(repeat for each set; twofluid=FLUID: Section 5.3's two fluids, learned with learn "
+        "--bodies 2)",
     )  # fmt: skip
     et.add_argument("--eval", type=Path, required=True, help="liphys generate eval-sets folder")
     et.add_argument(

@@ -56,7 +56,8 @@ def _learn_particles(args) -> int:
     for flag, value in (("--renderer", args.renderer), ("--container", args.container),
                         ("--initial", args.initial), ("--reuse", args.reuse),
                         ("--stop-after", args.stop_after), ("--loss", args.loss),
-                        ("--fit-velocity", args.fit_velocity)):  # fmt: skip
+                        ("--fit-velocity", args.fit_velocity),
+                        ("--bodies", args.bodies)):  # fmt: skip
         if value is not None:
             raise ConfigError(
                 f"{flag} is for learning from a video; {args.video} is a particle file, whose "

@@ -97,7 +97,8 @@ def evaluate_transfer(
     progress: bool = True,
     also: dict[str, dict[str, Path]] | None = None,
 ) -> dict:
-    """Write Tables 3 and 4 (Markdown, CSV, JSON) under ``out``; returns their rows.
+    """Write Tables 3 and 4, and Section 5.3's for a ``twofluid`` fluid (Markdown, CSV,
+    JSON), under ``out``; returns their rows.
     ``also``: more rows that differ by property set, label -> {props: fluid folder}
     (e.g. the Sys-ID baseline fitted to each video). ``future_given``: Table 4's true
     frames given (None: five sixths of the cuboid scene's frames, the paper's 50 of 60)."""

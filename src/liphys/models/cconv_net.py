@@ -121,6 +121,12 @@ def _bodies(samples: list[dict], counts: list[int], device) -> torch.Tensor | No
         torch.as_tensor(s["body_index"]).long() if "body_index" in s else torch.zeros(n).long()
         for s, n in zip(samples, counts, strict=True)
     ]
+    for part, n in zip(parts, counts, strict=True):
+        if part.shape != (n,):
+            raise ConfigError(
+                f"a scene's body_index has shape {tuple(part.shape)}, its fluid {n} particles; "
+                "give each particle its body"
+            )
     body = torch.cat(parts)
     return body.to(device) if body.numel() and int(body.max()) > 0 else None
 

@@ -379,7 +379,8 @@ def split_bodies(x0, k: int, radius: float) -> np.ndarray:
     numbered from the highest centre down (``twofluid_observed``'s order: the body
     dropped onto the other is body 0), smaller pieces joined to the nearest body. A
     first frame with fewer than ``k`` pieces of ``BODY_MIN_SHARE`` each is refused by
-    name: its bodies touch, or it holds fewer."""
+    name: its bodies touch, or it holds fewer; so is one with a further piece of half the
+    smallest kept body's size or more (a body more than asked for, not a stray)."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
     from scipy.spatial import cKDTree
@@ -396,6 +397,13 @@ def split_bodies(x0, k: int, radius: float) -> np.ndarray:
     sizes = np.bincount(piece)
     order = np.argsort(-sizes, kind="stable")
     big = [int(p) for p in order[:k] if sizes[p] >= BODY_MIN_SHARE * n]
+    if len(order) > k and sizes[order[k]] >= max(BODY_MIN_SHARE * n, 0.5 * sizes[order[k - 1]]):
+        shown = ", ".join(str(int(sizes[p])) for p in order[: k + 1])
+        raise ConfigError(
+            f"the first frame's {n} particles form more than {k} bodies of at least "
+            f"{BODY_MIN_SHARE:.0%} each (the largest pieces: {shown} particles); pass "
+            f"--bodies with as many as the video holds"
+        )
     if len(big) < k:
         shown = ", ".join(str(int(sizes[p])) for p in order[: k + 1])
         raise ConfigError(

@@ -252,14 +252,14 @@ def learn(
         request["sysid_fit"] = sysid_fit
     if initial is not None:
         request["initial"] = str(Path(initial).resolve())
+    k = _body_count(bodies, given, method)
+    if k > 1:
+        request["bodies"] = k
     if _bare(given):  # the derived view is written into FLUID: claim it first
         _claim(out, request)
         video = prepared_video(given, out, sim, container)
     v = _video(video, container, sim)
     check_simulator(sim, v, _CHECK[method])  # radius and frame rate
-    k = _body_count(bodies, v, method)
-    if k > 1:
-        request["bodies"] = k
     obs = observed_frames(v, frames if frames is not None else _default_frames(lp, v))
     if reuse is not None:
         _check_reuse(Path(reuse), given)
@@ -440,12 +440,20 @@ def _first_frame_and_renderer(v, video, given, renderer, out, preset, seed, prog
     return x0, warm, load_renderer(out / "renderer")
 
 
-def _body_count(bodies, v: VideoFolder, method: str) -> int:
-    """The fluid bodies to learn: ``--bodies``, else the video's ``scene.json``, else 1.
-    Methods with no per-body part (one transition, or one fitted viscosity) learn the
-    scene as one fluid; asking them for more by ``--bodies`` is refused."""
-    said = v.scene.get("bodies")
-    k = bodies if bodies is not None else (said if isinstance(said, int) else 1)
+def _body_count(bodies, video: Path, method: str) -> int:
+    """The fluid bodies to learn: ``--bodies``, else the video's ``scene.json``'s
+    ``bodies``, else 1. Methods with no per-body part (one transition, or one fitted
+    viscosity) learn the scene as one fluid; asking them for more by ``--bodies`` is
+    refused."""
+    path = Path(video) / "scene.json"
+    said = json.loads(path.read_text()).get("bodies") if path.is_file() else None
+    if said is not None and not (isinstance(said, int) and not isinstance(said, bool)
+                                 and said >= 1):  # fmt: skip
+        raise ConfigError(
+            f'{path}: "bodies" must be a count of fluid bodies >= 1, got {said!r}; fix it, '
+            "or pass --bodies"
+        )
+    k = bodies if bodies is not None else (said or 1)
     if not (isinstance(k, int) and k >= 1):
         raise ConfigError(f"--bodies must be a count of fluid bodies >= 1, got {k!r}")
     if k > 1 and method not in ("ours", "no_stage_b"):

@@ -48,19 +48,20 @@ class StageC(VisualFit):
         """``v0``: the first frame's velocity (Stage B's fitted one; default at rest).
         ``bodies``: each first-frame particle's fluid body ``[N]`` (0, 1, ...); ``sim`` is
         given a prior learner per body (``add_prior_learners``), each adapted to its own."""
+        body = None
         if bodies is not None:
-            k = int(np.max(bodies)) + 1
+            body = torch.as_tensor(np.asarray(bodies), dtype=torch.long)
+            if body.shape != (len(x0),) or not len(x0) or int(body.min()) < 0:
+                raise ConfigError(
+                    f"bodies has shape {tuple(body.shape)}, the first frame {len(x0)} "
+                    "particles; give each particle its body, 0, 1, ..."
+                )
+            k = int(body.max()) + 1
             if k > sim.config.prior_learners:
                 sim.add_prior_learners(k)
         self._setup(sim, renderer, video, x0, config, frames, run, "C", v0=v0)
-        if bodies is not None:
-            body = torch.as_tensor(np.asarray(bodies), dtype=torch.long)
-            if body.shape != (len(self.x0),):
-                raise ConfigError(
-                    f"bodies has shape {tuple(body.shape)}, the first frame {len(self.x0)} "
-                    "particles; give one body a particle"
-                )
-            self.batch.body = body
+        if body is not None:
+            self.batch.body = body.to(self.batch.scene_index.device)
         mu, std = (torch.as_tensor(t, dtype=torch.float32) for t in target)
         if mu.shape != (len(self.x0), sim.config.latent_dim) or std.shape != mu.shape:
             raise ConfigError(
