@@ -126,6 +126,12 @@ def test_evaluate_identify_reports_fits_ranks_and_the_transfer_table(tiny_partic
     assert sysid_rows[0] != sysid_rows[1]  # the fitted ν is what each fluid runs with
     assert (out / "identify.png").stat().st_size > 0
     assert "| sysid | 2 |" in (out / "identify.md").read_text()
+    fast = tmp_path / "fast"  # the fitted viscosities alone
+    assert main([*argv[:-1], str(fast), "--quiet", "--no-transfer"]) == 0
+    quick = json.loads((fast / "identify.json").read_text())
+    assert quick["methods"]["sysid"]["spearman"] == s["spearman"]
+    assert all(r["transfer"] is None for r in quick["fluids"])
+    assert "Transfer" not in (fast / "identify.md").read_text()
     # a folder that is no fluid, and a benchmark folder without scenes, are named
     assert main(["evaluate", "identify", str(tmp_path), "--data", str(data), "--out",
                  str(tmp_path / "o2")]) == 2  # fmt: skip

@@ -254,8 +254,10 @@ def _evaluate_identify(args) -> int:
         fit = "no viscosity read" if s["mean_abs_dlog10"] is None else (
             f"mean |dlog10 nu| {s['mean_abs_dlog10']:.3f}, Spearman {s['spearman']}"
         )  # fmt: skip
-        print(f"{m}: {s['fluids']} fluids, {fit}, rows lowest at their own nu "
-              f"{s['own_lowest_one']} (one-to-one)")  # fmt: skip
+        own = "" if s["own_lowest_one"] is None else (
+            f", rows lowest at their own nu {s['own_lowest_one']} (one-to-one)"
+        )  # fmt: skip
+        print(f"{m}: {s['fluids']} fluids, {fit}{own}")
     print(f"wrote {args.out}/identify.md, identify.json and identify.png")
     return 0
 
@@ -265,6 +267,8 @@ EI_PARAMS = {
     "scenes": "scenes per set (default: all)",
     "samples": "latent samples (1: the means)",
     "workers": "scenes evaluated in parallel, one process each",
+    "transfer": "--no-transfer: the fitted viscosities alone, in seconds, without the "
+    "transfer table (each fluid in the benchmark's scenes at every nu)",
 }
 
 

@@ -90,9 +90,11 @@ def evaluate_identify(
     samples: int = 1,
     workers: int = 1,
     progress: bool = True,
+    transfer: bool = True,
 ) -> dict:
     """The report (see the module docstring), written as ``identify.json``,
-    ``identify.md`` and ``identify.png`` under ``out``."""
+    ``identify.md`` and ``identify.png`` under ``out``. ``transfer=False`` reads the
+    fitted viscosities alone (seconds) and leaves the transfer table out."""
     from liphys.stages import load_simulator
 
     if not fluids:
@@ -108,6 +110,9 @@ def evaluate_identify(
         nu = fitted_viscosity(Path(r["fluid"]), model)
         r["fitted_viscosity"] = nu
         r["abs_dlog10"] = None if nu is None else abs(math.log10(nu / r["true_viscosity"]))
+        if not transfer:
+            r["transfer"] = r["own_column"] = r["own_lowest"] = None
+            continue
         sample = model.config.kind in ("probabilistic", "global_latent") and samples > 1
         table = {"dbar_mm": [], "one_mm": []}
         for nu_j in nus:
@@ -138,8 +143,10 @@ def evaluate_identify(
             if fit else None,
             "spearman": spearman([r["fitted_viscosity"] for r in fit],
                                   [r["true_viscosity"] for r in fit]) if len(fit) > 1 else None,
-            "own_lowest_one": int(sum(r["own_lowest"]["one_mm"] for r in mine)),
-            "own_lowest_dbar": int(sum(r["own_lowest"]["dbar_mm"] for r in mine)),
+            "own_lowest_one": int(sum(r["own_lowest"]["one_mm"] for r in mine))
+            if transfer else None,
+            "own_lowest_dbar": int(sum(r["own_lowest"]["dbar_mm"] for r in mine))
+            if transfer else None,
         }  # fmt: skip
     report = {"data": str(data), "viscosities": nus, "scenes_per_set": scenes,
               "fluids": rows, "methods": methods}  # fmt: skip
@@ -166,8 +173,9 @@ def identify_markdown(rep: dict) -> str:
         lines.append(
             f"| {m} | {s['fluids']} | {num(s['mean_abs_dlog10'], '.3f')} | "
             f"{num(s['within_1.3x'], '.0%')} | {num(s['spearman'], '.2f')} | "
-            f"{s['own_lowest_one']} / {s['own_lowest_dbar']} of {s['fluids']} |"
-        )
+            + ("-" if s["own_lowest_one"] is None else
+               f"{s['own_lowest_one']} / {s['own_lowest_dbar']} of {s['fluids']}") + " |"
+        )  # fmt: skip
     lines += ["", "| fluid | method | true ν | fitted ν | abs Δlog10 |", "|---|---|---:|---:|---:|"]
     for r in rep["fluids"]:
         lines.append(
@@ -175,6 +183,8 @@ def identify_markdown(rep: dict) -> str:
             f"{num(r['fitted_viscosity'], '.4g')} | {num(r['abs_dlog10'], '.3f')} |"
         )
     for key, what in (("one_mm", "one-to-one error"), ("dbar_mm", "d̄")):
+        if any(r["transfer"] is None for r in rep["fluids"]):
+            break  # evaluate identify --no-transfer
         lines += [
             "",
             f"Transfer, {what} in mm (row: the fluid, column: the scenes' ν; geometry and "
@@ -213,10 +223,12 @@ def plot_identify(rep: dict, path: Path) -> None:
     a.set(xscale="log", yscale="log", xlabel="true ν", ylabel="fitted ν",
           title="identification from video")  # fmt: skip
     a.legend(fontsize=8)
-    for r in rep["fluids"]:
+    rows = [r for r in rep["fluids"] if r["transfer"] is not None]
+    for r in rows:
         b.plot(nus, r["transfer"]["one_mm"], "-o", ms=3,
                label=f"{r['method']} ν {r['true_viscosity']:g}")  # fmt: skip
     b.set(xscale="log", xlabel="the scenes' ν", ylabel="one-to-one error, mm",
-          title="each learned fluid in new scenes")  # fmt: skip
-    b.legend(fontsize=6)
+          title="each learned fluid in new scenes" if rows else "(no transfer table)")  # fmt: skip
+    if rows:
+        b.legend(fontsize=6)
     _save(fig, path)
