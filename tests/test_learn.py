@@ -776,6 +776,8 @@ def test_each_body_draws_its_latents_from_its_own_prior_learner(tmp_path):
     item["body_index"] = torch.where(torch.arange(n) < 3, 2, item["body_index"])
     with pytest.raises(ConfigError, match="3 fluid bodies, the model 2 prior"):
         back.rollout([item], 1, 2)
+    with pytest.raises(ConfigError, match="body_index does not match"):
+        back.rollout([{**item, "body_index": item["body_index"][:5]}], 1, 2)
     with pytest.raises(ConfigError, match="per-particle latents"):
         from dataclasses import replace
 

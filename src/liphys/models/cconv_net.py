@@ -116,19 +116,15 @@ class SceneBatch:
 
 def _bodies(samples: list[dict], counts: list[int], device) -> torch.Tensor | None:
     """The batch's ``body [N]`` from its samples' ``body_index`` (None where every particle
-    is body 0, the one-fluid case, so that models that never read it pay nothing)."""
-    parts = [
-        torch.as_tensor(s["body_index"]).long() if "body_index" in s else torch.zeros(n).long()
-        for s, n in zip(samples, counts, strict=True)
-    ]
-    for part, n in zip(parts, counts, strict=True):
-        if part.shape != (n,):
-            raise ConfigError(
-                f"a scene's body_index has shape {tuple(part.shape)}, its fluid {n} particles; "
-                "give each particle its body"
-            )
+    is body 0, the one-fluid case, so that models that never read it pay nothing). A
+    scene whose ``body_index`` does not match its particles (an item whose particles were
+    replaced by hand) gets -1 there, which only a model that reads bodies refuses."""
+    parts = []
+    for s, n in zip(samples, counts, strict=True):
+        b = torch.as_tensor(s["body_index"]).long() if "body_index" in s else torch.zeros(n)
+        parts.append(b.long() if b.shape == (n,) else torch.full((n,), -1, dtype=torch.long))
     body = torch.cat(parts)
-    return body.to(device) if body.numel() and int(body.max()) > 0 else None
+    return body.to(device) if body.numel() and bool((body != 0).any()) else None
 
 
 @dataclass

@@ -617,6 +617,11 @@ class ProbabilisticSimulator(Simulator):
         n = sum(batch.counts)
         if batch.body is None:
             return torch.zeros(n, dtype=torch.long, device=self.device)
+        if n and int(batch.body.min()) < 0:
+            raise ConfigError(
+                "a scene's body_index does not match its fluid particles; give each particle "
+                "its body (0, 1, ...)"
+            )
         top = int(batch.body.max()) if n else 0
         if top >= self.config.prior_learners:
             raise ConfigError(
