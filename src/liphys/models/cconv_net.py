@@ -51,8 +51,8 @@ class SceneBatch:
     hi: torch.Tensor
     viscosity: torch.Tensor
     density: torch.Tensor
+    shifts: torch.Tensor
     body: torch.Tensor | None = None
-    shifts: torch.Tensor | None = None
 
     @property
     def n_scenes(self) -> int:

@@ -136,12 +136,7 @@ def scene_fields(batch, dx: float) -> list[MPMGrid]:
     """One wall field per scene of a batch, each from that scene's own boundary particles
     (``SceneBatch`` lays the scenes side by side at offsets that are no multiple of the
     grid's spacing, and an MPM's result depends on where the grid's nodes fall)."""
-    if batch.shifts is not None:
-        shift = batch.shifts
-    else:  # a batch built by hand: each scene's shift from its first particle's
-        first = torch.cumsum(torch.tensor(batch.counts), 0) - torch.tensor(batch.counts)
-        shift = batch.offset[first.to(batch.offset.device)]
-    lo, hi = batch.lo + shift, batch.hi + shift
+    lo, hi = batch.lo + batch.shifts, batch.hi + batch.shifts
     fields = []
     for b in range(batch.n_scenes):
         mine = ((batch.box >= lo[b] - 1e-4) & (batch.box <= hi[b] + 1e-4)).all(1)

@@ -397,15 +397,14 @@ def split_bodies(x0, k: int, radius: float) -> np.ndarray:
     sizes = np.bincount(piece)
     order = np.argsort(-sizes, kind="stable")
     big = [int(p) for p in order[:k] if sizes[p] >= BODY_MIN_SHARE * n]
+    shown = ", ".join(str(int(sizes[p])) for p in order[: k + 1])  # for the errors
     if len(order) > k and sizes[order[k]] >= max(BODY_MIN_SHARE * n, 0.5 * sizes[order[k - 1]]):
-        shown = ", ".join(str(int(sizes[p])) for p in order[: k + 1])
         raise ConfigError(
             f"the first frame's {n} particles form more than {k} bodies of at least "
             f"{BODY_MIN_SHARE:.0%} each (the largest pieces: {shown} particles); pass "
             f"--bodies with as many as the video holds"
         )
     if len(big) < k:
-        shown = ", ".join(str(int(sizes[p])) for p in order[: k + 1])
         raise ConfigError(
             f"the first frame's {n} particles form {len(big)} connected bod"
             f"{'y' if len(big) == 1 else 'ies'} of at least {BODY_MIN_SHARE:.0%} each (the "
