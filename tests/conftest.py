@@ -14,13 +14,13 @@ if os.environ.get("PYTEST_XDIST_WORKER"):
 
 
 FILE_COST_S = {
-    "test_learn.py": 142, "test_kill_visual.py": 110, "test_robustness.py": 59,
-    "test_stage_a.py": 54, "test_response.py": 50, "test_identify_set.py": 43,
-    "test_visual.py": 29, "test_mpm.py": 15, "test_fuzz.py": 14, "test_cli.py": 14,
-    "test_ops_cconv.py": 14,
+    "test_learn.py": 125, "test_stage_a.py": 76, "test_response.py": 61,
+    "test_kill_forked.py": 54, "test_robustness.py": 33, "test_visual.py": 32,
+    "test_identify_set.py": 30, "test_mpm.py": 18, "test_ops_cconv.py": 17,
+    "test_fuzz.py": 13, "test_cli.py": 11,
 }  # fmt: skip
-"""Each long test file's seconds (summed over its tests, idle 2-core machine, 2026-12-19,
-`pytest --junitxml`; the order is what matters, not the figures)."""
+"""Each long test file's seconds (summed over its tests, one worker beside another job,
+2026-12-20, `pytest --junitxml`; the order is what matters, not the figures)."""
 
 
 def pytest_collection_modifyitems(items):

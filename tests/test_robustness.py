@@ -15,7 +15,7 @@ import pytest
 
 from liphys.cli import main
 from liphys.errors import ConfigError, LiphysError
-from liphys.killtest import compare_trees, kill_and_rerun, liphys_argv
+from liphys.killtest import compare_trees, kill_and_rerun, liphys_args, liphys_argv
 from liphys.procs import LOCK_NAME, FolderBusyError, FolderLock
 
 TINY = ("--preset", "tiny", "--quiet")
@@ -45,21 +45,6 @@ def test_generation_killed_at_random_reaches_the_uninterrupted_result(tmp_path):
     )
     assert gen.ok, gen.line()
     assert gen.kills  # the kills happened, mid-run
-
-
-def test_training_killed_at_random_reaches_the_uninterrupted_result(tmp_path, tiny_particles):
-    sim = kill_and_rerun(
-        "simulator",
-        lambda o, c: liphys_argv(
-            "train", "simulator", "--data", tiny_particles, "--out", o, "--model", "sysid", *TINY
-        ),
-        tmp_path,
-        kills=2,
-        seed=4,
-    )
-    assert sim.ok, sim.line()
-    assert sim.kills  # the kills happened, mid-run
-    assert (tmp_path / "simulator.killed" / "checkpoints").is_dir()
 
 
 def test_compare_trees_sees_a_changed_value(tmp_path, tiny_particles):
@@ -192,9 +177,8 @@ def test_a_full_disk_midway_through_training_says_so_and_loses_nothing(tmp_path,
     import resource
 
     run = tmp_path / "run"
-    argv = liphys_argv("train", "simulator", "--data", tiny_particles, "--out", run)
-    argv += ["--model", "cconv", *TINY]
-    subprocess.run([*argv, "--iterations", "10"], check=True, capture_output=True)
+    argv = ["train", "simulator", "--data", str(tiny_particles), "--out", str(run)]
+    assert main([*argv, "--model", "cconv", *TINY, "--iterations", "10"]) == 0
     first = run / "checkpoints" / "step_0000010.pt"
     size = first.stat().st_size
 
@@ -209,8 +193,7 @@ def test_a_full_disk_midway_through_training_says_so_and_loses_nothing(tmp_path,
     assert "run the same command again" in r.stderr
     names = sorted(p.name for p in (run / "checkpoints").iterdir())
     assert names == ["step_0000010.pt"]  # the good one is kept; no temporary left
-    again = subprocess.run(resume, capture_output=True, text=True)
-    assert again.returncode == 0, again.stderr
+    assert main(liphys_args(resume)) == 0  # the limit was the child's alone
     assert (run / "checkpoints" / "step_0000020.pt").is_file()
 
 

@@ -10,11 +10,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
 
 from liphys.errors import ConfigError
+
+if TYPE_CHECKING:  # torch is imported where rays are made: a render worker needs none
+    import torch
 
 
 @dataclass(frozen=True)
@@ -125,6 +128,8 @@ def camera_rays(
 
     ``pixels [R, 2]`` are integer ``(u, v)``; ``None`` means every pixel, row by row.
     """
+    import torch
+
     c2w = torch.as_tensor(c2w, dtype=torch.float32)
     if pixels is None:
         v, u = torch.meshgrid(
@@ -165,6 +170,8 @@ def ray_box(
     o: torch.Tensor, d: torch.Tensor, lo, hi, near: float = 0.0
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Entry and exit distances of rays through the box ``[lo, hi]`` and a hit mask."""
+    import torch
+
     lo = torch.as_tensor(lo, dtype=o.dtype, device=o.device)
     hi = torch.as_tensor(hi, dtype=o.dtype, device=o.device)
     inv = 1.0 / torch.where(d.abs() < 1e-12, torch.full_like(d, 1e-12), d)

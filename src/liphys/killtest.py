@@ -3,7 +3,8 @@
 The harness behind ``tests/test_robustness.py`` and ``benchmarks/kill_rerun.py``. For
 one command it
 
-1. runs it once uninterrupted into a reference folder and times it;
+1. runs it once uninterrupted into a reference folder and times it (as a new
+   interpreter, or forked from a :class:`Forker` that has done the imports once);
 2. runs it into a second folder, SIGKILLs only the top process at random moments (the
    workers must die with it: they are counted as orphans if they do not), and reruns
    the same command until it finishes;
@@ -117,12 +118,23 @@ def _alive(pid: int) -> bool:
     return stat[stat.rindex(")") + 2] != "Z"  # a zombie has died
 
 
-def _run(argv: list[str], env: dict, cwd: Path, kill_at: float | None, timeout: float):
-    """Run ``argv``; SIGKILL its top process ``kill_at`` s after the start. Returns
-    (return code or None when killed, orphans, seconds)."""
+def _run(
+    argv: list[str],
+    env: dict,
+    cwd: Path,
+    kill_at: float | None,
+    timeout: float,
+    forker: Forker | None = None,
+):
+    """Run ``argv`` (as a new process, or forked by ``forker``); SIGKILL its top process
+    ``kill_at`` s after the start. Returns (return code or None when killed, orphans,
+    seconds)."""
     t0 = time.perf_counter()
-    with tempfile.TemporaryFile() as err:
-        proc = subprocess.Popen(argv, cwd=cwd, env=env, stdout=subprocess.DEVNULL, stderr=err)
+    with tempfile.NamedTemporaryFile(prefix="liphys-killtest-", suffix=".err") as err:
+        if forker is not None:
+            proc = forker.start(argv, env, cwd, Path(err.name))
+        else:
+            proc = subprocess.Popen(argv, cwd=cwd, env=env, stdout=subprocess.DEVNULL, stderr=err)
         try:
             proc.wait(timeout=kill_at if kill_at is not None else timeout)
             if proc.returncode != 0:
@@ -147,6 +159,211 @@ def _run(argv: list[str], env: dict, cwd: Path, kill_at: float | None, timeout: 
         except ProcessLookupError:
             pass
     return None, len(orphans), time.perf_counter() - t0
+
+
+def liphys_args(argv: list[str]) -> list[str]:
+    """The arguments after ``liphys`` of a command line made by :func:`liphys_argv`."""
+    return _module_args(argv)[1]
+
+
+def _module_args(argv: list[str]) -> tuple[str, list[str]]:
+    """``(MODULE, ARGS)`` of a ``python -m MODULE ARGS`` command line of this interpreter."""
+    argv = list(map(str, argv))
+    if len(argv) < 3 or argv[0] != sys.executable or argv[1] != "-m":
+        raise ValueError(f"not a 'python -m MODULE' command line of this Python: {argv[:3]}")
+    return argv[2], argv[3:]
+
+
+class Forker:
+    """A Python that has imported torch, torch's compiler and a command's module once
+    (6-7 s on a 2-core machine, paid by every ``liphys`` process that trains) and forks a
+    fresh child for each ``python -m MODULE ARGS`` command line it is given.
+
+    The child is a process of its own, killed and reaped like one: it resets what a new
+    interpreter would not share with its siblings (the working folder, the environment,
+    the standard streams, ``sys.argv``, the warning filters, Python's and NumPy's global
+    random state, torch's threads), then runs the module as ``python -m`` does. What it cannot reset
+    is the string hash seed; :func:`kill_and_rerun` therefore forks the reference run
+    and the killed attempts from two forkers started with different seeds, so an output
+    that depends on set order still shows as a difference. The forker itself never
+    computes, so it has started no thread a child could miss.
+    """
+
+    def __init__(self, env: dict, hash_seed: int, module: str):
+        code = "import sys; from liphys.killtest import _serve; _serve(sys.argv[1])"
+        self.module, self.hash_seed = module, hash_seed
+        self.proc = subprocess.Popen(
+            [sys.executable, "-c", code, module],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            env={**env, "PYTHONHASHSEED": str(hash_seed)},  # its children's too
+            text=True,
+            bufsize=1,
+        )
+        self._ready = False  # "ready" is read at the first start, so two start at once
+
+    def _expect(self, word: str, timeout: float | None = None) -> str | None:
+        import select
+
+        if timeout is not None:
+            ready, _, _ = select.select([self.proc.stdout], [], [], max(timeout, 0.0))
+            if not ready:
+                return None
+        line = self.proc.stdout.readline()
+        if not line.startswith(word):
+            raise RuntimeError(f"the forker said {line!r}, expected {word!r}")
+        return line[len(word) :].strip()
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def wait_ready(self) -> Forker:
+        """Wait until the imports are done (so that they are not timed as a run)."""
+        if not self._ready:
+            self._expect("ready")
+            self._ready = True
+        return self
+
+    def start(self, argv: list[str], env: dict, cwd: Path, stderr: Path) -> _Forked:
+        module, args = _module_args(argv)
+        if module != self.module:
+            raise ValueError(f"this forker runs {self.module}, not {module}")
+        self.wait_ready()
+        req = {"args": args, "env": env, "cwd": str(cwd), "stderr": str(stderr)}
+        self.proc.stdin.write(json.dumps(req) + "\n")
+        self.proc.stdin.flush()
+        return _Forked(self, int(self._expect("pid ")))
+
+    def close(self) -> None:
+        import contextlib
+
+        with contextlib.suppress(OSError):  # BrokenPipeError: it has gone already
+            self.proc.stdin.close()  # its loop ends at the end of its input
+        self.proc.wait(timeout=30)
+        self.proc.stdout.close()
+
+
+class _Forked:
+    """One forked command, with the part of ``subprocess.Popen``'s interface that
+    :func:`_run` uses."""
+
+    def __init__(self, forker: Forker, pid: int):
+        self.forker, self.pid, self.returncode = forker, pid, None
+
+    def wait(self, timeout: float | None = None) -> int:
+        if self.returncode is None:
+            code = self.forker._expect("exit ", timeout)
+            if code is None:
+                raise subprocess.TimeoutExpired(f"pid {self.pid}", timeout)
+            self.returncode = int(code)
+        return self.returncode
+
+    def send_signal(self, sig: int) -> None:
+        if self.returncode is None:
+            with _suppress_lookup():
+                os.kill(self.pid, sig)
+
+    def kill(self) -> None:
+        self.send_signal(signal.SIGKILL)
+        self.wait()
+
+
+def _suppress_lookup():
+    import contextlib
+
+    return contextlib.suppress(ProcessLookupError)
+
+
+def _serve(module: str) -> None:
+    """The forker's loop (see :class:`Forker`): one JSON request a line on stdin; answers
+    ``pid N`` when the child is forked and ``exit CODE`` when it has ended."""
+    import importlib
+
+    import torch
+    import torch._dynamo  # noqa: F401 (what a command's first optimizer imports)
+
+    importlib.import_module(module)  # its imports, once; run as __main__ in each child
+    print("ready", flush=True)
+    for line in sys.stdin:
+        req = json.loads(line)
+        pid = os.fork()
+        if pid == 0:
+            _child(module, req, torch)
+        print(f"pid {pid}", flush=True)
+        _, status = os.waitpid(pid, 0)
+        print(f"exit {os.waitstatus_to_exitcode(status)}", flush=True)
+
+
+def _child(module: str, req: dict, torch) -> None:
+    """A forked command: set up as a new interpreter would be, run it, never return."""
+    rc = 1
+    try:
+        import traceback
+        import warnings
+
+        os.chdir(req["cwd"])
+        os.environ.clear()
+        os.environ.update(req["env"])
+        null = os.open(os.devnull, os.O_RDWR)
+        err = os.open(req["stderr"], os.O_WRONLY | os.O_APPEND)
+        for fd, to in ((0, null), (1, null), (2, err)):
+            os.dup2(to, fd)
+        sys.stdin = open(0, closefd=False)
+        sys.stdout = open(1, "w", closefd=False)
+        sys.stderr = open(2, "w", closefd=False)
+        sys.argv = [module, *req["args"]]  # argv[0] becomes the module's path, as with -m
+        warnings.resetwarnings()
+        for action, category in (
+            ("ignore", ResourceWarning),
+            ("ignore", ImportWarning),
+            ("ignore", PendingDeprecationWarning),
+            ("ignore", DeprecationWarning),
+        ):
+            warnings.simplefilter(action, category)
+        warnings.filterwarnings("default", category=DeprecationWarning, module="__main__")
+        random.seed()
+        np.random.seed()  # noqa: NPY002 (the legacy global state a new interpreter draws)
+        torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", os.cpu_count() or 1)))
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        import runpy
+
+        try:
+            runpy.run_module(module, run_name="__main__", alter_sys=True)
+            rc = 0
+        except SystemExit as e:
+            rc = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
+        except BaseException:
+            traceback.print_exc()
+            rc = 1
+    finally:
+        try:
+            sys.stdout.flush()
+            sys.stderr.flush()
+        finally:
+            os._exit(rc)
+
+
+_FORKERS: dict[tuple[str, str, str], Forker] = {}
+
+
+def forker(role: str, env: dict, module: str) -> Forker:
+    """This process's forker for ``role`` (``reference`` or ``attempt``, each with its own
+    hash seed), ``module`` and the environment's thread count; started on first use,
+    closed at exit."""
+    import atexit
+
+    key = (role, module, env.get("OMP_NUM_THREADS", ""))
+    f = _FORKERS.get(key)
+    if f is not None and not f.alive():
+        f.close()
+        f = None
+    if f is None:
+        if not _FORKERS:
+            atexit.register(lambda: [x.close() for x in _FORKERS.values()])
+        seed = random.SystemRandom().randrange(1, 2**32)
+        f = _FORKERS[key] = Forker(env, hash_seed=seed, module=module)
+    return f
 
 
 def snapshot(root: Path, skip: list[Path]) -> dict[str, tuple[int, int]]:
@@ -178,10 +395,14 @@ def kill_and_rerun(
     rtol: float = 0.0,
     timeout: float = 1800.0,
     beside: tuple[str, ...] = (),
+    fork: bool = False,
 ) -> KillReport:
     """Run ``argv_for(out, cache)`` uninterrupted and killed ``kills`` times; compare.
     ``beside`` names outputs the command writes next to its folder, as suffixes of the
-    folder's name (``generate video``: ``.particles.h5``).
+    folder's name (``generate video``: ``.particles.h5``). ``fork``: start each run as a
+    fork of a :class:`Forker` instead of a new interpreter (the test suite's choice: it
+    saves the 6-7 s of imports a run; the soak, ``benchmarks/kill_rerun.py``, starts new
+    interpreters); the command line must then be ``python -m MODULE ...`` (:func:`liphys_argv`).
 
     Each run gets its own (empty) solver cache folder, so building the cache is killed
     too. Every kill comes 10-60 % of the reference's time after its attempt started; an
@@ -190,7 +411,12 @@ def kill_and_rerun(
     ref, got = work / f"{name}.reference", work / f"{name}.killed"
     caches = [work / f"{name}.reference.cache", work / f"{name}.killed.cache"]
     env = {**os.environ, "OMP_NUM_THREADS": str(threads), "PYTHONUNBUFFERED": "1"}
-    _, _, t_ref = _run(argv_for(ref, caches[0]), env, work, None, timeout)
+    forkers = (None, None)
+    if fork:
+        module = _module_args(argv_for(ref, caches[0]))[0]
+        forkers = (forker("reference", env, module), forker("attempt", env, module))
+        forkers = tuple(f.wait_ready() for f in forkers)  # both import at once, untimed
+    _, _, t_ref = _run(argv_for(ref, caches[0]), env, work, None, timeout, forkers[0])
     report = KillReport(name, t_ref)
     rng = random.Random(seed)
     own = [ref, got, *caches] + [Path(f"{o}{b}") for o in (ref, got) for b in beside]
@@ -198,7 +424,7 @@ def kill_and_rerun(
     finished = False
     for _ in range(kills):
         at = rng.uniform(0.1, 0.6) * t_ref
-        rc, orphans, _ = _run(argv_for(got, caches[1]), env, work, at, timeout)
+        rc, orphans, _ = _run(argv_for(got, caches[1]), env, work, at, timeout, forkers[1])
         report.orphans += orphans
         if rc is None:
             report.kills.append(at)
@@ -207,7 +433,7 @@ def kill_and_rerun(
             finished = True
             break
     if not finished:
-        _run(argv_for(got, caches[1]), env, work, None, timeout)
+        _run(argv_for(got, caches[1]), env, work, None, timeout, forkers[1])
     report.reruns = len(report.kills)
     after = snapshot(work, own)
     report.outside = [f"changed outside the output folder: {p}" for p in _changed(before, after)]

@@ -78,16 +78,32 @@ def load_scenes(
     return out
 
 
-def _draw_box(ax, lo, hi) -> None:
+def _polyline(segments) -> list[np.ndarray]:
+    """Line pieces ``[k, 3]`` (x, y, z) as one NaN-separated polyline in the axes' order
+    (x, z, y): one artist for all of them, which a 3D axes draws many times faster than
+    one artist a piece."""
+    gap = np.full((1, 3), np.nan)
+    pts = np.concatenate([np.concatenate([np.asarray(s, float), gap]) for s in segments])
+    return [pts[:, 0], pts[:, 2], pts[:, 1]]
+
+
+def _box_edges(lo, hi) -> list[np.ndarray]:
+    """The 12 edges of the box ``lo``-``hi``, each ``[2, 3]``."""
+    edges = []
     for a in range(3):
         for u in (lo, hi):
             for v in (lo, hi):
-                p0 = np.array([0.0, 0.0, 0.0])
+                p0 = np.zeros(3)
                 b, d = [k for k in range(3) if k != a]
                 p0[b], p0[d] = u[b], v[d]
                 p1 = p0.copy()
                 p0[a], p1[a] = lo[a], hi[a]
-                ax.plot(*[[p0[i], p1[i]] for i in (0, 2, 1)], color="0.6", lw=0.6)
+                edges.append(np.stack([p0, p1]))
+    return edges
+
+
+def _draw_box(ax, lo, hi) -> None:
+    ax.plot(*_polyline(_box_edges(lo, hi)), color="0.6", lw=0.6)
 
 
 def _draw_container(ax, container: str) -> None:
@@ -96,14 +112,10 @@ def _draw_container(ax, container: str) -> None:
     _draw_box(ax, lo, hi)
     if c.pillar_radius > 0:
         t = np.linspace(0, 2 * np.pi, 40)
-        for y in (lo[1], hi[1]):
-            ax.plot(
-                c.centre_xz[0] + c.pillar_radius * np.cos(t),
-                c.centre_xz[1] + c.pillar_radius * np.sin(t),
-                np.full_like(t, y),
-                color="0.4",
-                lw=0.8,
-            )
+        x = c.centre_xz[0] + c.pillar_radius * np.cos(t)
+        z = c.centre_xz[1] + c.pillar_radius * np.sin(t)
+        rings = [np.stack([x, np.full_like(t, y), z], 1) for y in (lo[1], hi[1])]
+        ax.plot(*_polyline(rings), color="0.4", lw=0.8)
 
 
 def _draw_mesh(ax, name):
@@ -118,16 +130,22 @@ def _draw_mesh(ax, name):
         mesh = make_container(name)
     except ConfigError:
         return None
-    for a, b in mesh.feature_edges():
-        ax.plot(*[[a[i], b[i]] for i in (0, 2, 1)], color="0.6", lw=0.6)
+    edges = [np.stack([a, b]) for a, b in mesh.feature_edges()]
+    if edges:
+        ax.plot(*_polyline(edges), color="0.6", lw=0.6)
     return mesh
 
 
-def _scatter(ax, rec: SceneRecord, k: int) -> None:
+def _scatter(ax, rec: SceneRecord, k: int):
+    """Frame ``k`` of ``rec`` in ``ax``, with its walls. Returns the points' artist and
+    whether the axes' box is the same at every frame (not so for a bare fluid)."""
     p = rec.positions[k]
     col = _COLOURS[rec.body_index % len(_COLOURS)]
     size = max(0.5, 4000.0 / max(len(p), 1))
-    ax.scatter(p[:, 0], p[:, 2], p[:, 1], s=min(size, 8.0), c=col, depthshade=True, linewidths=0)
+    points = ax.scatter(
+        p[:, 0], p[:, 2], p[:, 1], s=min(size, 8.0), c=col, depthshade=True, linewidths=0
+    )
+    fixed = True
     name = rec.attrs.get("container")
     if isinstance(name, str) and name in CONTAINER_NAMES:
         _draw_container(ax, name)
@@ -135,7 +153,8 @@ def _scatter(ax, rec: SceneRecord, k: int) -> None:
     elif (mesh := _draw_mesh(ax, name)) is not None:  # a user's mesh, where it still is
         lo, hi = np.asarray(mesh.lo), np.asarray(mesh.hi)
     else:  # a file made elsewhere: its own boundary particles' box, or the fluid's
-        walls = rec.boundary_positions if len(rec.boundary_positions) else rec.positions[k]
+        fixed = len(rec.boundary_positions) > 0
+        walls = rec.boundary_positions if fixed else rec.positions[k]
         lo, hi = walls.min(0), walls.max(0)
         _draw_box(ax, lo, hi)
     ax.set_xlim(lo[0], hi[0])
@@ -144,6 +163,20 @@ def _scatter(ax, rec: SceneRecord, k: int) -> None:
     ax.set_box_aspect(tuple(np.maximum(hi - lo, 1e-6)[[0, 2, 1]]))
     ax.view_init(elev=18, azim=-60)
     ax.set_axis_off()
+    return points, fixed
+
+
+def _animate(ax, rec: SceneRecord, k: int, points):
+    """Frame ``k`` of an animation: the last frame's ``points`` moved, where the axes' box
+    stays (drawing the axes anew each frame costs several times more), else drawn anew.
+    Returns the artist to move next frame (None: draw anew)."""
+    if points is not None:
+        p = rec.positions[k]
+        points._offsets3d = (p[:, 0], p[:, 2], p[:, 1])
+        return points
+    ax.cla()
+    points, fixed = _scatter(ax, rec, k)
+    return points if fixed else None
 
 
 def _properties(body: dict) -> str:
@@ -228,10 +261,9 @@ def show_animation(rec: SceneRecord, out: Path, fps: float = 25.0, max_frames: i
     ks = np.linspace(0, rec.n_frames - 1, min(rec.n_frames, max_frames)).round().astype(int)
     frames = []
     fig = plt.figure(figsize=(4, 4))
+    ax, points = fig.add_subplot(projection="3d"), None
     for k in ks:
-        fig.clf()
-        ax = fig.add_subplot(projection="3d")
-        _scatter(ax, rec, int(k))
+        points = _animate(ax, rec, int(k), points)
         ax.set_title(f"{rec.name}  t = {rec.frame_times[k]:.2f} s", fontsize=8)
         fig.canvas.draw()
         frames.append(np.asarray(fig.canvas.buffer_rgba())[..., :3].copy())
@@ -289,12 +321,12 @@ def side_by_side_animation(panels: list[tuple[SceneRecord, str]], out: Path) -> 
 
     frames = []
     fig = plt.figure(figsize=(4 * len(panels), 4))
+    axes = [fig.add_subplot(1, len(panels), c + 1, projection="3d") for c in range(len(panels))]
+    points = [None] * len(panels)
     times = panels[0][0].frame_times
     for k in range(min(rec.n_frames for rec, _ in panels)):
-        fig.clf()
-        for c, (rec, label) in enumerate(panels):
-            ax = fig.add_subplot(1, len(panels), c + 1, projection="3d")
-            _scatter(ax, rec, k)
+        for c, ((rec, label), ax) in enumerate(zip(panels, axes, strict=True)):
+            points[c] = _animate(ax, rec, k, points[c])
             ax.set_title(f"{label}  t = {times[k]:.2f} s", fontsize=8)
         fig.canvas.draw()
         frames.append(np.asarray(fig.canvas.buffer_rgba())[..., :3].copy())

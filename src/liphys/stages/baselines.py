@@ -123,7 +123,7 @@ def sysid_search(sim, renderer, video, x0, config, frames=None, run=None):
 
     # fixed rays: the search's fewer, the reported losses' as evaluate()'s
     flats = obs.sample(SEARCH_RAYS, torch.Generator().manual_seed(1))
-    report = obs.sample(2048, torch.Generator().manual_seed(1))
+    report = obs.sample(config.eval_rays_per_frame, torch.Generator().manual_seed(1))
     n, steps = len(fit.x0), max(fit.frames)
     item = {
         "pos": fit.x0[None].expand(steps + 1, n, 3),

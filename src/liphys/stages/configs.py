@@ -72,6 +72,9 @@ class StageBConfig:
     """Stage B's initial rate, cosine-annealed to 0 (the paper: 1e-4)."""
     rays_per_frame: int = 512
     """Pixel rays per observed frame and iteration of the photometric loss."""
+    eval_rays_per_frame: int = 2048
+    """Fixed rays per observed frame on which the photometric error is reported before
+    and after the stage (the same rays both times)."""
     gradients: str = "full"
     """Stage B's gradients through the rollout: full (backpropagation through time),
     detached (Algorithm 1: each frame's error reaches its own step's latent only) or
@@ -142,8 +145,10 @@ class StageBConfig:
                 f"--b-refresh-every {self.refresh_every}, so a resume would start between "
                 "two reruns of the rollout; choose a refresh that divides it"
             )
-        if self.iterations < 1 or self.rays_per_frame < 1 or not self.lr > 0:
-            raise ConfigError("Stage B needs iterations, rays per frame and lr above zero")
+        if self.iterations < 1 or min(self.rays_per_frame, self.eval_rays_per_frame) < 1:
+            raise ConfigError("Stage B needs iterations and rays per frame above zero")
+        if not self.lr > 0:
+            raise ConfigError(f"Stage B's lr must be above zero, got {self.lr}")
         if self.checkpoint_every < 1 or not self.init_std > 0:
             raise ConfigError("checkpoint_every and init_std must be positive")
 
@@ -158,6 +163,8 @@ class StageCConfig:
     """Stage C's initial rate, cosine-annealed to 0 (the paper: 1e-4)."""
     rays_per_frame: int = 512
     """Pixel rays per observed frame and iteration of the photometric loss."""
+    eval_rays_per_frame: int = 2048
+    """As ``StageBConfig.eval_rays_per_frame``."""
     beta: float = 0.01
     """Weight of the KL term to Stage B's posterior (the paper: 0.01)."""
     seed: int = 0
@@ -169,8 +176,10 @@ class StageCConfig:
 
     def __post_init__(self):
         parse_loss(self.loss)
-        if self.iterations < 1 or self.rays_per_frame < 1 or not self.lr > 0:
-            raise ConfigError("Stage C needs iterations, rays per frame and lr above zero")
+        if self.iterations < 1 or min(self.rays_per_frame, self.eval_rays_per_frame) < 1:
+            raise ConfigError("Stage C needs iterations and rays per frame above zero")
+        if not self.lr > 0:
+            raise ConfigError(f"Stage C's lr must be above zero, got {self.lr}")
         if not self.beta >= 0 or self.checkpoint_every < 1:
             raise ConfigError("beta must be >= 0 and checkpoint_every positive")
 
@@ -192,13 +201,22 @@ class LearnPreset:
 # The paper's rate (1e-4) moves a per-particle latent by about 1e-4 an iteration, which
 # needs its 100k iterations; the smaller presets take larger steps.
 LEARN_PRESETS = {
+    # tiny: a frame has 768 pixels (3 views of 16²), so 256 fixed rays report its error
     "tiny": LearnPreset(
-        StageBConfig(iterations=12, lr=0.2, rays_per_frame=64, checkpoint_every=4),
-        StageCConfig(iterations=6, lr=1e-2, rays_per_frame=64, checkpoint_every=3),
+        StageBConfig(
+            iterations=12, lr=0.2, rays_per_frame=64, checkpoint_every=4, eval_rays_per_frame=256
+        ),
+        StageCConfig(
+            iterations=6, lr=1e-2, rays_per_frame=64, checkpoint_every=3, eval_rays_per_frame=256
+        ),
         frames=None,
-        neurofluid=StageBConfig(iterations=6, lr=1e-3, rays_per_frame=64, checkpoint_every=3),
-        sysid=StageBConfig(iterations=6, lr=0.2, rays_per_frame=64, checkpoint_every=3),
-    ),
+        neurofluid=StageBConfig(
+            iterations=6, lr=1e-3, rays_per_frame=64, checkpoint_every=3, eval_rays_per_frame=256
+        ),
+        sysid=StageBConfig(
+            iterations=6, lr=0.2, rays_per_frame=64, checkpoint_every=3, eval_rays_per_frame=256
+        ),
+    ),  # fmt: skip
     "small": LearnPreset(
         StageBConfig(iterations=100, lr=2e-2, rays_per_frame=32, checkpoint_every=10),
         StageCConfig(iterations=60, lr=1e-3, rays_per_frame=32, checkpoint_every=10),

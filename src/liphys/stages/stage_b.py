@@ -650,10 +650,11 @@ class VisualFit:
         return {self.loss_name: loss.item()}
 
     @torch.no_grad()
-    def evaluate(self, rays_per_frame: int = 2048, seed: int = 1) -> dict:
-        """The photometric error of the rollout without sampling, on fixed rays."""
+    def evaluate(self, rays_per_frame: int | None = None, seed: int = 1) -> dict:
+        """The photometric error of the rollout without sampling, on fixed rays (default:
+        the config's ``eval_rays_per_frame``)."""
         gen = torch.Generator().manual_seed(seed)
-        flats = self.photometric.sample(rays_per_frame, gen)
+        flats = self.photometric.sample(rays_per_frame or self.config.eval_rays_per_frame, gen)
         return {self.loss_name: float(self.photometric(self.rollout(sample=False), flats))}
 
     def fit(self, progress: bool = False) -> dict:

@@ -99,10 +99,10 @@ class StageC(VisualFit):
         return {"total": loss.item(), self.loss_name: photo.item(), "kl": kl.item()}
 
     @torch.no_grad()
-    def evaluate(self, rays_per_frame: int = 2048, seed: int = 1) -> dict:
+    def evaluate(self, rays_per_frame: int | None = None, seed: int = 1) -> dict:
         """Photometric error of the rollout on the prior's means, and its KL to q(ẑ)."""
         gen = torch.Generator().manual_seed(seed)
-        flats = self.photometric.sample(rays_per_frame, gen)
+        flats = self.photometric.sample(rays_per_frame or self.config.eval_rays_per_frame, gen)
         pos, priors = self.rollout(sample=False)
         return {self.loss_name: float(self.photometric(pos, flats)), "kl": float(self.kl(priors))}
 

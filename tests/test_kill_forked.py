@@ -1,6 +1,9 @@
-"""Safe to kill, the visual side: video generation, the renderer, the first frame,
-learn and simulate, each killed at random and rerun, reach the uninterrupted result (in
-its own file so that the test workers run it beside test_robustness.py's kill tests)."""
+"""Safe to kill: training, video generation, the renderer, the first frame, learn and
+simulate, each killed at random and rerun, reach the uninterrupted result (in its own
+file so that the test workers run it beside test_robustness.py's tests). Each command
+is forked from a ``Forker`` that has imported torch once, a pair of them for the whole
+file (the soak, benchmarks/kill_rerun.py, starts a new interpreter a run, and so does
+test_robustness.py's generation test, whose command imports no torch)."""
 
 from pathlib import Path
 
@@ -27,6 +30,22 @@ def tiny_video_and_renderer(tmp_path_factory, tiny_particles):
     return video, renderer
 
 
+def test_training_killed_at_random_reaches_the_uninterrupted_result(tmp_path, tiny_particles):
+    sim = kill_and_rerun(
+        "simulator",
+        lambda o, c: liphys_argv(
+            "train", "simulator", "--data", tiny_particles, "--out", o, "--model", "sysid", *TINY
+        ),
+        tmp_path,
+        kills=2,
+        seed=4,
+        fork=True,
+    )
+    assert sim.ok, sim.line()
+    assert sim.kills  # the kills happened, mid-run
+    assert (tmp_path / "simulator.killed" / "checkpoints").is_dir()
+
+
 def test_video_generation_killed_reaches_the_uninterrupted_result(tmp_path, tiny_particles):
     """The visual side's long commands, one kill each (the soak,
     benchmarks/kill_rerun.py, kills each several times): the video first."""
@@ -48,6 +67,7 @@ def test_video_generation_killed_reaches_the_uninterrupted_result(tmp_path, tiny
         tmp_path,
         kills=1,
         seed=5,
+        fork=True,
         beside=(".particles.h5",),
     )
     assert video.ok, video.line()
@@ -63,6 +83,7 @@ def test_renderer_and_first_frame_killed_reach_the_uninterrupted_result(
         tmp_path,
         kills=1,
         seed=6,
+        fork=True,
     )
     assert renderer.ok, renderer.line()
     first = kill_and_rerun(
@@ -71,6 +92,7 @@ def test_renderer_and_first_frame_killed_reach_the_uninterrupted_result(
         tmp_path,
         kills=1,
         seed=7,
+        fork=True,
     )
     assert first.ok, first.line()
 
@@ -92,6 +114,7 @@ def test_learn_and_simulate_killed_reach_the_uninterrupted_result(
         tmp_path,
         kills=1,
         seed=8,
+        fork=True,
     )
     assert learned.ok, learned.line()
     assert (tmp_path / "learn.killed" / "initial" / "initial.png").is_file()
@@ -112,5 +135,25 @@ def test_learn_and_simulate_killed_reach_the_uninterrupted_result(
         tmp_path,
         kills=1,
         seed=9,
+        fork=True,
     )
     assert simulated.ok, simulated.line()
+
+
+def test_a_forked_command_reports_its_error_and_has_its_own_hash_seed(tmp_path):
+    """The forked runs of the kill tests: a failing command's status and stderr come back
+    as a new interpreter's would, and the reference's forker hashes strings differently
+    from the attempts' (so set order cannot make two runs agree by accident)."""
+    import os
+
+    from liphys.killtest import _run, forker
+
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
+    ref, attempt = forker("reference", env, "liphys.cli"), forker("attempt", env, "liphys.cli")
+    assert ref.hash_seed != attempt.hash_seed
+    argv = liphys_argv(
+        "simulate", tmp_path / "no-fluid", "--body", "sphere", "--out", tmp_path / "s.h5"
+    )
+    with pytest.raises(RuntimeError, match=r"exited with 2:\n.*liphys: error: .*no-fluid"):
+        _run(argv, env, tmp_path, None, 120, attempt)
+    assert not (tmp_path / "s.h5").exists()
