@@ -1,3 +1,4 @@
+import json
 import os
 
 import numpy as np
@@ -53,12 +54,26 @@ def rng():
 
 @pytest.fixture(scope="session")
 def tiny_particles(tmp_path_factory, cache_dir):
-    """A tiny particle dataset (3 train, 1 test scenes of 25 frames), made once."""
+    """A tiny particle dataset (3 train, 1 test scenes of 25 frames), made once: under
+    `make test`'s two workers, by the first to ask, in a folder beside both workers'
+    temporary folders, while the other waits on a file lock (no test writes into it)."""
+    import fcntl
+
     from liphys.generate import generate, particle_dataset_specs
     from liphys.presets import get_preset
 
-    out = tmp_path_factory.mktemp("particles") / "tiny"
-    preset = get_preset("tiny")
-    specs = particle_dataset_specs(preset, 0)
-    generate(out, "particles", "tiny", preset, specs, 0, 2, cache_dir=cache_dir, progress=False)
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        root = tmp_path_factory.getbasetemp().parent / "particles-shared"
+    else:
+        root = tmp_path_factory.mktemp("particles")
+    root.mkdir(exist_ok=True)
+    out = root / "tiny"
+    with open(root / "lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes
+        manifest = out / "dataset.json"
+        if not manifest.is_file() or json.loads(manifest.read_text())["status"] != "complete":
+            preset = get_preset("tiny")
+            specs = particle_dataset_specs(preset, 0)
+            generate(out, "particles", "tiny", preset, specs, 0, 2, cache_dir=cache_dir,
+                     progress=False)  # fmt: skip
     return out

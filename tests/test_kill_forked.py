@@ -9,25 +9,11 @@ from pathlib import Path
 
 import pytest
 
-from liphys.cli import main
 from liphys.killtest import kill_and_rerun, liphys_argv
 
 TINY = ("--preset", "tiny", "--quiet")
 
 SMALL_VIDEO = ("--preset", "tiny", "--quiet", "--frames", "2", "--views", "3", "--size", "24")
-
-
-@pytest.fixture(scope="module")
-def tiny_video_and_renderer(tmp_path_factory, tiny_particles):
-    """A tiny video and a renderer trained on it, made once, uninterrupted: the inputs of
-    the renderer's, the first frame's, learn's and simulate's kill tests (each kill test
-    compares its own killed run with its own uninterrupted one)."""
-    root = tmp_path_factory.mktemp("visual-inputs")
-    video, renderer = root / "video", root / "renderer"
-    base = ("--data", tiny_particles, "--out", video, *SMALL_VIDEO, "--variant", "scalar_rgb")
-    assert main(["generate", "video", *map(str, base)]) in (0, None)
-    assert main(["train", "renderer", str(video), "--out", str(renderer), *TINY]) in (0, None)
-    return video, renderer
 
 
 def test_training_killed_at_random_reaches_the_uninterrupted_result(tmp_path, tiny_particles):
@@ -46,9 +32,11 @@ def test_training_killed_at_random_reaches_the_uninterrupted_result(tmp_path, ti
     assert (tmp_path / "simulator.killed" / "checkpoints").is_dir()
 
 
-def test_video_generation_killed_reaches_the_uninterrupted_result(tmp_path, tiny_particles):
-    """The visual side's long commands, one kill each (the soak,
-    benchmarks/kill_rerun.py, kills each several times): the video first."""
+def test_the_visual_commands_killed_reach_the_uninterrupted_result(tmp_path, tiny_particles):
+    """The visual side's long commands, one kill each (the soak, benchmarks/kill_rerun.py,
+    kills each several times), in one test: each command's uninterrupted reference is the
+    next one's input (the video, the renderer trained on it, the fluid learned with
+    both), as a user would chain them."""
     video = kill_and_rerun(
         "video",
         lambda o, c: liphys_argv(
@@ -71,12 +59,7 @@ def test_video_generation_killed_reaches_the_uninterrupted_result(tmp_path, tiny
         beside=(".particles.h5",),
     )
     assert video.ok, video.line()
-
-
-def test_renderer_and_first_frame_killed_reach_the_uninterrupted_result(
-    tmp_path, tiny_video_and_renderer
-):
-    src, _ = tiny_video_and_renderer
+    src = tmp_path / "video.reference"
     renderer = kill_and_rerun(
         "renderer",
         lambda o, c: liphys_argv("train", "renderer", src, "--out", o, *TINY),
@@ -95,15 +78,10 @@ def test_renderer_and_first_frame_killed_reach_the_uninterrupted_result(
         fork=True,
     )
     assert first.ok, first.line()
-
-
-def test_learn_and_simulate_killed_reach_the_uninterrupted_result(
-    tmp_path, tiny_particles, tiny_video_and_renderer
-):
-    """learn (first frame, renderer fine-tune, Stages B and C) and simulate (issue 28, 4)."""
+    # learn (first frame, renderer fine-tune, Stages B and C) and simulate (issue 28, 4)
     from liphys.stages import make_config, train_simulator
 
-    src, trained = tiny_video_and_renderer
+    trained = tmp_path / "renderer.reference"
     sim = tmp_path / "sim"
     train_simulator(sim, make_config(tiny_particles, "probabilistic", "tiny", iterations=2), False)
     learned = kill_and_rerun(

@@ -136,6 +136,12 @@ def _draw_mesh(ax, name):
     return mesh
 
 
+_TITLE_Y = 1.08
+"""A 3D panel's title height (in axes heights) given rather than found: matplotlib looks
+for tick labels to clear at every draw, a quarter of a picture's time, and these axes
+are drawn without any (1.08: where it found the title for them)."""
+
+
 def _scatter(ax, rec: SceneRecord, k: int):
     """Frame ``k`` of ``rec`` in ``ax``, with its walls. Returns the points' artist and
     whether the axes' box is the same at every frame (not so for a bare fluid)."""
@@ -207,7 +213,7 @@ def show_picture(records: list[SceneRecord], out: Path, n_cols: int = 5) -> Path
                 bodies = "+".join(str(b.get("body", "?")) for b in info) or "fluid"
                 props = ", ".join(_properties(b) for b in info)
                 title = f"{rec.name}: {bodies} ({rec.n_particles} p)\n{props}\n{title}"
-            ax.set_title(title, fontsize=7)
+            ax.set_title(title, fontsize=7, y=_TITLE_Y)
     return _save(fig, out)
 
 
@@ -264,7 +270,7 @@ def show_animation(rec: SceneRecord, out: Path, fps: float = 25.0, max_frames: i
     ax, points = fig.add_subplot(projection="3d"), None
     for k in ks:
         points = _animate(ax, rec, int(k), points)
-        ax.set_title(f"{rec.name}  t = {rec.frame_times[k]:.2f} s", fontsize=8)
+        ax.set_title(f"{rec.name}  t = {rec.frame_times[k]:.2f} s", fontsize=8, y=_TITLE_Y)
         fig.canvas.draw()
         frames.append(np.asarray(fig.canvas.buffer_rgba())[..., :3].copy())
     plt.close(fig)
@@ -303,7 +309,7 @@ def show_comparison(
                 title = f"t = {t.frame_times[k]:.2f} s"
                 if j == 0:
                     title = f"{t.name}: {label}\n{title}"
-                ax.set_title(title, fontsize=7)
+                ax.set_title(title, fontsize=7, y=_TITLE_Y)
     return _save(fig, out)
 
 
@@ -327,7 +333,7 @@ def side_by_side_animation(panels: list[tuple[SceneRecord, str]], out: Path) -> 
     for k in range(min(rec.n_frames for rec, _ in panels)):
         for c, ((rec, label), ax) in enumerate(zip(panels, axes, strict=True)):
             points[c] = _animate(ax, rec, k, points[c])
-            ax.set_title(f"{label}  t = {times[k]:.2f} s", fontsize=8)
+            ax.set_title(f"{label}  t = {times[k]:.2f} s", fontsize=8, y=_TITLE_Y)
         fig.canvas.draw()
         frames.append(np.asarray(fig.canvas.buffer_rgba())[..., :3].copy())
     plt.close(fig)
