@@ -71,7 +71,7 @@ def tiny_particles(tmp_path_factory, cache_dir):
     with open(root / "lock", "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes
         manifest = out / "dataset.json"
-        if not manifest.is_file() or json.loads(manifest.read_text())["status"] != "complete":
+        if not manifest.is_file() or json.loads(manifest.read_text()).get("status") != "complete":
             preset = get_preset("tiny")
             specs = particle_dataset_specs(preset, 0)
             generate(out, "particles", "tiny", preset, specs, 0, 2, cache_dir=cache_dir,

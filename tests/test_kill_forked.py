@@ -5,6 +5,7 @@ is forked from a ``Forker`` that has imported torch once, a pair of them for the
 file (the soak, benchmarks/kill_rerun.py, starts a new interpreter a run, and so does
 test_robustness.py's generation test, whose command imports no torch)."""
 
+import time
 from pathlib import Path
 
 import pytest
@@ -132,6 +133,9 @@ def test_a_forked_command_reports_its_error_and_has_its_own_hash_seed(tmp_path):
     argv = liphys_argv(
         "simulate", tmp_path / "no-fluid", "--body", "sphere", "--out", tmp_path / "s.h5"
     )
-    with pytest.raises(RuntimeError, match=r"exited with 2:\n.*liphys: error: .*no-fluid"):
-        _run(argv, env, tmp_path, None, 120, attempt)
+    for kill_at in (None, 60.0):  # uninterrupted, and an attempt that fails before its kill
+        t0 = time.perf_counter()
+        with pytest.raises(RuntimeError, match=r"exited with 2:\n.*liphys: error: .*no-fluid"):
+            _run(argv, env, tmp_path, kill_at, 120, attempt)
+        assert time.perf_counter() - t0 < 30  # its exit was read at once, however fast
     assert not (tmp_path / "s.h5").exists()

@@ -136,7 +136,13 @@ def _run(
         else:
             proc = subprocess.Popen(argv, cwd=cwd, env=env, stdout=subprocess.DEVNULL, stderr=err)
         try:
-            proc.wait(timeout=kill_at if kill_at is not None else timeout)
+            try:
+                proc.wait(timeout=kill_at if kill_at is not None else timeout)
+            except subprocess.TimeoutExpired:
+                raise
+            except BaseException:  # the forker must not be left in the middle of a request
+                proc.kill()
+                raise
             if proc.returncode != 0:
                 err.seek(0)
                 tail = err.read().decode(errors="replace")[-3000:]
@@ -181,12 +187,14 @@ class Forker:
 
     The child is a process of its own, killed and reaped like one: it resets what a new
     interpreter would not share with its siblings (the working folder, the environment,
-    the standard streams, ``sys.argv``, the warning filters, Python's and NumPy's global
-    random state, torch's threads), then runs the module as ``python -m`` does. What it cannot reset
-    is the string hash seed; :func:`kill_and_rerun` therefore forks the reference run
-    and the killed attempts from two forkers started with different seeds, so an output
-    that depends on set order still shows as a difference. The forker itself never
-    computes, so it has started no thread a child could miss.
+    the standard streams, ``sys.argv``, Python's, NumPy's and torch's global random
+    state, torch's threads), runs the module as ``python -m`` does and ends as an
+    interpreter does (atexit handlers, threads joined). Its warning filters are the
+    forker's, those of a new interpreter after the same imports. What it cannot reset is
+    the string hash seed; :func:`kill_and_rerun` therefore forks the reference run and
+    the killed attempts from two forkers started with different seeds, so an output that
+    depends on set order still shows as a difference. The forker never computes: besides
+    its own, its only thread is one torch starts idle at import.
     """
 
     def __init__(self, env: dict, hash_seed: int, module: str):
@@ -196,23 +204,33 @@ class Forker:
             [sys.executable, "-c", code, module],
             stdin=subprocess.PIPE,
             stdout=subprocess.PIPE,
-            env={**env, "PYTHONHASHSEED": str(hash_seed)},  # its children's too
-            text=True,
-            bufsize=1,
+            env={**env, "PYTHONHASHSEED": str(hash_seed)},
+            bufsize=0,
         )
+        self._buf = b""  # what has been read of its answers and not yet taken
         self._ready = False  # "ready" is read at the first start, so two start at once
 
     def _expect(self, word: str, timeout: float | None = None) -> str | None:
+        """The forker's next answer, which must start with ``word`` (None: none came
+        within ``timeout`` s). Reads the pipe itself, so that a line that came with the
+        one before is not missed while waiting."""
         import select
 
-        if timeout is not None:
-            ready, _, _ = select.select([self.proc.stdout], [], [], max(timeout, 0.0))
-            if not ready:
+        fd = self.proc.stdout.fileno()
+        deadline = None if timeout is None else time.monotonic() + max(timeout, 0.0)
+        while b"\n" not in self._buf:
+            wait = None if deadline is None else max(deadline - time.monotonic(), 0.0)
+            if not select.select([fd], [], [], wait)[0]:
                 return None
-        line = self.proc.stdout.readline()
-        if not line.startswith(word):
-            raise RuntimeError(f"the forker said {line!r}, expected {word!r}")
-        return line[len(word) :].strip()
+            chunk = os.read(fd, 4096)
+            if not chunk:
+                raise RuntimeError(f"the forker of {self.module} ended (status {self.proc.wait()})")
+            self._buf += chunk
+        line, _, self._buf = self._buf.partition(b"\n")
+        text = line.decode()
+        if not text.startswith(word):
+            raise RuntimeError(f"the forker said {text!r}, expected {word!r}")
+        return text[len(word) :].strip()
 
     def alive(self) -> bool:
         return self.proc.poll() is None
@@ -230,8 +248,7 @@ class Forker:
             raise ValueError(f"this forker runs {self.module}, not {module}")
         self.wait_ready()
         req = {"args": args, "env": env, "cwd": str(cwd), "stderr": str(stderr)}
-        self.proc.stdin.write(json.dumps(req) + "\n")
-        self.proc.stdin.flush()
+        self.proc.stdin.write((json.dumps(req) + "\n").encode())
         return _Forked(self, int(self._expect("pid ")))
 
     def close(self) -> None:
@@ -239,7 +256,11 @@ class Forker:
 
         with contextlib.suppress(OSError):  # BrokenPipeError: it has gone already
             self.proc.stdin.close()  # its loop ends at the end of its input
-        self.proc.wait(timeout=30)
+        try:
+            self.proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:  # a child that hangs keeps it waiting
+            self.proc.kill()
+            self.proc.wait()
         self.proc.stdout.close()
 
 
@@ -259,19 +280,18 @@ class _Forked:
         return self.returncode
 
     def send_signal(self, sig: int) -> None:
+        import contextlib
+
+        # an exit already reported means the pid is reaped (and may be another's now)
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            self.wait(timeout=0)
         if self.returncode is None:
-            with _suppress_lookup():
+            with contextlib.suppress(ProcessLookupError):
                 os.kill(self.pid, sig)
 
     def kill(self) -> None:
         self.send_signal(signal.SIGKILL)
         self.wait()
-
-
-def _suppress_lookup():
-    import contextlib
-
-    return contextlib.suppress(ProcessLookupError)
 
 
 def _serve(module: str) -> None:
@@ -288,60 +308,54 @@ def _serve(module: str) -> None:
         req = json.loads(line)
         pid = os.fork()
         if pid == 0:
-            _child(module, req, torch)
+            rc = 1
+            try:
+                rc = _child(module, req, torch)
+            finally:
+                raise SystemExit(rc)  # out of the loop: the interpreter's own exit
         print(f"pid {pid}", flush=True)
         _, status = os.waitpid(pid, 0)
         print(f"exit {os.waitstatus_to_exitcode(status)}", flush=True)
 
 
-def _child(module: str, req: dict, torch) -> None:
-    """A forked command: set up as a new interpreter would be, run it, never return."""
-    rc = 1
+def _child(module: str, req: dict, torch) -> int:
+    """A forked command, set up as a new interpreter would be; returns its exit status."""
+    import runpy
+    import traceback
+
+    os.chdir(req["cwd"])
+    os.environ.clear()
+    os.environ.update(req["env"])
+    null = os.open(os.devnull, os.O_RDWR)
+    err = os.open(req["stderr"], os.O_WRONLY | os.O_APPEND)
+    for fd, to in ((0, null), (1, null), (2, err)):
+        os.dup2(to, fd)
+    os.close(null)
+    os.close(err)
+    sys.stdin = open(0, closefd=False)
+    sys.stdout = open(1, "w", closefd=False)
+    sys.stderr = open(2, "w", buffering=1, errors="backslashreplace", closefd=False)
+    sys.argv = [module, *req["args"]]  # argv[0] becomes the module's path, as with -m
+    random.seed()
+    np.random.seed()  # noqa: NPY002 (the legacy global state a new interpreter draws)
+    torch.seed()
+    torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", os.cpu_count() or 1)))
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
     try:
-        import traceback
-        import warnings
-
-        os.chdir(req["cwd"])
-        os.environ.clear()
-        os.environ.update(req["env"])
-        null = os.open(os.devnull, os.O_RDWR)
-        err = os.open(req["stderr"], os.O_WRONLY | os.O_APPEND)
-        for fd, to in ((0, null), (1, null), (2, err)):
-            os.dup2(to, fd)
-        sys.stdin = open(0, closefd=False)
-        sys.stdout = open(1, "w", closefd=False)
-        sys.stderr = open(2, "w", closefd=False)
-        sys.argv = [module, *req["args"]]  # argv[0] becomes the module's path, as with -m
-        warnings.resetwarnings()
-        for action, category in (
-            ("ignore", ResourceWarning),
-            ("ignore", ImportWarning),
-            ("ignore", PendingDeprecationWarning),
-            ("ignore", DeprecationWarning),
-        ):
-            warnings.simplefilter(action, category)
-        warnings.filterwarnings("default", category=DeprecationWarning, module="__main__")
-        random.seed()
-        np.random.seed()  # noqa: NPY002 (the legacy global state a new interpreter draws)
-        torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", os.cpu_count() or 1)))
-        signal.signal(signal.SIGINT, signal.default_int_handler)
-        signal.signal(signal.SIGTERM, signal.SIG_DFL)
-        import runpy
-
-        try:
-            runpy.run_module(module, run_name="__main__", alter_sys=True)
-            rc = 0
-        except SystemExit as e:
-            rc = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
-        except BaseException:
-            traceback.print_exc()
-            rc = 1
+        runpy.run_module(module, run_name="__main__", alter_sys=True)
+        return 0
+    except SystemExit as e:
+        if e.code is None or isinstance(e.code, int):
+            return e.code or 0
+        print(e.code, file=sys.stderr)
+        return 1
+    except BaseException:
+        traceback.print_exc()
+        return 1
     finally:
-        try:
-            sys.stdout.flush()
-            sys.stderr.flush()
-        finally:
-            os._exit(rc)
+        sys.stdout.flush()
+        sys.stderr.flush()
 
 
 _FORKERS: dict[tuple[str, str, str], Forker] = {}

@@ -54,7 +54,7 @@ from liphys.store.checkpoint import latest_checkpoint, load_checkpoint, reopen_l
 SEARCH_RAYS = 256
 """Fixed rays a frame on which a search (``latent_search``, the Sys-ID search) weighs the
 photometric loss: each of its 21 rollouts renders them in every observed frame, and at
-2048 (what ``evaluate`` reports on) one search took over 10 minutes at ``small``."""
+2048 (what ``evaluate`` reports on at ``small``) one search took over 10 minutes."""
 KEEP_CHECKPOINTS = 2
 
 
@@ -654,7 +654,8 @@ class VisualFit:
         """The photometric error of the rollout without sampling, on fixed rays (default:
         the config's ``eval_rays_per_frame``)."""
         gen = torch.Generator().manual_seed(seed)
-        flats = self.photometric.sample(rays_per_frame or self.config.eval_rays_per_frame, gen)
+        n = self.config.eval_rays_per_frame if rays_per_frame is None else rays_per_frame
+        flats = self.photometric.sample(n, gen)
         return {self.loss_name: float(self.photometric(self.rollout(sample=False), flats))}
 
     def fit(self, progress: bool = False) -> dict:

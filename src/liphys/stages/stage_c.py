@@ -102,7 +102,8 @@ class StageC(VisualFit):
     def evaluate(self, rays_per_frame: int | None = None, seed: int = 1) -> dict:
         """Photometric error of the rollout on the prior's means, and its KL to q(ẑ)."""
         gen = torch.Generator().manual_seed(seed)
-        flats = self.photometric.sample(rays_per_frame or self.config.eval_rays_per_frame, gen)
+        n = self.config.eval_rays_per_frame if rays_per_frame is None else rays_per_frame
+        flats = self.photometric.sample(n, gen)
         pos, priors = self.rollout(sample=False)
         return {self.loss_name: float(self.photometric(pos, flats)), "kl": float(self.kl(priors))}
 
