@@ -292,6 +292,8 @@ def test_cli_trains_and_writes_table2(tmp_path, tiny_particles, capsys):
             "--quiet",
             "--latent-means",
             "--clamped",
+            "--rollouts",
+            "1",  # one scene's rollout and picture a method (the default, 2, draws twice as much)
         ]
     )
     assert rc == 0
@@ -530,6 +532,7 @@ def test_evaluation_with_two_workers_gives_the_same_numbers(tiny_particles, tmp_
     run = tmp_path / "run"
     train_simulator(run, make_config(tiny_particles, "probabilistic", "tiny", iterations=2), False)
     kw = dict(data=data, constant_velocity=False, progress=False, samples=2, scenes=3)
+    kw.update(keep_rollouts=0)  # the tables are compared; no rollouts kept, no pictures
     one, _ = evaluate_runs([run], out=tmp_path / "one", **kw)
     two, _ = evaluate_runs([run], out=tmp_path / "two", workers=2, **kw)
     for a, b in zip(one, two, strict=True):
