@@ -531,8 +531,9 @@ def test_evaluation_with_two_workers_gives_the_same_numbers(tiny_particles, tmp_
     shutil.copy(tiny_particles / "train.h5", data / "test.h5")  # 3 scenes to share
     run = tmp_path / "run"
     train_simulator(run, make_config(tiny_particles, "probabilistic", "tiny", iterations=2), False)
-    kw = dict(data=data, constant_velocity=False, progress=False, samples=2, scenes=3)
-    kw.update(keep_rollouts=0)  # the tables are compared; no rollouts kept, no pictures
+    # the tables are compared: no rollouts kept, so no pictures drawn
+    kw = dict(data=data, constant_velocity=False, progress=False, samples=2, scenes=3,
+              keep_rollouts=0)  # fmt: skip
     one, _ = evaluate_runs([run], out=tmp_path / "one", **kw)
     two, _ = evaluate_runs([run], out=tmp_path / "two", workers=2, **kw)
     for a, b in zip(one, two, strict=True):

@@ -18,10 +18,12 @@ one command it
 
 from __future__ import annotations
 
+import contextlib
 import fnmatch
 import json
 import os
 import random
+import select
 import signal
 import subprocess
 import sys
@@ -136,22 +138,20 @@ def _run(
         else:
             proc = subprocess.Popen(argv, cwd=cwd, env=env, stdout=subprocess.DEVNULL, stderr=err)
         try:
-            try:
-                proc.wait(timeout=kill_at if kill_at is not None else timeout)
-            except subprocess.TimeoutExpired:
-                raise
-            except BaseException:  # the forker must not be left in the middle of a request
+            proc.wait(timeout=kill_at if kill_at is not None else timeout)
+        except subprocess.TimeoutExpired:
+            if kill_at is None:
                 proc.kill()
                 raise
+        except BaseException:  # a forker must not be left in the middle of a request
+            proc.kill()
+            raise
+        else:
             if proc.returncode != 0:
                 err.seek(0)
                 tail = err.read().decode(errors="replace")[-3000:]
                 raise RuntimeError(f"{' '.join(argv)} exited with {proc.returncode}:\n{tail}")
             return proc.returncode, 0, time.perf_counter() - t0
-        except subprocess.TimeoutExpired:
-            if kill_at is None:
-                proc.kill()
-                raise
         kids = _children(proc.pid)
         proc.send_signal(signal.SIGKILL)
         proc.wait()
@@ -214,8 +214,6 @@ class Forker:
         """The forker's next answer, which must start with ``word`` (None: none came
         within ``timeout`` s). Reads the pipe itself, so that a line that came with the
         one before is not missed while waiting."""
-        import select
-
         fd = self.proc.stdout.fileno()
         deadline = None if timeout is None else time.monotonic() + max(timeout, 0.0)
         while b"\n" not in self._buf:
@@ -252,8 +250,6 @@ class Forker:
         return _Forked(self, int(self._expect("pid ")))
 
     def close(self) -> None:
-        import contextlib
-
         with contextlib.suppress(OSError):  # BrokenPipeError: it has gone already
             self.proc.stdin.close()  # its loop ends at the end of its input
         try:
@@ -280,8 +276,6 @@ class _Forked:
         return self.returncode
 
     def send_signal(self, sig: int) -> None:
-        import contextlib
-
         # an exit already reported means the pid is reaped (and may be another's now)
         with contextlib.suppress(subprocess.TimeoutExpired):
             self.wait(timeout=0)

@@ -122,8 +122,7 @@ def sysid_search(sim, renderer, video, x0, config, frames=None, run=None):
     from liphys.stages.stage_b import SEARCH_RAYS
 
     # fixed rays: the search's fewer, the reported losses' as evaluate()'s
-    flats = obs.sample(SEARCH_RAYS, torch.Generator().manual_seed(1))
-    report = obs.sample(config.eval_rays_per_frame, torch.Generator().manual_seed(1))
+    flats, report = fit.fixed_rays(SEARCH_RAYS), fit.fixed_rays()
     n, steps = len(fit.x0), max(fit.frames)
     item = {
         "pos": fit.x0[None].expand(steps + 1, n, 3),

@@ -145,10 +145,9 @@ class StageBConfig:
                 f"--b-refresh-every {self.refresh_every}, so a resume would start between "
                 "two reruns of the rollout; choose a refresh that divides it"
             )
-        if self.iterations < 1 or min(self.rays_per_frame, self.eval_rays_per_frame) < 1:
-            raise ConfigError("Stage B needs iterations and rays per frame above zero")
-        if not self.lr > 0:
-            raise ConfigError(f"Stage B's lr must be above zero, got {self.lr}")
+        rays = min(self.rays_per_frame, self.eval_rays_per_frame)
+        if self.iterations < 1 or rays < 1 or not self.lr > 0:
+            raise ConfigError("Stage B needs iterations, rays per frame and lr above zero")
         if self.checkpoint_every < 1 or not self.init_std > 0:
             raise ConfigError("checkpoint_every and init_std must be positive")
 
@@ -176,10 +175,9 @@ class StageCConfig:
 
     def __post_init__(self):
         parse_loss(self.loss)
-        if self.iterations < 1 or min(self.rays_per_frame, self.eval_rays_per_frame) < 1:
-            raise ConfigError("Stage C needs iterations and rays per frame above zero")
-        if not self.lr > 0:
-            raise ConfigError(f"Stage C's lr must be above zero, got {self.lr}")
+        rays = min(self.rays_per_frame, self.eval_rays_per_frame)
+        if self.iterations < 1 or rays < 1 or not self.lr > 0:
+            raise ConfigError("Stage C needs iterations, rays per frame and lr above zero")
         if not self.beta >= 0 or self.checkpoint_every < 1:
             raise ConfigError("beta must be >= 0 and checkpoint_every positive")
 
@@ -198,25 +196,44 @@ class LearnPreset:
     """The Sys-ID baseline (log ν and log ρ through the renderer)."""
 
 
+_TINY_EVAL_RAYS = 256
+"""``tiny``'s fixed rays a frame for the reported errors: its frames have 768 pixels (3
+views of 16²)."""
+
 # The paper's rate (1e-4) moves a per-particle latent by about 1e-4 an iteration, which
 # needs its 100k iterations; the smaller presets take larger steps.
 LEARN_PRESETS = {
-    # tiny: a frame has 768 pixels (3 views of 16²), so 256 fixed rays report its error
     "tiny": LearnPreset(
         StageBConfig(
-            iterations=12, lr=0.2, rays_per_frame=64, checkpoint_every=4, eval_rays_per_frame=256
+            iterations=12,
+            lr=0.2,
+            rays_per_frame=64,
+            checkpoint_every=4,
+            eval_rays_per_frame=_TINY_EVAL_RAYS,
         ),
         StageCConfig(
-            iterations=6, lr=1e-2, rays_per_frame=64, checkpoint_every=3, eval_rays_per_frame=256
+            iterations=6,
+            lr=1e-2,
+            rays_per_frame=64,
+            checkpoint_every=3,
+            eval_rays_per_frame=_TINY_EVAL_RAYS,
         ),
         frames=None,
         neurofluid=StageBConfig(
-            iterations=6, lr=1e-3, rays_per_frame=64, checkpoint_every=3, eval_rays_per_frame=256
+            iterations=6,
+            lr=1e-3,
+            rays_per_frame=64,
+            checkpoint_every=3,
+            eval_rays_per_frame=_TINY_EVAL_RAYS,
         ),
         sysid=StageBConfig(
-            iterations=6, lr=0.2, rays_per_frame=64, checkpoint_every=3, eval_rays_per_frame=256
+            iterations=6,
+            lr=0.2,
+            rays_per_frame=64,
+            checkpoint_every=3,
+            eval_rays_per_frame=_TINY_EVAL_RAYS,
         ),
-    ),  # fmt: skip
+    ),
     "small": LearnPreset(
         StageBConfig(iterations=100, lr=2e-2, rays_per_frame=32, checkpoint_every=10),
         StageCConfig(iterations=60, lr=1e-3, rays_per_frame=32, checkpoint_every=10),

@@ -649,13 +649,16 @@ class VisualFit:
         self.opt.step()
         return {self.loss_name: loss.item()}
 
+    def fixed_rays(self, rays_per_frame: int | None = None, seed: int = 1) -> dict:
+        """The rays ``evaluate`` reports on: ``rays_per_frame`` a frame (default: the
+        config's ``eval_rays_per_frame``) from their own generator, the same every call."""
+        n = self.config.eval_rays_per_frame if rays_per_frame is None else rays_per_frame
+        return self.photometric.sample(n, torch.Generator().manual_seed(seed))
+
     @torch.no_grad()
     def evaluate(self, rays_per_frame: int | None = None, seed: int = 1) -> dict:
-        """The photometric error of the rollout without sampling, on fixed rays (default:
-        the config's ``eval_rays_per_frame``)."""
-        gen = torch.Generator().manual_seed(seed)
-        n = self.config.eval_rays_per_frame if rays_per_frame is None else rays_per_frame
-        flats = self.photometric.sample(n, gen)
+        """The photometric error of the rollout without sampling, on fixed rays."""
+        flats = self.fixed_rays(rays_per_frame, seed)
         return {self.loss_name: float(self.photometric(self.rollout(sample=False), flats))}
 
     def fit(self, progress: bool = False) -> dict:

@@ -101,9 +101,7 @@ class StageC(VisualFit):
     @torch.no_grad()
     def evaluate(self, rays_per_frame: int | None = None, seed: int = 1) -> dict:
         """Photometric error of the rollout on the prior's means, and its KL to q(ẑ)."""
-        gen = torch.Generator().manual_seed(seed)
-        n = self.config.eval_rays_per_frame if rays_per_frame is None else rays_per_frame
-        flats = self.photometric.sample(n, gen)
+        flats = self.fixed_rays(rays_per_frame, seed)
         pos, priors = self.rollout(sample=False)
         return {self.loss_name: float(self.photometric(pos, flats)), "kl": float(self.kl(priors))}
 
