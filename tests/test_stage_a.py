@@ -308,8 +308,16 @@ def test_cli_trains_and_writes_table2(tmp_path, tiny_particles, capsys):
     prob = [r for r in rows if r.startswith("Ours")][0].split(",")
     assert int(prob[rows[0].split(",").index("samples")]) == 2
     assert (out / "rollouts").is_dir() and main(
-        ["show", str(out / "rollouts"), "--out", str(tmp_path / "r.png")]
-    ) == 0
+        ["show", str(out / "rollouts" / "cconv.h5"), "--truth", str(tiny_particles),
+         "--out", str(tmp_path / "r.png")]
+    ) == 0  # fmt: skip
+    # one picture of the evaluation: the kept scene's truth, then each of the 6 rows'
+    # rollouts below it (7 rows of panels), against one method's under its truth (2)
+    import imageio.v3 as iio
+
+    ratio = iio.imread(out / "rollouts.png").shape[0] / iio.imread(tmp_path / "r.png").shape[0]
+    assert ratio == pytest.approx(7 / 2, rel=0.1)
+    assert not list((out / "rollouts").glob("*.png"))
     assert main(["train", "simulator", "--resume", str(tmp_path / "cconv"), "--quiet"]) == 0
     err = capsys.readouterr()
     assert "d̄ (mm)" in err.out

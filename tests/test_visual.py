@@ -595,7 +595,9 @@ def test_cli_video_renderer_initial_state_and_pictures(tmp_path, capsys):
     argv = ["train", "renderer", str(video), "--out", str(fine), "--init", str(run)]
     argv += ["--particles", str(est / "initial.h5"), "--frame", "0", *common]
     assert main(argv) == 0
-    assert json.loads((fine / "config.json").read_text())["iterations"] == 20  # fine-tune size
+    tiny = get_visual_preset("tiny")
+    assert tiny.finetune_iterations != tiny.renderer_iterations
+    assert json.loads((fine / "config.json").read_text())["iterations"] == tiny.finetune_iterations
     grid = tmp_path / "grid.png"
     argv = ["show", str(video), "--renderer", str(fine), "--particles", str(est / "initial.h5")]
     assert main([*argv, "--out", str(grid)]) == 0

@@ -180,10 +180,28 @@ def _module_args(argv: list[str]) -> tuple[str, list[str]]:
     return argv[2], argv[3:]
 
 
+_PRELOAD = (
+    "matplotlib.pyplot",
+    "mpl_toolkits.mplot3d",
+    "scipy.ndimage",
+    "scipy.spatial",
+    "liphys.stages.learn",
+    "liphys.stages.renderer",
+    "liphys.stages.initial_state",
+    "liphys.eval.particles",
+    "liphys.transfer",
+    "liphys.viz",
+)
+"""What a liphys command imports on its way, besides torch, and a forker imports once:
+pictures (matplotlib: about 1 s a process), the first frame's and the solver's scipy
+parts, the stages. Not Mitsuba, which starts threads of its own; nothing that computes."""
+
+
 class Forker:
-    """A Python that has imported torch, torch's compiler and a command's module once
-    (6-7 s on a 2-core machine, paid by every ``liphys`` process that trains) and forks a
-    fresh child for each ``python -m MODULE ARGS`` command line it is given.
+    """A Python that has imported torch, torch's compiler, a command's module and what its
+    commands import on their way (``_PRELOAD``) once (7-8 s on a 2-core machine, paid by
+    every ``liphys`` process that trains) and forks a fresh child for each
+    ``python -m MODULE ARGS`` command line it is given.
 
     The child is a process of its own, killed and reaped like one: it resets what a new
     interpreter would not share with its siblings (the working folder, the environment,
@@ -194,7 +212,8 @@ class Forker:
     the string hash seed; :func:`kill_and_rerun` therefore forks the reference run and
     the killed attempts from two forkers started with different seeds, so an output that
     depends on set order still shows as a difference. The forker never computes: besides
-    its own, its only thread is one torch starts idle at import.
+    its own, its only threads are those torch and OpenBLAS start idle at import (none with
+    ``OMP_NUM_THREADS=1``, as the tests run).
     """
 
     def __init__(self, env: dict, hash_seed: int, module: str):
@@ -293,10 +312,13 @@ def _serve(module: str) -> None:
     ``pid N`` when the child is forked and ``exit CODE`` when it has ended."""
     import importlib
 
+    import matplotlib
     import torch
     import torch._dynamo  # noqa: F401 (what a command's first optimizer imports)
 
-    importlib.import_module(module)  # its imports, once; run as __main__ in each child
+    matplotlib.use("Agg")  # liphys draws only to files, with this backend
+    for name in (module, *_PRELOAD):  # their imports, once; the module runs in each child
+        importlib.import_module(name)
     print("ready", flush=True)
     for line in sys.stdin:
         req = json.loads(line)

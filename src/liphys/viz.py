@@ -282,9 +282,10 @@ def show_animation(rec: SceneRecord, out: Path, fps: float = 25.0, max_frames: i
 def show_comparison(
     truth: list[SceneRecord], preds: list[SceneRecord], out: Path, n_cols: int = 5
 ) -> Path:
-    """Rollouts under their ground truth: per scene a row of the truth and a row of the
-    prediction at the same frames (the prediction's length sets the frames). A ``.gif``
-    ``out`` animates the first scene, truth and prediction side by side."""
+    """Rollouts under their ground truth: per scene a row of the truth, then a row for
+    each prediction of that scene (several methods' rollouts of one scene share its
+    truth row), at the same frames (the first prediction's length sets them). A ``.gif``
+    ``out`` animates the first scene, its truth and its predictions side by side."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -294,27 +295,30 @@ def show_comparison(
     missing = [p.name for p in preds if p.name not in by_name]
     if missing:
         raise DatasetError(f"no ground truth for the rollouts {missing}; give their test split")
-    pairs = [(by_name[p.name], p) for p in preds]
+    groups: dict[str, list[SceneRecord]] = {}
+    for p in preds:
+        groups.setdefault(p.name, []).append(p)
     if Path(out).suffix.lower() == ".gif":
-        return _comparison_animation(*pairs[0], Path(out))
-    fig = plt.figure(figsize=(2.6 * n_cols, 2.9 * 2 * len(pairs)))
-    for i, (t, p) in enumerate(pairs):
-        ks = np.linspace(0, p.n_frames - 1, n_cols).round().astype(int)
-        for row, (rec, label) in enumerate(((t, "truth"), (p, p.attrs.get("method", "model")))):
+        name, first = next(iter(groups.items()))
+        panels = [(by_name[name], "truth")] + [(p, p.attrs.get("method", "model")) for p in first]
+        return side_by_side_animation(panels, Path(out))
+    n_rows = sum(1 + len(g) for g in groups.values())
+    fig = plt.figure(figsize=(2.6 * n_cols, 2.9 * n_rows))
+    row = 0
+    for name, group in groups.items():
+        t = by_name[name]
+        ks = np.linspace(0, group[0].n_frames - 1, n_cols).round().astype(int)
+        rows = [(t, "truth")] + [(p, p.attrs.get("method", "model")) for p in group]
+        for rec, label in rows:
             for j, k in enumerate(ks):
-                ax = fig.add_subplot(
-                    2 * len(pairs), n_cols, (2 * i + row) * n_cols + j + 1, projection="3d"
-                )
-                _scatter(ax, rec, int(k))
+                ax = fig.add_subplot(n_rows, n_cols, row * n_cols + j + 1, projection="3d")
+                _scatter(ax, rec, int(min(k, rec.n_frames - 1)))
                 title = f"t = {t.frame_times[k]:.2f} s"
                 if j == 0:
                     title = f"{t.name}: {label}\n{title}"
                 ax.set_title(title, fontsize=7, y=_TITLE_Y)
+            row += 1
     return _save(fig, out)
-
-
-def _comparison_animation(truth: SceneRecord, pred: SceneRecord, out: Path) -> Path:
-    return side_by_side_animation([(truth, "truth"), (pred, pred.attrs.get("method"))], out)
 
 
 def side_by_side_animation(panels: list[tuple[SceneRecord, str]], out: Path) -> Path:

@@ -319,13 +319,14 @@ def write_rollouts(path: Path, truth_file: Path, rollouts: dict[str, np.ndarray]
     return path
 
 
-def _picture(rollouts: Path, split: Path) -> Path:
-    """``rollouts.png``: each saved rollout under its ground truth."""
+def _picture(rollouts: list[Path], split: Path, out: Path) -> Path:
+    """``rollouts.png``: each kept scene's truth, with every method's rollout of it
+    below (one row each, in the table's order)."""
     from liphys.viz import load_scenes, show_comparison
 
-    preds = load_scenes(rollouts, limit=1000)
-    truth = load_scenes(split, scenes=[p.name for p in preds])
-    return show_comparison(truth, preds, rollouts.with_suffix(".png"))
+    preds = [rec for path in rollouts for rec in load_scenes(path, limit=1000)]
+    truth = load_scenes(split, scenes=sorted({p.name for p in preds}))
+    return show_comparison(truth, preds, out)
 
 
 def write_table(out: Path, rows: list[dict], results: list[MethodResult], settings: EvalSettings):
@@ -363,14 +364,15 @@ def evaluate_particles(
     workers: int = 1,
 ) -> tuple[list[dict], str]:
     """Evaluate ``(name, source, model, sample[, clamp])`` on the test split of ``data``;
-    writes
-    ``table2.md``, ``table2.csv``, ``table2.json`` and ``rollouts/*.h5`` under ``out``.
+    writes ``table2.md``, ``table2.csv``, ``table2.json``, ``rollouts/*.h5`` (the first
+    ``keep_rollouts`` scenes of each method) and ``rollouts.png`` (those scenes' truth
+    with every method's rollout below) under ``out``.
     Returns the rows and the Markdown table."""
     if not methods:
         raise ConfigError("nothing to evaluate: give at least one run")
     split = split_path(data, "test")
     seqs = ParticleSequences(split)
-    results, rows, stems = [], [], set()
+    results, rows, stems, saved = [], [], set(), []
     for name, source, model, sample, *rest in methods:
         clamp = bool(rest and rest[0])
         res, kept = evaluate_method(
@@ -385,8 +387,9 @@ def evaluate_particles(
                 i += 1
                 stem = f"{base}_{i}"
             stems.add(stem)
-            path = write_rollouts(Path(out) / "rollouts" / f"{stem}.h5", split, kept, name)
-            _picture(path, split)
+            saved.append(write_rollouts(Path(out) / "rollouts" / f"{stem}.h5", split, kept, name))
+    if saved:
+        _picture(saved, split, Path(out) / "rollouts.png")
     md = table_markdown(rows) if out is None else write_table(out, rows, results, settings)
     return rows, md
 
