@@ -477,6 +477,30 @@ def test_stop_after_prepares_the_first_stages_for_reuse(visual, tmp_path):
     assert _written(tmp_path / "x") == []
 
 
+def test_sampling_chooses_how_the_estimated_first_frame_is_filled(visual, tmp_path, capsys):
+    """--sampling relaxed fills the estimated occupancy as estimate-initial --sampling does
+    (the same particles), is part of the request (a folder of another sampling is
+    refused), and cannot shape a first frame that --initial or --reuse gives."""
+    from liphys.presets import get_visual_preset
+    from liphys.stages.initial_state import estimate_initial
+    from liphys.stages.renderer import read_particles
+
+    out = tmp_path / "relaxed"
+    assert _learn(visual, out, "--sampling", "relaxed", "--stop-after", "initial") == 0
+    report = json.loads((out / "initial" / "estimate.json").read_text())["estimate"]
+    assert report["sampling"] == "relaxed"
+    x = read_particles(out / "initial" / "initial.h5")[0]
+    same = estimate_initial(visual / "video", get_visual_preset("tiny"), sampling="relaxed",
+                            progress=False)  # fmt: skip
+    assert np.allclose(x, same.positions)
+    assert _learn(visual, out, "--stop-after", "initial") == 2  # the default sampling: refused
+    capsys.readouterr()
+    given = ["--initial", str(out / "initial" / "initial.h5")]
+    assert _learn(visual, tmp_path / "x", "--sampling", "lattice", *given) == 2
+    assert "--sampling shapes the estimated first frame" in capsys.readouterr().err
+    assert _written(tmp_path / "x") == []
+
+
 def test_simulate_warns_when_the_fluid_leaves_its_container(tmp_path, capsys):
     """Issue 28 (7): a network that pushes every particle down through the floor; the
     command says what share ends outside, and its picture's titles are not cut off."""

@@ -7,7 +7,7 @@ from pathlib import Path
 
 from liphys.cli.options import add_fields, field_values, given, initial_out, visual_preset
 from liphys.errors import ConfigError
-from liphys.stages.configs import METHODS, PROPERTY_FITS, STOP_AFTER
+from liphys.stages.configs import METHODS, PROPERTY_FITS, SAMPLINGS, STOP_AFTER
 
 
 def _estimate_initial(args) -> int:
@@ -57,7 +57,7 @@ def _learn_particles(args) -> int:
                         ("--initial", args.initial), ("--reuse", args.reuse),
                         ("--stop-after", args.stop_after), ("--loss", args.loss),
                         ("--fit-velocity", args.fit_velocity),
-                        ("--bodies", args.bodies)):  # fmt: skip
+                        ("--bodies", args.bodies), ("--sampling", args.sampling)):  # fmt: skip
         if value is not None:
             raise ConfigError(
                 f"{flag} is for learning from a video; {args.video} is a particle file, whose "
@@ -109,6 +109,7 @@ def _learn(args) -> int:
         fit_velocity=args.fit_velocity,
         sysid_fit=args.sysid_fit,
         bodies=args.bodies,
+        sampling=args.sampling or "random",
         **_common(args),
     )
     if "stopped_after" in fluid:
@@ -268,6 +269,11 @@ def _method_args(le) -> None:
     le.add_argument(
         "--initial", type=Path, default=None,
         help="a particle file whose first frame replaces the estimate (Ours†: the truth)",
+    )  # fmt: skip
+    le.add_argument(
+        "--sampling", choices=SAMPLINGS, default=None,
+        help="how the estimated first frame's particles fill its occupancy: random (default, "
+        "the paper's), relaxed (random, then spread to an even 2 r spacing) or lattice",
     )  # fmt: skip
     le.add_argument(
         "--reuse", type=Path, default=None,

@@ -23,6 +23,9 @@ frame time) fitted the way ``sysid`` fits its model's."""
 STOP_AFTER = ("initial", "renderer")
 """The stages a ``learn`` call may end after (``--stop-after``)."""
 
+SAMPLINGS = ("random", "relaxed", "lattice")
+"""How an estimated first frame's particles fill its occupancy (``initial_state``)."""
+
 PROPERTY_FITS = ("sysid", "pacnerf")
 """The methods whose result is a fixed simulator and the fitted viscosity (and density)."""
 

@@ -36,8 +36,7 @@ from liphys.errors import ConfigError, DatasetError
 from liphys.models.physnerf import alpha_composite
 from liphys.presets import VisualPreset
 from liphys.progress import tqdm
-
-SAMPLINGS = ("random", "relaxed", "lattice")
+from liphys.stages.configs import SAMPLINGS
 
 
 @dataclass

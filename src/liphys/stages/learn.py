@@ -38,6 +38,7 @@ from liphys.stages.configs import (  # noqa: F401 - re-exported
     LEARN_PRESETS,
     METHODS,
     PROPERTY_FITS,
+    SAMPLINGS,
     STOP_AFTER,
     LearnPreset,
     StageBConfig,
@@ -182,6 +183,7 @@ def learn(
     fit_velocity: bool | None = None,
     sysid_fit: str = "search",
     bodies: int | None = None,
+    sampling: str = "random",
 ) -> dict:
     """Run (or resume) every stage; returns ``fluid.json``'s content. ``loss``: the
     observation losses' weights of Stages B, C and the baselines (``stage_b.parse_loss``;
@@ -196,7 +198,9 @@ def learn(
     the call after that stage, with what it made (``{"stopped_after": ...}``) and no
     ``fluid.json``. ``bodies``: fluid bodies in the video (default: its ``scene.json``'s
     ``bodies``, else 1); with more than one, Stage C adapts one prior learner to each
-    (``initial_state.split_bodies`` assigns the first frame's particles)."""
+    (``initial_state.split_bodies`` assigns the first frame's particles). ``sampling``:
+    how the estimated first frame's particles fill its occupancy
+    (``configs.SAMPLINGS``; the paper's ``random`` by default)."""
     from liphys.stages.stage_a import load_simulator
     from liphys.stages.stage_b import check_latent_search, check_simulator, observed_frames
 
@@ -247,6 +251,16 @@ def learn(
     request = _request(video, simulator, renderer, preset, container, b_cfg, c_cfg, frames)
     if reuse is not None and initial is not None:
         raise ConfigError("--reuse takes the other fluid's first frame; do not give --initial")
+    if sampling not in SAMPLINGS:
+        raise ConfigError(f"--sampling {sampling!r}: choose one of {', '.join(SAMPLINGS)}")
+    if sampling != "random":
+        if reuse is not None or initial is not None:
+            flag = "--reuse" if reuse is not None else "--initial"
+            raise ConfigError(
+                f"--sampling shapes the estimated first frame, and {flag} gives one instead; "
+                "drop one of them"
+            )
+        request["sampling"] = sampling  # absent for the default: older folders still resume
     request.update(method=method, reuse=None if reuse is None else str(Path(reuse).resolve()))
     if method in PROPERTY_FITS:
         request["sysid_fit"] = sysid_fit
@@ -270,7 +284,8 @@ def learn(
     src = Path(reuse) if reuse is not None else out
     if reuse is None:
         x0, warm, rend = _first_frame_and_renderer(v, video, given, renderer, out, preset, seed,
-                                                   progress, initial, stop_after)  # fmt: skip
+                                                   progress, initial, stop_after,
+                                                   sampling)  # fmt: skip
         if stop_after is not None:
             prepared = {
                 "stopped_after": stop_after,
@@ -401,7 +416,7 @@ def _same_first_frame(a: Path, b: Path) -> bool:
 
 
 def _first_frame_and_renderer(v, video, given, renderer, out, preset, seed, progress,
-                              initial=None, stop_after=None):  # fmt: skip
+                              initial=None, stop_after=None, sampling="random"):  # fmt: skip
     """Stages 1 and 2: the estimated (or given) first frame and the renderer warmed up on
     it (``stop_after="initial"``: the first frame only; ``warm`` and ``rend`` are None)."""
     from liphys.presets import get_visual_preset
@@ -424,7 +439,7 @@ def _first_frame_and_renderer(v, video, given, renderer, out, preset, seed, prog
         report = {"estimate": {"given": str(initial), "n_particles": len(x)}}
         write_json_atomic(init_dir / "estimate.json", report)
     elif not (init_dir / "estimate.json").is_file():
-        est = estimate_initial(v, vp, frame=0, seed=seed, progress=progress)
+        est = estimate_initial(v, vp, frame=0, sampling=sampling, seed=seed, progress=progress)
         truth = truth_path(given) if truth_path(given).is_file() else None
         write_estimate(est, v, init_dir, truth=truth)
     x0 = read_particles(init_dir / "initial.h5")[0]
