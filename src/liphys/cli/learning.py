@@ -5,9 +5,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from liphys.cli import options
 from liphys.cli.options import add_fields, field_values, given, initial_out, visual_preset
 from liphys.errors import ConfigError
-from liphys.stages.configs import METHODS, PROPERTY_FITS, SAMPLINGS, STOP_AFTER
+from liphys.stages.configs import METHODS, PROPERTY_FITS, STOP_AFTER
 
 
 def _estimate_initial(args) -> int:
@@ -162,9 +163,7 @@ def _parser_es(sub) -> None:
     es.add_argument("--out", type=Path, default=None, help="output folder (default VIDEO.initial)")
     es.add_argument("--preset", default="small", help="tiny | small | paper (default: small)")
     es.add_argument("--frame", type=int, default=0)
-    es.add_argument(
-        "--sampling", default="random", help="random (default, the paper's) | relaxed | lattice"
-    )
+    options.sampling_arg(es, "random")
     es.add_argument(
         "--truth", type=Path, default=None, help="true particles to compare with (reporting only)"
     )
@@ -270,11 +269,7 @@ def _method_args(le) -> None:
         "--initial", type=Path, default=None,
         help="a particle file whose first frame replaces the estimate (Ours†: the truth)",
     )  # fmt: skip
-    le.add_argument(
-        "--sampling", choices=SAMPLINGS, default=None,
-        help="how the estimated first frame's particles fill its occupancy: random (default, "
-        "the paper's), relaxed (random, then spread to an even 2 r spacing) or lattice",
-    )  # fmt: skip
+    options.sampling_arg(le, None)
     le.add_argument(
         "--reuse", type=Path, default=None,
         help="take the first frame and warmed-up renderer of this fluid folder (same video)",

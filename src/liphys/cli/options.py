@@ -220,6 +220,18 @@ def visual_preset(args):
     )
 
 
+def sampling_arg(p, default: str | None) -> None:
+    """``--sampling``, of ``estimate-initial`` and of ``learn`` (None: the default,
+    ``random``, unless given)."""
+    from liphys.stages.configs import SAMPLINGS
+
+    p.add_argument(
+        "--sampling", choices=SAMPLINGS, default=default,
+        help="how the estimated first frame's particles fill its occupancy: random (default, "
+        "the paper's), relaxed (random, then spread to an even 2 r spacing) or lattice",
+    )  # fmt: skip
+
+
 def initial_out(video) -> Path:
     """``estimate-initial``'s default output folder: ``VIDEO.initial`` beside the video."""
     return Path(video).with_name(Path(video).name + ".initial")
