@@ -100,20 +100,19 @@ def test_terminated_generation_leaves_no_workers_and_resumes(tmp_path, cache_dir
     ]
     proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     deadline = time.time() + 120
-    mine = []  # this generation's workers (the cache is shared with the other test worker's)
+    # only this generation's workers: the cache is shared with the other test worker's
     while time.time() < deadline:  # one scene done and the next one's worker running
-        mine = _workers_alive(cache_dir, proc.pid)
-        if list((out / ".scenes").rglob("*.h5")) and mine:
+        if list((out / ".scenes").rglob("*.h5")) and _workers_alive(cache_dir, proc.pid):
             break
         time.sleep(0.02)
-    assert mine
+    assert _workers_alive(cache_dir, proc.pid)
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err
     assert b"resume" in err
     done = len(list((out / ".scenes").rglob("*.h5")))
     assert 1 <= done < 6
-    assert not set(mine) & set(_workers_alive(cache_dir))
+    assert not _workers_alive(cache_dir, proc.pid)
     again = subprocess.run(argv, capture_output=True, text=True, timeout=300)
     assert again.returncode == 0, again.stderr
     assert f"{6 - done} simulated, {done} already done" in again.stdout
@@ -121,21 +120,13 @@ def test_terminated_generation_leaves_no_workers_and_resumes(tmp_path, cache_dir
         assert len(pf.scenes) == 6
 
 
-def _workers_alive(cache_dir, ancestor: int | None = None) -> list[int]:
+def _workers_alive(cache_dir, parent: int | None = None) -> list[int]:
     """PIDs of live (not zombie) liphys solver workers that use this cache, read from
-    /proc; with ``ancestor``, only those descended from that process."""
+    /proc; with ``parent``, only those started by that process (their environment's
+    ``LIPHYS_PARENT_PID``, which outlives the parent: an orphan is still found)."""
     from pathlib import Path
 
-    def status(pid) -> dict:
-        lines = Path(f"/proc/{pid}/status").read_text().splitlines()
-        return dict(line.split(":\t", 1) for line in lines if ":\t" in line)
-
-    def descends(pid: int) -> bool:
-        while pid > 1:
-            pid = int(status(pid)["PPid"])
-            if pid == ancestor:
-                return True
-        return False
+    from liphys.procs import PARENT_ENV
 
     alive = []
     for d in Path("/proc").iterdir():
@@ -143,11 +134,14 @@ def _workers_alive(cache_dir, ancestor: int | None = None) -> list[int]:
             cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode()
             if "liphys.sph.worker" not in cmd or str(cache_dir) not in cmd:
                 continue
-            if status(d.name)["State"].startswith("Z"):
+            state = next(line for line in (d / "status").read_text().splitlines()
+                         if line.startswith("State:"))  # fmt: skip
+            if "Z" in state.split()[1]:
                 continue
-            if ancestor is None or descends(int(d.name)):
+            env = (d / "environ").read_bytes().split(b"\0")
+            if parent is None or f"{PARENT_ENV}={parent}".encode() in env:
                 alive.append(int(d.name))
-        except (OSError, ValueError, KeyError):
+        except (OSError, ValueError, StopIteration):
             continue  # gone while being read
     return alive
 

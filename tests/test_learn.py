@@ -496,8 +496,12 @@ def test_sampling_chooses_how_the_estimated_first_frame_is_filled(visual, tmp_pa
     assert _learn(visual, out, "--stop-after", "initial") == 2  # the default sampling: refused
     capsys.readouterr()
     given = ["--initial", str(out / "initial" / "initial.h5")]
-    assert _learn(visual, tmp_path / "x", "--sampling", "lattice", *given) == 2
-    assert "--sampling shapes the estimated first frame" in capsys.readouterr().err
+    for other in (given, ["--reuse", str(out)]):
+        assert _learn(visual, tmp_path / "x", "--sampling", "lattice", *other) == 2
+        assert "--sampling shapes the estimated first frame" in capsys.readouterr().err
+    particles = ["learn", str(visual / "cuboid.h5"), "--simulator", str(visual / "sim.pt")]
+    assert main([*particles, "--out", str(tmp_path / "x"), "--sampling", "relaxed"]) == 2
+    assert "--sampling is for learning from a video" in capsys.readouterr().err
     assert _written(tmp_path / "x") == []
 
 

@@ -293,7 +293,7 @@ def test_cli_trains_and_writes_table2(tmp_path, tiny_particles, capsys):
             "--latent-means",
             "--clamped",
             "--rollouts",
-            "1",  # one scene's rollout and picture a method (the default, 2, draws twice as much)
+            "1",  # one scene's rollouts kept (the default, 2, draws twice as many panels)
         ]
     )
     assert rc == 0

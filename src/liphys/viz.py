@@ -284,8 +284,8 @@ def show_comparison(
 ) -> Path:
     """Rollouts under their ground truth: per scene a row of the truth, then a row for
     each prediction of that scene (several methods' rollouts of one scene share its
-    truth row), at the same frames (the first prediction's length sets them). A ``.gif``
-    ``out`` animates the first scene, its truth and its predictions side by side."""
+    truth row), at the same frames, spread over the shortest of them. A ``.gif`` ``out``
+    animates the first scene, its truth and its predictions side by side."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -307,12 +307,13 @@ def show_comparison(
     row = 0
     for name, group in groups.items():
         t = by_name[name]
-        ks = np.linspace(0, group[0].n_frames - 1, n_cols).round().astype(int)
+        n = min(r.n_frames for r in (t, *group))
+        ks = np.linspace(0, n - 1, n_cols).round().astype(int)
         rows = [(t, "truth")] + [(p, p.attrs.get("method", "model")) for p in group]
         for rec, label in rows:
             for j, k in enumerate(ks):
                 ax = fig.add_subplot(n_rows, n_cols, row * n_cols + j + 1, projection="3d")
-                _scatter(ax, rec, int(min(k, rec.n_frames - 1)))
+                _scatter(ax, rec, int(k))
                 title = f"t = {t.frame_times[k]:.2f} s"
                 if j == 0:
                     title = f"{t.name}: {label}\n{title}"

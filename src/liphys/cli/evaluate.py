@@ -20,7 +20,7 @@ def _evaluate(args) -> int:
         **params(args, EP_PARAMS),
     )  # fmt: skip
     print(md, end="")
-    print(f"wrote {args.out / 'table2.md'}, table2.csv, table2.json and rollouts/")
+    print(f"wrote {args.out / 'table2.md'}, table2.csv, table2.json, rollouts/ and rollouts.png")
     return 0
 
 

@@ -388,9 +388,9 @@ def evaluate_particles(
                 stem = f"{base}_{i}"
             stems.add(stem)
             saved.append(write_rollouts(Path(out) / "rollouts" / f"{stem}.h5", split, kept, name))
-    if saved:
-        _picture(saved, split, Path(out) / "rollouts.png")
     md = table_markdown(rows) if out is None else write_table(out, rows, results, settings)
+    if saved:  # after the tables: a picture that fails loses no figures
+        _picture(saved, split, Path(out) / "rollouts.png")
     return rows, md
 
 
