@@ -120,10 +120,10 @@ def test_terminated_generation_leaves_no_workers_and_resumes(tmp_path, cache_dir
         assert len(pf.scenes) == 6
 
 
-def _workers_alive(cache_dir, parent: int | None = None) -> list[int]:
-    """PIDs of live (not zombie) liphys solver workers that use this cache, read from
-    /proc; with ``parent``, only those started by that process (their environment's
-    ``LIPHYS_PARENT_PID``, which outlives the parent: an orphan is still found)."""
+def _workers_alive(cache_dir, parent: int) -> list[int]:
+    """PIDs of live (not zombie) liphys solver workers that use this cache and were
+    started by ``parent``, read from /proc (their environment's ``LIPHYS_PARENT_PID``,
+    which outlives the parent: an orphan is still found)."""
     from pathlib import Path
 
     from liphys.procs import PARENT_ENV
@@ -139,7 +139,7 @@ def _workers_alive(cache_dir, parent: int | None = None) -> list[int]:
             if "Z" in state.split()[1]:
                 continue
             env = (d / "environ").read_bytes().split(b"\0")
-            if parent is None or f"{PARENT_ENV}={parent}".encode() in env:
+            if f"{PARENT_ENV}={parent}".encode() in env:
                 alive.append(int(d.name))
         except (OSError, ValueError, StopIteration):
             continue  # gone while being read

@@ -58,7 +58,9 @@ def split_files(path: Path) -> list[Path]:
 def load_scenes(
     path: Path, split: str | None = None, scenes: list[str] | None = None, limit: int = 4
 ) -> list[SceneRecord]:
-    """Records of ``scenes`` (default: the first ``limit``) from a dataset folder or file."""
+    """Records of ``scenes`` (default: the first ``limit``) from a dataset folder or file;
+    a name given twice is read once."""
+    scenes = list(dict.fromkeys(scenes)) if scenes else scenes
     files = split_files(path)
     if split is not None:
         files = [f for f in files if f.stem == split]

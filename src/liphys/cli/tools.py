@@ -21,7 +21,7 @@ def _show(args) -> int:
     if args.truth is not None:
         from liphys.viz import show_comparison
 
-        truth = load_scenes(args.truth, scenes=list(dict.fromkeys(r.name for r in recs)))
+        truth = load_scenes(args.truth, scenes=[r.name for r in recs])
         show_comparison(truth, recs, out, n_cols=args.columns)
     elif out.suffix.lower() in (".gif",):
         show_animation(recs[0], out)

@@ -325,7 +325,7 @@ def _picture(rollouts: list[Path], split: Path, out: Path) -> Path:
     from liphys.viz import load_scenes, show_comparison
 
     preds = [rec for path in rollouts for rec in load_scenes(path, limit=1000)]
-    truth = load_scenes(split, scenes=sorted({p.name for p in preds}))
+    truth = load_scenes(split, scenes=[p.name for p in preds])
     return show_comparison(truth, preds, out)
 
 
