@@ -8,9 +8,9 @@ import torch
 
 from liphys.cli import main
 from liphys.data import ParticleFile, ParticleSequences
-from liphys.errors import ConfigError
+from liphys.errors import ConfigError, DatasetError
 from liphys.eval.response import first_contact, free_fall_errors, load_response_set
-from liphys.generate import RESPONSE_VISCOSITIES, response_split
+from liphys.generate import RESPONSE_VISCOSITIES, response_split, shifted_split
 from liphys.models import build_simulator
 from liphys.stages import load_simulator
 from liphys.stages.identify import identify_viscosity
@@ -41,8 +41,11 @@ def _sim(kind, seed=0, radius=0.08):
 def test_the_response_set_runs_one_start_at_every_viscosity(response_set):
     sets = load_response_set(response_set)
     splits = [response_split(nu) for nu in RESPONSE_VISCOSITIES]
-    assert set(sets) == {*splits, "shifted"}
-    lo, hi, shifted = sets[splits[0]][0], sets[splits[-1]][0], sets["shifted"][0]
+    moved_splits = [shifted_split(nu) for nu in RESPONSE_VISCOSITIES]
+    assert set(sets) == {*splits, *moved_splits}
+    lo, hi, shifted = sets[splits[0]][0], sets[splits[-1]][0], sets[moved_splits[-1]][0]
+    assert torch.equal(shifted["pos"][0], sets[moved_splits[0]][0]["pos"][0])  # one moved start
+    assert torch.allclose(shifted["viscosity"], hi["viscosity"])  # ...at each viscosity
     assert torch.equal(lo["pos"][0], hi["pos"][0])  # the same start...
     assert torch.allclose(lo["viscosity"], torch.tensor(0.01)) and torch.allclose(
         hi["viscosity"], torch.tensor(0.4)
@@ -53,6 +56,16 @@ def test_the_response_set_runs_one_start_at_every_viscosity(response_set):
               for a, b in zip(sets[splits[0]], sets[splits[-1]], strict=True)]  # fmt: skip
     assert max(spread) > 1e-2  # viscosity acts
     assert lo["pos"].shape[0] == 30
+
+
+def test_a_response_set_with_the_old_single_floor_is_refused_by_name(response_set, tmp_path):
+    old = tmp_path / "old"
+    old.mkdir()
+    for nu in RESPONSE_VISCOSITIES:
+        (old / f"{response_split(nu)}.h5").symlink_to(response_set / f"{response_split(nu)}.h5")
+    (old / "shifted.h5").symlink_to(response_set / f"{shifted_split(0.1)}.h5")
+    with pytest.raises(DatasetError, match="older liphys.*generate it again"):
+        load_response_set(old)
 
 
 def test_free_flight_figures_and_first_contact():
@@ -83,6 +96,9 @@ def test_evaluate_response_reports_and_draws(response_set, tmp_path):
     report = json.loads((out / "response.json").read_text(), parse_constant=_no_nan)
     s = report["summary"]
     assert s["truth"]["spread_extreme_mm"] > s["truth"]["floor_mm"] > 0
+    assert len(s["truth"]["floor_per_level_mm"]) == len(RESPONSE_VISCOSITIES)
+    assert np.mean(s["truth"]["floor_per_level_mm"]) == pytest.approx(s["truth"]["floor_mm"])
+    assert "truth: floor (start moved 0.5 mm)" in (out / "response.md").read_text()
     sysid, cconv = (s["models"][str(tmp_path / f"{k}.pt")] for k in ("sysid", "cconv"))
     # CConv never reads the viscosity: only its two given frames differ
     assert cconv["response_ratio"]["max"] < 0.05

@@ -174,8 +174,8 @@ def _parser_ge(gsub) -> None:
 def _parser_gr(gsub) -> None:
     gr = gsub.add_parser(
         "response",
-        help="the response set: starts simulated at six viscosities and once from a start "
-        "moved by 0.5 mm (evaluate response reads it)",
+        help="the response set: starts simulated at six viscosities, and at each once more "
+        "from a start moved by 0.5 mm (evaluate response reads it)",
     )
     _add_common(gr)
     gr.add_argument(

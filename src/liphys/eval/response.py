@@ -2,8 +2,8 @@
 viscosity does, and does its rollout move with viscosity as the solver's does?
 
 It reads a response set (``liphys generate response``): every start simulated at each
-viscosity of ``RESPONSE_VISCOSITIES`` (split ``nu<ν>``) and once from a start moved by
-0.5 mm (split ``shifted``). Every number is a one-to-one distance (particle i against
+viscosity of ``RESPONSE_VISCOSITIES`` (split ``nu<ν>``) and once more at each from a start
+moved by 0.5 mm (split ``shifted_nu<ν>``). Every number is a one-to-one distance (particle i against
 particle i, the same particles in every split), averaged over particles and over the
 predicted frames, in mm:
 
@@ -14,8 +14,9 @@ predicted frames, in mm:
   says whether the model can tell neighbouring (or any) viscosities apart;
 * ``response``: the model's rollout at the lowest viscosity against its rollout at the
   highest, over the truth's ``spread_extreme`` (1: it responds as the solver does);
-* ``floor``: the truth at ``RESPONSE_SHIFTED_VISCOSITY`` against its rerun from the
-  moved start, what no simulator can beat;
+* ``floor``: the truth at each viscosity against its rerun from the moved start, what no
+  simulator can beat (it depends on ν: a thin fluid splashes, and a splash amplifies a
+  0.5 mm change into centimetres);
 * ``free_fall``: before a body first comes within 4 particle radii of a wall (the
   solver's kernel support, where the walls begin to act on it), the
   centre-of-mass error and the shape error (particles about their centre of mass) at
@@ -36,11 +37,7 @@ from tqdm.auto import tqdm
 
 from liphys.data import ParticleSequences
 from liphys.errors import ConfigError, DatasetError
-from liphys.generate.recipes import (
-    RESPONSE_SHIFTED_VISCOSITY,
-    RESPONSE_VISCOSITIES,
-    response_split,
-)
+from liphys.generate.recipes import RESPONSE_VISCOSITIES, response_split, shifted_split
 from liphys.models.simulator import batched_rollout
 from liphys.stages.identify import identify_viscosity, per_frame_one_to_one, rollout_item
 
@@ -60,8 +57,14 @@ def load_response_set(data: Path) -> dict[str, list[dict]]:
             f"--out {data}"
         )
     out = {}
-    for split in [response_split(nu) for nu in RESPONSE_VISCOSITIES] + ["shifted"]:
+    for split in [f(nu) for f in (response_split, shifted_split) for nu in RESPONSE_VISCOSITIES]:
         path = data / f"{split}.h5"
+        if not path.exists() and (data / "shifted.h5").exists():
+            raise DatasetError(
+                f"{data} is a response set of an older liphys, with a floor at one viscosity "
+                f"only; generate it again into an empty folder (liphys generate response "
+                f"--out NEW) to have the floor at every viscosity"
+            )
         if not path.exists():
             raise DatasetError(
                 f"{data} has no {split}.h5: it is not a complete response set; run liphys "
@@ -131,16 +134,19 @@ def evaluate_response(
         for i in range(len(starts))
     ]
     spread_ext = [d(truth[splits[0]][i], truth[splits[-1]][i]) for i in range(len(starts))]
-    shifted_split = response_split(RESPONSE_SHIFTED_VISCOSITY)
-    floor = [d(truth[shifted_split][i], sets["shifted"][i]["pos"]) for i in range(len(starts))]
+    moved = [shifted_split(nu) for nu in RESPONSE_VISCOSITIES]
+    floor = [
+        [d(truth[sp][i], sets[mv][i]["pos"]) for sp, mv in zip(splits, moved, strict=True)]
+        for i in range(len(starts))
+    ]
     contact = [first_contact(s) for s in sets[splits[0]]]
     nb_curve = np.mean(
         [per_frame_one_to_one(truth[a][i], truth[b][i]) for a, b in zip(splits, splits[1:],
          strict=False) for i in range(len(starts))], axis=0,
     )  # fmt: skip
     floor_curve = np.mean(
-        [per_frame_one_to_one(truth[shifted_split][i], sets["shifted"][i]["pos"])
-         for i in range(len(starts))], axis=0,
+        [per_frame_one_to_one(truth[sp][i], sets[mv][i]["pos"])
+         for sp, mv in zip(splits, moved, strict=True) for i in range(len(starts))], axis=0,
     )  # fmt: skip
     report = {
         "data": str(data),
@@ -151,7 +157,7 @@ def evaluate_response(
         "truth": {
             "spread_neighbour_mm": [[1000 * x for x in row] for row in spreads_nb],
             "spread_extreme_mm": [1000 * x for x in spread_ext],
-            "floor_mm": [1000 * x for x in floor],
+            "floor_mm": [[1000 * x for x in row] for row in floor],
             "first_contact_frame": contact,
             "spread_neighbour_curve_mm": [1000 * float(x) for x in nb_curve],
             "floor_curve_mm": [1000 * float(x) for x in floor_curve],
@@ -251,12 +257,15 @@ def summarise(report: dict) -> dict:
          else nb[:, 0 if j == 0 else -1] for j in range(levels)], 1,
     )  # fmt: skip
     ext = np.asarray(t["spread_extreme_mm"])
+    floor = np.asarray(t["floor_mm"], float).reshape(len(ext), -1)  # [starts, levels]
     out = {
         "truth": {
             "spread_neighbour_mm": float(nb.mean()),
             "spread_extreme_mm": float(ext.mean()),
-            "floor_mm": float(np.mean(t["floor_mm"])),
-            "floor_over_neighbour": _ratio_stats(_ratio(t["floor_mm"], nb.mean(1)))["mean"],
+            "floor_mm": float(floor.mean()),
+            "floor_over_neighbour": _ratio_stats(np.nanmean(_ratio(floor, per_level), 1))["mean"],
+            "spread_neighbour_per_level_mm": per_level.mean(0).tolist(),
+            "floor_per_level_mm": floor.mean(0).tolist(),
         },
         "models": {},
     }
@@ -265,6 +274,7 @@ def summarise(report: dict) -> dict:
         ff = [x for x in m["free_fall"] if x is not None]
         out["models"][name] = {
             "error_mm": float(err.mean()),
+            "error_per_level_mm": err.mean(0).tolist(),
             "error_over_neighbour": _ratio_stats(np.nanmean(_ratio(err, per_level), 1)),
             "error_over_extreme": _ratio_stats(_ratio(err.mean(1), ext)),
             "response_ratio": _ratio_stats(_ratio(m["response_mm"], ext)),
@@ -291,7 +301,8 @@ def response_markdown(report: dict) -> str:
         f"Truth: neighbouring-ν spread {t['spread_neighbour_mm']:.1f} mm, ν "
         f"{report['viscosities'][0]:g} vs {report['viscosities'][-1]:g} spread "
         f"{t['spread_extreme_mm']:.1f} mm; floor (rerun from a start moved 0.5 mm) "
-        f"{t['floor_mm']:.1f} mm ({f(t['floor_over_neighbour'])}x the neighbouring spread).",
+        f"{t['floor_mm']:.1f} mm ({f(t['floor_over_neighbour'])}x the neighbouring spread), "
+        "per ν in the second table.",
         "",
         "| model | error at true ν (mm) | / neighbouring spread (min-max) | / extreme spread "
         "| response ratio (min-max) | free fall: CoM / shape (mm, worst start) |",
@@ -305,6 +316,19 @@ def response_markdown(report: dict) -> str:
             f"{f(m['free_fall_com_mm'], 1)} / {f(m['free_fall_shape_mm'], 1)} "
             f"({m['free_starts']} starts) |"
         )
+    levels = report["viscosities"]
+
+    def row(label, values):
+        return f"| {label} | " + " | ".join(f"{x:.1f}" for x in values) + " |"
+
+    lines += [
+        "",
+        "| per ν (mm) | " + " | ".join(f"{nu:g}" for nu in levels) + " |",
+        "|---|" + "---:|" * len(levels),
+        row("truth: neighbouring spread", t["spread_neighbour_per_level_mm"]),
+        row("truth: floor (start moved 0.5 mm)", t["floor_per_level_mm"]),
+    ]
+    lines += [row(f"{name}: error", m["error_per_level_mm"]) for name, m in s["models"].items()]
     if any(k.startswith("identification") for m in report["models"].values() for k in m):
         lines += [
             "",

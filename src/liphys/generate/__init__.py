@@ -9,6 +9,7 @@ from liphys.generate.recipes import (
     particle_dataset_specs,
     response_specs,
     response_split,
+    shifted_split,
 )
 from liphys.generate.sensitivity import sensitivity_report
 
@@ -23,4 +24,5 @@ __all__ = [
     "response_specs",
     "response_split",
     "sensitivity_report",
+    "shifted_split",
 ]

@@ -253,8 +253,6 @@ def eval_set_specs(
 
 # Issue 24's yardstick: one start at several viscosities, and once moved a little.
 RESPONSE_VISCOSITIES = (0.01, 0.02, 0.05, 0.1, 0.2, 0.4)
-RESPONSE_SHIFTED_VISCOSITY = 0.1
-"""The viscosity at which each start is run again from a start moved by ``RESPONSE_SHIFT``."""
 RESPONSE_SHIFT = 5e-4
 """m: how far the shifted start is moved (in a random direction), for the floor."""
 RESPONSE_DENSITY = 1000.0
@@ -265,14 +263,20 @@ def response_split(viscosity: float) -> str:
     return f"nu{viscosity:g}"
 
 
+def shifted_split(viscosity: float) -> str:
+    """The split that holds every start at ``viscosity`` run from its moved start."""
+    return f"shifted_nu{viscosity:g}"
+
+
 def response_specs(
     preset: GeneratePreset, seed: int, starts: int = 12, frames: int | None = None
 ) -> dict[str, list[SceneSpec]]:
     """The response set: ``starts`` starts, each simulated at every viscosity of
     ``RESPONSE_VISCOSITIES`` (split ``nu<ν>``, scene ``start_<i>``, the same particles
-    in the same places in every split) and once more at ``RESPONSE_SHIFTED_VISCOSITY``
-    from the start moved by ``RESPONSE_SHIFT`` (split ``shifted``): the predictability
-    floor. Two thirds of the starts are the test recipe's (a random body, rotation,
+    in the same places in every split) and once more at each viscosity from the start
+    moved by ``RESPONSE_SHIFT`` (split ``shifted_nu<ν>``): the predictability floor, which
+    depends on the viscosity (a thin fluid splashes, and splashes amplify a small
+    change). Two thirds of the starts are the test recipe's (a random body, rotation,
     scale and horizontal velocity, placed in the air); the rest are thrown bodies
     (Sphere, Bunny or a random body, thrown upwards at 1-3 m/s from low in the box),
     which fly free for longer. ``frames``: frames per scene (default: the preset's
@@ -335,12 +339,15 @@ def response_specs(
     for nu in RESPONSE_VISCOSITIES:
         split = response_split(nu)
         out[split] = [spec(split, i, b, nu, t) for i, (b, t) in enumerate(placements)]
-    shifted = []
-    for i, (b, t) in enumerate(placements):
-        s = spec("shifted", i, b, RESPONSE_SHIFTED_VISCOSITY, t)
-        s.bodies[0].translation = [a + d for a, d in zip(b.translation, t["shift"], strict=True)]
-        shifted.append(s)
-    out["shifted"] = shifted
+    for nu in RESPONSE_VISCOSITIES:
+        split = shifted_split(nu)
+        out[split] = []
+        for i, (b, t) in enumerate(placements):
+            s = spec(split, i, b, nu, t)
+            s.bodies[0].translation = [
+                a + d for a, d in zip(b.translation, t["shift"], strict=True)
+            ]
+            out[split].append(s)
     return out
 
 
