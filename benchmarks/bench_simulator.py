@@ -62,15 +62,26 @@ def _window(item: dict, start: int) -> dict:
     }
 
 
-def untrained(kind: str, preset, sizes):
+ISSUE24_RECIPE = {
+    "integrator": "ballistic",
+    "transition": "sph_viscosity",
+    "conserve_momentum": True,
+    "velocity_input": "relative",
+}
+"""The transition of issue 24's shipped models (``small-sysid-curriculum``,
+``small-probabilistic-log``), which Stage B runs when given them."""
+
+
+def untrained(kind: str, preset, sizes, **recipe):
     """A freshly initialised model of ``kind`` at a preset's radius and widths (untrained
-    weights cost what trained ones cost)."""
+    weights cost what trained ones cost), with ``recipe``'s config fields."""
     cfg = SimulatorConfig(
         kind=kind,
         particle_radius=preset.particle_radius,
         channels=sizes.channels,
         encoder_channels=sizes.encoder_channels,
         gru_hidden=sizes.gru_hidden,
+        **recipe,
     )
     return build_simulator(cfg)
 
@@ -100,6 +111,12 @@ def main() -> None:
         help="models timed (any simulator kind, e.g. add dpinet tie dmcf for Table 2's "
         "network baselines)",
     )  # fmt: skip
+    ap.add_argument(
+        "--issue24", nargs="*", default=["sysid", "probabilistic"], metavar="KIND",
+        help="also time these kinds with issue 24's transition (SPH viscosity, conserved "
+        "momentum, relative velocities), as its shipped models run (default: sysid "
+        "probabilistic; none: leave them out)",
+    )  # fmt: skip
     args = ap.parse_args()
     torch.manual_seed(0)
     print(
@@ -121,9 +138,11 @@ def main() -> None:
         batch = args.batch if name == "small" else args.paper_batch
         wins = [_window(item, (2 + 3 * i) % (args.frames - 4)) for i in range(batch)]
         models, train = {}, {}
-        for kind in args.kinds:
-            model = models[kind] = untrained(kind, preset, sizes)
-            train[kind] = float("nan")
+        variants = [(k, k, {}) for k in args.kinds]
+        variants += [(f"{k} (issue 24)", k, ISSUE24_RECIPE) for k in args.issue24]
+        for label, kind, recipe in variants:
+            model = models[label] = untrained(kind, preset, sizes, **recipe)
+            train[label] = float("nan")
             if kind != "constant_velocity":
                 opt = torch.optim.Adam(model.parameters(), 1e-3)
 
@@ -133,7 +152,7 @@ def main() -> None:
                     opt.step()
 
                 step()  # warm-up
-                train[kind] = 1.0 / _timed(step, args.repeats)
+                train[label] = 1.0 / _timed(step, args.repeats)
             model.rollout([item], 2, 2)  # warm-up
         # Rounds of solver, then each model: this machine's speed drifts over minutes,
         # so each ratio compares times taken side by side, and the table gives the

@@ -97,6 +97,21 @@ def test_the_implicit_step_solves_backward_euler_and_conserves_momentum():
     assert float(sv.acceleration(pos, rigid, nu, 0.05, ij).abs().max()) < 1e-9
 
 
+def test_without_gradients_the_step_multiplies_by_sparse_matrices_to_the_same_result():
+    pos, vel, nu = _cluster(n=60)
+    pos = torch.cat([pos, torch.full((2, 3), 5.0, dtype=pos.dtype)])  # two with no pair
+    vel = torch.cat([vel, torch.randn(2, 3, dtype=vel.dtype)])
+    nu = torch.cat([nu, torch.full((2,), 0.3, dtype=nu.dtype)])
+    ij = sv.pairs(pos, 0.05)
+    x, c = sv.coefficients(pos, nu, 0.05, ij)
+    lap = sv.BlockOperator(x, c, ij, len(pos))
+    torch.testing.assert_close(lap(vel), sv.laplacian(vel, x, c, ij), rtol=1e-12, atol=1e-12)
+    fast = sv.implicit_step(pos, vel, nu, 0.05, 0.02, ij)  # no gradient: the matrices
+    slow = sv.implicit_step(pos.requires_grad_(), vel, nu, 0.05, 0.02, ij).detach()
+    torch.testing.assert_close(fast, slow, rtol=1e-10, atol=1e-10)
+    assert torch.equal(fast[-2:], vel[-2:])
+
+
 def test_the_sph_viscosity_transition(sequences):
     """Not for a model without a viscosity input or latent; with the network at zero a
     free body still flies its parabola, and a higher viscosity slows a stirred flow more;

@@ -21,6 +21,7 @@ Walls add nothing (SPlisHSPlasH's boundary viscosity defaults to 0).
 from __future__ import annotations
 
 import math
+import warnings
 
 import torch
 
@@ -72,6 +73,41 @@ def laplacian(vel: torch.Tensor, x: torch.Tensor, c: torch.Tensor, ij) -> torch.
     return torch.zeros_like(vel).index_add(0, i, s[:, None] * x)
 
 
+_UPPER = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
+"""The (k, b) entries of a symmetric 3x3 block that determine it."""
+
+
+class BlockOperator:
+    """``L`` held as matrices, for many products with it and no gradient: its 3x3
+    diagonal blocks (Σ_j A_ij, ``[n, 3, 3]``) and, for each entry (k, b) of the
+    symmetric blocks A_ij = c_ij x_ij x_ijᵀ, an ``[n, n]`` CSR matrix of A_ij[k, b] on
+    the pairs' pattern, so that (L v)_k = (diag v)_k - Σ_b A[k, b] v_b. ``ij`` sorted by
+    (i, j), as ``pairs`` returns it."""
+
+    def __init__(self, x: torch.Tensor, c: torch.Tensor, ij, n: int):
+        i, j = ij
+        crow = torch.zeros(n + 1, dtype=torch.long, device=x.device)
+        crow[1:] = torch.cumsum(torch.bincount(i, minlength=n), 0)
+        entries = torch.stack([c * x[:, k] * x[:, b] for k, b in _UPPER], 1)  # [M, 6]
+        sums = torch.zeros(n, 6, dtype=x.dtype, device=x.device).index_add_(0, i, entries)
+        self.diag = sums[:, [0, 1, 2, 1, 3, 4, 2, 4, 5]].view(n, 3, 3)
+        with warnings.catch_warnings():  # "CSR support is in beta": products are stable
+            warnings.filterwarnings("ignore", message="Sparse CSR tensor support")
+            self.off = {
+                kb: torch.sparse_csr_tensor(
+                    crow, j, entries[:, e].contiguous(), (n, n), check_invariants=False
+                )
+                for e, kb in enumerate(_UPPER)
+            }
+
+    def __call__(self, v: torch.Tensor) -> torch.Tensor:
+        """``L v [n, 3]``."""
+        cols = [v[:, b].contiguous() for b in range(3)]
+        a = [[self.off[(min(k, b), max(k, b))] @ cols[b] for b in range(3)] for k in range(3)]
+        av = torch.stack([a[k][0] + a[k][1] + a[k][2] for k in range(3)], 1)
+        return torch.einsum("nab,nb->na", self.diag, v) - av
+
+
 def acceleration(positions, velocities, viscosity, particle_radius: float, ij=None):
     """SPlisHSPlasH's Standard viscosity acceleration ``[N, 3]`` (explicit form)."""
     ij = pairs(positions, particle_radius) if ij is None else ij
@@ -86,14 +122,22 @@ def implicit_step(
     """The velocities after a backward-Euler viscosity step of ``dt``:
     (I + dt L) v' = v, by at most ``iterations`` conjugate-gradient steps (stopping once
     the residual falls under ``tol`` of the right-hand side's norm). Differentiable
-    through every iteration it takes."""
+    through every iteration it takes; without a gradient to keep it multiplies by L as a
+    sparse matrices (``BlockOperator``: the same iterations, about 3x faster)."""
     ij = pairs(positions, particle_radius) if ij is None else ij
     if ij[0].numel() == 0:
         return velocities
     x, c = coefficients(positions, viscosity, particle_radius, ij)
+    tensors = (positions, velocities, viscosity)
+    if torch.is_grad_enabled() and any(t.requires_grad for t in tensors):
 
-    def op(v):
-        return v + dt * laplacian(v, x, c, ij)
+        def op(v):
+            return v + dt * laplacian(v, x, c, ij)
+    else:
+        lap = BlockOperator(x, c, ij, velocities.shape[0])
+
+        def op(v):
+            return v + dt * lap(v)
 
     b = velocities
     v = b
