@@ -70,8 +70,8 @@ def test_the_viscosity_term_and_its_implicit_step_pass_gradcheck():
     def explicit(p, v, n):
         return sv.acceleration(p, v, n, 0.05, ij)
 
-    def implicit(p, v, n):  # a fixed number of iterations: a smooth function
-        return sv.implicit_step(p, v, n, 0.05, 0.02, ij, iterations=6, tol=0.0)
+    def implicit(p, v, n):  # solved to round-off: the gradient is the exact solution's
+        return sv.implicit_step(p, v, n, 0.05, 0.02, ij, iterations=200, tol=1e-13)
 
     assert torch.autograd.gradcheck(explicit, (pos, vel, nu))
     assert torch.autograd.gradcheck(implicit, (pos, vel, nu))
@@ -97,7 +97,16 @@ def test_the_implicit_step_solves_backward_euler_and_conserves_momentum():
     assert float(sv.acceleration(pos, rigid, nu, 0.05, ij).abs().max()) < 1e-9
 
 
-def test_without_gradients_the_step_multiplies_by_sparse_matrices_to_the_same_result():
+def _unrolled_step(pos, vel, nu, ij, iterations=200):
+    """The backward-Euler step by conjugate gradients with autograd through every
+    iteration: the reference for the implicit gradient."""
+    x, c = sv.coefficients(pos, nu, 0.05, ij)
+    return sv.conjugate_gradients(
+        lambda u: u + 0.02 * sv.laplacian(u, x, c, ij), vel, iterations, 1e-13
+    )
+
+
+def test_the_sparse_products_and_the_implicit_gradient_match_the_unrolled_solve():
     pos, vel, nu = _cluster(n=60)
     pos = torch.cat([pos, torch.full((2, 3), 5.0, dtype=pos.dtype)])  # two with no pair
     vel = torch.cat([vel, torch.randn(2, 3, dtype=vel.dtype)])
@@ -106,10 +115,19 @@ def test_without_gradients_the_step_multiplies_by_sparse_matrices_to_the_same_re
     x, c = sv.coefficients(pos, nu, 0.05, ij)
     lap = sv.BlockOperator(x, c, ij, len(pos))
     torch.testing.assert_close(lap(vel), sv.laplacian(vel, x, c, ij), rtol=1e-12, atol=1e-12)
-    fast = sv.implicit_step(pos, vel, nu, 0.05, 0.02, ij)  # no gradient: the matrices
-    slow = sv.implicit_step(pos.requires_grad_(), vel, nu, 0.05, 0.02, ij).detach()
-    torch.testing.assert_close(fast, slow, rtol=1e-10, atol=1e-10)
-    assert torch.equal(fast[-2:], vel[-2:])
+    g = torch.randn(len(pos), 3, dtype=pos.dtype)
+    grads = []
+    for step in (
+        lambda p, v, n: sv.implicit_step(p, v, n, 0.05, 0.02, ij, iterations=200, tol=1e-13),
+        lambda p, v, n: _unrolled_step(p, v, n, ij),
+    ):
+        leaves = [t.clone().requires_grad_() for t in (pos, vel, nu)]
+        out = step(*leaves)
+        grads.append([out.detach(), *torch.autograd.grad((out * g).sum(), leaves)])
+    for ours, ref in zip(*grads, strict=True):
+        assert float(ref.abs().max()) > 0
+        torch.testing.assert_close(ours, ref, rtol=1e-8, atol=1e-9)
+    assert torch.equal(grads[0][0][-2:], vel[-2:])  # no pair: untouched
 
 
 def test_the_sph_viscosity_transition(sequences):

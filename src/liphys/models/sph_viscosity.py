@@ -12,7 +12,7 @@ Laplacian of the velocities, -L v. It is zero for a rigid translation or rotatio
 sums to zero over the particles, so it never moves a centre of mass. At dt = 0.02 s and
 ν up to 0.4 an explicit step is unstable (|dt L| reaches about 30), so ``implicit_step``
 takes the backward-Euler step (I + dt L) v' = v by conjugate gradients, which is
-unconditionally stable and as differentiable as its iterations.
+unconditionally stable; its gradient comes from one more solve (implicit differentiation).
 
 Per-particle viscosities enter each pair as the mean of the two (one fluid: ν).
 Walls add nothing (SPlisHSPlasH's boundary viscosity defaults to 0).
@@ -115,31 +115,10 @@ def acceleration(positions, velocities, viscosity, particle_radius: float, ij=No
     return -laplacian(velocities, x, c, ij)
 
 
-def implicit_step(
-    positions, velocities, viscosity, particle_radius: float, dt: float, ij=None,
-    iterations: int = 24, tol: float = 1e-6,
-) -> torch.Tensor:  # fmt: skip
-    """The velocities after a backward-Euler viscosity step of ``dt``:
-    (I + dt L) v' = v, by at most ``iterations`` conjugate-gradient steps (stopping once
-    the residual falls under ``tol`` of the right-hand side's norm). Differentiable
-    through every iteration it takes; without a gradient to keep it multiplies by L as a
-    sparse matrices (``BlockOperator``: the same iterations, about 3x faster)."""
-    ij = pairs(positions, particle_radius) if ij is None else ij
-    if ij[0].numel() == 0:
-        return velocities
-    x, c = coefficients(positions, viscosity, particle_radius, ij)
-    tensors = (positions, velocities, viscosity)
-    if torch.is_grad_enabled() and any(t.requires_grad for t in tensors):
-
-        def op(v):
-            return v + dt * laplacian(v, x, c, ij)
-    else:
-        lap = BlockOperator(x, c, ij, velocities.shape[0])
-
-        def op(v):
-            return v + dt * lap(v)
-
-    b = velocities
+def conjugate_gradients(op, b: torch.Tensor, iterations: int, tol: float) -> torch.Tensor:
+    """``op(v) = b`` for a symmetric positive-definite ``op``, from v = b, by at most
+    ``iterations`` conjugate-gradient steps, stopping once the residual falls under
+    ``tol`` of ``b``'s norm."""
     v = b
     r = b - op(v)
     p = r
@@ -156,3 +135,47 @@ def implicit_step(
         p = r + (rs_new / rs.clamp_min(1e-30)) * p
         rs = rs_new
     return v
+
+
+class _BackwardEuler(torch.autograd.Function):
+    """v' = (I + dt L(x, c))⁻¹ b, differentiated implicitly: the gradient g of v' gives
+    λ = (I + dt L)⁻¹ g (the matrix is symmetric, so one more solve), then b's gradient is
+    λ and that of L's coefficients is the one of -dt λ · L v' (v' held). No graph through
+    the iterations: the backward pass costs one solve, not one per iteration."""
+
+    @staticmethod
+    def forward(ctx, b, x, c, i, j, dt, iterations, tol):
+        lap = BlockOperator(x, c, (i, j), b.shape[0])
+        v = conjugate_gradients(lambda u: u + dt * lap(u), b, iterations, tol)
+        ctx.save_for_backward(x, c, v, i, j)
+        ctx.lap, ctx.dt, ctx.iterations, ctx.tol = lap, dt, iterations, tol
+        return v
+
+    @staticmethod
+    def backward(ctx, g):
+        x, c, v, i, j = ctx.saved_tensors
+        dt, lap = ctx.dt, ctx.lap
+        lam = conjugate_gradients(lambda u: u + dt * lap(u), g, ctx.iterations, ctx.tol)
+        gx = gc = None
+        if ctx.needs_input_grad[1] or ctx.needs_input_grad[2]:
+            with torch.enable_grad():
+                xd, cd = x.detach().requires_grad_(), c.detach().requires_grad_()
+                gx, gc = torch.autograd.grad(laplacian(v, xd, cd, (i, j)), (xd, cd), -dt * lam)
+        gb = lam if ctx.needs_input_grad[0] else None
+        return gb, gx, gc, None, None, None, None, None
+
+
+def implicit_step(
+    positions, velocities, viscosity, particle_radius: float, dt: float, ij=None,
+    iterations: int = 24, tol: float = 1e-6,
+) -> torch.Tensor:  # fmt: skip
+    """The velocities after a backward-Euler viscosity step of ``dt``:
+    (I + dt L) v' = v, by at most ``iterations`` conjugate-gradient steps (stopping once
+    the residual falls under ``tol`` of the right-hand side's norm), multiplying by L as
+    sparse matrices (``BlockOperator``). Differentiable in the positions, velocities and
+    viscosities, implicitly (``_BackwardEuler``: exact for the converged solve)."""
+    ij = pairs(positions, particle_radius) if ij is None else ij
+    if ij[0].numel() == 0:
+        return velocities
+    x, c = coefficients(positions, viscosity, particle_radius, ij)
+    return _BackwardEuler.apply(velocities, x, c, ij[0], ij[1], dt, iterations, tol)
