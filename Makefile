@@ -19,6 +19,7 @@ bench:
 	$(PY) benchmarks/bench_generate.py
 	$(PY) benchmarks/bench_ops.py
 	$(PY) benchmarks/bench_simulator.py
+	OMP_NUM_THREADS=1 $(PY) benchmarks/bench_viscosity.py
 	$(PY) benchmarks/bench_render.py
 	OMP_NUM_THREADS=1 $(PY) benchmarks/bench_learn.py --sizes small
 
