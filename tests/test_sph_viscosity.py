@@ -115,6 +115,9 @@ def test_the_sparse_products_and_the_implicit_gradient_match_the_unrolled_solve(
     x, c = sv.coefficients(pos, nu, 0.05, ij)
     lap = sv.BlockOperator(x, c, ij, len(pos))
     torch.testing.assert_close(lap(vel), sv.laplacian(vel, x, c, ij), rtol=1e-12, atol=1e-12)
+    shuffle = torch.randperm(len(ij[0]), generator=torch.Generator().manual_seed(1))
+    mixed = sv.BlockOperator(x[shuffle], c[shuffle], (ij[0][shuffle], ij[1][shuffle]), len(pos))
+    torch.testing.assert_close(mixed(vel), lap(vel), rtol=1e-12, atol=1e-12)  # any pair order
     g = torch.randn(len(pos), 3, dtype=pos.dtype)
     grads = []
     for step in (

@@ -59,7 +59,8 @@ def load_response_set(data: Path) -> dict[str, list[dict]]:
     out = {}
     for split in [f(nu) for f in (response_split, shifted_split) for nu in RESPONSE_VISCOSITIES]:
         path = data / f"{split}.h5"
-        if not path.exists() and (data / "shifted.h5").exists():
+        old = (data / "shifted.h5").exists() and not any(data.glob("shifted_nu*.h5"))
+        if not path.exists() and old:
             raise DatasetError(
                 f"{data} is a response set of an older liphys, with a floor at one viscosity "
                 f"only; generate it again into an empty folder (liphys generate response "
@@ -257,7 +258,12 @@ def summarise(report: dict) -> dict:
          else nb[:, 0 if j == 0 else -1] for j in range(levels)], 1,
     )  # fmt: skip
     ext = np.asarray(t["spread_extreme_mm"])
-    floor = np.asarray(t["floor_mm"], float).reshape(len(ext), -1)  # [starts, levels]
+    floor = np.asarray(t["floor_mm"], float)  # [starts, levels]
+    if floor.ndim != 2:
+        raise DatasetError(
+            "this response report has one floor per start (an older liphys): evaluate "
+            "again on a response set made now to have the floor at every viscosity"
+        )
     out = {
         "truth": {
             "spread_neighbour_mm": float(nb.mean()),

@@ -24,6 +24,7 @@ import math
 import warnings
 
 import torch
+from torch.autograd.function import once_differentiable
 
 from liphys.ops import radius_search
 
@@ -81,11 +82,15 @@ class BlockOperator:
     """``L`` held as matrices, for many products with it and no gradient: its 3x3
     diagonal blocks (Σ_j A_ij, ``[n, 3, 3]``) and, for each entry (k, b) of the
     symmetric blocks A_ij = c_ij x_ij x_ijᵀ, an ``[n, n]`` CSR matrix of A_ij[k, b] on
-    the pairs' pattern, so that (L v)_k = (diag v)_k - Σ_b A[k, b] v_b. ``ij`` sorted by
-    (i, j), as ``pairs`` returns it."""
+    the pairs' pattern, so that (L v)_k = (diag v)_k - Σ_b A[k, b] v_b. ``ij`` as
+    ``pairs`` returns it, sorted by (i, j); other orders are sorted here first."""
 
     def __init__(self, x: torch.Tensor, c: torch.Tensor, ij, n: int):
         i, j = ij
+        key = i * n + j
+        if i.numel() > 1 and bool((key[1:] <= key[:-1]).any()):
+            order = torch.argsort(key)
+            i, j, x, c = i[order], j[order], x[order], c[order]
         crow = torch.zeros(n + 1, dtype=torch.long, device=x.device)
         crow[1:] = torch.cumsum(torch.bincount(i, minlength=n), 0)
         entries = torch.stack([c * x[:, k] * x[:, b] for k, b in _UPPER], 1)  # [M, 6]
@@ -148,13 +153,16 @@ class _BackwardEuler(torch.autograd.Function):
         lap = BlockOperator(x, c, (i, j), b.shape[0])
         v = conjugate_gradients(lambda u: u + dt * lap(u), b, iterations, tol)
         ctx.save_for_backward(x, c, v, i, j)
-        ctx.lap, ctx.dt, ctx.iterations, ctx.tol = lap, dt, iterations, tol
+        ctx.dt, ctx.iterations, ctx.tol = dt, iterations, tol
         return v
 
     @staticmethod
+    @once_differentiable
     def backward(ctx, g):
         x, c, v, i, j = ctx.saved_tensors
-        dt, lap = ctx.dt, ctx.lap
+        dt = ctx.dt
+        # rebuilt, not kept: saved tensors go through checkpointing's hooks, attributes not
+        lap = BlockOperator(x, c, (i, j), v.shape[0])
         lam = conjugate_gradients(lambda u: u + dt * lap(u), g, ctx.iterations, ctx.tol)
         gx = gc = None
         if ctx.needs_input_grad[1] or ctx.needs_input_grad[2]:
