@@ -22,12 +22,9 @@ from pathlib import Path
 import torch
 from torch.utils.cpp_extension import load
 
-from bench_generate import dam_break  # noqa: E402 - run from benchmarks/
-from bench_simulator import _item, untrained  # noqa: E402
-from liphys.generate.pipeline import scene_record
+from bench_simulator import dam_break_item, untrained  # noqa: E402 - run from benchmarks/
 from liphys.ops import _fused
 from liphys.presets import get_preset, get_simulator_preset
-from liphys.sph import SolverRunner, SolverSettings
 
 
 def main() -> None:
@@ -61,11 +58,7 @@ def main() -> None:
     kernels = {args.rev: base, "working tree": _fused.module()}
 
     preset = get_preset("paper", n_frames=args.frames)
-    settings = SolverSettings(map_cells_per_metre=preset.map_cells_per_metre)
-    spec = dam_break(preset.particle_radius, args.frames)
-    runner = SolverRunner(settings, cache_dir=args.cache)
-    runner.prepare([spec])
-    item = _item(scene_record(runner.run(spec), settings))
+    item = dam_break_item("paper", args.frames, args.cache)
     sizes = get_simulator_preset("paper")
     original = _fused.module
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads")

@@ -49,6 +49,17 @@ def _item(rec) -> dict:
     }
 
 
+def dam_break_item(preset_name: str, frames: int, cache=None) -> dict:
+    """The Dam Break at ``preset_name``'s radius, simulated here by SPlisHSPlasH for
+    ``frames`` frames, as a model reads a scene."""
+    preset = get_preset(preset_name, n_frames=frames)
+    settings = SolverSettings(map_cells_per_metre=preset.map_cells_per_metre)
+    spec = dam_break(preset.particle_radius, frames)
+    runner = SolverRunner(settings, cache_dir=cache)
+    runner.prepare([spec])
+    return _item(scene_record(runner.run(spec), settings))
+
+
 def _window(item: dict, start: int) -> dict:
     s = slice(start, start + 2)
     o = slice(start + 2, start + 4)

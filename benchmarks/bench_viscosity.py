@@ -22,12 +22,8 @@ from contextlib import contextmanager
 
 import torch
 
-from bench_generate import dam_break  # noqa: E402 - run from benchmarks/
-from bench_simulator import _item, _window
-from liphys.generate.pipeline import scene_record
+from bench_simulator import _window, dam_break_item  # noqa: E402 - run from benchmarks/
 from liphys.models import sph_viscosity as sv
-from liphys.presets import get_preset
-from liphys.sph import SolverRunner, SolverSettings
 from liphys.store.loading import load_simulator
 
 
@@ -62,12 +58,7 @@ def main() -> None:
     ap.add_argument("--viscosities", type=float, nargs="+", default=[0.02, 0.08, 0.4])
     ap.add_argument("--cache", default=None)
     args = ap.parse_args()
-    preset = get_preset("small", n_frames=args.frames)
-    settings = SolverSettings(map_cells_per_metre=preset.map_cells_per_metre)
-    spec = dam_break(preset.particle_radius, args.frames)
-    runner = SolverRunner(settings, cache_dir=args.cache)
-    runner.prepare([spec])
-    item = _item(scene_record(runner.run(spec), settings))
+    item = dam_break_item("small", args.frames, args.cache)
     model, _ = load_simulator(args.model)
     if model.config.transition != "sph_viscosity":
         raise SystemExit(f"{args.model} has no SPH viscosity step to time")

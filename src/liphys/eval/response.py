@@ -57,9 +57,9 @@ def load_response_set(data: Path) -> dict[str, list[dict]]:
             f"--out {data}"
         )
     out = {}
+    old = (data / "shifted.h5").exists() and not any(data.glob("shifted_nu*.h5"))
     for split in [f(nu) for f in (response_split, shifted_split) for nu in RESPONSE_VISCOSITIES]:
         path = data / f"{split}.h5"
-        old = (data / "shifted.h5").exists() and not any(data.glob("shifted_nu*.h5"))
         if not path.exists() and old:
             raise DatasetError(
                 f"{data} is a response set of an older liphys, with a floor at one viscosity "
