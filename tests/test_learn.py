@@ -568,6 +568,67 @@ def test_the_silhouette_loss_sees_where_the_particles_are(visual):
     assert only.posterior.mu.grad.abs().max() > 0
 
 
+def test_chamfer_matches_brute_force_and_its_gradient_checks():
+    """``chamfer`` (nearest pairs found in chunks, without a gradient) equals the
+    symmetric Chamfer distance of a full distance matrix, and its gradient in either set
+    passes gradcheck."""
+    from liphys.stages.stage_b import chamfer, nearest
+
+    g = torch.Generator().manual_seed(3)
+    x = torch.rand(37, 3, generator=g, dtype=torch.float64)
+    y = torch.rand(53, 3, generator=g, dtype=torch.float64)
+    d = torch.cdist(x, y)
+    brute = d.min(1).values.mean() + d.min(0).values.mean()
+    assert float(chamfer(x, y)) == pytest.approx(float(brute), rel=1e-9)
+    assert torch.equal(nearest(x, y, chunk=5), d.argmin(1))
+    x.requires_grad_(True)
+    y.requires_grad_(True)
+    assert torch.autograd.gradcheck(chamfer, (x, y), eps=1e-7, atol=1e-6)
+
+
+def test_the_geometry_loss_sees_where_the_particles_are(visual):
+    """Each frame's visual hull holds the fluid: the Chamfer distance to it is lower for
+    the frame's own particles than for them moved by a few radii, and its gradient
+    reaches a Stage B posterior's means through the rollout (no renderer needed)."""
+    from liphys.stages.renderer import read_particles
+    from liphys.stages.stage_b import Geometry, StageB, StageBConfig
+
+    video = VideoFolder(visual / "video")
+    truth = torch.from_numpy(read_particles(visual / "cuboid.h5"))
+    geo = Geometry(video, [1, 2], video.radius)
+    assert set(geo.clouds) == {1, 2} and len(geo.clouds[1]) > 0
+    right = float(geo([truth[1], truth[2]], {}))
+    moved = float(geo([truth[1] + 0.15, truth[2] + 0.15], {}))
+    assert right < 0.75 * moved
+    only = StageB(_sim(), None, video, truth[0].numpy(), StageBConfig(loss="geometry"), [1, 2])
+    assert isinstance(only.photometric, Geometry) and only.loss_name == "geometry"
+    only.photometric(only.rollout(), {}).backward()
+    assert only.posterior.mu.grad.abs().max() > 0
+
+
+def test_learn_through_the_geometry_loss_needs_no_renderer(visual, tmp_path, capsys):
+    """``learn VIDEO --loss geometry`` without --renderer: the first frame is estimated,
+    no renderer is warmed up, Sys-ID fits through the hulls; the photometric loss without
+    a renderer, and reusing that folder for it, are refused by name."""
+    write_adapted(tmp_path / "sysid.pt", _sim("sysid"), "untrained", {})
+    head = ["learn", str(visual / "video"), "--simulator", str(tmp_path / "sysid.pt"),
+            "--preset", "tiny", "--quiet", "--method", "sysid"]  # fmt: skip
+    out = tmp_path / "geo"
+    assert main([*head, "--loss", "geometry", "--out", str(out)]) == 0
+    info = json.loads((out / "fluid.json").read_text())
+    assert info["sysid"]["geometry_before"] > 0 and "photometric_before" not in info["sysid"]
+    assert info["request"]["renderer"] is None and "renderer" not in info
+    assert not (out / "renderer").exists()
+    sim = ["simulate", str(out), "--body", "sphere", "--frames", "4", "--quiet"]
+    assert main([*sim, "--out", str(tmp_path / "s.h5")]) == 0  # the fluid simulates as any
+    capsys.readouterr()
+    assert main([*head, "--out", str(tmp_path / "p")]) == 2
+    assert "needs --renderer" in capsys.readouterr().err
+    assert main([*head, "--out", str(tmp_path / "q"), "--reuse", str(out)]) == 2
+    assert "not warmed up" in capsys.readouterr().err
+    assert not (tmp_path / "q").exists() and not (tmp_path / "p").exists()
+
+
 def test_learn_with_the_silhouette_loss(visual, learned, tmp_path, capsys):
     """``learn --loss``: Sys-ID fits through the masks alone, ours through both losses;
     the logs and fluid.json name the loss they fit."""

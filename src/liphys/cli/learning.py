@@ -92,8 +92,6 @@ def _learn(args) -> int:
         from liphys.stages.learn import reused_renderer
 
         args.renderer = reused_renderer(args.reuse)  # the one its warm-up started from
-    if args.renderer is None:
-        raise ConfigError("learning from a video needs --renderer (a renderer run folder)")
     if args.scene_name is not None:
         raise ConfigError("--scene-name picks a scene of a particle file; a video has one")
     fluid = learn(
@@ -238,7 +236,10 @@ def _parser_le(sub) -> None:
         "particle radius and frame time the MPM takes)",
     )
     le.add_argument(
-        "--renderer", default=None, help="pretrained renderer run folder (needed for a video)"
+        "--renderer",
+        default=None,
+        help="pretrained renderer run folder (needed for a video's photometric loss, the "
+        "default; --loss silhouette or geometry need none)",
     )
     le.add_argument(
         "--scene-name", default=None, help="which scene of a particle file (default: its only one)"

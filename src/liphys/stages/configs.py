@@ -29,7 +29,7 @@ SAMPLINGS = ("random", "relaxed", "lattice")
 PROPERTY_FITS = ("sysid", "pacnerf")
 """The methods whose result is a fixed simulator and the fitted viscosity (and density)."""
 
-LOSSES = ("photometric", "silhouette")
+LOSSES = ("photometric", "silhouette", "geometry")
 """The observation losses ``learn --loss`` weighs."""
 
 
@@ -93,7 +93,8 @@ class StageBConfig:
     loss: str = ""
     """A video's observation losses and their weights, as photometric=1,silhouette=1
     (photometric: PhysNeRF's colours on sampled rays; silhouette: the video's alpha
-    against Gaussian splats of the particles, every pixel of every view); for Stages B,
+    against Gaussian splats of the particles, every pixel of every view; geometry: the
+    Chamfer distance to each frame's visual hull, carved from its masks); for Stages B,
     C and the baselines (empty: the photometric loss alone)."""
     silhouette_size: int = 0
     """Pixels across at which the silhouette loss compares masks (0: ``SILHOUETTE_SIZE``, 64)."""

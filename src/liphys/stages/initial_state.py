@@ -70,10 +70,13 @@ def centres(lo, h, shape) -> np.ndarray:
     return lo + (ii.reshape(-1, 3) + 0.5) * h
 
 
-def visual_hull(video: VideoFolder, frame: int, lo, h, shape, images=None) -> np.ndarray:
+def visual_hull(
+    video: VideoFolder, frame: int, lo, h, shape, images=None, alpha=None
+) -> np.ndarray:
     """Voxels seen by at least one camera, and as fluid (alpha > 0.5) by every camera
-    that sees them."""
-    im = video.images(frame) if images is None else images
+    that sees them; ``alpha``: the views' masks ``[V, h, w]`` in place of the images'."""
+    if alpha is None:
+        alpha = (video.images(frame) if images is None else images)[..., 3]
     c = centres(lo, h, shape)
     keep = np.ones(len(c), bool)
     seen = np.zeros(len(c), np.int64)
@@ -83,7 +86,7 @@ def visual_hull(video: VideoFolder, frame: int, lo, h, shape, images=None) -> np
         w = np.floor(uv[:, 1]).astype(np.int64)
         inside = front & (u >= 0) & (u < view.intr.w) & (w >= 0) & (w < view.intr.h)
         a = np.zeros(len(c))
-        a[inside] = im[v, w[inside], u[inside], 3]
+        a[inside] = alpha[v, w[inside], u[inside]]
         keep &= ~inside | (a > 0.5)
         seen += inside
     return (keep & (seen > 0)).reshape(shape)  # a voxel no camera sees is not evidence

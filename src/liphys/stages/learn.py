@@ -59,7 +59,7 @@ def _request(video, simulator, renderer, preset, container, b, c, frames) -> dic
     return {
         "video": str(Path(video).resolve()),
         "simulator": str(simulator),
-        "renderer": str(renderer),
+        "renderer": None if renderer is None else str(renderer),
         "preset": preset,
         "container": container,
         "frames": frames,
@@ -227,11 +227,19 @@ def learn(
     c_cfg = replace(lp.stage_c, seed=seed)
     b_cfg, c_cfg = overridden(b_cfg, stage_b), overridden(c_cfg, stage_c)
     shared = {}  # what Stage B's config and the baselines' share
-    if loss is not None:
-        from liphys.stages.stage_b import parse_loss
+    from liphys.stages.stage_b import parse_loss
 
+    if loss is not None:
         shared["loss"] = ",".join(f"{k}={w:g}" for k, w in parse_loss(loss).items())
         c_cfg = replace(c_cfg, loss=shared["loss"])
+    needs_renderer = "photometric" in parse_loss(loss)
+    if renderer is None and needs_renderer and reuse is None:
+        raise ConfigError(
+            "learning from a video through the photometric loss needs --renderer (a renderer "
+            "run folder); or learn with --loss silhouette or --loss geometry, which need none"
+        )
+    if renderer is None and stop_after == "renderer":
+        raise ConfigError("--stop-after renderer: no --renderer was given to warm up")
     if fit_velocity:  # Stage C starts from Stage B's fitted velocity
         shared["fit_velocity"] = True
     b_cfg = replace(b_cfg, **shared)
@@ -276,7 +284,7 @@ def learn(
     check_simulator(sim, v, _CHECK[method])  # radius and frame rate
     obs = observed_frames(v, frames if frames is not None else _default_frames(lp, v))
     if reuse is not None:
-        _check_reuse(Path(reuse), given)
+        _check_reuse(Path(reuse), given, needs_renderer)
     _claim(out, request)
     times: dict[str, float] = {}
 
@@ -298,8 +306,10 @@ def learn(
         from liphys.stages.renderer import load_renderer, read_particles
 
         x0 = read_particles(src / "initial" / "initial.h5")[0]
-        warm = json.loads((src / "renderer" / "metrics.json").read_text())
-        rend = load_renderer(src / "renderer")
+        warm, rend = None, None
+        if (src / "renderer" / "metrics.json").is_file():
+            warm = json.loads((src / "renderer" / "metrics.json").read_text())
+            rend = load_renderer(src / "renderer")
     times["initial_and_renderer"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
@@ -384,13 +394,18 @@ def reused_renderer(reuse) -> str | None:
         return None
 
 
-def _check_reuse(reuse: Path, video: Path) -> None:
+def _check_reuse(reuse: Path, video: Path, needs_renderer: bool = True) -> None:
     path = reuse / "request.json"
-    done = (reuse / "renderer" / "metrics.json").is_file()
-    if not path.is_file() or not (reuse / "initial" / "estimate.json").is_file() or not done:
+    if not path.is_file() or not (reuse / "initial" / "estimate.json").is_file():
         raise ConfigError(
-            f"--reuse {reuse}: not a fluid folder whose first frame and renderer are done; "
-            "run liphys learn there first"
+            f"--reuse {reuse}: not a fluid folder whose first frame is done; run liphys "
+            "learn there first"
+        )
+    if needs_renderer and not (reuse / "renderer" / "metrics.json").is_file():
+        raise ConfigError(
+            f"--reuse {reuse}: its renderer is not warmed up (it was learned without one, or "
+            "stopped before it), and the photometric loss needs one; learn this video "
+            "with --renderer itself, or with --loss silhouette or --loss geometry"
         )
     theirs = json.loads(path.read_text())["video"]
     if theirs != str(video.resolve()) and not _same_first_frame(Path(theirs), video):
@@ -443,7 +458,7 @@ def _first_frame_and_renderer(v, video, given, renderer, out, preset, seed, prog
         truth = truth_path(given) if truth_path(given).is_file() else None
         write_estimate(est, v, init_dir, truth=truth)
     x0 = read_particles(init_dir / "initial.h5")[0]
-    if stop_after == "initial":
+    if stop_after == "initial" or renderer is None:  # renderer-free losses need no warm-up
         return x0, None, None
     r_cfg = make_renderer_config(
         [video], vp, preset, particles=[init_dir / "initial.h5"], frames=[0], init=renderer,

@@ -40,7 +40,7 @@ from torch import nn
 
 from liphys.data.files import write_json_atomic
 from liphys.data.video import VideoFolder
-from liphys.errors import ConfigError
+from liphys.errors import ConfigError, DatasetError
 from liphys.models import SceneBatch, Simulator
 from liphys.models.simulator import latent_std, raw_for_std
 from liphys.stages.configs import (  # noqa: F401 - re-exported
@@ -368,6 +368,69 @@ class Silhouette:
         return torch.stack(terms).mean()
 
 
+GEOMETRY_VOXEL = 0.75
+"""Voxel edge of ``Geometry``'s hulls, in particle radii (37.5 mm at r = 0.05)."""
+
+
+def nearest(a: torch.Tensor, b: torch.Tensor, chunk: int = 2048) -> torch.Tensor:
+    """Index into ``b`` of each point of ``a``'s nearest (no gradient; in chunks of
+    ``chunk`` rows, so memory stays ``chunk × len(b)``)."""
+    with torch.no_grad():
+        return torch.cat([torch.cdist(a[i : i + chunk], b).argmin(1)
+                          for i in range(0, len(a), chunk)])  # fmt: skip
+
+
+def chamfer(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """The symmetric Chamfer distance (m) between point sets ``x`` and ``y``: the mean
+    distance from each point to the other set's nearest, both ways. The nearest pairs are
+    found without a gradient, the distances of those pairs carry one (to either set)."""
+    dx = x - y[nearest(x, y)]
+    dy = y - x[nearest(y, x)]
+    return (dx.pow(2).sum(1) + 1e-12).sqrt().mean() + (dy.pow(2).sum(1) + 1e-12).sqrt().mean()
+
+
+class Geometry:
+    """Per-frame geometry (issue 25, GIC's 3D supervision): each observed frame's visual
+    hull, carved from the masks of all its views (``VideoFolder.masks``: alpha, or keyed
+    on a plain background) on a grid of ``GEOMETRY_VOXEL`` particle radii over the video's
+    bounds, as the cloud of its voxels' centres; the loss is the symmetric Chamfer
+    distance (m) between a state's particles and its frame's cloud, averaged over the
+    frames. The hull holds the fluid and some space around it that no view rules out,
+    the same for every candidate, so a rollout that fills the hull without leaving it
+    scores best. It needs no renderer."""
+
+    name = "geometry"
+
+    def __init__(self, video: VideoFolder, frames: list[int], radius: float,
+                 voxel: float = GEOMETRY_VOXEL):  # fmt: skip
+        from liphys.stages.initial_state import centres, visual_hull, voxel_grid
+
+        lo, hi = (np.asarray(b, np.float64) for b in video.bounds)
+        h = float(voxel) * float(radius)
+        cells = max(1, math.ceil(float((hi - lo).max()) / h - 1e-9))
+        lo, h, shape = voxel_grid(lo, hi, cells)
+        c = centres(lo, h, shape).astype(np.float32)
+        self.frames, self.voxel, self.clouds = frames, h, {}
+        for t in frames:
+            hull = visual_hull(video, t, lo, h, shape, alpha=video.masks(t))
+            if not hull.any():
+                raise DatasetError(
+                    f"{video.path}: no voxel is seen as fluid by every camera at frame {t}, so "
+                    "the geometry loss has nothing to compare there; learn with --loss "
+                    "photometric"
+                )
+            self.clouds[t] = torch.from_numpy(c[hull.ravel()])
+
+    def sample(self, n: int, gen: torch.Generator) -> dict:
+        return {}
+
+    def __call__(self, positions: list[torch.Tensor], flats: dict, frames=None) -> torch.Tensor:
+        """``positions[t-1]`` is frame ``t``; ``frames``: only those (default: all)."""
+        terms = [chamfer(positions[t - 1], self.clouds[t])
+                 for t in (self.frames if frames is None else frames)]  # fmt: skip
+        return torch.stack(terms).mean()
+
+
 class Mixed:
     """A weighted sum of observation losses (``parse_loss``), each sampled on its own."""
 
@@ -570,6 +633,8 @@ class VisualFit:
         for name, w in weights.items():
             if name == "photometric":
                 obs = Photometric(self.renderer, self.video, self.frames, recompute)
+            elif name == "geometry":
+                obs = Geometry(self.video, self.frames, self.video.radius)
             else:
                 size = getattr(config, "silhouette_size", 0)
                 obs = Silhouette(self.video, self.frames, self.video.radius, size)
