@@ -569,9 +569,11 @@ def test_the_silhouette_loss_sees_where_the_particles_are(visual):
 
 
 def test_chamfer_matches_brute_force_and_its_gradient_checks():
-    """``chamfer`` (nearest pairs found in chunks, without a gradient) equals the
-    symmetric Chamfer distance of a full distance matrix, and its gradient in either set
-    passes gradcheck."""
+    """``chamfer`` (nearest pairs found by a k-d tree, without a gradient) equals the
+    symmetric Chamfer distance of a full distance matrix, with or without a tree built
+    before, and its gradient in either set passes gradcheck."""
+    from scipy.spatial import cKDTree
+
     from liphys.stages.stage_b import chamfer, nearest
 
     g = torch.Generator().manual_seed(3)
@@ -580,7 +582,8 @@ def test_chamfer_matches_brute_force_and_its_gradient_checks():
     d = torch.cdist(x, y)
     brute = d.min(1).values.mean() + d.min(0).values.mean()
     assert float(chamfer(x, y)) == pytest.approx(float(brute), rel=1e-9)
-    assert torch.equal(nearest(x, y, chunk=5), d.argmin(1))
+    assert torch.equal(nearest(x, y), d.argmin(1))
+    assert float(chamfer(x, y, cKDTree(y.numpy()))) == pytest.approx(float(brute), rel=1e-9)
     x.requires_grad_(True)
     y.requires_grad_(True)
     assert torch.autograd.gradcheck(chamfer, (x, y), eps=1e-7, atol=1e-6)

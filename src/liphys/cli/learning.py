@@ -236,10 +236,7 @@ def _parser_le(sub) -> None:
         "particle radius and frame time the MPM takes)",
     )
     le.add_argument(
-        "--renderer",
-        default=None,
-        help="pretrained renderer run folder (needed for a video's photometric loss, the "
-        "default; --loss silhouette or geometry need none)",
+        "--renderer", default=None, help="renderer run folder (a video's photometric loss needs it)"
     )
     le.add_argument(
         "--scene-name", default=None, help="which scene of a particle file (default: its only one)"

@@ -372,19 +372,24 @@ GEOMETRY_VOXEL = 0.75
 """Voxel edge of ``Geometry``'s hulls, in particle radii (37.5 mm at r = 0.05)."""
 
 
-def nearest(a: torch.Tensor, b: torch.Tensor, chunk: int = 2048) -> torch.Tensor:
-    """Index into ``b`` of each point of ``a``'s nearest (no gradient; in chunks of
-    ``chunk`` rows, so memory stays ``chunk × len(b)``)."""
-    with torch.no_grad():
-        return torch.cat([torch.cdist(a[i : i + chunk], b).argmin(1)
-                          for i in range(0, len(a), chunk)])  # fmt: skip
+def nearest(a: torch.Tensor, b, tree=None) -> torch.Tensor:
+    """Index into ``b`` of each point of ``a``'s nearest, found without a gradient by a
+    k-d tree over ``b`` (``tree``: one built over it before, ``scipy.spatial.cKDTree``),
+    so memory stays linear in the points."""
+    from scipy.spatial import cKDTree
+
+    if tree is None:
+        tree = cKDTree(b.detach().cpu().numpy())
+    _, idx = tree.query(a.detach().cpu().numpy())
+    return torch.from_numpy(np.asarray(idx, np.int64)).to(a.device)
 
 
-def chamfer(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+def chamfer(x: torch.Tensor, y: torch.Tensor, y_tree=None) -> torch.Tensor:
     """The symmetric Chamfer distance (m) between point sets ``x`` and ``y``: the mean
     distance from each point to the other set's nearest, both ways. The nearest pairs are
-    found without a gradient, the distances of those pairs carry one (to either set)."""
-    dx = x - y[nearest(x, y)]
+    found without a gradient (``y_tree``: a k-d tree over a fixed ``y``, built once), the
+    distances of those pairs carry one (to either set)."""
+    dx = x - y[nearest(x, y, y_tree)]
     dy = y - x[nearest(y, x)]
     return (dx.pow(2).sum(1) + 1e-12).sqrt().mean() + (dy.pow(2).sum(1) + 1e-12).sqrt().mean()
 
@@ -410,7 +415,9 @@ class Geometry:
         cells = max(1, math.ceil(float((hi - lo).max()) / h - 1e-9))
         lo, h, shape = voxel_grid(lo, hi, cells)
         c = centres(lo, h, shape).astype(np.float32)
-        self.frames, self.voxel, self.clouds = frames, h, {}
+        from scipy.spatial import cKDTree
+
+        self.frames, self.voxel, self.clouds, self.trees = frames, h, {}, {}
         for t in frames:
             hull = visual_hull(video, t, lo, h, shape, alpha=video.masks(t))
             if not hull.any():
@@ -420,13 +427,14 @@ class Geometry:
                     "photometric"
                 )
             self.clouds[t] = torch.from_numpy(c[hull.ravel()])
+            self.trees[t] = cKDTree(c[hull.ravel()])
 
     def sample(self, n: int, gen: torch.Generator) -> dict:
         return {}
 
     def __call__(self, positions: list[torch.Tensor], flats: dict, frames=None) -> torch.Tensor:
         """``positions[t-1]`` is frame ``t``; ``frames``: only those (default: all)."""
-        terms = [chamfer(positions[t - 1], self.clouds[t])
+        terms = [chamfer(positions[t - 1], self.clouds[t], self.trees[t])
                  for t in (self.frames if frames is None else frames)]  # fmt: skip
         return torch.stack(terms).mean()
 
