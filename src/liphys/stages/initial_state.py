@@ -70,13 +70,12 @@ def centres(lo, h, shape) -> np.ndarray:
     return lo + (ii.reshape(-1, 3) + 0.5) * h
 
 
-def visual_hull(
-    video: VideoFolder, frame: int, lo, h, shape, images=None, alpha=None
-) -> np.ndarray:
+def visual_hull(video: VideoFolder, frame: int, lo, h, shape, alpha=None) -> np.ndarray:
     """Voxels seen by at least one camera, and as fluid (alpha > 0.5) by every camera
-    that sees them; ``alpha``: the views' masks ``[V, h, w]`` in place of the images'."""
+    that sees them; ``alpha``: the views' masks ``[V, h, w]`` (default: the frame's
+    ``VideoFolder.masks``)."""
     if alpha is None:
-        alpha = (video.images(frame) if images is None else images)[..., 3]
+        alpha = video.masks(frame)
     c = centres(lo, h, shape)
     keep = np.ones(len(c), bool)
     seen = np.zeros(len(c), np.int64)
@@ -217,7 +216,7 @@ def estimate_initial(
                 "fluid is not"
             )
     lo, h, shape = voxel_grid(*video.bounds, preset.grid_cells)
-    hull = visual_hull(video, frame, lo, h, shape, images)
+    hull = visual_hull(video, frame, lo, h, shape, images[..., 3])
     if not hull.any():
         raise DatasetError(
             f"{video.path}: no voxel is seen as fluid by every camera at frame {frame}"

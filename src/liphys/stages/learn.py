@@ -229,10 +229,11 @@ def learn(
     shared = {}  # what Stage B's config and the baselines' share
     from liphys.stages.stage_b import parse_loss
 
+    weights = parse_loss(loss)
     if loss is not None:
-        shared["loss"] = ",".join(f"{k}={w:g}" for k, w in parse_loss(loss).items())
+        shared["loss"] = ",".join(f"{k}={w:g}" for k, w in weights.items())
         c_cfg = replace(c_cfg, loss=shared["loss"])
-    needs_renderer = "photometric" in parse_loss(loss)
+    needs_renderer = "photometric" in weights
     if renderer is None and needs_renderer and reuse is None:
         raise ConfigError(
             "learning from a video through the photometric loss needs --renderer (a renderer "

@@ -408,6 +408,8 @@ class Geometry:
 
     def __init__(self, video: VideoFolder, frames: list[int], radius: float,
                  voxel: float = GEOMETRY_VOXEL):  # fmt: skip
+        from scipy.spatial import cKDTree
+
         from liphys.stages.initial_state import centres, visual_hull, voxel_grid
 
         lo, hi = (np.asarray(b, np.float64) for b in video.bounds)
@@ -415,19 +417,17 @@ class Geometry:
         cells = max(1, math.ceil(float((hi - lo).max()) / h - 1e-9))
         lo, h, shape = voxel_grid(lo, hi, cells)
         c = centres(lo, h, shape).astype(np.float32)
-        from scipy.spatial import cKDTree
-
-        self.frames, self.voxel, self.clouds, self.trees = frames, h, {}, {}
+        self.frames, self.clouds, self.trees = frames, {}, {}
         for t in frames:
-            hull = visual_hull(video, t, lo, h, shape, alpha=video.masks(t))
+            hull = visual_hull(video, t, lo, h, shape)
             if not hull.any():
                 raise DatasetError(
                     f"{video.path}: no voxel is seen as fluid by every camera at frame {t}, so "
                     "the geometry loss has nothing to compare there; learn with --loss "
                     "photometric"
                 )
-            self.clouds[t] = torch.from_numpy(c[hull.ravel()])
-            self.trees[t] = cKDTree(c[hull.ravel()])
+            cloud = c[hull.ravel()]
+            self.clouds[t], self.trees[t] = torch.from_numpy(cloud), cKDTree(cloud)
 
     def sample(self, n: int, gen: torch.Generator) -> dict:
         return {}
