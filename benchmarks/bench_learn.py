@@ -20,7 +20,11 @@ refresh R`` (``--b-frames-per-step K --b-refresh-every R``: K drawn frames a ste
 one batched step from a rollout without gradients rerun every R iterations; the mean
 over R iterations, the rerun included) and Stage C.
 ``--loss silhouette`` replaces PhysNeRF by the silhouette loss (Gaussian splats of the
-particles in 5 views at 64 px against fixed random masks, every pixel of every frame).
+particles in 5 views at 64 px against fixed random masks, every pixel of every frame);
+``--loss geometry+silhouette`` (``learn``'s default) adds the geometry loss, the Chamfer
+distance to a fixed cloud per frame (the first frame's box on a grid of 0.75 r, about the
+size of the visual hull's cloud of a real video, k-d trees built before the clock).
+``--issue24`` builds the model with issue 24's transition, as ``small-probabilistic-log``.
 """
 
 from __future__ import annotations
@@ -39,7 +43,7 @@ from bench_ops import _reset_peak, _status_mib
 MODES = ("B full", "B full, recompute", "B detached", "B batched", "B 8 frames, refresh 5", "C")
 
 
-def _models(size: str):
+def _models(size: str, recipe: dict | None = None):
     from liphys.models import SimulatorConfig, build_simulator
     from liphys.models.physnerf import PhysNeRF
     from liphys.presets import get_preset, get_simulator_preset, get_visual_preset
@@ -51,6 +55,7 @@ def _models(size: str):
     sim = build_simulator(
         SimulatorConfig(
             kind="probabilistic",
+            **(recipe or {}),
             particle_radius=r,
             channels=sp.channels,
             encoder_channels=sp.encoder_channels,
@@ -112,22 +117,46 @@ def _silhouette_loss(r: float, steps: int):
     return loss
 
 
-def _case(size, mode, steps, rays, repeats, loss_kind, out) -> None:
+def _geometry_loss(x0: torch.Tensor, r: float, steps: int):
+    """The Chamfer distance to a fixed cloud per frame: the first frame's bounding box,
+    padded by 2 r, on a grid of ``GEOMETRY_VOXEL`` r, moved down 1 cm a frame."""
+    from scipy.spatial import cKDTree
+
+    from liphys.stages.stage_b import GEOMETRY_VOXEL, chamfer
+
+    lo, hi = x0.min(0).values - 2 * r, x0.max(0).values + 2 * r
+    h = GEOMETRY_VOXEL * r
+    axes = [torch.arange(float(a), float(b), h) for a, b in zip(lo, hi, strict=True)]
+    box = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    clouds = [box - torch.tensor([0.0, 0.01 * t, 0.0]) for t in range(1, steps + 1)]
+    trees = [cKDTree(c.numpy()) for c in clouds]
+
+    def loss(positions, chosen=None):
+        ts = range(1, len(positions) + 1) if chosen is None else chosen
+        terms = [chamfer(positions[t - 1], clouds[t - 1], trees[t - 1]) for t in ts]
+        return torch.stack(terms).mean()
+
+    return loss
+
+
+def _case(size, mode, steps, rays, repeats, loss_kind, recipe, out) -> None:
     from liphys.models.simulator import kl_diag_gaussians
     from liphys.stages.stage_b import VisualPosterior, rollout_with_posterior
     from liphys.stages.stage_c import PriorLearner, rollout_with_prior
 
     torch.set_num_threads(1)
-    sim, rend, r = _models(size)
+    sim, rend, r = _models(size, recipe)
     x0, batch, frames = _scene(sim, r, steps, rays)
     v0 = torch.zeros_like(x0)
     bg = torch.ones(3)
     gen = torch.Generator().manual_seed(0)
-    sil = _silhouette_loss(r, steps) if loss_kind == "silhouette" else None
+    sil = _silhouette_loss(r, steps) if "silhouette" in loss_kind else None
+    geo = _geometry_loss(x0, r, steps) if "geometry" in loss_kind else None
 
     def observe(pos, recompute=False, chosen=None):
         if sil is not None:
-            return sil(pos[: len(frames)], chosen)
+            extra = 0.0 if geo is None else geo(pos[: len(frames)], chosen)
+            return sil(pos[: len(frames)], chosen) + extra
         return _photometric(rend, frames, pos, bg, recompute, chosen)
 
     few = _few_frames(mode)
@@ -222,18 +251,27 @@ def main() -> None:
     ap.add_argument("--rays", type=int, default=32, help="rays per frame")
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--modes", nargs="+", default=list(MODES))
-    ap.add_argument("--loss", choices=("photometric", "silhouette"), default="photometric")
+    ap.add_argument("--loss", choices=("photometric", "silhouette", "geometry+silhouette"),
+                    default="photometric")  # fmt: skip
     ap.add_argument("--json", default=None, help="also write the rows here")
+    ap.add_argument(
+        "--issue24", action="store_true",
+        help="the model with issue 24's transition (SPH viscosity, conserved momentum, "
+        "relative velocities), as the shipped small-probabilistic-log runs",
+    )  # fmt: skip
     args = ap.parse_args()
+    from bench_simulator import ISSUE24_RECIPE
+
+    recipe = ISSUE24_RECIPE if args.issue24 else None
     rows = []
-    what = f"{args.rays} rays per frame" if args.loss == "photometric" else "silhouettes"
+    what = f"{args.rays} rays per frame" if args.loss == "photometric" else args.loss
     print(f"{what}, one thread, best of {args.repeats}")
     print("| size | particles | steps | mode | s / iteration | peak MiB |")
     print("|---|---:|---:|---|---:|---:|")
     for size in args.sizes:
         for steps in args.steps:
             for mode in args.modes:
-                r = run_case(size, mode, steps, args.rays, args.repeats, args.loss)
+                r = run_case(size, mode, steps, args.rays, args.repeats, args.loss, recipe)
                 rows.append({**r, "steps": steps})
                 print(
                     f"| {size} | {r['particles']} | {steps} | {mode} "

@@ -62,8 +62,15 @@ def _written(folder):
 
 
 def _learn(visual, out, *extra, sim="sim.pt"):
+    """``learn`` on the fixture's video through its renderer, the photometric loss and the
+    random first-frame fill (unless ``extra`` names others): the paper's pipeline, which
+    most tests here check."""
     argv = ["learn", str(visual / "video"), "--simulator", str(visual / sim)]
     argv += ["--renderer", str(visual / "renderer"), "--out", str(out), "--preset", "tiny"]
+    if "--loss" not in extra:
+        argv += ["--loss", "photometric"]
+    if not {"--sampling", "--reuse", "--initial"} & set(extra):
+        argv += ["--sampling", "random"]
     return main([*argv, "--quiet", *extra])
 
 
@@ -625,11 +632,44 @@ def test_learn_through_the_geometry_loss_needs_no_renderer(visual, tmp_path, cap
     sim = ["simulate", str(out), "--body", "sphere", "--frames", "4", "--quiet"]
     assert main([*sim, "--out", str(tmp_path / "s.h5")]) == 0  # the fluid simulates as any
     capsys.readouterr()
-    assert main([*head, "--out", str(tmp_path / "p")]) == 2
+    photometric = [*head, "--loss", "photometric"]
+    assert main([*photometric, "--out", str(tmp_path / "p")]) == 2
     assert "needs --renderer" in capsys.readouterr().err
-    assert main([*head, "--out", str(tmp_path / "q"), "--reuse", str(out)]) == 2
+    assert main([*photometric, "--out", str(tmp_path / "q"), "--reuse", str(out)]) == 2
     assert "not warmed up" in capsys.readouterr().err
     assert not (tmp_path / "q").exists() and not (tmp_path / "p").exists()
+
+
+def test_learn_by_default_needs_no_renderer_and_names_the_old_defaults(visual, tmp_path, capsys):
+    """``learn VIDEO`` with neither --loss nor --renderer: the default losses (each
+    frame's visual hull and the silhouettes) on a lattice first frame, no renderer warmed
+    up. A folder made with the paper's choices (random fill, photometric loss), as every
+    folder before these defaults was, is refused by the new defaults with the flags that
+    resume it, and resumes with them."""
+    from liphys.stages.configs import DEFAULT_LOSS
+
+    head = ["learn", str(visual / "video"), "--simulator", str(visual / "sim.pt"),
+            "--preset", "tiny", "--quiet"]  # fmt: skip
+    out = tmp_path / "default"
+    assert main([*head, "--out", str(out)]) == 0
+    info = json.loads((out / "fluid.json").read_text())
+    req = info["request"]
+    assert req["stage_b"]["loss"] == req["stage_c"]["loss"] == DEFAULT_LOSS
+    assert req["sampling"] == "lattice" and req["renderer"] is None
+    assert not (out / "renderer").exists()
+    est = json.loads((out / "initial" / "estimate.json").read_text())["estimate"]
+    assert est["sampling"] == "lattice"
+    assert info["stage_b"]["loss_after"] < info["stage_b"]["loss_before"]
+    old = tmp_path / "old"
+    assert _learn(visual, old, "--stop-after", "initial") == 0  # random fill, photometric
+    saved = json.loads((old / "request.json").read_text())
+    assert "sampling" not in saved and saved["stage_b"]["loss"] == ""  # as before --loss
+    capsys.readouterr()
+    renderer = ["--renderer", str(visual / "renderer")]
+    assert main([*head, *renderer, "--out", str(old), "--stop-after", "initial"]) == 2
+    assert "resumes with --sampling random --loss photometric" in capsys.readouterr().err
+    again = ["--sampling", "random", "--loss", "photometric", "--stop-after", "initial"]
+    assert main([*head, *renderer, "--out", str(old), *again]) == 0
 
 
 def test_learn_with_the_silhouette_loss(visual, learned, tmp_path, capsys):

@@ -498,3 +498,28 @@ def test_gather_form_equals_scatter_form_at_every_width(c_out):
             conv.contraction = form
             outs.append(conv(f, p, p, nb))
     torch.testing.assert_close(outs[0], outs[1], rtol=1e-5, atol=1e-5)
+
+
+def test_a_baton_left_by_a_killed_build_does_not_hang_the_next_process():
+    """torch's ``cpp_extension.load`` marks its build folder with a plain file while it
+    checks or builds, which a process killed inside it leaves behind; the next liphys
+    process (holding the flock every liphys load takes) removes it and loads, instead of
+    waiting for it forever."""
+    import os
+    import subprocess
+    import sys
+
+    from torch.utils.cpp_extension import _get_build_directory
+
+    from liphys.ops import _fused
+
+    if not _fused.available():
+        pytest.skip("the fused kernels cannot be built here")
+    build = _get_build_directory(f"liphys_kernels_{_fused._cpu_tag()}", False)
+    baton = f"{build}/{_fused.BATON}"
+    open(baton, "w").close()  # what a process killed inside load leaves
+    code = "from liphys.ops import _fused; print(_fused.available())"
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=120)  # fmt: skip
+    assert done.stdout.strip() == "True", done.stderr
+    assert not os.path.exists(baton)

@@ -302,6 +302,35 @@ def test_the_latent_search_reads_each_fluid_before_the_fit(response_set, tmp_pat
     assert not (tmp_path / "bad").exists()
 
 
+def test_the_latent_search_reads_each_body_of_two(response_set):
+    """With ``bodies``, the latent search goes on from the common reading to one reading
+    a body (each searched with the other held): on the model's own rollout with the two
+    halves of a scene pinned to ν 0.03 and 0.2 it reads each half's own."""
+    from liphys.models.simulator import to_unit
+    from liphys.stages.stage_b import ParticleError, ParticleObservation, StageB, StageBConfig
+
+    torch.manual_seed(0)
+    cfg = _config("probabilistic", 0.08, integrator="ballistic", transition="sph_viscosity")
+    sim = build_simulator(cfg)
+    obs = ParticleObservation(response_set / "nu0.1.h5", "start_00", frames=12)
+    x = obs.positions[0]
+    bodies = (x[:, 0] > x[:, 0].median()).long()
+    fit = StageB(sim, None, obs, None, StageBConfig(iterations=1, latent_search=True),
+                 bodies=bodies)  # fmt: skip
+    truth = torch.where(bodies == 0, 0.03, 0.2)
+    with torch.no_grad():
+        fit.posterior.mu[:, 0] = to_unit(truth, cfg.viscosity_range)
+        own = torch.stack([x, *fit.rollout(sample=False)])
+        fit.posterior.mu.zero_()
+    fit.photometric = ParticleError(own, fit.frames)  # the model's own rollout
+    fit.start()
+    per = [b["viscosity"] for b in fit.searched["bodies"]]
+    assert per[0] < fit.searched["viscosity"] < per[1], fit.searched
+    assert per == pytest.approx([0.03, 0.2], rel=0.3)
+    with pytest.raises(ConfigError, match="one body index a particle"):
+        StageB(sim, None, obs, None, StageBConfig(iterations=1), bodies=bodies[:-1])
+
+
 def test_stage_b_on_a_few_frames_a_step_fits_and_resumes(response_set, tmp_path, monkeypatch):
     """--b-frames-per-step K --b-refresh-every R: each iteration compares K drawn frames,
     each one batched step from a rollout rerun every R iterations; the fit moves the

@@ -496,7 +496,7 @@ def test_initial_state_of_a_rendered_cuboid_overlaps_the_truth(cuboid_video, tmp
     from liphys.stages.renderer import read_particles
 
     preset = get_visual_preset("tiny")
-    est = estimate_initial(cuboid_video, preset, progress=False)
+    est = estimate_initial(cuboid_video, preset, sampling="random", progress=False)
     truth = read_particles(truth_path(cuboid_video.path))[0]
     c = compare_to_truth(est.positions, truth, R)
     print(f"cuboid initial state: {c}")
@@ -513,7 +513,10 @@ def test_initial_state_of_a_rendered_cuboid_overlaps_the_truth(cuboid_video, tmp
     fluid = (est.alpha > preset.grid_threshold) & est.hull
     np.testing.assert_array_equal(est.occupied, ndimage.binary_fill_holes(fluid))
     strict = estimate_initial(
-        cuboid_video, dataclasses.replace(preset, grid_threshold=0.5), progress=False
+        cuboid_video,
+        dataclasses.replace(preset, grid_threshold=0.5),
+        progress=False,
+        sampling="random",
     )
     assert strict.occupied.sum() < est.occupied.sum()
     assert not (strict.occupied & ~est.occupied).any()

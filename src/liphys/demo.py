@@ -4,8 +4,9 @@
    in the default box (the observed scene), and a Bunny of the same fluid dropped into
    the pillar box (a geometry and a boundary the method never sees).
 2. A multi-view video of the Cuboid (Mitsuba).
-3. ``learn``: the first frame from the images, the shipped renderer warmed up on it,
-   Stage B and Stage C through the shipped probabilistic simulator.
+3. ``learn``: the first frame from the images, Stage B (from the latent search) and
+   Stage C through the shipped probabilistic simulator, by ``learn``'s default losses
+   (the silhouettes and each frame's visual hull; no renderer).
 4. ``simulate``: the learned fluid from the Bunny's true first frame, and the shipped
    CConv (no video, no latent) from the same frame.
 5. ``demo.gif`` (truth, ours, CConv side by side) and the d̄ of each against the truth.
@@ -49,9 +50,11 @@ def demo_specs(preset, seed: int) -> dict:
     return {"observed": cuboid, "novel": [novel]}
 
 
-SHIPPED = {"simulator": "small-probabilistic", "baseline": "small-cconv",
+SHIPPED = {"simulator": "small-probabilistic-log", "baseline": "small-cconv",
            "renderer": "small-renderer"}  # fmt: skip
-"""The models the demo uses at the ``demo`` and ``small`` presets (particle radius 0.05 m)."""
+"""The models the demo uses at the ``demo`` and ``small`` presets (particle radius 0.05 m):
+a probabilistic simulator whose latents read a viscosity, so that the learned fluid's
+reading is printed beside the hidden truth. The renderer only for a photometric loss."""
 
 
 LATENT_STRUCTURE = {"integrator": "ballistic", "transition": "sph_viscosity",
@@ -109,16 +112,21 @@ def run_demo(
     workers: int = 2,
     cache=None,
     progress: bool = True,
+    loss: str | None = None,
 ) -> dict:
     """Run (or resume) the demo into ``out``; returns the figures it prints. Models left
     out are the shipped ones (``SHIPPED``), or at the ``tiny`` preset ones trained on
-    the way (``tiny_models``)."""
+    the way (``tiny_models``). ``loss``: ``learn``'s observation losses (None: its
+    default, which needs no renderer). Where the simulator's latents read a viscosity,
+    Stage B starts from the latent search (``--b-latent-search``)."""
     from liphys.eval.identify import fitted_viscosity
     from liphys.eval.metrics import mean_nearest_distance
     from liphys.generate import generate
     from liphys.presets import get_preset, get_visual_preset
     from liphys.render.video import generate_video
-    from liphys.stages.learn import learn
+    from liphys.stages import load_simulator
+    from liphys.stages.configs import parse_loss
+    from liphys.stages.learn import learn, learn_preset
     from liphys.transfer import simulate
     from liphys.viz import load_scenes, side_by_side_animation
 
@@ -144,7 +152,12 @@ def run_demo(
         generate_video(truth / "observed.h5", video, get_visual_preset(preset), split="observed",
                        workers=workers, seed=seed, progress=progress)  # fmt: skip
     fluid = out / "fluid"
-    info = learn(video, simulator, renderer, fluid, preset=preset, seed=seed, progress=progress)
+    photometric = "photometric" in parse_loss(loss or learn_preset(preset).stage_b.loss)
+    reads = getattr(load_simulator(simulator)[0], "reads_viscosity", False)
+    info = learn(video, simulator, renderer if photometric else None, fluid, preset=preset,
+                 seed=seed, progress=progress, loss=loss,
+                 stage_b={"latent_search": True} if reads else None)  # fmt: skip
+    loss_name = next(k[: -len("_before")] for k in info["stage_b"] if k.endswith("_before"))
     novel = truth / "novel.h5"
     sims = {}
     for name, model in (("ours", fluid), ("cconv", baseline)):
@@ -168,7 +181,8 @@ def run_demo(
         "viscosity_read": fitted_viscosity(fluid),
         "observed_frames": info["observed_frames"],
         "particles_estimated": info["n_particles"],
-        "stage_b": {k: info["stage_b"][k] for k in ("photometric_before", "photometric_after")},
+        "loss": loss_name,
+        "stage_b": {k: info["stage_b"][f"{loss_name}_{k}"] for k in ("before", "after")},
         "stage_c": {k: info["stage_c"][k] for k in ("kl_before", "kl_after")},
         "novel_scene": "Bunny in the pillar box",
         "dbar_mm": dbar,
@@ -198,8 +212,8 @@ def summary_lines(result: dict) -> list[str]:
     b, c = result["stage_b"], result["stage_c"]
     return [
         f"learned from {result['particles_estimated']} estimated particles, video frames "
-        f"{result['observed_frames'][0]}..{result['observed_frames'][1]}: Stage B photometric "
-        f"{b['photometric_before']:.5f} -> {b['photometric_after']:.5f}, Stage C KL "
+        f"{result['observed_frames'][0]}..{result['observed_frames'][1]}: Stage B "
+        f"{result['loss']} {b['before']:.5f} -> {b['after']:.5f}, Stage C KL "
         f"{c['kl_before']:.3f} -> {c['kl_after']:.3f}",
         f"{result['novel_scene']}, d-bar against the DFSPH truth: ours {d['ours']:.1f} mm, "
         f"CConv {d['cconv']:.1f} mm ({d['ours'] / d['cconv']:.2f}x)",

@@ -8,7 +8,7 @@ from pathlib import Path
 from liphys.cli import options
 from liphys.cli.options import add_fields, field_values, given, initial_out, visual_preset
 from liphys.errors import ConfigError
-from liphys.stages.configs import METHODS, PROPERTY_FITS, STOP_AFTER
+from liphys.stages.configs import DEFAULT_SAMPLING, METHODS, PROPERTY_FITS, STOP_AFTER
 
 
 def _estimate_initial(args) -> int:
@@ -108,7 +108,7 @@ def _learn(args) -> int:
         fit_velocity=args.fit_velocity,
         sysid_fit=args.sysid_fit,
         bodies=args.bodies,
-        sampling=args.sampling or "random",
+        sampling=args.sampling,
         **_common(args),
     )
     if "stopped_after" in fluid:
@@ -161,7 +161,7 @@ def _parser_es(sub) -> None:
     es.add_argument("--out", type=Path, default=None, help="output folder (default VIDEO.initial)")
     es.add_argument("--preset", default="small", help="tiny | small | paper (default: small)")
     es.add_argument("--frame", type=int, default=0)
-    options.sampling_arg(es, "random")
+    options.sampling_arg(es, DEFAULT_SAMPLING)
     es.add_argument(
         "--truth", type=Path, default=None, help="true particles to compare with (reporting only)"
     )

@@ -221,14 +221,15 @@ def visual_preset(args):
 
 
 def sampling_arg(p, default: str | None) -> None:
-    """``--sampling``, of ``estimate-initial`` and of ``learn`` (None: the default,
-    ``random``, unless given)."""
-    from liphys.stages.configs import SAMPLINGS
+    """``--sampling``, of ``estimate-initial`` and of ``learn`` (None: not given, which
+    ``learn`` reads as ``DEFAULT_SAMPLING`` where it estimates a first frame)."""
+    from liphys.stages.configs import DEFAULT_SAMPLING, SAMPLINGS
 
     p.add_argument(
         "--sampling", choices=SAMPLINGS, default=default,
-        help="how the estimated first frame's particles fill its occupancy: random (default, "
-        "the paper's), relaxed (random, then spread to an even 2 r spacing) or lattice",
+        help="how the estimated first frame's particles fill its occupancy: lattice (a 2 r "
+        "lattice clipped to it), random (uniform, the paper's) or relaxed (random, then "
+        f"spread to an even 2 r spacing); default: {DEFAULT_SAMPLING}",
     )  # fmt: skip
 
 

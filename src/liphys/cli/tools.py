@@ -93,6 +93,7 @@ def _demo(args) -> int:
         workers=args.workers,
         cache=args.cache,
         progress=not args.quiet,
+        loss=args.loss,
     )
     for line in summary_lines(result):
         print(line)
@@ -182,14 +183,15 @@ def _parser_de(sub) -> None:
     de = sub.add_parser(
         "demo",
         help="the whole method on one fluid: a Cuboid video, learn, simulate a Bunny in the "
-        "pillar box, compare with CConv and the truth (about 10 minutes)",
+        "pillar box, compare with CConv and the truth (27 minutes measured beside other jobs "
+        "on 2 cores)",
     )
     de.add_argument("--out", type=Path, default=Path("runs/demo"))
     de.add_argument("--preset", default="demo", help="demo (default) | tiny | small")
     de.add_argument(
         "--simulator",
         default=None,
-        help="the probabilistic simulator learned into (default: small-probabilistic; at "
+        help="the probabilistic simulator learned into (default: small-probabilistic-log; at "
         "--preset tiny one trained on the way)",
     )
     de.add_argument(
@@ -201,9 +203,13 @@ def _parser_de(sub) -> None:
     de.add_argument(
         "--renderer",
         default=None,
-        help="the renderer fine-tuned on the video's first frame (default: small-renderer; "
-        "at --preset tiny one trained on the way)",
+        help="the renderer fine-tuned on the video's first frame, for a --loss with "
+        "photometric in it (default: small-renderer; at --preset tiny one trained on the way)",
     )
+    de.add_argument(
+        "--loss", default=None, metavar="NAME=W,...",
+        help="learn's observation losses (default: learn's, geometry=1,silhouette=1)",
+    )  # fmt: skip
     de.add_argument("--seed", type=int, default=0)
     de.add_argument("--workers", type=int, default=2)
     de.add_argument("--cache", type=Path, default=None)

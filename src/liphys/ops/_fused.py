@@ -18,6 +18,7 @@ ContinuousConv's fused path is two autograd functions:
 
 from __future__ import annotations
 
+import fcntl
 import functools
 import hashlib
 import os
@@ -45,19 +46,35 @@ def _cpu_tag() -> str:
     return hashlib.sha256(where.encode()).hexdigest()[:10]
 
 
+BATON = "lock"
+"""The file torch's ``cpp_extension.load`` creates in the build folder while it checks or
+builds an extension, and removes after. It is a plain file, not a lock the system drops:
+a process killed inside ``load`` leaves it behind, and every later ``load`` of the same
+extension waits for it forever."""
+
+
 @functools.cache
 def module():
-    from torch.utils.cpp_extension import load
+    from torch.utils.cpp_extension import _get_build_directory, load
 
+    name = f"liphys_kernels_{_cpu_tag()}"
+    verbose = bool(os.environ.get("LIPHYS_VERBOSE_BUILD"))
     src = resources.files("liphys.ops") / "_kernels.cpp"
-    with resources.as_file(src) as path:
-        return load(
-            name=f"liphys_kernels_{_cpu_tag()}",
-            sources=[str(path)],
-            extra_cflags=CFLAGS,
-            extra_ldflags=["-fopenmp"],
-            verbose=bool(os.environ.get("LIPHYS_VERBOSE_BUILD")),
-        )
+    build = _get_build_directory(name, verbose)
+    # Every liphys process loads the kernels holding this flock, which the system drops
+    # when its holder dies; so whoever holds it knows that a baton left in the folder
+    # belongs to a process killed inside load, and removes it instead of waiting.
+    with open(os.path.join(build, "liphys.flock"), "a") as held:
+        fcntl.flock(held, fcntl.LOCK_EX)
+        try:
+            stale = os.path.join(build, BATON)
+            if os.path.exists(stale):
+                os.remove(stale)
+            with resources.as_file(src) as path:
+                return load(name=name, sources=[str(path)], extra_cflags=CFLAGS,
+                            extra_ldflags=["-fopenmp"], verbose=verbose)  # fmt: skip
+        finally:
+            fcntl.flock(held, fcntl.LOCK_UN)
 
 
 @functools.cache

@@ -26,11 +26,23 @@ STOP_AFTER = ("initial", "renderer")
 SAMPLINGS = ("random", "relaxed", "lattice")
 """How an estimated first frame's particles fill its occupancy (``initial_state``)."""
 
+DEFAULT_SAMPLING = "lattice"
+"""``learn``'s and ``estimate-initial``'s sampling unless ``--sampling`` is given: a
+``2 r`` lattice, from which the relaxation- and pushforward-trained models start at rest
+(the paper's ``random`` fill starts closer than a rest fluid, and they burst it apart:
+docs/studies/identify.md, 2026-12-22)."""
+
 PROPERTY_FITS = ("sysid", "pacnerf")
 """The methods whose result is a fixed simulator and the fitted viscosity (and density)."""
 
 LOSSES = ("photometric", "silhouette", "geometry")
 """The observation losses ``learn --loss`` weighs."""
+
+DEFAULT_LOSS = "geometry=1,silhouette=1"
+"""The observation losses of every preset's Stages B and C and baselines unless
+``--loss`` is given: the mix that identified the benchmark's five fluids best through
+video (Sys-ID: Spearman 1.00 on three seeds, every fluid within a factor 2; the
+photometric loss alone read ν 0.01 as 0.14; docs/RESULTS.md). It needs no renderer."""
 
 
 def parse_loss(text: str | dict | None) -> dict[str, float]:
@@ -106,7 +118,8 @@ class StageBConfig:
     """Before Adam, set every particle's latent dimension 0 to the one viscosity reading
     whose rollout (posterior means) fits the observation best, by the Sys-ID search
     (13 log-spaced ν, 7 around the best, a parabola): a global start for the
-    per-particle fit. Only for a model whose latent reads viscosity (``--transition
+    per-particle fit; with ``--bodies 2``, then one reading a body, each searched with
+    the other held. Only for a model whose latent reads viscosity (``--transition
     sph_viscosity``)."""
     latent_init: str = "zero"
     """Where the posterior's means start. ``zero``: 0, the standard normal's mean.
@@ -186,6 +199,16 @@ class StageCConfig:
             raise ConfigError("beta must be >= 0 and checkpoint_every positive")
 
 
+def _b(**fields) -> StageBConfig:
+    """A preset's ``StageBConfig``: its observation losses ``DEFAULT_LOSS`` unless given."""
+    return StageBConfig(**{"loss": DEFAULT_LOSS, **fields})
+
+
+def _c(**fields) -> StageCConfig:
+    """A preset's ``StageCConfig``, as ``_b``."""
+    return StageCConfig(**{"loss": DEFAULT_LOSS, **fields})
+
+
 @dataclass(frozen=True)
 class LearnPreset:
     """Sizes of Stages B and C, and how many video frames they observe."""
@@ -194,9 +217,9 @@ class LearnPreset:
     stage_c: StageCConfig
     frames: int | None
     """Observed frames (the paper: 50 of 60, the last 10 kept for future prediction)."""
-    neurofluid: StageBConfig = StageBConfig(iterations=100, lr=1e-4, rays_per_frame=32)
+    neurofluid: StageBConfig = _b(iterations=100, lr=1e-4, rays_per_frame=32)
     """The NeuroFluid baseline (all of T_θ through the renderer)."""
-    sysid: StageBConfig = StageBConfig(iterations=100, lr=0.05, rays_per_frame=32)
+    sysid: StageBConfig = _b(iterations=100, lr=0.05, rays_per_frame=32)
     """The Sys-ID baseline (log ν and log ρ through the renderer)."""
 
 
@@ -204,18 +227,24 @@ _TINY_EVAL_RAYS = 256
 """``tiny``'s fixed rays a frame for the reported errors: its frames have 768 pixels (3
 views of 16²)."""
 
+_FEW_FRAMES = {"gradients": "batched", "frames_per_step": 8, "refresh_every": 5}
+"""The CPU presets' Stage B update: 8 drawn frames an iteration, each one batched step from
+a rollout without gradients rerun every 5 iterations (Algorithm 1's update). Full
+backpropagation through the issue-24 models' 50 steps (SPH viscosity, relaxation) takes
+12.8 s an iteration at the demo's 30 frames beside another job, this 1.6-2.2 s at 50."""
+
 # The paper's rate (1e-4) moves a per-particle latent by about 1e-4 an iteration, which
 # needs its 100k iterations; the smaller presets take larger steps.
 LEARN_PRESETS = {
     "tiny": LearnPreset(
-        StageBConfig(
+        _b(
             iterations=12,
             lr=0.2,
             rays_per_frame=64,
             checkpoint_every=4,
             eval_rays_per_frame=_TINY_EVAL_RAYS,
         ),
-        StageCConfig(
+        _c(
             iterations=6,
             lr=1e-2,
             rays_per_frame=64,
@@ -223,14 +252,14 @@ LEARN_PRESETS = {
             eval_rays_per_frame=_TINY_EVAL_RAYS,
         ),
         frames=None,
-        neurofluid=StageBConfig(
+        neurofluid=_b(
             iterations=6,
             lr=1e-3,
             rays_per_frame=64,
             checkpoint_every=3,
             eval_rays_per_frame=_TINY_EVAL_RAYS,
         ),
-        sysid=StageBConfig(
+        sysid=_b(
             iterations=6,
             lr=0.2,
             rays_per_frame=64,
@@ -239,22 +268,40 @@ LEARN_PRESETS = {
         ),
     ),
     "small": LearnPreset(
-        StageBConfig(iterations=100, lr=2e-2, rays_per_frame=32, checkpoint_every=10),
-        StageCConfig(iterations=60, lr=1e-3, rays_per_frame=32, checkpoint_every=10),
+        _b(iterations=100, lr=2e-2, rays_per_frame=32, checkpoint_every=10, **_FEW_FRAMES),
+        _c(iterations=60, lr=1e-3, rays_per_frame=32, checkpoint_every=10),
         frames=50,
     ),
     "demo": LearnPreset(  # make demo: the small models on a 30-frame, 8-view video
-        StageBConfig(iterations=40, lr=2e-2, rays_per_frame=32, checkpoint_every=10),
-        StageCConfig(iterations=25, lr=1e-3, rays_per_frame=32, checkpoint_every=10),
+        _b(iterations=60, lr=2e-2, rays_per_frame=32, checkpoint_every=10, **_FEW_FRAMES),
+        _c(iterations=25, lr=1e-3, rays_per_frame=32, checkpoint_every=10),
         frames=30,
     ),
     "paper": LearnPreset(
-        StageBConfig(iterations=100_000, lr=1e-4, rays_per_frame=1024, checkpoint_every=1000),
-        StageCConfig(iterations=50_000, lr=1e-4, rays_per_frame=1024, checkpoint_every=1000),
+        _b(
+            iterations=100_000,
+            lr=1e-4,
+            rays_per_frame=1024,
+            checkpoint_every=1000,
+        ),
+        _c(
+            iterations=50_000,
+            lr=1e-4,
+            rays_per_frame=1024,
+            checkpoint_every=1000,
+        ),
         frames=50,
-        neurofluid=StageBConfig(
-            iterations=100_000, lr=1e-4, rays_per_frame=1024, checkpoint_every=1000
+        neurofluid=_b(
+            iterations=100_000,
+            lr=1e-4,
+            rays_per_frame=1024,
+            checkpoint_every=1000,
         ),  # fmt: skip
-        sysid=StageBConfig(iterations=10_000, lr=1e-2, rays_per_frame=1024, checkpoint_every=1000),
+        sysid=_b(
+            iterations=10_000,
+            lr=1e-2,
+            rays_per_frame=1024,
+            checkpoint_every=1000,
+        ),
     ),
 }

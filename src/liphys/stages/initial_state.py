@@ -13,10 +13,10 @@
    opaque inside the cache, so the never-seen inside of the fluid stays occupied;
    enclosed holes are filled.
 4. **Particles** at the dataset's particle density, one per ``(2 r)^3`` of occupied
-   volume (SPlisHSPlasH's sampling), drawn uniformly inside occupied voxels
-   (``sampling="random"``, the paper's), then optionally spread apart to an even
-   ``2 r`` spacing (``"relaxed"``), or on a ``2 r`` lattice clipped to them
-   (``"lattice"``). Velocities are zero.
+   volume (SPlisHSPlasH's sampling): on a ``2 r`` lattice clipped to the occupied
+   voxels (``sampling="lattice"``, the default), or drawn uniformly inside them
+   (``"random"``, the paper's), then optionally spread apart to an even ``2 r``
+   spacing (``"relaxed"``). Velocities are zero.
 """
 
 from __future__ import annotations
@@ -36,7 +36,7 @@ from liphys.errors import ConfigError, DatasetError
 from liphys.models.physnerf import alpha_composite
 from liphys.presets import VisualPreset
 from liphys.progress import tqdm
-from liphys.stages.configs import SAMPLINGS
+from liphys.stages.configs import DEFAULT_SAMPLING, SAMPLINGS
 
 
 @dataclass
@@ -192,7 +192,7 @@ def estimate_initial(
     video,
     preset: VisualPreset,
     frame: int = 0,
-    sampling: str = "random",
+    sampling: str = DEFAULT_SAMPLING,
     seed: int = 0,
     progress: bool = True,
 ) -> InitialEstimate:

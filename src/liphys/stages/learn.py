@@ -35,6 +35,7 @@ from liphys.data.video import VideoFolder, image_border
 from liphys.errors import ConfigError, DatasetError
 from liphys.presets import overridden
 from liphys.stages.configs import (  # noqa: F401 - re-exported
+    DEFAULT_SAMPLING,
     LEARN_PRESETS,
     METHODS,
     PROPERTY_FITS,
@@ -68,6 +69,17 @@ def _request(video, simulator, renderer, preset, container, b, c, frames) -> dic
     }
 
 
+OLD_DEFAULTS = (
+    ("sampling", "--sampling random"),
+    ("stage_b.loss", "--loss photometric"),
+    ("stage_b.gradients", "--gradients full"),
+    ("stage_b.frames_per_step", "--b-frames-per-step 0"),
+    ("stage_b.refresh_every", "--b-refresh-every 1"),
+)
+"""The request keys whose defaults changed on 2026-12-22, and the flags that ask for the
+old ones (a folder from before names them in its refusal)."""
+
+
 def _claim(out: Path, request: dict) -> None:
     """Write ``request.json``, or refuse a folder that holds another learning run."""
     from liphys.store.checkpoint import config_differences, field_defaults
@@ -78,9 +90,14 @@ def _claim(out: Path, request: dict) -> None:
         new = {"stage_b": field_defaults(StageBConfig), "stage_c": field_defaults(StageCConfig)}
         diff = config_differences(saved, request, defaults=new)
         if diff:
+            hint = ""
+            old = [flags for key, flags in OLD_DEFAULTS if any(d.startswith(key) for d in diff)]
+            if old and "sampling" not in saved:
+                hint = (" (a folder made before 2026-12-22's defaults resumes with "
+                        f"{' '.join(old)})")  # fmt: skip
             raise ConfigError(
                 f"{out} holds another learning run ({'; '.join(diff[:4])}); use another "
-                "--out, or the same arguments to resume it"
+                f"--out, or the same arguments to resume it{hint}"
             )
         return
     out.mkdir(parents=True, exist_ok=True)
@@ -183,7 +200,7 @@ def learn(
     fit_velocity: bool | None = None,
     sysid_fit: str = "search",
     bodies: int | None = None,
-    sampling: str = "random",
+    sampling: str | None = None,
 ) -> dict:
     """Run (or resume) every stage; returns ``fluid.json``'s content. ``loss``: the
     observation losses' weights of Stages B, C and the baselines (``stage_b.parse_loss``;
@@ -200,7 +217,7 @@ def learn(
     ``bodies``, else 1); with more than one, Stage C adapts one prior learner to each
     (``initial_state.split_bodies`` assigns the first frame's particles). ``sampling``:
     how the estimated first frame's particles fill its occupancy
-    (``configs.SAMPLINGS``; the paper's ``random`` by default)."""
+    (``configs.SAMPLINGS``; None: ``DEFAULT_SAMPLING``, a lattice)."""
     from liphys.stages.stage_a import load_simulator
     from liphys.stages.stage_b import check_latent_search, check_simulator, observed_frames
 
@@ -229,9 +246,11 @@ def learn(
     shared = {}  # what Stage B's config and the baselines' share
     from liphys.stages.stage_b import parse_loss
 
-    weights = parse_loss(loss)
+    weights = parse_loss(loss if loss is not None else b_cfg.loss)  # the preset's by default
     if loss is not None:
-        shared["loss"] = ",".join(f"{k}={w:g}" for k, w in weights.items())
+        # the photometric loss alone is written "", as folders from before --loss hold it
+        alone = weights == {"photometric": 1.0}
+        shared["loss"] = "" if alone else ",".join(f"{k}={w:g}" for k, w in weights.items())
         c_cfg = replace(c_cfg, loss=shared["loss"])
     needs_renderer = "photometric" in weights
     if renderer is None and needs_renderer and reuse is None:
@@ -260,16 +279,17 @@ def learn(
     request = _request(video, simulator, renderer, preset, container, b_cfg, c_cfg, frames)
     if reuse is not None and initial is not None:
         raise ConfigError("--reuse takes the other fluid's first frame; do not give --initial")
-    if sampling not in SAMPLINGS:
+    if sampling is not None and sampling not in SAMPLINGS:
         raise ConfigError(f"--sampling {sampling!r}: choose one of {', '.join(SAMPLINGS)}")
-    if sampling != "random":
-        if reuse is not None or initial is not None:
-            flag = "--reuse" if reuse is not None else "--initial"
-            raise ConfigError(
-                f"--sampling shapes the estimated first frame, and {flag} gives one instead; "
-                "drop one of them"
-            )
-        request["sampling"] = sampling  # absent for the default: older folders still resume
+    if sampling is not None and (reuse is not None or initial is not None):
+        flag = "--reuse" if reuse is not None else "--initial"
+        raise ConfigError(
+            f"--sampling shapes the estimated first frame, and {flag} gives one instead; "
+            "drop one of them"
+        )
+    sampling = sampling or DEFAULT_SAMPLING
+    if reuse is None and initial is None and sampling != "random":
+        request["sampling"] = sampling  # absent for random: older folders still resume
     request.update(method=method, reuse=None if reuse is None else str(Path(reuse).resolve()))
     if method in PROPERTY_FITS:
         request["sysid_fit"] = sysid_fit
@@ -432,7 +452,8 @@ def _same_first_frame(a: Path, b: Path) -> bool:
 
 
 def _first_frame_and_renderer(v, video, given, renderer, out, preset, seed, progress,
-                              initial=None, stop_after=None, sampling="random"):  # fmt: skip
+                              initial=None, stop_after=None,
+                              sampling=DEFAULT_SAMPLING):  # fmt: skip
     """Stages 1 and 2: the estimated (or given) first frame and the renderer warmed up on
     it (``stop_after="initial"``: the first frame only; ``warm`` and ``rend`` are None)."""
     from liphys.presets import get_visual_preset
@@ -504,7 +525,8 @@ def _ours(sim, simulator, rend, v, x0, b_cfg, c_cfg, obs, out, progress, labels=
     from liphys.stages.stage_b import StageB, load_posterior
     from liphys.stages.stage_c import StageC
 
-    b_metrics = StageB(sim, rend, v, x0, b_cfg, obs, run=out / "stage_b").fit(progress)
+    b_metrics = StageB(sim, rend, v, x0, b_cfg, obs, run=out / "stage_b",
+                       bodies=labels).fit(progress)  # fmt: skip
     sim_c, _ = load_simulator(simulator)
     target = load_posterior(out / "stage_b")
     v0 = b_metrics.get("body_velocity")

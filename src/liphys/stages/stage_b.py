@@ -795,9 +795,20 @@ class StageB(VisualFit):
     LOG_FIELDS = ("step", "photometric", "lr", "seconds")
     DESC = "stage B"
 
-    def __init__(self, sim, renderer, video, x0, config: StageBConfig, frames=None, run=None):
+    def __init__(self, sim, renderer, video, x0, config: StageBConfig, frames=None, run=None,
+                 bodies=None):  # fmt: skip
+        """``bodies``: each first-frame particle's fluid body ``[N]`` (0, 1, ...; Section
+        5.3), for ``latent_search`` to read one viscosity a body (None: one body)."""
         check_latent_search(sim, config)
         self._setup(sim, renderer, video, x0, config, frames, run, "B")
+        self.bodies = None
+        if bodies is not None:
+            self.bodies = torch.as_tensor(np.asarray(bodies), dtype=torch.long)
+            if self.bodies.shape != (len(self.x0),):
+                raise ConfigError(
+                    f"bodies has shape {tuple(self.bodies.shape)}, the first frame "
+                    f"{len(self.x0)} particles; give one body index a particle"
+                )
         self.posterior = VisualPosterior(len(self.x0), sim.config.latent_dim, config.init_std)
         self.trained = self.posterior
         self.searched: dict | None = None
@@ -826,11 +837,22 @@ class StageB(VisualFit):
 
     def start(self) -> None:
         """``latent_init``, then ``latent_search``: the posterior means' dimension 0 set
-        to the best reading."""
+        to the best reading, one for every particle; with ``bodies``, then each body's
+        own, searched in turn with the others held at theirs (one round of coordinate
+        search from the common reading)."""
         if self.config.latent_init == "prior":
             self.init_from_prior()
         if not self.config.latent_search:
             return
+        every = torch.ones(len(self.x0), dtype=torch.bool)
+        self.searched = self._search(every)
+        if self.bodies is not None and int(self.bodies.max()) > 0:
+            self.searched["bodies"] = [self._search(self.bodies == j)
+                                       for j in range(int(self.bodies.max()) + 1)]  # fmt: skip
+
+    def _search(self, which: torch.Tensor) -> dict:
+        """The bracketing search of dimension 0's reading on the particles ``which``
+        (the others as they are); sets it there and returns what it tried."""
         from liphys.models.simulator import to_unit
         from liphys.stages.identify import bracket_search
 
@@ -838,14 +860,14 @@ class StageB(VisualFit):
 
         def loss_at(log_nu: float) -> float:
             with torch.no_grad():
-                self.posterior.mu[:, 0] = float(to_unit(math.exp(log_nu), rng))
+                self.posterior.mu[which, 0] = float(to_unit(math.exp(log_nu), rng))
             return self.evaluate(rays_per_frame=SEARCH_RAYS)[self.loss_name]
 
         x, tried = bracket_search(loss_at, *(math.log(v) for v in rng))
         with torch.no_grad():
-            self.posterior.mu[:, 0] = float(to_unit(math.exp(x), rng))
-        self.searched = {"viscosity": math.exp(x), f"{self.loss_name}": tried[-1][1],
-                         "tried": [[math.exp(a), e] for a, e in tried]}  # fmt: skip
+            self.posterior.mu[which, 0] = float(to_unit(math.exp(x), rng))
+        return {"viscosity": math.exp(x), f"{self.loss_name}": tried[-1][1],
+                "tried": [[math.exp(a), e] for a, e in tried]}  # fmt: skip
 
     def init_from_prior(self) -> None:
         """``latent_init="prior"``: the posterior's means set to each particle's mean of
