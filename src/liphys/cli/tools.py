@@ -183,8 +183,7 @@ def _parser_de(sub) -> None:
     de = sub.add_parser(
         "demo",
         help="the whole method on one fluid: a Cuboid video, learn, simulate a Bunny in the "
-        "pillar box, compare with CConv and the truth (27 minutes measured beside other jobs "
-        "on 2 cores)",
+        "pillar box, compare with CConv and the truth (about 5 minutes on 2 CPU cores)",
     )
     de.add_argument("--out", type=Path, default=Path("runs/demo"))
     de.add_argument("--preset", default="demo", help="demo (default) | tiny | small")
