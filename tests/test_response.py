@@ -327,7 +327,7 @@ def test_the_latent_search_reads_each_body_of_two(response_set):
     per = [b["viscosity"] for b in fit.searched["bodies"]]
     assert per[0] < fit.searched["viscosity"] < per[1], fit.searched
     assert per == pytest.approx([0.03, 0.2], rel=0.3)
-    with pytest.raises(ConfigError, match="one body index a particle"):
+    with pytest.raises(ConfigError, match="give each particle its body"):
         StageB(sim, None, obs, None, StageBConfig(iterations=1), bodies=bodies[:-1])
 
 

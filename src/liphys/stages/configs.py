@@ -278,30 +278,10 @@ LEARN_PRESETS = {
         frames=30,
     ),
     "paper": LearnPreset(
-        _b(
-            iterations=100_000,
-            lr=1e-4,
-            rays_per_frame=1024,
-            checkpoint_every=1000,
-        ),
-        _c(
-            iterations=50_000,
-            lr=1e-4,
-            rays_per_frame=1024,
-            checkpoint_every=1000,
-        ),
+        _b(iterations=100_000, lr=1e-4, rays_per_frame=1024, checkpoint_every=1000),
+        _c(iterations=50_000, lr=1e-4, rays_per_frame=1024, checkpoint_every=1000),
         frames=50,
-        neurofluid=_b(
-            iterations=100_000,
-            lr=1e-4,
-            rays_per_frame=1024,
-            checkpoint_every=1000,
-        ),  # fmt: skip
-        sysid=_b(
-            iterations=10_000,
-            lr=1e-2,
-            rays_per_frame=1024,
-            checkpoint_every=1000,
-        ),
+        neurofluid=_b(iterations=100_000, lr=1e-4, rays_per_frame=1024, checkpoint_every=1000),
+        sysid=_b(iterations=10_000, lr=1e-2, rays_per_frame=1024, checkpoint_every=1000),
     ),
 }

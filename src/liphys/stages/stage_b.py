@@ -77,6 +77,18 @@ class VisualPosterior(nn.Module):
         return self.mu + self.std * eps
 
 
+def body_index(bodies, n: int) -> torch.Tensor:
+    """Each of ``n`` first-frame particles' fluid body (0, 1, ...; Section 5.3) as a long
+    tensor ``[n]``, or a named error for one that does not give every particle its body."""
+    body = torch.as_tensor(np.asarray(bodies), dtype=torch.long)
+    if body.shape != (n,) or not n or int(body.min()) < 0:
+        raise ConfigError(
+            f"bodies has shape {tuple(body.shape)}, the first frame {n} particles; give "
+            "each particle its body, 0, 1, ..."
+        )
+    return body
+
+
 def check_latent_search(sim: Simulator, config: StageBConfig) -> None:
     """Refuse ``latent_search`` for a simulator whose latent reads no viscosity."""
     if config.latent_search and not getattr(sim, "reads_viscosity", False):
@@ -801,14 +813,7 @@ class StageB(VisualFit):
         5.3), for ``latent_search`` to read one viscosity a body (None: one body)."""
         check_latent_search(sim, config)
         self._setup(sim, renderer, video, x0, config, frames, run, "B")
-        self.bodies = None
-        if bodies is not None:
-            self.bodies = torch.as_tensor(np.asarray(bodies), dtype=torch.long)
-            if self.bodies.shape != (len(self.x0),):
-                raise ConfigError(
-                    f"bodies has shape {tuple(self.bodies.shape)}, the first frame "
-                    f"{len(self.x0)} particles; give one body index a particle"
-                )
+        self.bodies = None if bodies is None else body_index(bodies, len(self.x0))
         self.posterior = VisualPosterior(len(self.x0), sim.config.latent_dim, config.init_std)
         self.trained = self.posterior
         self.searched: dict | None = None
@@ -844,11 +849,10 @@ class StageB(VisualFit):
             self.init_from_prior()
         if not self.config.latent_search:
             return
-        every = torch.ones(len(self.x0), dtype=torch.bool)
-        self.searched = self._search(every)
-        if self.bodies is not None and int(self.bodies.max()) > 0:
-            self.searched["bodies"] = [self._search(self.bodies == j)
-                                       for j in range(int(self.bodies.max()) + 1)]  # fmt: skip
+        self.searched = self._search(torch.ones(len(self.x0), dtype=torch.bool))
+        k = 1 if self.bodies is None else int(self.bodies.max()) + 1
+        if k > 1:
+            self.searched["bodies"] = [self._search(self.bodies == j) for j in range(k)]
 
     def _search(self, which: torch.Tensor) -> dict:
         """The bracketing search of dimension 0's reading on the particles ``which``

@@ -17,14 +17,13 @@ particle identities.
 
 from __future__ import annotations
 
-import numpy as np
 import torch
 from torch import nn
 
 from liphys.errors import ConfigError
 from liphys.models.simulator import kl_diag_gaussians
 from liphys.stages.configs import StageCConfig  # noqa: F401 - re-exported
-from liphys.stages.stage_b import VisualFit, rollout_with_prior
+from liphys.stages.stage_b import VisualFit, body_index, rollout_with_prior
 
 
 class PriorLearner(nn.Module):
@@ -50,12 +49,7 @@ class StageC(VisualFit):
         given a prior learner per body (``add_prior_learners``), each adapted to its own."""
         body = None
         if bodies is not None:
-            body = torch.as_tensor(np.asarray(bodies), dtype=torch.long)
-            if body.shape != (len(x0),) or not len(x0) or int(body.min()) < 0:
-                raise ConfigError(
-                    f"bodies has shape {tuple(body.shape)}, the first frame {len(x0)} "
-                    "particles; give each particle its body, 0, 1, ..."
-                )
+            body = body_index(bodies, len(x0))
             k = int(body.max()) + 1
             if k > sim.config.prior_learners:
                 sim.add_prior_learners(k)
