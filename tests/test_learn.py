@@ -412,7 +412,7 @@ def test_demo_runs_the_pipeline_on_tiny_sizes(tmp_path, cache_dir, capsys):
     result = json.loads((out / "demo.json").read_text())
     assert set(result["dbar_mm"]) == {"ours", "cconv"}
     # the tiny simulator's latent reads a viscosity, printed beside the hidden truth
-    assert 0.01 <= result["viscosity_read"] <= 0.4
+    assert 0.01 <= result["viscosity_read"] <= 1.2  # up to 3 x the range's top (the headroom)
     nu = result["viscosity_read"]
     assert f"read from the learned latents {nu:.3g}, the hidden truth 0.08" in out_text
     assert all(np.isfinite(v) and v > 0 for v in result["dbar_mm"].values())
@@ -670,6 +670,18 @@ def test_learn_by_default_needs_no_renderer_and_names_the_old_defaults(visual, t
     assert "resumes with --sampling random --loss photometric" in capsys.readouterr().err
     again = ["--sampling", "random", "--loss", "photometric", "--stop-after", "initial"]
     assert main([*head, *renderer, "--out", str(old), *again]) == 0
+    # a folder from before the viscosity headroom (2026-12-24) is refused by its default
+    mid = tmp_path / "before_headroom"
+    assert main([*head, "--out", str(mid), "--stop-after", "initial"]) == 0
+    saved = json.loads((mid / "request.json").read_text())
+    assert saved["stage_b"].pop("viscosity_headroom") == 3.0
+    (mid / "request.json").write_text(json.dumps(saved))
+    capsys.readouterr()
+    assert main([*head, "--out", str(mid), "--stop-after", "initial"]) == 2
+    err = capsys.readouterr().err
+    assert "resumes with --b-viscosity-headroom 1)" in err and "--sampling" not in err
+    one = ["--b-viscosity-headroom", "1", "--stop-after", "initial"]
+    assert main([*head, "--out", str(mid), *one]) == 0
 
 
 def test_learn_with_the_silhouette_loss(visual, learned, tmp_path, capsys):

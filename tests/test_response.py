@@ -246,7 +246,7 @@ def test_a_latent_that_reads_viscosity_is_pinned_and_learned(response_set, tmp_p
     learned = report["models"][name]["learned"]
     (row,) = learned["starts"]
     assert row["start"] == "start_00" and row["transfer_to"] == "start_01"
-    assert len(row["viscosity_read"]) == 6 and all(0.01 <= x <= 0.4 for x in row["viscosity_read"])
+    assert len(row["viscosity_read"]) == 6 and all(0.01 <= x <= 1.2 for x in row["viscosity_read"])
     assert np.asarray(row["transfer_mm"]).shape == (6, 6)
     assert "Transfer table" in (out / "response.md").read_text()
     assert len(list((out / "learned").glob("*/start_00_nu*/fluid.json"))) == 6
@@ -287,7 +287,7 @@ def test_the_latent_search_reads_each_fluid_before_the_fit(response_set, tmp_pat
     argv = ["learn", str(response_set / "nu0.4.h5"), "--out", str(out), *common]
     assert main([*argv, "--simulator", str(tmp_path / "prob.pt"), "--b-latent-search"]) == 0
     searched = json.loads((out / "fluid.json").read_text())["stage_b"]["latent_search"]
-    assert 0.01 <= searched["viscosity"] <= 0.4 and len(searched["tried"]) == 21
+    assert 0.01 <= searched["viscosity"] <= 1.2 and len(searched["tried"]) == 21  # the headroom
     from liphys.cli.options import field_pairs
 
     pairs = ["latent_search=true", "frames_per_step=8", "lr=0.5", "gradients=batched"]
@@ -300,6 +300,50 @@ def test_the_latent_search_reads_each_fluid_before_the_fit(response_set, tmp_pat
     bad = ["learn", str(response_set / "nu0.4.h5"), "--out", str(tmp_path / "bad"), *common]
     assert main([*bad, "--simulator", str(tmp_path / "plain.pt"), "--b-latent-search"]) == 2
     assert not (tmp_path / "bad").exists()
+
+
+def test_viscosity_headroom_lets_the_latent_read_above_the_range(response_set, tmp_path):
+    """``viscosity_max`` lifts the clamp of the viscosity the transition reads from latent
+    dimension 0 above the range (which otherwise caps it); Stage B's headroom sets it, the
+    latent search then covers it and finds a reading above the range's top on the model's
+    own rollout there, and learn writes it into the fluid's simulator; bad values are
+    named."""
+    from liphys.models.simulator import to_unit
+    from liphys.stages.stage_b import ParticleError, ParticleObservation, StageB, StageBConfig
+
+    torch.manual_seed(0)
+    cfg = _config("probabilistic", 0.08, integrator="ballistic", transition="sph_viscosity")
+    sim = build_simulator(cfg)
+    u = torch.tensor([[-1.5], [0.0], [1.0], [3.0], [9.0]])
+    assert sim.transition.viscosity(u).tolist() == pytest.approx([0.01, 0.205, 0.4, 0.4, 0.4])
+    sim.with_viscosity_max(1.2)
+    assert sim.config.viscosity_max == sim.transition.config.viscosity_max == 1.2
+    assert sim.transition.viscosity(u).tolist() == pytest.approx([0.01, 0.205, 0.4, 0.79, 1.2])
+    obs = ParticleObservation(response_set / "nu0.4.h5", "start_00", frames=12)
+    fit = StageB(sim, None, obs, None, StageBConfig(iterations=1, latent_search=True))
+    with torch.no_grad():
+        fit.posterior.mu[:, 0] = float(to_unit(0.8, cfg.viscosity_range))
+        own = torch.stack([obs.positions[0], *fit.rollout(sample=False)])
+        fit.posterior.mu.zero_()
+    fit.photometric = ParticleError(own, fit.frames)  # the model's own rollout at nu 0.8
+    fit.start()
+    assert fit.searched["viscosity"] == pytest.approx(0.8, rel=0.15)
+    assert max(x for x, _ in fit.searched["tried"]) == pytest.approx(1.2)
+    write_adapted(tmp_path / "prob.pt", build_simulator(cfg), "untrained", {})
+    out = tmp_path / "fluid"
+    argv = ["learn", str(response_set / "nu0.4.h5"), "--out", str(out), "--preset", "tiny"]
+    argv += ["--quiet", "--scene-name", "start_00", "--frames", "8", "--b-latent-search"]
+    argv += ["--simulator", str(tmp_path / "prob.pt"), "--b-viscosity-headroom", "3"]
+    assert main(argv) == 0
+    learned, _ = load_simulator(out)
+    assert learned.config.viscosity_max == pytest.approx(1.2)
+    searched = json.loads((out / "fluid.json").read_text())["stage_b"]["latent_search"]
+    assert max(x for x, _ in searched["tried"]) == pytest.approx(1.2)
+    with pytest.raises(ConfigError, match="factor on the viscosity range"):
+        StageBConfig(viscosity_headroom=0.5)
+    for bad in ({"viscosity_max": 0.2}, {"viscosity_max": 1.0, "transition": "cconv"}):
+        with pytest.raises(ConfigError, match="viscosity_max"):
+            _config("probabilistic", 0.08, **{"transition": "sph_viscosity", **bad})
 
 
 def test_the_latent_search_reads_each_body_of_two(response_set):

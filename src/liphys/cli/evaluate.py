@@ -255,7 +255,8 @@ def _evaluate_identify(args) -> int:
             f"mean |dlog10 nu| {s['mean_abs_dlog10']:.3f}, Spearman {s['spearman']}"
         )  # fmt: skip
         own = "" if s["own_lowest_one"] is None else (
-            f", rows lowest at their own nu {s['own_lowest_one']} (one-to-one)"
+            f", rows lowest at their own nu {s['own_lowest_one']}, columns best by their own "
+            f"fluid {s.get('own_best_column_one')} of {s.get('columns')} (one-to-one)"
         )  # fmt: skip
         print(f"{m}: {s['fluids']} fluids, {fit}{own}")
     print(f"wrote {args.out}/identify.md, identify.json and identify.png")

@@ -177,6 +177,7 @@ B_FIELDS = [
     "init_std",
     "silhouette_size",
     "latent_search",
+    "viscosity_headroom",
     "latent_init",
     "frames_per_step",
     "refresh_every",
@@ -203,7 +204,7 @@ def _stage_fields(le) -> None:
                metavars={"loss": "NAME=W,..."})  # fmt: skip
     meta = {"iterations": "N", "lr": "LR", "rays_per_frame": "N", "init_std": "S",
             "silhouette_size": "PX", "beta": "BETA", "frames_per_step": "K",
-            "refresh_every": "R"}  # fmt: skip
+            "refresh_every": "R", "viscosity_headroom": "X"}  # fmt: skip
     add_fields(le, StageBConfig, B_FIELDS, presets=b, prefix="b", metavars=meta,
                choices={"latent_init": LATENT_INITS})  # fmt: skip
     add_fields(le, StageCConfig, C_FIELDS, presets=c, prefix="c", metavars=meta)

@@ -8,7 +8,8 @@ whose transition reads no viscosity gives none). Fluids are grouped by method; p
 method the report gives |Δlog₁₀ ν| per fluid and the Spearman correlation with the truth
 over its fluids; and the transfer table: fluid i run in the geometry and boundary scenes
 of every viscosity j of the benchmark from their first frame, by d̄ and by the one-to-one
-error, with whether each row is lowest at its own viscosity.
+error, with whether each row is lowest at its own viscosity, and whether each column (the
+scenes at one viscosity) is simulated best by the fluid learned at that viscosity.
 """
 
 from __future__ import annotations
@@ -147,6 +148,7 @@ def evaluate_identify(
             if transfer else None,
             "own_lowest_dbar": int(sum(r["own_lowest"]["dbar_mm"] for r in mine))
             if transfer else None,
+            **(_own_columns(mine, nus) if transfer else {}),
         }  # fmt: skip
     report = {"data": str(data), "viscosities": nus, "scenes_per_set": scenes,
               "fluids": rows, "methods": methods}  # fmt: skip
@@ -157,13 +159,30 @@ def evaluate_identify(
     return report
 
 
+def _own_columns(mine: list[dict], nus: list[float]) -> dict:
+    """The transfer table read by column: of the scenes at each ν that one of ``mine`` was
+    learned at, whether that fluid simulates them best among ``mine`` (the fluid learned
+    from the right video is the best simulator of that viscosity's scenes), by each
+    error; ``columns``: how many columns have such a fluid."""
+    got = {"columns": 0, "own_best_column_one": 0, "own_best_column_dbar": 0}
+    for j, nu in enumerate(nus):
+        own = [i for i, r in enumerate(mine) if abs(math.log(r["true_viscosity"] / nu)) < 1e-6]
+        if len(own) != 1:
+            continue
+        got["columns"] += 1
+        for key, name in (("one_mm", "own_best_column_one"), ("dbar_mm", "own_best_column_dbar")):
+            col = [r["transfer"][key][j] for r in mine]
+            got[name] += int(int(np.argmin(col)) == own[0])
+    return got
+
+
 def identify_markdown(rep: dict) -> str:
     """An identification report as Markdown."""
     nus = rep["viscosities"]
     lines = [
         "| method | fluids | mean abs Δlog10 ν | within 1.3x | Spearman | rows lowest at own ν "
-        "(one-to-one / d̄) |",
-        "|---|---:|---:|---:|---:|---:|",
+        "(one-to-one / d̄) | columns best by own fluid (one-to-one / d̄) |",
+        "|---|---:|---:|---:|---:|---:|---:|",
     ]
 
     def num(x, fmt):
@@ -174,7 +193,10 @@ def identify_markdown(rep: dict) -> str:
             f"| {m} | {s['fluids']} | {num(s['mean_abs_dlog10'], '.3f')} | "
             f"{num(s['within_1.3x'], '.0%')} | {num(s['spearman'], '.2f')} | "
             + ("-" if s["own_lowest_one"] is None else
-               f"{s['own_lowest_one']} / {s['own_lowest_dbar']} of {s['fluids']}") + " |"
+               f"{s['own_lowest_one']} / {s['own_lowest_dbar']} of {s['fluids']}") + " | "
+            + ("-" if not s.get("columns") else
+               f"{s['own_best_column_one']} / {s['own_best_column_dbar']} of {s['columns']}")
+            + " |"
         )  # fmt: skip
     lines += ["", "| fluid | method | true ν | fitted ν | abs Δlog10 |", "|---|---|---:|---:|---:|"]
     for r in rep["fluids"]:

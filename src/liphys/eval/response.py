@@ -382,7 +382,7 @@ def spearman(a, b) -> float:
     ra, rb = tied_ranks(a), tied_ranks(b)
     if ra.std() == 0 or rb.std() == 0:
         return float("nan")
-    return float(np.corrcoef(ra, rb)[0, 1])
+    return round(float(np.corrcoef(ra, rb)[0, 1]), 12)  # one swap of five is 0.9, not 0.8999...
 
 
 def _unranked(rho) -> bool:

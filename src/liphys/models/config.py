@@ -84,6 +84,12 @@ class SimulatorConfig:
     """Sys-ID: viscosity is mapped from this range to [-1, 1]."""
     density_range: tuple[float, float] = (500.0, 2000.0)
     """Sys-ID: density is mapped from this range to [-1, 1]."""
+    viscosity_max: float | None = None
+    """The highest ν the ``sph_viscosity`` transition applies (None: the top of
+    ``viscosity_range``). Above the range the Standard term extrapolates and the network
+    reads its input past 1. A latent model's dimension 0 is not tied to the truth's ν in
+    training, and may need more than the range to act as the thickest fluids:
+    ``learn``'s Stage B sets this from ``StageBConfig.viscosity_headroom``."""
     fixed_properties: tuple[float, float] | None = None
     """Sys-ID: the viscosity and density every particle is given whatever the scene
     says (fitted to a video by the Sys-ID baseline of ``liphys learn``); None: the
@@ -169,6 +175,14 @@ class SimulatorConfig:
         if self.antisymmetric and self.kind in (*GRAPH_NETWORKS, "constant_velocity", "mpm"):
             raise ConfigError(
                 f"--antisymmetric is a CConv network's last layer; a {self.kind!r} model has none"
+            )
+        if self.viscosity_max is not None and (
+            self.transition != "sph_viscosity" or not self.viscosity_max >= self.viscosity_range[1]
+        ):
+            raise ConfigError(
+                f"viscosity_max {self.viscosity_max!r} is the top of the viscosity an "
+                "sph_viscosity transition applies: give one at or above the viscosity "
+                f"range's top {self.viscosity_range[1]}, for such a model only"
             )
         if not (isinstance(self.prior_learners, int) and self.prior_learners >= 1):
             raise ConfigError(f"prior_learners must be >= 1, got {self.prior_learners!r}")

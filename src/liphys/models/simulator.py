@@ -26,7 +26,7 @@ from __future__ import annotations
 import abc
 import math
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import torch
 from torch import nn
@@ -107,6 +107,14 @@ class Simulator(nn.Module, abc.ABC):
     @property
     def device(self) -> torch.device:
         return self.gravity.device
+
+    def with_viscosity_max(self, nu: float | None) -> Simulator:
+        """The same model, its transition applying ν up to ``nu``
+        (``SimulatorConfig.viscosity_max``); in place, returned for chaining."""
+        self.config = replace(self.config, viscosity_max=nu)
+        if hasattr(self, "transition"):
+            self.transition.config = self.config
+        return self
 
     @property
     def probabilistic(self) -> bool:
@@ -297,7 +305,9 @@ class _Transition(nn.Module):
     def viscosity(self, extra: torch.Tensor) -> torch.Tensor:
         """ν per particle as the ``sph_viscosity`` transition reads it: the first extra
         input (a Sys-ID unit-scaled ν, or latent dimension 0) mapped onto the range."""
-        return from_unit(extra[:, 0].clamp(-1.0, 1.0), self.config.viscosity_range)
+        rng, top = self.config.viscosity_range, self.config.viscosity_max
+        hi = 1.0 if top is None else float(to_unit(top, rng))
+        return from_unit(extra[:, 0].clamp(-1.0, hi), rng)
 
     def forward(self, pos, vel, extra, batch: SceneBatch, gravity, state=None):
         """``state``: a ``RolloutState`` whose Verlet lists the search may reuse."""
@@ -509,7 +519,6 @@ class ProbabilisticSimulator(Simulator):
         (the paper's "two prior learners with the same initialization"), so that body j of
         a scene draws its latents from learner j. Returns the model."""
         import copy
-        from dataclasses import replace
 
         if self.global_latent:
             raise ConfigError(

@@ -32,6 +32,13 @@ DEFAULT_SAMPLING = "lattice"
 (the paper's ``random`` fill starts closer than a rest fluid, and they burst it apart:
 docs/studies/identify.md, 2026-12-22)."""
 
+DEFAULT_VISCOSITY_HEADROOM = 3.0
+"""Every ``learn`` preset's ``StageBConfig.viscosity_headroom``: a latent that reads
+viscosity may apply up to 3 times the range's top (1.2 for the shipped range). On perfect
+particles the shipped latent model needs 0.9 to act as the truth's ν 0.4, and through
+the five Cuboid videos the ν 0.2 and 0.4 fluids then read apart (0.60 and 0.64) where both
+read the range's top before (docs/studies/identify.md, 2026-12-24)."""
+
 PROPERTY_FITS = ("sysid", "pacnerf")
 """The methods whose result is a fixed simulator and the fitted viscosity (and density)."""
 
@@ -121,6 +128,15 @@ class StageBConfig:
     per-particle fit; with ``--bodies 2``, then one reading a body, each searched with
     the other held. Only for a model whose latent reads viscosity (``--transition
     sph_viscosity``)."""
+    viscosity_headroom: float = 1.0
+    """How far above the simulator's viscosity range latent dimension 0 may read, as a
+    factor on the range's top: Stage B (and so Stage C and the learned fluid) lets a
+    model whose latent reads viscosity apply ν up to it (``SimulatorConfig.viscosity_max``),
+    and the latent search covers it. Stage A never ties the latent to the truth's ν, and
+    the shipped latent model acts as a fluid about twice as thin as the ν it applies
+    (docs/studies/identify.md), so the thickest fluids need more than the range
+    (1: the range itself, as before 2026-12-24; every preset: ``DEFAULT_VISCOSITY_HEADROOM``;
+    models whose latent reads no viscosity ignore it)."""
     latent_init: str = "zero"
     """Where the posterior's means start. ``zero``: 0, the standard normal's mean.
     ``prior``: each particle's mean of the prior's latent means over the model's own
@@ -146,6 +162,11 @@ class StageBConfig:
             )
         if self.gradients not in GRADIENTS:
             raise ConfigError(f"gradients must be one of {GRADIENTS}, got {self.gradients!r}")
+        if not self.viscosity_headroom >= 1.0:
+            raise ConfigError(
+                f"viscosity_headroom {self.viscosity_headroom!r} is a factor on the "
+                "viscosity range's top: give 1 (the range itself) or more"
+            )
         if self.frames_per_step < 0 or self.refresh_every < 1:
             raise ConfigError(
                 f"frames_per_step {self.frames_per_step} and refresh_every "
@@ -200,8 +221,10 @@ class StageCConfig:
 
 
 def _b(**fields) -> StageBConfig:
-    """A preset's ``StageBConfig``: its observation losses ``DEFAULT_LOSS`` unless given."""
-    return StageBConfig(**{"loss": DEFAULT_LOSS, **fields})
+    """A preset's ``StageBConfig``: its observation losses ``DEFAULT_LOSS`` and its
+    headroom ``DEFAULT_VISCOSITY_HEADROOM`` unless given."""
+    return StageBConfig(**{"loss": DEFAULT_LOSS, "viscosity_headroom": DEFAULT_VISCOSITY_HEADROOM,
+                           **fields})  # fmt: skip
 
 
 def _c(**fields) -> StageCConfig:

@@ -70,14 +70,22 @@ def _request(video, simulator, renderer, preset, container, b, c, frames) -> dic
 
 
 OLD_DEFAULTS = (
-    ("sampling", "--sampling random"),
-    ("stage_b.loss", "--loss photometric"),
-    ("stage_b.gradients", "--gradients full"),
-    ("stage_b.frames_per_step", "--b-frames-per-step 0"),
-    ("stage_b.refresh_every", "--b-refresh-every 1"),
+    ("sampling", "--sampling random", "sampling"),
+    ("stage_b.loss", "--loss photometric", "sampling"),
+    ("stage_b.gradients", "--gradients full", "sampling"),
+    ("stage_b.frames_per_step", "--b-frames-per-step 0", "sampling"),
+    ("stage_b.refresh_every", "--b-refresh-every 1", "sampling"),
+    ("stage_b.viscosity_headroom", "--b-viscosity-headroom 1", "stage_b.viscosity_headroom"),
 )
-"""The request keys whose defaults changed on 2026-12-22, and the flags that ask for the
-old ones (a folder from before names them in its refusal)."""
+"""The request keys whose defaults changed (on 2026-12-22, and the headroom on
+2026-12-24), the flags that ask for the old ones, and the key whose absence from a
+folder's request marks it as made before the change (its refusal names those flags)."""
+
+
+def _holds(saved: dict, dotted: str) -> bool:
+    """Whether a saved request has the key ``a.b``."""
+    head, _, rest = dotted.partition(".")
+    return head in saved and (not rest or _holds(saved[head], rest))
 
 
 def _claim(out: Path, request: dict) -> None:
@@ -91,10 +99,10 @@ def _claim(out: Path, request: dict) -> None:
         diff = config_differences(saved, request, defaults=new)
         if diff:
             hint = ""
-            old = [flags for key, flags in OLD_DEFAULTS if any(d.startswith(key) for d in diff)]
-            if old and "sampling" not in saved:
-                hint = (" (a folder made before 2026-12-22's defaults resumes with "
-                        f"{' '.join(old)})")  # fmt: skip
+            old = [flags for key, flags, mark in OLD_DEFAULTS
+                   if any(d.startswith(key) for d in diff) and not _holds(saved, mark)]  # fmt: skip
+            if old:
+                hint = f" (a folder made before the defaults changed resumes with {' '.join(old)})"
             raise ConfigError(
                 f"{out} holds another learning run ({'; '.join(diff[:4])}); use another "
                 f"--out, or the same arguments to resume it{hint}"
@@ -525,9 +533,9 @@ def _ours(sim, simulator, rend, v, x0, b_cfg, c_cfg, obs, out, progress, labels=
     from liphys.stages.stage_b import StageB, load_posterior
     from liphys.stages.stage_c import StageC
 
-    b_metrics = StageB(sim, rend, v, x0, b_cfg, obs, run=out / "stage_b",
+    b_metrics = StageB(headroom(sim, b_cfg), rend, v, x0, b_cfg, obs, run=out / "stage_b",
                        bodies=labels).fit(progress)  # fmt: skip
-    sim_c, _ = load_simulator(simulator)
+    sim_c = headroom(load_simulator(simulator)[0], b_cfg)
     target = load_posterior(out / "stage_b")
     v0 = b_metrics.get("body_velocity")
     sc = StageC(sim_c, rend, v, x0, target, c_cfg, obs, run=out / "stage_c", v0=v0,
@@ -536,6 +544,15 @@ def _ours(sim, simulator, rend, v, x0, b_cfg, c_cfg, obs, out, progress, labels=
     if labels is not None:
         result["bodies"] = _body_report(sc, labels, target)
     return sim_c, result
+
+
+def headroom(sim, b_cfg):
+    """``sim`` applying ν up to ``b_cfg.viscosity_headroom`` times its range's top
+    (``StageBConfig.viscosity_headroom``), where its latent reads viscosity."""
+    if getattr(sim, "reads_viscosity", False) and b_cfg.viscosity_headroom != 1.0:
+        top = b_cfg.viscosity_headroom * sim.config.viscosity_range[1]
+        sim.with_viscosity_max(float(f"{top:.12g}"))  # 3 x 0.4 is 1.2, not 1.2000000000000002
+    return sim
 
 
 def _no_stage_b(sim, rend, v, x0, c_cfg, obs, out, progress, labels=None):
@@ -699,8 +716,9 @@ def learn_particles(
         from liphys.stages.stage_b import StageB, load_posterior
         from liphys.stages.stage_c import StageC
 
-        b = StageB(sim, None, obs, None, b_cfg, frames_obs, run=out / "stage_b").fit(progress)
-        learned, _ = load_simulator(simulator)
+        b = StageB(headroom(sim, b_cfg), None, obs, None, b_cfg, frames_obs,
+                   run=out / "stage_b").fit(progress)  # fmt: skip
+        learned = headroom(load_simulator(simulator)[0], b_cfg)
         target = load_posterior(out / "stage_b")
         sc = StageC(learned, None, obs, None, target, c_cfg, frames_obs, run=out / "stage_c")
         result = {"stage_b": b, "stage_c": sc.fit(progress)}

@@ -861,13 +861,14 @@ class StageB(VisualFit):
         from liphys.stages.identify import bracket_search
 
         rng = self.sim.config.viscosity_range
+        top = self.sim.config.viscosity_max or rng[1]
 
         def loss_at(log_nu: float) -> float:
             with torch.no_grad():
                 self.posterior.mu[which, 0] = float(to_unit(math.exp(log_nu), rng))
             return self.evaluate(rays_per_frame=SEARCH_RAYS)[self.loss_name]
 
-        x, tried = bracket_search(loss_at, *(math.log(v) for v in rng))
+        x, tried = bracket_search(loss_at, math.log(rng[0]), math.log(top))
         with torch.no_grad():
             self.posterior.mu[which, 0] = float(to_unit(math.exp(x), rng))
         return {"viscosity": math.exp(x), f"{self.loss_name}": tried[-1][1],
