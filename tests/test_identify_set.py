@@ -130,11 +130,11 @@ def test_evaluate_identify_reports_fits_ranks_and_the_transfer_table(tiny_partic
     assert "columns" not in rep["methods"]["ours"] or rep["methods"]["ours"]["columns"] == 1
     from liphys.eval.identify import _own_columns
 
-    def row(nu, one):
-        return {"true_viscosity": nu, "transfer": {"one_mm": one, "dbar_mm": one[::-1]}}
+    def row(own, one):
+        return {"own_column": own, "transfer": {"one_mm": one, "dbar_mm": one[::-1]}}
 
     # columns at 0.02 and 0.2, plus one (0.05) that no fluid was learned at
-    cols = _own_columns([row(0.02, [1.0, 5.0, 9.0]), row(0.2, [2.0, 6.0, 3.0])], [0.02, 0.05, 0.2])
+    cols = _own_columns([row(0, [1.0, 5.0, 9.0]), row(2, [2.0, 6.0, 3.0])], [0.02, 0.05, 0.2])
     assert cols == {"columns": 2, "own_best_column_one": 2, "own_best_column_dbar": 0}
     fast = tmp_path / "fast"  # the fitted viscosities alone
     assert main([*argv[:-1], str(fast), "--quiet", "--no-transfer"]) == 0

@@ -256,7 +256,7 @@ def _evaluate_identify(args) -> int:
         )  # fmt: skip
         own = "" if s["own_lowest_one"] is None else (
             f", rows lowest at their own nu {s['own_lowest_one']}, columns best by their own "
-            f"fluid {s.get('own_best_column_one')} of {s.get('columns')} (one-to-one)"
+            f"fluid {s['own_best_column_one']} of {s['columns']} (one-to-one)"
         )  # fmt: skip
         print(f"{m}: {s['fluids']} fluids, {fit}{own}")
     print(f"wrote {args.out}/identify.md, identify.json and identify.png")

@@ -160,13 +160,14 @@ def evaluate_identify(
 
 
 def _own_columns(mine: list[dict], nus: list[float]) -> dict:
-    """The transfer table read by column: of the scenes at each ν that one of ``mine`` was
-    learned at, whether that fluid simulates them best among ``mine`` (the fluid learned
-    from the right video is the best simulator of that viscosity's scenes), by each
-    error; ``columns``: how many columns have such a fluid."""
+    """The transfer table read by column: of the scenes at each ν that is one fluid's of
+    ``mine`` (its ``own_column``, as the rows read it), whether that fluid simulates them
+    best among ``mine`` (the fluid learned from the right video is the best simulator of
+    that viscosity's scenes), by each error; ``columns``: how many columns have one such
+    fluid."""
     got = {"columns": 0, "own_best_column_one": 0, "own_best_column_dbar": 0}
-    for j, nu in enumerate(nus):
-        own = [i for i, r in enumerate(mine) if abs(math.log(r["true_viscosity"] / nu)) < 1e-6]
+    for j in range(len(nus)):
+        own = [i for i, r in enumerate(mine) if r["own_column"] == j]
         if len(own) != 1:
             continue
         got["columns"] += 1
