@@ -1,11 +1,12 @@
 """The fused kernels of a git revision against the working tree's, on whole rollouts of
-the paper-size Dam Break, interleaved in one process (this machine's speed drifts over
-minutes, so two separate runs do not compare):
+the Dam Break (paper size by default), interleaved in one process (this machine's speed
+drifts over minutes, so two separate runs do not compare):
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/ab_kernels.py [--rev HEAD] [--steps 5]
+        [--preset small] [--issue24]
 
 Both kernel files are built (the revision's as its own extension), the same untrained
-paper-width models roll out the same scene with each in turn, ``--alternations`` times;
+models at the preset's widths roll out the same scene with each in turn, ``--alternations`` times;
 each time is the marginal cost of a frame (``steps`` frames minus reading the 2 given
 ones), and the table gives the fastest of each, their ratio and how far the two
 trajectories end apart.
@@ -22,7 +23,7 @@ from pathlib import Path
 import torch
 from torch.utils.cpp_extension import load
 
-from bench_simulator import dam_break_item, untrained  # noqa: E402 - run from benchmarks/
+from bench_simulator import ISSUE24_RECIPE, dam_break_item, untrained  # noqa: E402
 from liphys.ops import _fused
 from liphys.presets import get_preset, get_simulator_preset
 
@@ -34,6 +35,12 @@ def main() -> None:
     ap.add_argument("--alternations", type=int, default=4)
     ap.add_argument("--frames", type=int, default=40)
     ap.add_argument("--cache", default=None)
+    ap.add_argument("--preset", default="paper", choices=["small", "paper"])
+    ap.add_argument(
+        "--issue24", action="store_true",
+        help="the models with issue 24's transition (SPH viscosity, conserved momentum, "
+        "relative velocities), as its shipped models run",
+    )  # fmt: skip
     args = ap.parse_args()
     root = Path(__file__).resolve().parents[1]
     src = subprocess.run(
@@ -57,9 +64,10 @@ def main() -> None:
         )
     kernels = {args.rev: base, "working tree": _fused.module()}
 
-    preset = get_preset("paper", n_frames=args.frames)
-    item = dam_break_item("paper", args.frames, args.cache)
-    sizes = get_simulator_preset("paper")
+    preset = get_preset(args.preset, n_frames=args.frames)
+    item = dam_break_item(args.preset, args.frames, args.cache)
+    sizes = get_simulator_preset(args.preset)
+    recipe = ISSUE24_RECIPE if args.issue24 else {}
     original = _fused.module
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads")
     print()
@@ -68,7 +76,7 @@ def main() -> None:
     try:
         for kind in ("cconv", "probabilistic"):
             torch.manual_seed(0)
-            model = untrained(kind, preset, sizes)
+            model = untrained(kind, preset, sizes, **recipe)
             times = {k: [] for k in kernels}
             ends = {}
             for _ in range(args.alternations):

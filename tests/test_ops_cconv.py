@@ -444,6 +444,17 @@ def test_vectorised_float_geometry_matches_the_scalar_path():
     assert torch.equal(a.imp == 0, b.imp == 0)  # the same pairs dropped
 
 
+def _scatter_case(c_in, c_out, n, seed):
+    """Random points and features, a fused ContinuousConv in the scatter form, and the
+    points' neighbours: the inputs of the packed-GEMM tests."""
+    g = torch.Generator().manual_seed(seed)
+    p = torch.rand(n, 3, generator=g) * 0.4
+    f = torch.randn(n, c_in, generator=g)
+    conv = ContinuousConv(c_in, c_out, radius=0.1125, ignore_query_points=True, backend="fused")
+    conv.contraction = "scatter"
+    return g, p, f, conv, radius_search(p, p, 0.1125)
+
+
 @pytest.mark.parametrize("c_in,c_out,n", [(96, 64, 1000), (5, 16, 37), (12, 48, 301), (7, 20, 50)])
 def test_packed_gemm_matches_the_library_gemm_and_float64(c_in, c_out, n):
     """float32 forward contractions with C_out a multiple of 16 take the file's own
@@ -453,12 +464,7 @@ def test_packed_gemm_matches_the_library_gemm_and_float64(c_in, c_out, n):
     from liphys.ops import _fused
 
     mod = _fused.module()
-    g = torch.Generator().manual_seed(15)
-    p = torch.rand(n, 3, generator=g) * 0.4
-    f = torch.randn(n, c_in, generator=g)
-    conv = ContinuousConv(c_in, c_out, radius=0.1125, ignore_query_points=True, backend="fused")
-    conv.contraction = "scatter"
-    nb = radius_search(p, p, 0.1125)
+    g, p, f, conv, nb = _scatter_case(c_in, c_out, n, seed=15)
     go = torch.randn(n, c_out, generator=g)
 
     def run(dtype):
@@ -480,6 +486,29 @@ def test_packed_gemm_matches_the_library_gemm_and_float64(c_in, c_out, n):
         scale = float(exact.abs().max())
         torch.testing.assert_close(packed, library, rtol=0, atol=1e-5 * scale)
         torch.testing.assert_close(packed, exact, rtol=0, atol=1e-5 * scale)
+
+
+@pytest.mark.parametrize("c_in,c_out,n", [(96, 64, 1000), (4, 32, 37), (64, 96, 301)])
+def test_wide_tile_gives_the_narrow_tiles_bits(c_in, c_out, n):
+    """On a CPU with AVX-512 the packed GEMM takes a 12 x 32 tile for C_out a multiple of
+    32; every output is summed over k in the same order, one FMA a term, so it must give
+    the AVX2 6 x 16 tile's numbers bit for bit (blocks of whole and partial tiles)."""
+    from liphys.ops import _fused
+
+    mod = _fused.module()
+    if not mod.has_wide_tile():
+        pytest.skip("this build has no AVX-512 tile (the CPU lacks AVX-512)")
+    _, p, f, conv, nb = _scatter_case(c_in, c_out, n, seed=16)
+    outs = []
+    try:
+        with torch.no_grad():
+            for on in (True, False):
+                mod.set_wide_tile(on)
+                outs.append(conv(f, p, p, nb))
+    finally:
+        mod.set_wide_tile(True)
+    assert torch.equal(outs[0], outs[1])
+    assert float(outs[0].abs().max()) > 0
 
 
 @pytest.mark.parametrize("c_out", [1, 3, 4, 5, 8, 16, 17])

@@ -10,9 +10,9 @@
 // * the contraction out[q] = sum_p sum_c w[p,c] f[j[p]] W[cell[p,c]] and its backward,
 //   in blocks of queries: the per-query cell features G [B, K^3 C_in] exist for one
 //   block at a time, next to one GEMM with the weights, so nothing of size N K^3 C is
-//   kept between forward and backward. In float32 on AVX2 the forward's GEMM is this
-//   file's own (weights packed once per call, each thread scattering and multiplying its
-//   block while it is in L2). For narrow outputs (C_out much below C_in) it runs the
+//   kept between forward and backward. In float32 on AVX2 or AVX-512 the forward's GEMM
+//   is this file's own (weights packed once per call, each thread scattering and
+//   multiplying its block while it is in L2). For narrow outputs (C_out much below C_in) it runs the
 //   other way round: H = f W per input point, then 8 corners gathered per pair.
 //
 // Pairs are sorted by query (row splits), so a thread owns whole output rows and needs
@@ -527,19 +527,24 @@ void scatter_block(const Geo& g, const Pairs<T>& P, int64_t s, int64_t e, T* G) 
 }
 
 // ---------------------------------------------------------------------- packed GEMM
-// C [M, N] = A [M, K] (rows lda apart) times W [K, N], float32, N a multiple of 16, on
-// AVX2 + FMA: W packed once per layer call into panels of 16 columns ([N/16][K][16]), A
-// read in place (a block's cell features, just scattered), a 6 x 16 register tile, K in
+// C [M, N] = A [M, K] (rows lda apart) times W [K, N], float32, on AVX2 + FMA or
+// AVX-512: W packed once per layer call into panels of PW columns ([N/PW][K][PW]), A read
+// in place (a block's cell features, just scattered), an R x PW register tile, K in
 // chunks of KC so that a panel's chunk stays in L1. Called per block of queries, a
 // library GEMM re-packs the whole weight matrix every block: on a Zen 3 core that was a
 // sixth of the layer's time, and its kernel ran at about half of the FMA peak.
+//
+// AVX2: 16-column panels (two ymm a row), 6-row tiles. AVX-512 (N a multiple of 32):
+// 32-column panels (two zmm a row), 12-row tiles, twice the work per instruction. Every
+// output element is summed over k in the same order, one FMA a term, whatever the tile,
+// so both give the same bits (tested).
 #if defined(__AVX2__) && defined(__FMA__)
 constexpr bool kPackedGemm = true;
 
-void pack_panels16(const float* w, int64_t K, int64_t N, float* out) {
-  for (int64_t np = 0; np < N / 16; ++np)
+void pack_panels(const float* w, int64_t K, int64_t N, int64_t pw, float* out) {
+  for (int64_t np = 0; np < N / pw; ++np)
     for (int64_t k = 0; k < K; ++k)
-      std::copy(w + k * N + np * 16, w + k * N + np * 16 + 16, out + (np * K + k) * 16);
+      std::copy(w + k * N + np * pw, w + k * N + np * pw + pw, out + (np * K + k) * pw);
 }
 
 template <int R>
@@ -564,21 +569,78 @@ inline void tile16(const float* A, int64_t lda, const float* B, int64_t kc, floa
   }
 }
 
+#if defined(__AVX512F__)
+constexpr bool kWideTile = true;
+
+template <int R>
+inline void tile32(const float* A, int64_t lda, const float* B, int64_t kc, float* C,
+                   int64_t ldc, bool first) {
+  __m512 c0[R], c1[R];
+  for (int r = 0; r < R; ++r) {
+    c0[r] = first ? _mm512_setzero_ps() : _mm512_loadu_ps(C + r * ldc);
+    c1[r] = first ? _mm512_setzero_ps() : _mm512_loadu_ps(C + r * ldc + 16);
+  }
+  for (int64_t k = 0; k < kc; ++k) {
+    const __m512 b0 = _mm512_load_ps(B + 32 * k), b1 = _mm512_load_ps(B + 32 * k + 16);
+    for (int r = 0; r < R; ++r) {
+      const __m512 a = _mm512_set1_ps(A[r * lda + k]);
+      c0[r] = _mm512_fmadd_ps(a, b0, c0[r]);
+      c1[r] = _mm512_fmadd_ps(a, b1, c1[r]);
+    }
+  }
+  for (int r = 0; r < R; ++r) {
+    _mm512_storeu_ps(C + r * ldc, c0[r]);
+    _mm512_storeu_ps(C + r * ldc + 16, c1[r]);
+  }
+}
+#else
+constexpr bool kWideTile = false;
+template <int R>
+inline void tile32(const float*, int64_t, const float*, int64_t, float*, int64_t, bool) {}
+#endif
+
 constexpr int64_t KC = 256;
 
-// One 16-column panel's chunk [k0, k0 + kc) for all M rows, in 6-row tiles.
+// Whether a float32 GEMM with N columns takes the 32-column AVX-512 tile (set_wide_tile:
+// tests compare it with the 16-column one).
+bool wide_tile = true;
+inline int64_t panel_width(int64_t N) { return kWideTile && wide_tile && N % 32 == 0 ? 32 : 16; }
+// The tile's rows: a block of queries is a whole number of them.
+inline int64_t tile_rows(int64_t N) { return panel_width(N) == 32 ? 12 : 6; }
+
+// One panel's chunk [k0, k0 + kc) for all M rows, in tiles of tile_rows rows.
+template <int PW>
 inline void panel_rows(const float* A, int64_t M, int64_t lda, const float* B, int64_t kc,
                        float* C, int64_t ldc, bool first) {
-  for (int64_t m0 = 0; m0 < M; m0 += 6) {
+  constexpr int TR = PW == 32 ? 12 : 6;
+  for (int64_t m0 = 0; m0 < M; m0 += TR) {
     const float* a = A + m0 * lda;
     float* c = C + m0 * ldc;
-    switch (std::min<int64_t>(6, M - m0)) {
-      case 6: tile16<6>(a, lda, B, kc, c, ldc, first); break;
-      case 5: tile16<5>(a, lda, B, kc, c, ldc, first); break;
-      case 4: tile16<4>(a, lda, B, kc, c, ldc, first); break;
-      case 3: tile16<3>(a, lda, B, kc, c, ldc, first); break;
-      case 2: tile16<2>(a, lda, B, kc, c, ldc, first); break;
-      default: tile16<1>(a, lda, B, kc, c, ldc, first); break;
+    const int64_t r = std::min<int64_t>(TR, M - m0);
+    if constexpr (PW == 32) {
+      switch (r) {
+        case 12: tile32<12>(a, lda, B, kc, c, ldc, first); break;
+        case 11: tile32<11>(a, lda, B, kc, c, ldc, first); break;
+        case 10: tile32<10>(a, lda, B, kc, c, ldc, first); break;
+        case 9: tile32<9>(a, lda, B, kc, c, ldc, first); break;
+        case 8: tile32<8>(a, lda, B, kc, c, ldc, first); break;
+        case 7: tile32<7>(a, lda, B, kc, c, ldc, first); break;
+        case 6: tile32<6>(a, lda, B, kc, c, ldc, first); break;
+        case 5: tile32<5>(a, lda, B, kc, c, ldc, first); break;
+        case 4: tile32<4>(a, lda, B, kc, c, ldc, first); break;
+        case 3: tile32<3>(a, lda, B, kc, c, ldc, first); break;
+        case 2: tile32<2>(a, lda, B, kc, c, ldc, first); break;
+        default: tile32<1>(a, lda, B, kc, c, ldc, first); break;
+      }
+    } else {
+      switch (r) {
+        case 6: tile16<6>(a, lda, B, kc, c, ldc, first); break;
+        case 5: tile16<5>(a, lda, B, kc, c, ldc, first); break;
+        case 4: tile16<4>(a, lda, B, kc, c, ldc, first); break;
+        case 3: tile16<3>(a, lda, B, kc, c, ldc, first); break;
+        case 2: tile16<2>(a, lda, B, kc, c, ldc, first); break;
+        default: tile16<1>(a, lda, B, kc, c, ldc, first); break;
+      }
     }
   }
 }
@@ -586,24 +648,33 @@ inline void panel_rows(const float* A, int64_t M, int64_t lda, const float* B, i
 // K chunk outermost: a chunk of the block's rows serves every panel from L1.
 void gemm_packed(const float* A, int64_t M, int64_t K, int64_t lda, const float* Wp, int64_t N,
                  float* C) {
+  const int64_t pw = panel_width(N);
   for (int64_t k0 = 0; k0 < K; k0 += KC)
-    for (int64_t np = 0; np < N / 16; ++np)
-      panel_rows(A + k0, M, lda, Wp + (np * K + k0) * 16, std::min(KC, K - k0), C + np * 16, N,
-                 k0 == 0);
+    for (int64_t np = 0; np < N / pw; ++np) {
+      const float* B = Wp + (np * K + k0) * pw;
+      const int64_t kc = std::min(KC, K - k0);
+      if (pw == 32)
+        panel_rows<32>(A + k0, M, lda, B, kc, C + np * pw, N, k0 == 0);
+      else
+        panel_rows<16>(A + k0, M, lda, B, kc, C + np * pw, N, k0 == 0);
+    }
 }
 
 #else
 constexpr bool kPackedGemm = false;
-void pack_panels16(const float*, int64_t, int64_t, float*) {}
+bool wide_tile = false;
+inline int64_t panel_width(int64_t) { return 16; }
+inline int64_t tile_rows(int64_t) { return 6; }
+void pack_panels(const float*, int64_t, int64_t, int64_t, float*) {}
 void gemm_packed(const float*, int64_t, int64_t, int64_t, const float*, int64_t, float*) {}
 #endif
 
-// W [K, N] packed into 32-byte aligned panels held by `store`.
+// W [K, N] packed into 64-byte aligned panels held by `store`.
 const float* packed_panels(const float* w, int64_t K, int64_t N, std::vector<float>& store) {
-  store.resize(K * N + 8);
+  store.resize(K * N + 16);
   float* wp = store.data();
-  wp += (8 - ((uintptr_t)wp / sizeof(float)) % 8) % 8;
-  pack_panels16(w, K, N, wp);
+  wp += (16 - ((uintptr_t)wp / sizeof(float)) % 16) % 16;
+  pack_panels(w, K, N, panel_width(N), wp);
   return wp;
 }
 
@@ -612,8 +683,10 @@ const float* packed_panels(const float* w, int64_t K, int64_t N, std::vector<flo
 void contract_packed(const Geo& g, const Pairs<float>& P, const float* w, int64_t c_out,
                      int64_t n_out, float* out) {
   const int64_t K = g.k3() * P.c_in;
-  // About 512 KiB of cell features a block (the L2 of a Zen 3 core), whole 6-row tiles.
-  const int64_t rows = std::min<int64_t>(48, std::max<int64_t>(6, ((1 << 17) / K + 3) / 6 * 6));
+  // About 512 KiB of cell features a block (the L2 of a Zen 3 core), whole tiles.
+  const int64_t tr = tile_rows(c_out);
+  const int64_t rows =
+      std::min<int64_t>(48, std::max<int64_t>(tr, ((1 << 17) / K + tr / 2) / tr * tr));
   std::vector<float> packed;
   const float* wp = packed_panels(w, K, c_out, packed);
   const int64_t nblk = (n_out + rows - 1) / rows;
@@ -713,6 +786,8 @@ torch::Tensor weights_by_input(const torch::Tensor& w, int64_t k3, int64_t c_in,
 bool simd_geometry = true;
 void set_simd_geometry(bool on) { simd_geometry = on; }
 void set_packed_gemm(bool on) { packed_gemm = on; }
+void set_wide_tile(bool on) { wide_tile = on; }
+bool has_wide_tile() { return kWideTile; }
 
 std::vector<torch::Tensor> pair_geometry(torch::Tensor inp, torch::Tensor outp, torch::Tensor j,
                                          torch::Tensor splits, std::vector<int64_t> k,
@@ -1241,6 +1316,9 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("set_simd_geometry", &set_simd_geometry, "float32 geometry: vectorised (True) or scalar");
   m.def("set_packed_gemm", &set_packed_gemm,
         "float32 forward contraction GEMM: packed AVX2 (True) or the library's");
+  m.def("set_wide_tile", &set_wide_tile,
+        "packed GEMM with C_out a multiple of 32: the AVX-512 32-column tile (True) or AVX2's");
+  m.def("has_wide_tile", &has_wide_tile, "whether this build has the AVX-512 tile");
   m.def("pair_geometry", &pair_geometry, "CConv per-pair cells, fractions and window");
   m.def("pair_geometry_backward", &pair_geometry_backward, "positions' gradient of pair_geometry");
   m.def("cconv_forward", &cconv_forward, "CConv contraction in blocks of queries");
