@@ -662,6 +662,7 @@ void gemm_packed(const float* A, int64_t M, int64_t K, int64_t lda, const float*
 
 #else
 constexpr bool kPackedGemm = false;
+constexpr bool kWideTile = false;
 bool wide_tile = false;
 inline int64_t panel_width(int64_t) { return 16; }
 inline int64_t tile_rows(int64_t) { return 6; }
