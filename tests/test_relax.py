@@ -130,3 +130,30 @@ def test_the_transition_with_relaxation(sequences):
     assert torch.allclose(relaxed[2].mean(0), free[2].mean(0), atol=1e-5)
     spread = [float((t[2] - t[2].mean(0)).norm(dim=1).mean()) for t in (relaxed, free)]
     assert spread[0] > spread[1] * 1.02, spread
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_the_fused_relaxation_matches_the_differentiable_one(dtype):
+    """Without a gradient on CPU, ``relax`` runs its iterations in one fused kernel; it must
+    give ``relax_step``'s iterations (a compressed block, some of it above rest, with an
+    isolated particle far away that nothing moves)."""
+    from liphys.ops import _fused
+
+    if not _fused.available():
+        pytest.skip("the fused kernels are not built")
+    r = 0.05
+    g = torch.Generator().manual_seed(3)
+    pos = _grid(6, squeeze=0.85, dtype=dtype) + 0.01 * torch.rand(216, 3, generator=g).to(dtype)
+    pos = torch.cat([pos, torch.full((1, 3), 9.0, dtype=dtype)])
+    outs = []
+    for fused in (True, False):
+        rx.FUSED = fused
+        try:
+            with torch.no_grad():
+                outs.append(rx.relax(pos, r, 3))
+        finally:
+            rx.FUSED = True
+    assert float((outs[1] - pos).abs().max()) > 1e-3  # it moved something
+    tol = {"rtol": 1e-10, "atol": 1e-12} if dtype == torch.float64 else {"rtol": 0, "atol": 1e-6}
+    torch.testing.assert_close(outs[0], outs[1], **tol)
+    assert torch.equal(outs[0][-1], pos[-1])

@@ -219,3 +219,36 @@ def test_with_conserved_momentum_a_free_body_flies_its_parabola_whatever_the_net
         (traj,) = model.rollout([item], 2, 10, sample=False)
         com[conserve] = float((traj.mean(1) - pos[:12].mean(1)).norm(dim=1).max())
     assert com[False] > 0.05 and com[True] < 1e-4, com
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_the_fused_solve_matches_the_sparse_matrices(dtype):
+    """On CPU the solve runs in one fused kernel (one pass over the pairs a product, the
+    loop in C++); its product must be ``laplacian``'s and its solve the Python loop's on
+    ``BlockOperator`` (pairs in any order; particles with no pair left as they are)."""
+    from liphys.ops import _fused
+
+    if not _fused.available():
+        pytest.skip("the fused kernels are not built")
+    pos, vel, nu = (t.to(dtype) for t in _cluster(n=80))
+    pos = torch.cat([pos, torch.full((2, 3), 5.0, dtype=dtype)])
+    vel = torch.cat([vel, torch.randn(2, 3, dtype=dtype)])
+    nu = torch.cat([nu, torch.full((2,), 0.3, dtype=dtype)])
+    ij = sv.pairs(pos, 0.05)
+    x, c = sv.coefficients(pos, nu, 0.05, ij)
+    xs, cs, js, splits = sv._sorted_pairs(x, c, ij, len(pos))
+    tight = {"rtol": 1e-12, "atol": 1e-12} if dtype == torch.float64 else {}
+    lap = _fused.module().pair_laplacian(vel.contiguous(), xs, cs, js, splits)
+    torch.testing.assert_close(lap, sv.laplacian(vel, x, c, ij), **tight)
+    shuffle = torch.randperm(len(ij[0]), generator=torch.Generator().manual_seed(2))
+    mixed = (x[shuffle], c[shuffle], (ij[0][shuffle], ij[1][shuffle]))
+    solves = []
+    for fused in (True, False):
+        sv.FUSED = fused
+        try:
+            solves.append(sv.solve(vel, *mixed, 0.02, 24, 1e-6))
+        finally:
+            sv.FUSED = True
+    assert float((solves[1] - vel).abs().max()) > 1e-3  # the step does something
+    torch.testing.assert_close(solves[0], solves[1], **tight)
+    assert torch.equal(solves[0][-2:], vel[-2:])

@@ -101,6 +101,34 @@ def relax_step(positions: torch.Tensor, particle_radius: float, ij) -> torch.Ten
     return dx * torch.clamp(limit / largest.clamp_min(1e-30), max=1.0)
 
 
+FUSED = True
+"""Whether a relaxation without a gradient, on CPU, takes the fused kernel
+(``liphys.ops``' ``density_relax``: the same formulas, two passes over the pairs an
+iteration) when it is built; False takes ``relax_step`` (tests compare the two)."""
+
+
+def _fused_relax(positions, particle_radius: float, iterations: int, ij):
+    """``relax``'s result from the fused kernel, or None where it does not apply (a
+    gradient needed, not on CPU, not built)."""
+    if not FUSED or positions.device.type != "cpu":
+        return None
+    if torch.is_grad_enabled() and positions.requires_grad:
+        return None
+    from liphys.ops import _fused
+
+    if not _fused.available():
+        return None
+    i, j = ij
+    n = positions.shape[0]
+    if i.numel() > 1 and bool((i[1:] < i[:-1]).any()):
+        order = torch.argsort(i, stable=True)
+        i, j = i[order], j[order]
+    splits = torch.zeros(n + 1, dtype=torch.long)
+    splits[1:] = torch.cumsum(torch.bincount(i, minlength=n), 0)
+    args = (particle_radius, SUPPORT, iterations, REST, OMEGA, MAX_STEP, EPSILON)
+    return _fused.module().density_relax(positions.detach(), j, splits, *args)
+
+
 def relax(
     positions: torch.Tensor,
     particle_radius: float,
@@ -116,6 +144,9 @@ def relax(
     ij = pairs(positions, particle_radius, offset)
     if ij[0].numel() == 0:
         return positions
+    fused = _fused_relax(positions, particle_radius, iterations, ij)
+    if fused is not None:
+        return fused
     for _ in range(iterations):
         positions = positions + relax_step(positions, particle_radius, ij)
     return positions

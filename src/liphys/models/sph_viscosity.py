@@ -86,13 +86,8 @@ class BlockOperator:
     ``pairs`` returns it, sorted by (i, j); other orders are sorted here first."""
 
     def __init__(self, x: torch.Tensor, c: torch.Tensor, ij, n: int):
-        i, j = ij
-        key = i * n + j
-        if i.numel() > 1 and bool((key[1:] <= key[:-1]).any()):
-            order = torch.argsort(key)
-            i, j, x, c = i[order], j[order], x[order], c[order]
-        crow = torch.zeros(n + 1, dtype=torch.long, device=x.device)
-        crow[1:] = torch.cumsum(torch.bincount(i, minlength=n), 0)
+        x, c, j, crow = _sorted_pairs(x, c, ij, n)
+        i = torch.repeat_interleave(torch.arange(n, device=x.device), crow.diff())
         entries = torch.stack([c * x[:, k] * x[:, b] for k, b in _UPPER], 1)  # [M, 6]
         sums = torch.zeros(n, 6, dtype=x.dtype, device=x.device).index_add_(0, i, entries)
         self.diag = sums[:, [0, 1, 2, 1, 3, 4, 2, 4, 5]].view(n, 3, 3)
@@ -142,6 +137,40 @@ def conjugate_gradients(op, b: torch.Tensor, iterations: int, tol: float) -> tor
     return v
 
 
+FUSED = True
+"""Whether CPU solves take the fused kernel (``liphys.ops``' ``backward_euler_cg``: one
+pass over the pairs a product, the whole loop in C++) when it is built; False takes
+``BlockOperator`` and ``conjugate_gradients`` (tests and benchmarks compare the two)."""
+
+
+def _sorted_pairs(x, c, ij, n: int):
+    """``x, c, j`` sorted by (i, j) and the rows' splits ``[n + 1]``."""
+    i, j = ij
+    key = i * n + j
+    if i.numel() > 1 and bool((key[1:] <= key[:-1]).any()):
+        order = torch.argsort(key)
+        i, j, x, c = i[order], j[order], x[order], c[order]
+    splits = torch.zeros(n + 1, dtype=torch.long, device=x.device)
+    splits[1:] = torch.cumsum(torch.bincount(i, minlength=n), 0)
+    return x.contiguous(), c.contiguous(), j.contiguous(), splits
+
+
+def solve(b, x, c, ij, dt: float, iterations: int, tol: float) -> torch.Tensor:
+    """(I + dt L) v = b by conjugate gradients (``conjugate_gradients``' recurrence and
+    stopping rule), no gradient: the fused kernel on CPU where it is built, else products
+    with ``BlockOperator``."""
+    n = b.shape[0]
+    if FUSED and b.device.type == "cpu" and b.dtype == x.dtype == c.dtype:
+        from liphys.ops import _fused
+
+        if _fused.available():
+            x, c, j, splits = _sorted_pairs(x, c, ij, n)
+            cg = _fused.module().backward_euler_cg
+            return cg(b.contiguous(), x, c, j, splits, dt, iterations, tol)[0]
+    lap = BlockOperator(x, c, ij, n)
+    return conjugate_gradients(lambda u: u + dt * lap(u), b, iterations, tol)
+
+
 class _BackwardEuler(torch.autograd.Function):
     """v' = (I + dt L(x, c))⁻¹ b, differentiated implicitly: the gradient g of v' gives
     λ = (I + dt L)⁻¹ g (the matrix is symmetric, so one more solve), then b's gradient is
@@ -150,8 +179,7 @@ class _BackwardEuler(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, b, x, c, i, j, dt, iterations, tol):
-        lap = BlockOperator(x, c, (i, j), b.shape[0])
-        v = conjugate_gradients(lambda u: u + dt * lap(u), b, iterations, tol)
+        v = solve(b, x, c, (i, j), dt, iterations, tol)
         ctx.save_for_backward(x, c, v, i, j)
         ctx.dt, ctx.iterations, ctx.tol = dt, iterations, tol
         return v
@@ -162,8 +190,7 @@ class _BackwardEuler(torch.autograd.Function):
         x, c, v, i, j = ctx.saved_tensors
         dt = ctx.dt
         # rebuilt, not kept: saved tensors go through checkpointing's hooks, attributes not
-        lap = BlockOperator(x, c, (i, j), v.shape[0])
-        lam = conjugate_gradients(lambda u: u + dt * lap(u), g, ctx.iterations, ctx.tol)
+        lam = solve(g.contiguous(), x, c, (i, j), dt, ctx.iterations, ctx.tol)
         gx = gc = None
         if ctx.needs_input_grad[1] or ctx.needs_input_grad[2]:
             with torch.enable_grad():
@@ -180,8 +207,9 @@ def implicit_step(
     """The velocities after a backward-Euler viscosity step of ``dt``:
     (I + dt L) v' = v, by at most ``iterations`` conjugate-gradient steps (stopping once
     the residual falls under ``tol`` of the right-hand side's norm), multiplying by L as
-    sparse matrices (``BlockOperator``). Differentiable in the positions, velocities and
-    viscosities, implicitly (``_BackwardEuler``: exact for the converged solve)."""
+    sparse matrices (``BlockOperator``) or, on CPU, in one fused kernel (``solve``).
+    Differentiable in the positions, velocities and viscosities, implicitly
+    (``_BackwardEuler``: exact for the converged solve)."""
     ij = pairs(positions, particle_radius) if ij is None else ij
     if ij[0].numel() == 0:
         return velocities

@@ -1310,6 +1310,212 @@ _Pragma("omp parallel for schedule(dynamic, 256)")
   return {qi, pj, splits};
 }
 
+// ------------------------------------------------------- SPH viscosity (issue 24)
+// The Standard viscosity's graph Laplacian, (L v)_i = sum_j c_ij x_ij (x_ij . (v_i - v_j)),
+// over pairs sorted by i (row splits), and the backward-Euler solve (I + dt L) v' = b by
+// conjugate gradients, the loop of sph_viscosity.conjugate_gradients in one call: one
+// pass over the pairs a product, no matrices built, a thread owning whole rows.
+namespace {
+
+template <class T>
+void pair_laplacian_t(const T* v, const T* x, const T* c, const int64_t* j, const int64_t* sp,
+                      int64_t n, T scale, T* out) {
+  _Pragma("omp parallel for schedule(static)")
+  for (int64_t i = 0; i < n; ++i) {
+    const T v0 = v[3 * i], v1 = v[3 * i + 1], v2 = v[3 * i + 2];
+    T a0 = 0, a1 = 0, a2 = 0;
+    for (int64_t p = sp[i]; p < sp[i + 1]; ++p) {
+      const T* xp = x + 3 * p;
+      const T* vj = v + 3 * j[p];
+      const T s = c[p] * ((v0 - vj[0]) * xp[0] + (v1 - vj[1]) * xp[1] + (v2 - vj[2]) * xp[2]);
+      a0 += s * xp[0];
+      a1 += s * xp[1];
+      a2 += s * xp[2];
+    }
+    // out = v + scale L v (scale 0: L v alone, with v not added)
+    if (scale == T(0)) {
+      out[3 * i] = a0; out[3 * i + 1] = a1; out[3 * i + 2] = a2;
+    } else {
+      out[3 * i] = v0 + scale * a0;
+      out[3 * i + 1] = v1 + scale * a1;
+      out[3 * i + 2] = v2 + scale * a2;
+    }
+  }
+}
+
+void check_pairs(const torch::Tensor& v, const torch::Tensor& x, const torch::Tensor& c,
+                 const torch::Tensor& j, const torch::Tensor& splits) {
+  TORCH_CHECK(v.device().is_cpu() && v.dim() == 2 && v.size(1) == 3 && v.is_contiguous(),
+              "v must be a contiguous CPU [N, 3] tensor");
+  TORCH_CHECK(x.scalar_type() == v.scalar_type() && c.scalar_type() == v.scalar_type(),
+              "x and c must have v's dtype");
+  TORCH_CHECK(x.dim() == 2 && x.size(1) == 3 && x.is_contiguous() && c.is_contiguous() &&
+                  c.size(0) == x.size(0) && j.size(0) == x.size(0) && j.is_contiguous(),
+              "x [M, 3], c [M] and j [M] must be contiguous and agree");
+  TORCH_CHECK(j.scalar_type() == torch::kLong && splits.scalar_type() == torch::kLong &&
+                  splits.size(0) == v.size(0) + 1 && splits.is_contiguous(),
+              "j and splits must be int64, splits [N + 1]");
+}
+
+template <class T>
+double dot(const T* a, const T* b, int64_t m) {
+  double s = 0;
+  for (int64_t k = 0; k < m; ++k) s += double(a[k]) * double(b[k]);
+  return s;
+}
+
+}  // namespace
+
+torch::Tensor pair_laplacian(torch::Tensor v, torch::Tensor x, torch::Tensor c, torch::Tensor j,
+                             torch::Tensor splits) {
+  check_pairs(v, x, c, j, splits);
+  auto out = torch::empty_like(v);
+  AT_DISPATCH_FLOATING_TYPES(v.scalar_type(), "pair_laplacian", [&] {
+    pair_laplacian_t<scalar_t>(v.data_ptr<scalar_t>(), x.data_ptr<scalar_t>(),
+                               c.data_ptr<scalar_t>(), j.data_ptr<int64_t>(),
+                               splits.data_ptr<int64_t>(), v.size(0), scalar_t(0),
+                               out.data_ptr<scalar_t>());
+  });
+  return out;
+}
+
+// (I + dt L) v = b from v = b, at most `iterations` steps, stopping once |r|^2 falls to
+// tol^2 |b|^2 (+1e-30): the same recurrence and rule as the Python loop, its sums in
+// double. Returns v and the number of steps taken.
+std::vector<torch::Tensor> backward_euler_cg(torch::Tensor b, torch::Tensor x, torch::Tensor c,
+                                             torch::Tensor j, torch::Tensor splits, double dt,
+                                             int64_t iterations, double tol) {
+  check_pairs(b, x, c, j, splits);
+  auto v = b.clone();
+  int64_t steps = 0;
+  AT_DISPATCH_FLOATING_TYPES(b.scalar_type(), "backward_euler_cg", [&] {
+    using T = scalar_t;
+    const int64_t n = b.size(0), m = 3 * n;
+    const T* xp = x.data_ptr<T>();
+    const T* cp = c.data_ptr<T>();
+    const int64_t* jp = j.data_ptr<int64_t>();
+    const int64_t* sp = splits.data_ptr<int64_t>();
+    T* vp = v.data_ptr<T>();
+    const T* bp = b.data_ptr<T>();
+    std::vector<T> r(m), p(m), ap(m);
+    pair_laplacian_t<T>(vp, xp, cp, jp, sp, n, T(dt), ap.data());
+    for (int64_t k = 0; k < m; ++k) r[k] = bp[k] - ap[k];
+    p = r;
+    double rs = dot(r.data(), r.data(), m);
+    const double stop = tol * tol * dot(bp, bp, m) + 1e-30;
+    for (; steps < iterations; ++steps) {
+      if (rs <= stop) break;
+      pair_laplacian_t<T>(p.data(), xp, cp, jp, sp, n, T(dt), ap.data());
+      const T alpha = T(rs / std::max(dot(p.data(), ap.data(), m), 1e-30));
+      for (int64_t k = 0; k < m; ++k) {
+        vp[k] += alpha * p[k];
+        r[k] -= alpha * ap[k];
+      }
+      const double rs_new = dot(r.data(), r.data(), m);
+      const T beta = T(rs_new / std::max(rs, 1e-30));
+      for (int64_t k = 0; k < m; ++k) p[k] = r[k] + beta * p[k];
+      rs = rs_new;
+    }
+  });
+  return {v, torch::tensor(steps)};
+}
+
+// ------------------------------------------------- density relaxation (issue 24)
+// liphys.models.relax's iterations without a gradient (rollouts): the same formulas in
+// one pass over the pairs for the multipliers and one for the moves, pairs sorted by i.
+namespace {
+
+constexpr double kPi = 3.14159265358979323846;
+
+template <class T>
+struct RelaxKernel {
+  T h, vol, ell, k;
+  explicit RelaxKernel(double radius, double support)
+      : h(T(support * radius)), vol(T(8 * radius * radius * radius)),
+        ell(T(48.0 / (kPi * std::pow(support * radius, 3)))),
+        k(T(8.0 / (kPi * std::pow(support * radius, 3)))) {}
+  // phi(r) >= 0 with grad W(x) = -phi(|x|) x (sph_viscosity.grad_factor)
+  T phi(T r) const {
+    const T q = r / h;
+    if (q <= T(0.5)) return ell * (T(2) - T(3) * q) / (h * h);
+    if (q <= T(1)) return ell * (T(1) - q) * (T(1) - q) / (std::max(r, T(1e-12)) * h);
+    return T(0);
+  }
+  // W(r) (relax.kernel)
+  T w(T r) const {
+    const T q = r / h;
+    if (q <= T(0.5)) return k * (T(6) * q * q * q - T(6) * q * q + T(1));
+    if (q <= T(1)) return T(2) * k * (T(1) - q) * (T(1) - q) * (T(1) - q);
+    return T(0);
+  }
+};
+
+template <class T>
+void relax_t(T* pos, const int64_t* j, const int64_t* sp, int64_t n, double radius,
+             double support, int64_t iterations, double rest, double omega, double max_step,
+             double eps) {
+  const RelaxKernel<T> kern(radius, support);
+  const T w0 = kern.w(T(0));
+  std::vector<T> lam(n), dx(3 * n);
+  for (int64_t it = 0; it < iterations; ++it) {
+    _Pragma("omp parallel for schedule(static)")
+    for (int64_t i = 0; i < n; ++i) {
+      T gs0 = 0, gs1 = 0, gs2 = 0, sq = 0, wsum = 0;
+      for (int64_t p = sp[i]; p < sp[i + 1]; ++p) {
+        const T* pj = pos + 3 * j[p];
+        const T x0 = pos[3 * i] - pj[0], x1 = pos[3 * i + 1] - pj[1], x2 = pos[3 * i + 2] - pj[2];
+        const T r = std::sqrt(x0 * x0 + x1 * x1 + x2 * x2 + T(1e-24));
+        const T f = kern.vol * kern.phi(r);
+        const T g0 = f * x0, g1 = f * x1, g2 = f * x2;
+        gs0 += g0; gs1 += g1; gs2 += g2;
+        sq += g0 * g0 + g1 * g1 + g2 * g2;
+        wsum += kern.w(r);
+      }
+      const T rho = kern.vol * (wsum + w0);
+      const T denom = gs0 * gs0 + gs1 * gs1 + gs2 * gs2 + sq;
+      lam[i] = -std::max(rho - T(rest), T(0)) / (denom + T(eps));
+    }
+    T largest = 0;
+    _Pragma("omp parallel for schedule(static) reduction(max : largest)")
+    for (int64_t i = 0; i < n; ++i) {
+      T d0 = 0, d1 = 0, d2 = 0;
+      for (int64_t p = sp[i]; p < sp[i + 1]; ++p) {
+        const T* pj = pos + 3 * j[p];
+        const T x0 = pos[3 * i] - pj[0], x1 = pos[3 * i + 1] - pj[1], x2 = pos[3 * i + 2] - pj[2];
+        const T r = std::sqrt(x0 * x0 + x1 * x1 + x2 * x2 + T(1e-24));
+        const T f = (lam[i] + lam[j[p]]) * kern.vol * kern.phi(r);
+        d0 += f * x0; d1 += f * x1; d2 += f * x2;
+      }
+      dx[3 * i] = -T(omega) * d0;
+      dx[3 * i + 1] = -T(omega) * d1;
+      dx[3 * i + 2] = -T(omega) * d2;
+      largest = std::max(largest, std::sqrt(dx[3 * i] * dx[3 * i] + dx[3 * i + 1] * dx[3 * i + 1] +
+                                            dx[3 * i + 2] * dx[3 * i + 2]));
+    }
+    const T scale = std::min(T(max_step * radius) / std::max(largest, T(1e-30)), T(1));
+    for (int64_t k = 0; k < 3 * n; ++k) pos[k] += dx[k] * scale;
+  }
+}
+
+}  // namespace
+
+torch::Tensor density_relax(torch::Tensor positions, torch::Tensor j, torch::Tensor splits,
+                            double radius, double support, int64_t iterations, double rest,
+                            double omega, double max_step, double eps) {
+  TORCH_CHECK(positions.device().is_cpu() && positions.dim() == 2 && positions.size(1) == 3,
+              "positions must be a CPU [N, 3] tensor");
+  TORCH_CHECK(j.scalar_type() == torch::kLong && splits.scalar_type() == torch::kLong &&
+                  splits.size(0) == positions.size(0) + 1,
+              "j and splits must be int64, splits [N + 1]");
+  auto pos = positions.contiguous().clone();
+  auto jc = j.contiguous(), sc = splits.contiguous();
+  AT_DISPATCH_FLOATING_TYPES(pos.scalar_type(), "density_relax", [&] {
+    relax_t<scalar_t>(pos.data_ptr<scalar_t>(), jc.data_ptr<int64_t>(), sc.data_ptr<int64_t>(),
+                      pos.size(0), radius, support, iterations, rest, omega, max_step, eps);
+  });
+  return pos;
+}
+
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("radius_search", &radius_search, "fixed-radius neighbour search (cell list)");
   m.def("knn_radius", &knn_radius, "the k nearest points within a radius (cell list)");
@@ -1324,4 +1530,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("pair_geometry_backward", &pair_geometry_backward, "positions' gradient of pair_geometry");
   m.def("cconv_forward", &cconv_forward, "CConv contraction in blocks of queries");
   m.def("cconv_backward", &cconv_backward, "gradients of cconv_forward");
+  m.def("pair_laplacian", &pair_laplacian, "SPH viscosity's L v over pairs sorted by i");
+  m.def("backward_euler_cg", &backward_euler_cg, "(I + dt L) v = b by conjugate gradients");
+  m.def("density_relax", &density_relax, "density relaxation iterations, no gradient");
 }
