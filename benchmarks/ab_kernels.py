@@ -3,7 +3,7 @@ the Dam Break (paper size by default), interleaved in one process (this machine'
 drifts over minutes, so two separate runs do not compare):
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/ab_kernels.py [--rev HEAD] [--steps 5]
-        [--preset small] [--issue24]
+        [--preset small] [--issue24] [--shipped small-sysid-relax3 ...]
 
 Both kernel files are built (the revision's as its own extension), the same untrained
 models at the preset's widths roll out the same scene with each in turn, ``--alternations`` times;
@@ -26,6 +26,7 @@ from torch.utils.cpp_extension import load
 from bench_simulator import ISSUE24_RECIPE, dam_break_item, untrained  # noqa: E402
 from liphys.ops import _fused
 from liphys.presets import get_preset, get_simulator_preset
+from liphys.store.loading import load_simulator
 
 
 def main() -> None:
@@ -40,6 +41,11 @@ def main() -> None:
         "--issue24", action="store_true",
         help="the models with issue 24's transition (SPH viscosity, conserved momentum, "
         "relative velocities), as its shipped models run",
+    )  # fmt: skip
+    ap.add_argument(
+        "--shipped", nargs="+", default=None, metavar="NAME",
+        help="time these shipped or trained models (at --preset's scene) instead of the "
+        "untrained cconv and probabilistic ones",
     )  # fmt: skip
     args = ap.parse_args()
     root = Path(__file__).resolve().parents[1]
@@ -74,9 +80,12 @@ def main() -> None:
     print(f"| model | {args.rev} ms/frame | working tree ms/frame | ratio | max apart, m |")
     print("|---|---:|---:|---:|---:|")
     try:
-        for kind in ("cconv", "probabilistic"):
+        for kind in args.shipped or ("cconv", "probabilistic"):
             torch.manual_seed(0)
-            model = untrained(kind, preset, sizes, **recipe)
+            if args.shipped:
+                model = load_simulator(kind)[0].eval()
+            else:
+                model = untrained(kind, preset, sizes, **recipe)
             times = {k: [] for k in kernels}
             ends = {}
             for _ in range(args.alternations):

@@ -2,7 +2,7 @@
 rollout milliseconds per frame, next to SPlisHSPlasH's own stepping time per frame for
 the same scene, all measured in this run.
 
-    .venv/bin/python benchmarks/bench_simulator.py [--frames 40] [--skip-paper]
+    .venv/bin/python benchmarks/bench_simulator.py [--frames 40] [--skip-paper] [--bf16]
 
 Scenes: the Dam Break of ``bench_generate`` at the ``small`` radius (0.05 m) and the
 ``paper`` radius (0.025 m, 10k particles). Models use the preset's widths (``small``
@@ -31,6 +31,7 @@ import torch
 from bench_generate import dam_break  # noqa: E402 - run from benchmarks/
 from liphys.generate.pipeline import scene_record
 from liphys.models import SimulatorConfig, build_simulator
+from liphys.ops._fused import set_rollout_precision
 from liphys.presets import get_preset, get_simulator_preset
 from liphys.sph import SolverRunner, SolverSettings
 
@@ -128,6 +129,11 @@ def main() -> None:
         "momentum, relative velocities), as its shipped models run (default: sysid "
         "probabilistic; none: leave them out)",
     )  # fmt: skip
+    ap.add_argument(
+        "--bf16", action="store_true",
+        help="also time each model's rollout with the bfloat16 GEMM "
+        "(liphys.ops._fused.set_rollout_precision), in the same rounds",
+    )  # fmt: skip
     args = ap.parse_args()
     torch.manual_seed(0)
     print(
@@ -168,19 +174,25 @@ def main() -> None:
         # Rounds of solver, then each model: this machine's speed drifts over minutes,
         # so each ratio compares times taken side by side, and the table gives the
         # median over rounds.
-        solver, per_frame = [], {k: [] for k in models}
+        timed = [(k, m, "float32") for k, m in models.items()]
+        if args.bf16:
+            timed += [(f"{k} (bfloat16)", m, "bfloat16") for k, m in models.items()]
+            train.update({f"{k} (bfloat16)": float("nan") for k in models})
+        solver, per_frame = [], {k: [] for k, _, _ in timed}
         for r in range(args.rounds):
             run = res if r == 0 else runner.run(spec)
             solver.append(1000 * float(run.stats["stepping_s"]) / (args.frames - 1))
-            for kind, model in models.items():
+            for kind, model, precision in timed:
+                set_rollout_precision(precision)
                 # Per frame: the time of `steps` more frames, without the setup (reading
                 # the given frames), which a long rollout pays once.
                 full = _timed(lambda m=model, it=item: m.rollout([it], 2, args.steps), args.repeats)
                 setup = _timed(lambda m=model, it=item: m.rollout([it], 2, 0), args.repeats)
                 per_frame[kind].append(1000 * (full - setup) / args.steps)
+            set_rollout_precision("float32")
             line = ", ".join(f"{k} {v[-1]:.1f}" for k, v in per_frame.items())
             print(f"  {name} round {r + 1}: SPlisHSPlasH {solver[-1]:.1f}, {line} ms/frame")
-        for kind in models:
+        for kind in per_frame:
             ratios = [m / s for m, s in zip(per_frame[kind], solver, strict=True)]
             rows.append((name, n, kind, batch, train[kind], per_frame[kind], solver, ratios))
 

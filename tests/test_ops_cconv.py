@@ -552,3 +552,35 @@ def test_a_baton_left_by_a_killed_build_does_not_hang_the_next_process():
                           timeout=120)  # fmt: skip
     assert done.stdout.strip() == "True", done.stderr
     assert not os.path.exists(baton)
+
+
+def test_bfloat16_rollout_gemm_is_close_asked_for_and_only_without_a_gradient():
+    """``set_rollout_precision("bfloat16")`` rounds the GEMM's inputs to bfloat16 (float32
+    sums) where no gradient is taken, on CPUs with AVX512_BF16: the layer's output must
+    stay within bfloat16's rounding of float64's, differ from float32's (the path is
+    taken), and a contraction with a gradient must keep float32's numbers exactly."""
+    from liphys.errors import ConfigError
+    from liphys.ops import _fused
+
+    mod = _fused.module()
+    if not mod.has_bf16_tile():
+        pytest.skip("this build has no AVX512_BF16 tile")
+    g, p, f, conv, nb = _scatter_case(96, 64, 500, seed=18)
+    with torch.no_grad():
+        exact = conv.double()(f.double(), p.double(), p.double(), nb)
+        conv.float()
+        fp32 = conv(f, p, p, nb)
+    try:
+        _fused.set_rollout_precision("bfloat16")
+        with torch.no_grad():
+            bf16 = conv(f, p, p, nb)
+        with_grad = conv(f, p, p, nb)
+    finally:
+        _fused.set_rollout_precision("float32")
+    scale = float(exact.abs().max())
+    assert not torch.equal(bf16, fp32)
+    err = float((bf16.double() - exact).abs().max()) / scale
+    assert 1e-5 < err < 2e-2, err
+    assert torch.equal(with_grad.detach(), fp32)
+    with pytest.raises(ConfigError, match="bfloat16"):
+        _fused.set_rollout_precision("float16")

@@ -116,8 +116,8 @@ def _fused_relax(positions, particle_radius: float, iterations: int, ij):
         return None
     from liphys.ops import _fused
 
-    if not _fused.available():
-        return None
+    if not _fused.available() or not hasattr(_fused.module(), "density_relax"):
+        return None  # not built, or an older build (benchmarks/ab_kernels.py)
     i, j = ij
     n = positions.shape[0]
     if i.numel() > 1 and bool((i[1:] < i[:-1]).any()):

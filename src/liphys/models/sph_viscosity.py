@@ -163,7 +163,8 @@ def solve(b, x, c, ij, dt: float, iterations: int, tol: float) -> torch.Tensor:
     if FUSED and b.device.type == "cpu" and b.dtype == x.dtype == c.dtype:
         from liphys.ops import _fused
 
-        if _fused.available():
+        # (an older build, as benchmarks/ab_kernels.py loads, lacks the kernel)
+        if _fused.available() and hasattr(_fused.module(), "backward_euler_cg"):
             x, c, j, splits = _sorted_pairs(x, c, ij, n)
             cg = _fused.module().backward_euler_cg
             return cg(b.contiguous(), x, c, j, splits, dt, iterations, tol)[0]

@@ -96,6 +96,52 @@ def available() -> bool:
 
 MAPPINGS = {"ball_to_cube_volume_preserving": 0, "ball_to_cube_radial": 1}
 
+PRECISIONS = ("float32", "bfloat16")
+_precision = {"rollout": os.environ.get("LIPHYS_ROLLOUT_PRECISION", "float32"), "set": None}
+
+
+def set_rollout_precision(name: str) -> None:
+    """The GEMM precision of ContinuousConv's fused forward where no gradient is taken
+    (rollouts): ``float32`` (the default) or ``bfloat16`` (inputs rounded to bfloat16,
+    float32 sums; on CPUs with AVX512_BF16 and layers with C_out a multiple of 32, else
+    float32). bfloat16 is faster and not the same numbers: a rollout drifts from the
+    float32 one by a fraction of a millimetre over 20 frames (docs/studies/stage-a-speed.md).
+    Every contraction with a gradient stays float32; those without one (rollouts, and
+    training's pushforward steps) follow this, so set it for inference.
+    ``LIPHYS_ROLLOUT_PRECISION`` sets it too."""
+    _check_precision(name)
+    _precision["rollout"] = name
+
+
+def _check_precision(name: str) -> None:
+    if name not in PRECISIONS:
+        from liphys.errors import ConfigError
+
+        raise ConfigError(
+            f"unknown rollout precision {name!r} (set_rollout_precision or "
+            f"LIPHYS_ROLLOUT_PRECISION): choose one of {', '.join(PRECISIONS)}"
+        )
+
+
+def gemm_bf16(want: bool) -> None:
+    """Ask the kernels for the bfloat16 GEMM (or not) for the next contractions; a call
+    into the module only when the wish changes (builds without the switch ignore it)."""
+    if _precision["set"] is want:
+        return
+    mod = module()
+    if hasattr(mod, "set_gemm_bf16"):
+        mod.set_gemm_bf16(want)
+    _precision["set"] = want
+
+
+def bf16_wanted(features: torch.Tensor) -> bool:
+    """Whether a fused contraction of ``features`` takes the bfloat16 GEMM: asked for, no
+    gradient, float32 on CPU."""
+    _check_precision(_precision["rollout"])
+    if _precision["rollout"] != "bfloat16" or torch.is_grad_enabled():
+        return False
+    return features.dtype == torch.float32 and features.device.type == "cpu"
+
 
 class Geometry(torch.autograd.Function):
     """``(cell [M] int32, frac [M, 3], imp [M])`` of the pairs ``j, splits`` (sorted by

@@ -26,6 +26,7 @@
 #include <cmath>
 #include <vector>
 #include <cstdint>
+#include <cstring>
 
 #if defined(__AVX2__) && defined(__FMA__)
 #include <immintrin.h>
@@ -681,6 +682,96 @@ const float* packed_panels(const float* w, int64_t K, int64_t N, std::vector<flo
 
 // The forward contraction, float32 with the packed GEMM: each thread scatters a block
 // of `rows` queries into its own buffer and multiplies it at once, while it is in L2.
+// ------------------------------------------------------------ bfloat16 GEMM
+// The same 12 x 32 tile with bfloat16 inputs and float32 sums (AVX512_BF16's VDPBF16PS,
+// two products a lane an instruction: twice the float32 tile's rate). Each input is
+// rounded to bfloat16 (8 bits of mantissa) first, so the result differs from float32's
+// by about 2^-9 of the terms' size: for rollouts without a gradient, asked for
+// (set_gemm_bf16), never for training. W is packed as [N/32][K/2][32][2]: the two
+// rows k, k + 1 of each column side by side; a block's cell features are rounded row by
+// row after the scatter, and each 32-bit broadcast carries the pair A[r][k], A[r][k + 1].
+#if defined(__AVX512BF16__) && defined(__AVX512F__)
+constexpr bool kBf16Tile = true;
+
+inline uint16_t to_bf16(float f) {  // round to nearest even (finite inputs)
+  uint32_t u;
+  std::memcpy(&u, &f, 4);
+  return uint16_t((u + 0x7fffu + ((u >> 16) & 1u)) >> 16);
+}
+
+void pack_panels_bf16(const float* w, int64_t K, int64_t N, uint16_t* out) {
+  for (int64_t np = 0; np < N / 32; ++np)
+    for (int64_t kp = 0; kp < K / 2; ++kp)
+      for (int64_t c = 0; c < 32; ++c)
+        for (int64_t t = 0; t < 2; ++t)
+          out[((np * (K / 2) + kp) * 32 + c) * 2 + t] = to_bf16(w[(2 * kp + t) * N + np * 32 + c]);
+}
+
+template <int R>
+inline void tile32_bf16(const uint16_t* A, int64_t lda, const uint16_t* B, int64_t kc, float* C,
+                        int64_t ldc, bool first) {
+  __m512 c0[R], c1[R];
+  for (int r = 0; r < R; ++r) {
+    c0[r] = first ? _mm512_setzero_ps() : _mm512_loadu_ps(C + r * ldc);
+    c1[r] = first ? _mm512_setzero_ps() : _mm512_loadu_ps(C + r * ldc + 16);
+  }
+  for (int64_t k = 0; k < kc; k += 2) {
+    const __m512bh b0 = (__m512bh)_mm512_load_si512(B + 32 * k);
+    const __m512bh b1 = (__m512bh)_mm512_load_si512(B + 32 * k + 32);
+    for (int r = 0; r < R; ++r) {
+      int32_t pair;
+      std::memcpy(&pair, A + r * lda + k, 4);
+      const __m512bh a = (__m512bh)_mm512_set1_epi32(pair);
+      c0[r] = _mm512_dpbf16_ps(c0[r], a, b0);
+      c1[r] = _mm512_dpbf16_ps(c1[r], a, b1);
+    }
+  }
+  for (int r = 0; r < R; ++r) {
+    _mm512_storeu_ps(C + r * ldc, c0[r]);
+    _mm512_storeu_ps(C + r * ldc + 16, c1[r]);
+  }
+}
+
+void gemm_packed_bf16(const uint16_t* A, int64_t M, int64_t K, const uint16_t* Wp, int64_t N,
+                      float* C) {
+  for (int64_t k0 = 0; k0 < K; k0 += KC)
+    for (int64_t np = 0; np < N / 32; ++np) {
+      const uint16_t* B = Wp + (np * K + k0) * 32;
+      const int64_t kc = std::min(KC, K - k0);
+      float* c = C + np * 32;
+      for (int64_t m0 = 0; m0 < M; m0 += 12) {
+        const uint16_t* a = A + m0 * K + k0;
+        float* cm = c + m0 * N;
+        switch (std::min<int64_t>(12, M - m0)) {
+          case 12: tile32_bf16<12>(a, K, B, kc, cm, N, k0 == 0); break;
+          case 11: tile32_bf16<11>(a, K, B, kc, cm, N, k0 == 0); break;
+          case 10: tile32_bf16<10>(a, K, B, kc, cm, N, k0 == 0); break;
+          case 9: tile32_bf16<9>(a, K, B, kc, cm, N, k0 == 0); break;
+          case 8: tile32_bf16<8>(a, K, B, kc, cm, N, k0 == 0); break;
+          case 7: tile32_bf16<7>(a, K, B, kc, cm, N, k0 == 0); break;
+          case 6: tile32_bf16<6>(a, K, B, kc, cm, N, k0 == 0); break;
+          case 5: tile32_bf16<5>(a, K, B, kc, cm, N, k0 == 0); break;
+          case 4: tile32_bf16<4>(a, K, B, kc, cm, N, k0 == 0); break;
+          case 3: tile32_bf16<3>(a, K, B, kc, cm, N, k0 == 0); break;
+          case 2: tile32_bf16<2>(a, K, B, kc, cm, N, k0 == 0); break;
+          default: tile32_bf16<1>(a, K, B, kc, cm, N, k0 == 0); break;
+        }
+      }
+    }
+}
+#else
+constexpr bool kBf16Tile = false;
+inline uint16_t to_bf16(float) { return 0; }
+void pack_panels_bf16(const float*, int64_t, int64_t, uint16_t*) {}
+void gemm_packed_bf16(const uint16_t*, int64_t, int64_t, const uint16_t*, int64_t, float*) {}
+#endif
+
+// Whether float32 forward contractions with C_out a multiple of 32 and an even K round
+// to bfloat16 for the GEMM (set_gemm_bf16; Python asks for it in rollouts only).
+bool gemm_bf16 = false;
+
+// The forward contraction, float32 with the packed GEMM: each thread scatters a block
+// of `rows` queries into its own buffer and multiplies it at once, while it is in L2.
 void contract_packed(const Geo& g, const Pairs<float>& P, const float* w, int64_t c_out,
                      int64_t n_out, float* out) {
   const int64_t K = g.k3() * P.c_in;
@@ -688,17 +779,37 @@ void contract_packed(const Geo& g, const Pairs<float>& P, const float* w, int64_
   const int64_t tr = tile_rows(c_out);
   const int64_t rows =
       std::min<int64_t>(48, std::max<int64_t>(tr, ((1 << 17) / K + tr / 2) / tr * tr));
+  const bool bf16 = kBf16Tile && gemm_bf16 && c_out % 32 == 0 && K % 2 == 0;
   std::vector<float> packed;
-  const float* wp = packed_panels(w, K, c_out, packed);
+  std::vector<uint16_t> packed_bf16;
+  const float* wp = nullptr;
+  const uint16_t* wb = nullptr;
+  if (bf16) {
+    packed_bf16.resize(K * c_out + 32);
+    uint16_t* a = packed_bf16.data();
+    a += (32 - ((uintptr_t)a / sizeof(uint16_t)) % 32) % 32;  // 64-byte aligned
+    pack_panels_bf16(w, K, c_out, a);
+    wb = a;
+  } else {
+    wp = packed_panels(w, K, c_out, packed);
+  }
   const int64_t nblk = (n_out + rows - 1) / rows;
   _Pragma("omp parallel")
   {
     std::vector<float> G(rows * K);
+    std::vector<uint16_t> Gb(bf16 ? rows * K : 0);
     _Pragma("omp for schedule(dynamic, 1)")
     for (int64_t b = 0; b < nblk; ++b) {
       const int64_t s = b * rows, e = std::min(n_out, s + rows);
       for (int64_t q = s; q < e; ++q) scatter_row(g, P, q, G.data() + (q - s) * K);
-      gemm_packed(G.data(), e - s, K, K, wp, c_out, out + s * c_out);
+      if (bf16) {
+        const int64_t m = (e - s) * K;
+        _Pragma("omp simd")
+        for (int64_t k = 0; k < m; ++k) Gb[k] = to_bf16(G[k]);
+        gemm_packed_bf16(Gb.data(), e - s, K, wb, c_out, out + s * c_out);
+      } else {
+        gemm_packed(G.data(), e - s, K, K, wp, c_out, out + s * c_out);
+      }
     }
   }
 }
@@ -788,6 +899,8 @@ bool simd_geometry = true;
 void set_simd_geometry(bool on) { simd_geometry = on; }
 void set_packed_gemm(bool on) { packed_gemm = on; }
 void set_wide_tile(bool on) { wide_tile = on; }
+void set_gemm_bf16(bool on) { gemm_bf16 = on; }
+bool has_bf16_tile() { return kBf16Tile; }
 bool has_wide_tile() { return kWideTile; }
 
 std::vector<torch::Tensor> pair_geometry(torch::Tensor inp, torch::Tensor outp, torch::Tensor j,
@@ -1526,6 +1639,9 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("set_wide_tile", &set_wide_tile,
         "packed GEMM with C_out a multiple of 32: the AVX-512 32-column tile (True) or AVX2's");
   m.def("has_wide_tile", &has_wide_tile, "whether this build has the AVX-512 tile");
+  m.def("set_gemm_bf16", &set_gemm_bf16,
+        "forward contractions' GEMM in bfloat16 with float32 sums (True) or float32");
+  m.def("has_bf16_tile", &has_bf16_tile, "whether this build has the AVX512_BF16 tile");
   m.def("pair_geometry", &pair_geometry, "CConv per-pair cells, fractions and window");
   m.def("pair_geometry_backward", &pair_geometry_backward, "positions' gradient of pair_geometry");
   m.def("cconv_forward", &cconv_forward, "CConv contraction in blocks of queries");

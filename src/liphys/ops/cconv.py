@@ -352,6 +352,7 @@ class ContinuousConv(nn.Module):
         kx, ky, kz = self.kernel_size
         c_in, c_out = features.shape[1], self.weight.shape[4]
         weight = self.weight.reshape(kx * ky * kz * c_in, c_out).to(features.dtype)
+        _fused.gemm_bf16(_fused.bf16_wanted(features))
         out = _fused.Contract.apply(
             features,
             weight,
