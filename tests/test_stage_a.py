@@ -504,6 +504,27 @@ def test_noise_and_rotation_change_the_inputs_not_the_physics(tmp_path, tiny_par
     assert 0.0007 < float(dy.std()) < 0.0013
 
 
+def test_random_walk_noise_offsets_the_last_frame_and_steps_the_velocities(
+    tmp_path, tiny_particles
+):
+    """``noise_walk``: the given frames' offsets are a random walk (steps of std
+    noise / sqrt(k)), so the last frame is off by ``noise`` and each velocity carries its
+    step over dt: the velocities' noise is half an independent draw's at 2 given frames."""
+    from liphys.stages.stage_a import StageATrainer
+
+    cfg = make_config(tiny_particles, "cconv", "tiny", noise=0.01, noise_walk=True, window=(2, 2))
+    trainer = StageATrainer(tmp_path / "w", cfg)
+    pos, vel = trainer._noise(2, 4000)
+    dt = cfg.model.dt
+    assert float(pos[-1].std()) == pytest.approx(0.01, rel=0.05)
+    assert float(pos[0].std()) == pytest.approx(0.01 / 2**0.5, rel=0.05)
+    torch.testing.assert_close(vel[1] * dt, pos[1] - pos[0])  # the step, as a velocity
+    iid = StageATrainer(tmp_path / "i", make_config(tiny_particles, "cconv", "tiny", noise=0.01))
+    ip, _ = iid._noise(2, 4000)
+    ratio = float(((pos[1] - pos[0]) / dt).std()) / float(((ip[1] - ip[0]) / dt).std())
+    assert ratio == pytest.approx(0.5, rel=0.08)
+
+
 def test_no_position_grad_keeps_the_positions_path_but_not_the_geometry(windows):
     batch = [windows[0], windows[3]]
     grads = {}

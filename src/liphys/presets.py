@@ -151,6 +151,13 @@ class SimulatorPreset:
     noise: float = 0.0
     """Std of Gaussian noise on the given frames' positions, m (velocities get this
     std divided by dt), so the model learns to correct its own drift (as GNS does)."""
+    noise_walk: bool = False
+    """Draw ``noise`` as a random walk over the given frames (GNS's scheme) instead of
+    independently per frame: each frame adds a step of std ``noise / sqrt(k)`` to the
+    previous frame's offset (k given frames), so the last frame is off by ``noise`` while
+    the velocities (the steps over dt) carry sqrt(k) times less noise than independent
+    draws of the same size (2 frames: half). The target stays the true next frames, so
+    the model learns to pull a jittered configuration back, at a given velocity noise."""
     rotate: bool = False
     """Rotate every training window, container included, by a random angle about the
     vertical axis (as DeepLagrangianFluids does)."""

@@ -76,7 +76,8 @@ def _parser_tr(sub) -> None:
 
 
 PRESET_FIELDS = [
-    "iterations", "batch_size", "lr", "window", "init", "noise", "rotate", "position_grad",
+    "iterations", "batch_size", "lr", "window", "init", "noise", "noise_walk", "rotate",
+    "position_grad",
     "integrator", "transition", "conserve_momentum", "antisymmetric", "relax_iterations",
     "velocity_input", "latent_std", "max_start", "latent_lr", "freeze_transition",
     "pushforward", "pushforward_draw", "scene_draw", "compare_schedule",

@@ -358,13 +358,7 @@ class StageATrainer:
             angle = float(torch.rand((), generator=self.batch_rng)) * 2 * math.pi
             noise = None
             if sizes.noise > 0:
-                shape = (self.config.window_in, self.data.n_particles(i), 3)
-                noise = (
-                    torch.randn(shape, generator=self.batch_rng) * sizes.noise,
-                    torch.randn(shape, generator=self.batch_rng)
-                    * sizes.noise
-                    / self.config.model.dt,
-                )
+                noise = self._noise(self.config.window_in, self.data.n_particles(i))
             if j % self.world != self.rank:
                 continue
             s = self.data[i]
@@ -374,6 +368,18 @@ class StageATrainer:
                 s = dict(s, pos_in=s["pos_in"] + noise[0], vel_in=s["vel_in"] + noise[1])
             out.append(s)
         return out
+
+    def _noise(self, k: int, n: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Offsets ``[k, n, 3]`` of a window's given positions and velocities: independent
+        per frame (std ``noise``, velocities ``noise / dt``), or a random walk
+        (``noise_walk``: steps of std ``noise / sqrt(k)``, positions their running sum,
+        velocities each frame's step over dt)."""
+        sizes, dt = self.config.sizes, self.config.model.dt
+        if sizes.noise_walk:
+            steps = torch.randn((k, n, 3), generator=self.batch_rng) * (sizes.noise / k**0.5)
+            return steps.cumsum(0), steps / dt
+        pos = torch.randn((k, n, 3), generator=self.batch_rng) * sizes.noise
+        return pos, torch.randn((k, n, 3), generator=self.batch_rng) * sizes.noise / dt
 
     def train_step(self) -> dict[str, float]:
         lr = self.lr_at(self.step)
