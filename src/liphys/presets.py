@@ -155,9 +155,10 @@ class SimulatorPreset:
     """Draw ``noise`` as a random walk over the given frames (GNS's scheme) instead of
     independently per frame: each frame adds a step of std ``noise / sqrt(k)`` to the
     previous frame's offset (k given frames), so the last frame is off by ``noise`` while
-    the velocities (the steps over dt) carry sqrt(k) times less noise than independent
-    draws of the same size (2 frames: half). The target stays the true next frames, so
-    the model learns to pull a jittered configuration back, at a given velocity noise."""
+    each velocity (a step over dt) carries 1 / sqrt(2k) of the noise that independent
+    draws of the same size put into a finite difference (2 frames: half). The target
+    stays the true next frames, so the model learns to pull a jittered configuration
+    back, with less noise in the velocities."""
     rotate: bool = False
     """Rotate every training window, container included, by a random angle about the
     vertical axis (as DeepLagrangianFluids does)."""
