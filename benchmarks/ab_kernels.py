@@ -29,6 +29,26 @@ from liphys.presets import get_preset, get_simulator_preset
 from liphys.store.loading import load_simulator
 
 
+def _train_iteration(model, item: dict, predicted: int) -> tuple[float, torch.Tensor]:
+    """Seconds of one forward and backward pass on 4 windows of the scene (2 given frames,
+    ``predicted`` compared), and the gradient (a vector), which should not depend on the
+    kernels beyond float rounding."""
+    wins = []
+    for i in range(4):
+        s = 2 + 3 * i
+        wins.append({**item, "pos_in": item["pos"][s : s + 2], "vel_in": item["vel"][s : s + 2],
+                     "pos_out": item["pos"][s + 2 : s + 2 + predicted],
+                     "vel_out": item["vel"][s + 2 : s + 2 + predicted], "start": s})  # fmt: skip
+    model.train()
+    model.zero_grad()
+    torch.manual_seed(0)  # a latent model draws its latents: the same draws each time
+    t0 = time.perf_counter()
+    model.loss(wins)["total"].backward()
+    took = time.perf_counter() - t0
+    grad = torch.cat([p.grad.flatten() for p in model.parameters() if p.grad is not None])
+    return took, grad
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rev", default="HEAD", help="git revision of the baseline kernels")
@@ -46,6 +66,11 @@ def main() -> None:
         "--shipped", nargs="+", default=None, metavar="NAME",
         help="time these shipped or trained models (at --preset's scene) instead of the "
         "untrained cconv and probabilistic ones",
+    )  # fmt: skip
+    ap.add_argument(
+        "--train", action="store_true",
+        help="time a training iteration (forward and backward on 4 windows of 2 given and "
+        "--steps predicted frames) instead of a rollout",
     )  # fmt: skip
     args = ap.parse_args()
     root = Path(__file__).resolve().parents[1]
@@ -77,7 +102,8 @@ def main() -> None:
     original = _fused.module
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads")
     print()
-    print(f"| model | {args.rev} ms/frame | working tree ms/frame | ratio | max apart, m |")
+    unit = "s/iteration" if args.train else "ms/frame"
+    print(f"| model | {args.rev} {unit} | working tree {unit} | ratio | max apart |")
     print("|---|---:|---:|---:|---:|")
     try:
         for kind in args.shipped or ("cconv", "probabilistic"):
@@ -91,6 +117,10 @@ def main() -> None:
             for _ in range(args.alternations):
                 for name, mod in kernels.items():
                     _fused.module = lambda mod=mod: mod
+                    if args.train:
+                        t, ends[name] = _train_iteration(model, item, args.steps)
+                        times[name].append(t)
+                        continue
                     gen = torch.Generator().manual_seed(1)
                     t0 = time.perf_counter()
                     traj = model.rollout([item], 2, args.steps, generator=gen)
@@ -102,7 +132,9 @@ def main() -> None:
                     ends[name] = traj[0][-1]
             a, b = (min(v) for v in times.values())
             apart = float((ends[args.rev] - ends["working tree"]).abs().max())
-            print(f"| {kind} | {a:.1f} | {b:.1f} | {b / a:.3f} | {apart:.1e} |", flush=True)
+            digits = 3 if args.train else 1
+            print(f"| {kind} | {a:.{digits}f} | {b:.{digits}f} | {b / a:.3f} | {apart:.1e} |",
+                  flush=True)  # fmt: skip
     finally:
         _fused.module = original
 
