@@ -23,7 +23,7 @@ from pathlib import Path
 import torch
 from torch.utils.cpp_extension import load
 
-from bench_simulator import ISSUE24_RECIPE, dam_break_item, untrained  # noqa: E402
+from bench_simulator import ISSUE24_RECIPE, _window, dam_break_item, untrained  # noqa: E402
 from liphys.ops import _fused
 from liphys.presets import get_preset, get_simulator_preset
 from liphys.store.loading import load_simulator
@@ -33,12 +33,7 @@ def _train_iteration(model, item: dict, predicted: int) -> tuple[float, torch.Te
     """Seconds of one forward and backward pass on 4 windows of the scene (2 given frames,
     ``predicted`` compared), and the gradient (a vector), which should not depend on the
     kernels beyond float rounding."""
-    wins = []
-    for i in range(4):
-        s = 2 + 3 * i
-        wins.append({**item, "pos_in": item["pos"][s : s + 2], "vel_in": item["vel"][s : s + 2],
-                     "pos_out": item["pos"][s + 2 : s + 2 + predicted],
-                     "vel_out": item["vel"][s + 2 : s + 2 + predicted], "start": s})  # fmt: skip
+    wins = [_window(item, 2 + 3 * i, predicted) for i in range(4)]
     model.train()
     model.zero_grad()
     torch.manual_seed(0)  # a latent model draws its latents: the same draws each time

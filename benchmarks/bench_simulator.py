@@ -61,9 +61,10 @@ def dam_break_item(preset_name: str, frames: int, cache=None) -> dict:
     return _item(scene_record(runner.run(spec), settings))
 
 
-def _window(item: dict, start: int) -> dict:
+def _window(item: dict, start: int, predicted: int = 2) -> dict:
+    """A training window of ``item``: 2 given frames from ``start``, then ``predicted``."""
     s = slice(start, start + 2)
-    o = slice(start + 2, start + 4)
+    o = slice(start + 2, start + 2 + predicted)
     return {
         **item,
         "pos_in": item["pos"][s],

@@ -236,7 +236,7 @@ def test_the_fused_solve_matches_the_sparse_matrices(dtype):
     nu = torch.cat([nu, torch.full((2,), 0.3, dtype=dtype)])
     ij = sv.pairs(pos, 0.05)
     x, c = sv.coefficients(pos, nu, 0.05, ij)
-    xs, cs, js, splits = sv._sorted_pairs(x, c, ij, len(pos))
+    js, splits, xs, cs = sv.sorted_rows(ij, len(pos), x, c)
     tight = {"rtol": 1e-12, "atol": 1e-12} if dtype == torch.float64 else {}
     lap = _fused.module().pair_laplacian(vel.contiguous(), xs, cs, js, splits)
     torch.testing.assert_close(lap, sv.laplacian(vel, x, c, ij), **tight)

@@ -36,7 +36,7 @@ import math
 
 import torch
 
-from liphys.models.sph_viscosity import SUPPORT, grad_factor, pairs
+from liphys.models.sph_viscosity import SUPPORT, grad_factor, pairs, sorted_rows
 
 REST = 1.01
 """Density (over the grid's) above which a particle is relaxed: the truth's highest, 1.009,
@@ -118,13 +118,7 @@ def _fused_relax(positions, particle_radius: float, iterations: int, ij):
 
     if not _fused.available() or not hasattr(_fused.module(), "density_relax"):
         return None  # not built, or an older build (benchmarks/ab_kernels.py)
-    i, j = ij
-    n = positions.shape[0]
-    if i.numel() > 1 and bool((i[1:] < i[:-1]).any()):
-        order = torch.argsort(i, stable=True)
-        i, j = i[order], j[order]
-    splits = torch.zeros(n + 1, dtype=torch.long)
-    splits[1:] = torch.cumsum(torch.bincount(i, minlength=n), 0)
+    j, splits = sorted_rows(ij, positions.shape[0])
     args = (particle_radius, SUPPORT, iterations, REST, OMEGA, MAX_STEP, EPSILON)
     return _fused.module().density_relax(positions.detach(), j, splits, *args)
 

@@ -27,6 +27,7 @@ import torch
 from torch.autograd.function import once_differentiable
 
 from liphys.ops import radius_search
+from liphys.ops.neighbors import row_splits
 
 SUPPORT = 4.0
 """SPlisHSPlasH's kernel support in particle radii."""
@@ -86,7 +87,7 @@ class BlockOperator:
     ``pairs`` returns it, sorted by (i, j); other orders are sorted here first."""
 
     def __init__(self, x: torch.Tensor, c: torch.Tensor, ij, n: int):
-        x, c, j, crow = _sorted_pairs(x, c, ij, n)
+        j, crow, x, c = sorted_rows(ij, n, x, c)
         i = torch.repeat_interleave(torch.arange(n, device=x.device), crow.diff())
         entries = torch.stack([c * x[:, k] * x[:, b] for k, b in _UPPER], 1)  # [M, 6]
         sums = torch.zeros(n, 6, dtype=x.dtype, device=x.device).index_add_(0, i, entries)
@@ -143,16 +144,16 @@ pass over the pairs a product, the whole loop in C++) when it is built; False ta
 ``BlockOperator`` and ``conjugate_gradients`` (tests and benchmarks compare the two)."""
 
 
-def _sorted_pairs(x, c, ij, n: int):
-    """``x, c, j`` sorted by (i, j) and the rows' splits ``[n + 1]``."""
+def sorted_rows(ij, n: int, *per_pair: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """The pairs ``ij`` as rows: ``j`` and the rows' splits ``[n + 1]``, then each of
+    ``per_pair`` in the same order, all contiguous. Pairs come sorted by (i, j) from
+    ``pairs``; other orders are sorted here first."""
     i, j = ij
     key = i * n + j
     if i.numel() > 1 and bool((key[1:] <= key[:-1]).any()):
         order = torch.argsort(key)
-        i, j, x, c = i[order], j[order], x[order], c[order]
-    splits = torch.zeros(n + 1, dtype=torch.long, device=x.device)
-    splits[1:] = torch.cumsum(torch.bincount(i, minlength=n), 0)
-    return x.contiguous(), c.contiguous(), j.contiguous(), splits
+        i, j, per_pair = i[order], j[order], tuple(t[order] for t in per_pair)
+    return (j.contiguous(), row_splits(i, n), *(t.contiguous() for t in per_pair))
 
 
 def solve(b, x, c, ij, dt: float, iterations: int, tol: float) -> torch.Tensor:
@@ -165,7 +166,7 @@ def solve(b, x, c, ij, dt: float, iterations: int, tol: float) -> torch.Tensor:
 
         # (an older build, as benchmarks/ab_kernels.py loads, lacks the kernel)
         if _fused.available() and hasattr(_fused.module(), "backward_euler_cg"):
-            x, c, j, splits = _sorted_pairs(x, c, ij, n)
+            j, splits, x, c = sorted_rows(ij, n, x, c)
             cg = _fused.module().backward_euler_cg
             return cg(b.contiguous(), x, c, j, splits, dt, iterations, tol)[0]
     lap = BlockOperator(x, c, ij, n)

@@ -97,7 +97,7 @@ def available() -> bool:
 MAPPINGS = {"ball_to_cube_volume_preserving": 0, "ball_to_cube_radial": 1}
 
 PRECISIONS = ("float32", "bfloat16")
-_precision = {"rollout": os.environ.get("LIPHYS_ROLLOUT_PRECISION", "float32"), "set": None}
+_precision = {"rollout": os.environ.get("LIPHYS_ROLLOUT_PRECISION", "float32")}
 
 
 def set_rollout_precision(name: str) -> None:
@@ -124,14 +124,11 @@ def _check_precision(name: str) -> None:
 
 
 def gemm_bf16(want: bool) -> None:
-    """Ask the kernels for the bfloat16 GEMM (or not) for the next contractions; a call
-    into the module only when the wish changes (builds without the switch ignore it)."""
-    if _precision["set"] is want:
-        return
+    """Ask the kernels for the bfloat16 GEMM (or not) for the next contractions (builds
+    without the switch, as benchmarks/ab_kernels.py loads, ignore it)."""
     mod = module()
     if hasattr(mod, "set_gemm_bf16"):
         mod.set_gemm_bf16(want)
-    _precision["set"] = want
 
 
 def bf16_wanted(features: torch.Tensor) -> bool:

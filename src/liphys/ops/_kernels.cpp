@@ -12,8 +12,8 @@
 //   block at a time, next to one GEMM with the weights, so nothing of size N K^3 C is
 //   kept between forward and backward. In float32 on AVX2 or AVX-512 the forward's GEMM
 //   is this file's own (weights packed once per call, each thread scattering and
-//   multiplying its block while it is in L2). For narrow outputs (C_out much below C_in) it runs the
-//   other way round: H = f W per input point, then 8 corners gathered per pair.
+//   multiplying its block while it is in L2). For narrow outputs (C_out much below C_in)
+//   it runs the other way round: H = f W per input point, then 8 corners gathered per pair.
 //
 // Pairs are sorted by query (row splits), so a thread owns whole output rows and needs
 // no atomics; sums into input points (feature and position gradients) go to one buffer
@@ -27,6 +27,7 @@
 #include <vector>
 #include <cstdint>
 #include <cstring>
+#include <type_traits>
 
 #if defined(__AVX2__) && defined(__FMA__)
 #include <immintrin.h>
@@ -602,6 +603,16 @@ inline void tile32(const float*, int64_t, const float*, int64_t, float*, int64_t
 
 constexpr int64_t KC = 256;
 
+// fn(std::integral_constant<int, r>) for a runtime r in [1, R]: a tile template of r
+// rows for the last, partial tile of a block.
+template <int R, class F>
+inline void with_rows(int64_t r, F&& fn) {
+  if constexpr (R > 1) {
+    if (r < R) return with_rows<R - 1>(r, fn);
+  }
+  fn(std::integral_constant<int, R>{});
+}
+
 // Whether a float32 GEMM with N columns takes the 32-column AVX-512 tile (set_wide_tile:
 // tests compare it with the 16-column one).
 bool wide_tile = true;
@@ -617,32 +628,12 @@ inline void panel_rows(const float* A, int64_t M, int64_t lda, const float* B, i
   for (int64_t m0 = 0; m0 < M; m0 += TR) {
     const float* a = A + m0 * lda;
     float* c = C + m0 * ldc;
-    const int64_t r = std::min<int64_t>(TR, M - m0);
-    if constexpr (PW == 32) {
-      switch (r) {
-        case 12: tile32<12>(a, lda, B, kc, c, ldc, first); break;
-        case 11: tile32<11>(a, lda, B, kc, c, ldc, first); break;
-        case 10: tile32<10>(a, lda, B, kc, c, ldc, first); break;
-        case 9: tile32<9>(a, lda, B, kc, c, ldc, first); break;
-        case 8: tile32<8>(a, lda, B, kc, c, ldc, first); break;
-        case 7: tile32<7>(a, lda, B, kc, c, ldc, first); break;
-        case 6: tile32<6>(a, lda, B, kc, c, ldc, first); break;
-        case 5: tile32<5>(a, lda, B, kc, c, ldc, first); break;
-        case 4: tile32<4>(a, lda, B, kc, c, ldc, first); break;
-        case 3: tile32<3>(a, lda, B, kc, c, ldc, first); break;
-        case 2: tile32<2>(a, lda, B, kc, c, ldc, first); break;
-        default: tile32<1>(a, lda, B, kc, c, ldc, first); break;
-      }
-    } else {
-      switch (r) {
-        case 6: tile16<6>(a, lda, B, kc, c, ldc, first); break;
-        case 5: tile16<5>(a, lda, B, kc, c, ldc, first); break;
-        case 4: tile16<4>(a, lda, B, kc, c, ldc, first); break;
-        case 3: tile16<3>(a, lda, B, kc, c, ldc, first); break;
-        case 2: tile16<2>(a, lda, B, kc, c, ldc, first); break;
-        default: tile16<1>(a, lda, B, kc, c, ldc, first); break;
-      }
-    }
+    with_rows<TR>(std::min<int64_t>(TR, M - m0), [&](auto r) {
+      if constexpr (PW == 32)
+        tile32<decltype(r)::value>(a, lda, B, kc, c, ldc, first);
+      else
+        tile16<decltype(r)::value>(a, lda, B, kc, c, ldc, first);
+    });
   }
 }
 
@@ -680,8 +671,6 @@ const float* packed_panels(const float* w, int64_t K, int64_t N, std::vector<flo
   return wp;
 }
 
-// The forward contraction, float32 with the packed GEMM: each thread scatters a block
-// of `rows` queries into its own buffer and multiplies it at once, while it is in L2.
 // ------------------------------------------------------------ bfloat16 GEMM
 // The same 12 x 32 tile with bfloat16 inputs and float32 sums (AVX512_BF16's VDPBF16PS,
 // two products a lane an instruction: twice the float32 tile's rate). Each input is
@@ -742,20 +731,9 @@ void gemm_packed_bf16(const uint16_t* A, int64_t M, int64_t K, const uint16_t* W
       for (int64_t m0 = 0; m0 < M; m0 += 12) {
         const uint16_t* a = A + m0 * K + k0;
         float* cm = c + m0 * N;
-        switch (std::min<int64_t>(12, M - m0)) {
-          case 12: tile32_bf16<12>(a, K, B, kc, cm, N, k0 == 0); break;
-          case 11: tile32_bf16<11>(a, K, B, kc, cm, N, k0 == 0); break;
-          case 10: tile32_bf16<10>(a, K, B, kc, cm, N, k0 == 0); break;
-          case 9: tile32_bf16<9>(a, K, B, kc, cm, N, k0 == 0); break;
-          case 8: tile32_bf16<8>(a, K, B, kc, cm, N, k0 == 0); break;
-          case 7: tile32_bf16<7>(a, K, B, kc, cm, N, k0 == 0); break;
-          case 6: tile32_bf16<6>(a, K, B, kc, cm, N, k0 == 0); break;
-          case 5: tile32_bf16<5>(a, K, B, kc, cm, N, k0 == 0); break;
-          case 4: tile32_bf16<4>(a, K, B, kc, cm, N, k0 == 0); break;
-          case 3: tile32_bf16<3>(a, K, B, kc, cm, N, k0 == 0); break;
-          case 2: tile32_bf16<2>(a, K, B, kc, cm, N, k0 == 0); break;
-          default: tile32_bf16<1>(a, K, B, kc, cm, N, k0 == 0); break;
-        }
+        with_rows<12>(std::min<int64_t>(12, M - m0), [&](auto r) {
+          tile32_bf16<decltype(r)::value>(a, K, B, kc, cm, N, k0 == 0);
+        });
       }
     }
 }
@@ -1430,9 +1408,10 @@ _Pragma("omp parallel for schedule(dynamic, 256)")
 // pass over the pairs a product, no matrices built, a thread owning whole rows.
 namespace {
 
+// out = L v (add_v false) or v + scale L v (add_v true).
 template <class T>
 void pair_laplacian_t(const T* v, const T* x, const T* c, const int64_t* j, const int64_t* sp,
-                      int64_t n, T scale, T* out) {
+                      int64_t n, bool add_v, T scale, T* out) {
   _Pragma("omp parallel for schedule(static)")
   for (int64_t i = 0; i < n; ++i) {
     const T v0 = v[3 * i], v1 = v[3 * i + 1], v2 = v[3 * i + 2];
@@ -1445,8 +1424,7 @@ void pair_laplacian_t(const T* v, const T* x, const T* c, const int64_t* j, cons
       a1 += s * xp[1];
       a2 += s * xp[2];
     }
-    // out = v + scale L v (scale 0: L v alone, with v not added)
-    if (scale == T(0)) {
+    if (!add_v) {
       out[3 * i] = a0; out[3 * i + 1] = a1; out[3 * i + 2] = a2;
     } else {
       out[3 * i] = v0 + scale * a0;
@@ -1486,7 +1464,7 @@ torch::Tensor pair_laplacian(torch::Tensor v, torch::Tensor x, torch::Tensor c, 
   AT_DISPATCH_FLOATING_TYPES(v.scalar_type(), "pair_laplacian", [&] {
     pair_laplacian_t<scalar_t>(v.data_ptr<scalar_t>(), x.data_ptr<scalar_t>(),
                                c.data_ptr<scalar_t>(), j.data_ptr<int64_t>(),
-                               splits.data_ptr<int64_t>(), v.size(0), scalar_t(0),
+                               splits.data_ptr<int64_t>(), v.size(0), false, scalar_t(0),
                                out.data_ptr<scalar_t>());
   });
   return out;
@@ -1511,14 +1489,14 @@ std::vector<torch::Tensor> backward_euler_cg(torch::Tensor b, torch::Tensor x, t
     T* vp = v.data_ptr<T>();
     const T* bp = b.data_ptr<T>();
     std::vector<T> r(m), p(m), ap(m);
-    pair_laplacian_t<T>(vp, xp, cp, jp, sp, n, T(dt), ap.data());
+    pair_laplacian_t<T>(vp, xp, cp, jp, sp, n, true, T(dt), ap.data());
     for (int64_t k = 0; k < m; ++k) r[k] = bp[k] - ap[k];
     p = r;
     double rs = dot(r.data(), r.data(), m);
     const double stop = tol * tol * dot(bp, bp, m) + 1e-30;
     for (; steps < iterations; ++steps) {
       if (rs <= stop) break;
-      pair_laplacian_t<T>(p.data(), xp, cp, jp, sp, n, T(dt), ap.data());
+      pair_laplacian_t<T>(p.data(), xp, cp, jp, sp, n, true, T(dt), ap.data());
       const T alpha = T(rs / std::max(dot(p.data(), ap.data(), m), 1e-30));
       for (int64_t k = 0; k < m; ++k) {
         vp[k] += alpha * p[k];
