@@ -525,6 +525,46 @@ def test_random_walk_noise_offsets_the_last_frame_and_steps_the_velocities(
     assert ratio == pytest.approx(0.5, rel=0.08)
 
 
+def test_free_flight_windows_fly_the_first_frame_on_its_parabola_away_from_the_walls(
+    tmp_path, tiny_particles
+):
+    """``free_flight``: a drawn window becomes its scene's first frame thrown clear of the
+    container, its frames on x0 + v t + g t^2 / 2 with the shape unchanged; a step on a
+    batch of them alone (no wall particle within reach) trains, and lowers their loss."""
+    from liphys.models.cconv_net import SceneBatch
+    from liphys.stages.stage_a import StageATrainer
+
+    cfg = make_config(tiny_particles, "cconv", "tiny", free_flight=1.0, rotate=True,
+                      window=(2, 3), integrator="ballistic", lr=3e-4)  # fmt: skip
+    trainer = StageATrainer(tmp_path / "f", cfg)
+    samples = trainer.draw()
+    g = trainer.model.gravity.double()
+    dt = cfg.model.dt
+    for s in samples:
+        pos = torch.cat([s["pos_in"], s["pos_out"]]).double()
+        centred = pos - pos.mean(1, keepdim=True)
+        torch.testing.assert_close(centred, centred[:1].expand_as(centred), atol=1e-5, rtol=0)
+        acc = (pos[2:] - 2 * pos[1:-1] + pos[:-2]).mean(1) / dt**2
+        torch.testing.assert_close(acc, g.expand_as(acc), atol=2e-2, rtol=0)
+        vel = torch.cat([s["vel_in"], s["vel_out"]]).double()
+        torch.testing.assert_close(vel[1:] - vel[:-1], (g * dt).expand_as(vel[1:]), atol=1e-5,
+                                   rtol=0)  # fmt: skip
+        lo, hi = s["box"].min(0).values, s["box"].max(0).values
+        gap = torch.maximum(lo - pos.float(), pos.float() - hi).amax(-1)
+        assert float(gap.min()) > 1.0  # every particle a metre clear of the container
+    crop = [torch.cat([s["pos_in"], s["pos_out"]]) for s in samples]
+    assert SceneBatch.from_samples(samples, cfg.model.radius, crop=crop).box.shape[0] == 0
+    with torch.no_grad():
+        before = float(trainer.model.loss(samples)["total"])
+    for _ in range(6):
+        row = trainer.train_step()
+        assert math.isfinite(row["total"])
+    with torch.no_grad():
+        assert float(trainer.model.loss(samples)["total"]) < before
+    with pytest.raises(ConfigError, match="--free-flight 1.5"):
+        make_config(tiny_particles, "cconv", "tiny", free_flight=1.5)
+
+
 def test_no_position_grad_keeps_the_positions_path_but_not_the_geometry(windows):
     batch = [windows[0], windows[3]]
     grads = {}

@@ -159,6 +159,12 @@ class SimulatorPreset:
     draws of the same size put into a finite difference (2 frames: half). The target
     stays the true next frames, so the model learns to pull a jittered configuration
     back, with less noise in the velocities."""
+    free_flight: float = 0.0
+    """Share of training windows replaced by a free flight with its exact truth: the
+    window's scene's first frame (a body at rest shape) moved away from every wall and
+    thrown with a random velocity, so that its frames follow the parabola of gravity and
+    its shape stays as it is (what DFSPH does to a body no wall reaches). The network
+    learns to leave such a body alone (issue 24's free-flight shape); 0: none."""
     rotate: bool = False
     """Rotate every training window, container included, by a random angle about the
     vertical axis (as DeepLagrangianFluids does)."""

@@ -76,7 +76,8 @@ def _parser_tr(sub) -> None:
 
 
 PRESET_FIELDS = [
-    "iterations", "batch_size", "lr", "window", "init", "noise", "noise_walk", "rotate",
+    "iterations", "batch_size", "lr", "window", "init", "noise", "noise_walk", "free_flight",
+    "rotate",
     "position_grad",
     "integrator", "transition", "conserve_momentum", "antisymmetric", "relax_iterations",
     "velocity_input", "latent_std", "max_start", "latent_lr", "freeze_transition",
@@ -112,7 +113,7 @@ def _parser_ts(tsub) -> None:
                "velocity_input": VELOCITY_INPUTS,
                "pushforward_draw": PUSHFORWARD_DRAWS, "scene_draw": SCENE_DRAWS}  # fmt: skip
     metavars = {"window": ("GIVEN", "PREDICTED"), "max_start": "F", "freeze_transition": "N",
-                "relax_iterations": "N",
+                "relax_iterations": "N", "free_flight": "P",
                 "pushforward": "W", "compare_schedule": "M",
                 "burn_in": "B"}  # fmt: skip
     add_fields(ts, SimulatorPreset, PRESET_FIELDS, presets=SIMULATOR_PRESETS,

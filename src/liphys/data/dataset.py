@@ -117,6 +117,14 @@ class ParticleWindows(Dataset):
         fi, scene, _ = self.items[i]
         return int(self.files.file(fi).group(scene)["positions"].shape[1])
 
+    def first_frame(self, i: int) -> torch.Tensor:
+        """Item ``i``'s scene's first frame of positions ``[N, 3]``."""
+        fi, scene, _ = self.items[i]
+        where = f"{self.files.paths[fi]}: scene {scene!r}"
+        pos = self.files.file(fi).group(scene)["positions"][0]
+        pos = finite_or_raise(pos, f"{where} positions")
+        return torch.from_numpy(pos)
+
     def __getitem__(self, i: int) -> dict:
         fi, scene, s = self.items[i]
         g = self.files.file(fi).group(scene)

@@ -159,6 +159,10 @@ def make_config(
         raise ConfigError(f"--burn-in: a {kind} model has no latent chains to burn in")
     if sizes.pushforward < 0:
         raise ConfigError(f"--pushforward {sizes.pushforward}: give 0 or more frames")
+    if not 0.0 <= sizes.free_flight <= 1.0:
+        raise ConfigError(
+            f"--free-flight {sizes.free_flight:g}: give the share of windows, from 0 to 1"
+        )
     bad = [m for m in sizes.compare_schedule if not 1 <= m <= window[1]]
     if bad:
         raise ConfigError(
@@ -359,11 +363,21 @@ class StageATrainer:
             noise = None
             if sizes.noise > 0:
                 noise = self._noise(self.config.window_in, self.data.n_particles(i))
+            flight = None
+            if sizes.free_flight > 0:
+                u = torch.rand(4, generator=self.batch_rng)
+                if float(u[0]) < sizes.free_flight:
+                    flight = FLIGHT_LOW + (FLIGHT_HIGH - FLIGHT_LOW) * u[1:]
             if j % self.world != self.rank:
                 continue
             s = self.data[i]
             if sizes.rotate:
                 s = rotate_window(s, angle)
+            if flight is not None:
+                first = self.data.first_frame(i)
+                if sizes.rotate:
+                    first = first @ _about_y(angle).T
+                s = free_flight_window(s, first, flight, self.model.gravity.detach().cpu())
             if noise is not None:
                 s = dict(s, pos_in=s["pos_in"] + noise[0], vel_in=s["vel_in"] + noise[1])
             out.append(s)
@@ -511,10 +525,43 @@ class StageATrainer:
         return latest_checkpoint(self.run)
 
 
+FLIGHT_LOW = torch.tensor([-2.0, -2.0, -2.0])
+FLIGHT_HIGH = torch.tensor([2.0, 3.0, 2.0])
+"""m/s: the range of a free-flight window's velocity (``SimulatorPreset.free_flight``):
+the training scenes' horizontal velocities, and a body thrown up at up to 3 m/s or
+already falling at 2 m/s."""
+
+
+def free_flight_window(s: dict, first: torch.Tensor, velocity: torch.Tensor, gravity) -> dict:
+    """Window ``s`` (its length, scene and physics) as a free flight with its exact truth:
+    the scene's ``first`` frame ``[N, 3]`` moved beside its container along z (a batch
+    lays its scenes side by side along x), clear of every wall by twice the container's
+    size, and thrown at ``velocity [3]``. Its frames follow
+    x0 + v t + g t^2 / 2, its velocities v + g t, and its shape does not change."""
+    k, m = int(s["pos_in"].shape[0]), int(s["pos_out"].shape[0])
+    box = s["box"].double()
+    lo, hi = box.min(0).values, box.max(0).values
+    size = float((hi - lo).max())
+    x0 = first.double()
+    x0 = x0 - x0.mean(0) + (hi + lo) / 2
+    x0[:, 2] += float(hi[2] - lo[2]) + 2 * size  # beside the container, no wall near
+    t = torch.arange(k + m, dtype=torch.float64)[:, None, None] * float(s["dt"])
+    g = torch.as_tensor(gravity, dtype=torch.float64)
+    v = velocity.double()
+    pos = (x0[None] + v * t + 0.5 * g * t * t).float()
+    vel = (v + g * t).expand_as(pos).float().contiguous()
+    return dict(s, pos_in=pos[:k], vel_in=vel[:k], pos_out=pos[k:], vel_out=vel[k:],
+                start=-1)  # fmt: skip
+
+
+def _about_y(angle: float) -> torch.Tensor:
+    c, n = math.cos(angle), math.sin(angle)
+    return torch.tensor([[c, 0.0, n], [0.0, 1.0, 0.0], [-n, 0.0, c]])
+
+
 def rotate_window(s: dict, angle: float) -> dict:
     """A training window rotated about the vertical (y) axis, container included."""
-    c, n = math.cos(angle), math.sin(angle)
-    rot = torch.tensor([[c, 0.0, n], [0.0, 1.0, 0.0], [-n, 0.0, c]])
+    rot = _about_y(angle)
     out = dict(s)
     for k in ("pos_in", "vel_in", "pos_out", "vel_out", "box", "box_normals"):
         out[k] = s[k].float() @ rot.T
