@@ -565,6 +565,40 @@ def test_free_flight_windows_fly_the_first_frame_on_its_parabola_away_from_the_w
         make_config(tiny_particles, "cconv", "tiny", free_flight=1.5)
 
 
+@pytest.mark.parametrize("kind", ["sysid", "probabilistic", "global_latent"])
+def test_the_energy_term_is_each_scenes_speed_error_and_adds_to_the_total(windows, kind):
+    """``energy_weight``: the loss gains |s_pred - s_true| (s a scene's rms
+    finite-difference speed) times the weight; with weight 0 the loss is Eq. 2's."""
+    from liphys.models.cconv_net import SceneBatch
+    from liphys.models.simulator import speed_error
+
+    batch = [windows[0], windows[3]]
+    terms = {}
+    for w in (0.0, 0.5):
+        torch.manual_seed(0)
+        model = build_simulator(_config(kind, energy_weight=w))
+        with torch.no_grad():
+            terms[w] = model.loss(batch, torch.Generator().manual_seed(1))
+    assert "energy" not in terms[0.0]
+    e = terms[0.5]["energy"]
+    assert float(e) > 0
+    torch.testing.assert_close(terms[0.5]["position"], terms[0.0]["position"])
+    torch.testing.assert_close(terms[0.5]["total"], terms[0.0]["total"] + 0.5 * e)
+    # the helper against a loop over the scenes
+    sb = SceneBatch.from_samples(batch, 0.3)
+    prev = torch.cat([s["pos_in"][-1] for s in batch])
+    true = torch.cat([s["pos_out"][0] for s in batch])
+    slow = prev + 0.5 * (true - prev)  # moves half as far as the truth
+    want = sum(
+        0.5 * float(((s["pos_out"][0] - s["pos_in"][-1]) ** 2).sum(1).mean().sqrt()) / 0.02
+        for s in batch
+    ) / len(batch)
+    got = float(speed_error(sb, prev, slow, prev, true, 0.02))
+    assert got == pytest.approx(want, rel=1e-4)
+    with pytest.raises(ConfigError, match="energy_weight"):
+        _config(kind, energy_weight=-1.0)
+
+
 def test_no_position_grad_keeps_the_positions_path_but_not_the_geometry(windows):
     batch = [windows[0], windows[3]]
     grads = {}

@@ -78,6 +78,12 @@ class SimulatorConfig:
     posterior chains without gradient and without KL terms, so the chains start the
     window with a longer history (the paper's posterior reads x_{1:t}) at the cost of
     forward passes only (0: every given frame is trained on)."""
+    energy_weight: float = 0.0
+    """Training: weight of a term on each scene's speed over the compared frames,
+    |s_pred - s_true| in m/s, where s is the root mean square over the scene's particles
+    of the step's finite-difference velocity. A model that loses energy in a splash then
+    pays for it as a whole, even where each particle's own path cannot be predicted and
+    the position error alone rewards an average that moves less (0: Eq. 2 alone)."""
     neighbor_scale: float = 40.0
     """c of w_i = exp(-n_i / c): about the mean neighbour count at 4.5 radii."""
     viscosity_range: tuple[float, float] = (0.01, 0.4)
@@ -161,6 +167,8 @@ class SimulatorConfig:
             raise ConfigError(f"particle radius must be positive, got {self.particle_radius}")
         if not (isinstance(self.burn_in, int) and self.burn_in >= 0):
             raise ConfigError(f"burn_in must be a count of frames >= 0, got {self.burn_in!r}")
+        if not self.energy_weight >= 0:
+            raise ConfigError(f"energy_weight must be 0 or more, got {self.energy_weight!r}")
         if not (isinstance(self.relax_iterations, int) and self.relax_iterations >= 0):
             raise ConfigError(
                 f"relax_iterations must be a count >= 0, got {self.relax_iterations!r}"

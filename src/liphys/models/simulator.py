@@ -237,6 +237,25 @@ class Simulator(nn.Module, abc.ABC):
         return (w * dist**cfg.gamma).mean()
 
 
+def speed_error(batch: SceneBatch, prev, pos, true_prev, true, dt: float) -> torch.Tensor:
+    """``SimulatorConfig.energy_weight``'s term for one step: the mean over the batch's
+    scenes of |s_pred - s_true|, s the rms of (p_t - p_{t-1}) / dt over a scene."""
+
+    def speed(a, b):
+        return (batch.scene_mean(((b - a) ** 2).sum(1, keepdim=True)) + 1e-12).sqrt() / dt
+
+    return (speed(prev, pos) - speed(true_prev, true)).abs().mean()
+
+
+def _with_energy(cfg: SimulatorConfig, pos_loss, energy_terms) -> dict:
+    """The loss terms' total, with the speed term where it is weighted."""
+    if not cfg.energy_weight:
+        return {"total": pos_loss, "position": pos_loss}
+    energy = torch.stack(energy_terms).mean()
+    return {"total": pos_loss + cfg.energy_weight * energy, "position": pos_loss,
+            "energy": energy}  # fmt: skip
+
+
 def _window(d2: torch.Tensor) -> torch.Tensor:
     """(1 - d²)³ for squared distances in units of the radius, 0 beyond it."""
     return (1.0 - d2).clamp_min(0.0) ** 3
@@ -398,12 +417,16 @@ class CConvSimulator(Simulator):
         with torch.no_grad():  # the model's own drifted state (GNS's pushforward trick)
             for _ in range(pushforward):
                 p, v, _ = self.transition(p, v, extra, batch, self.gravity)
-        terms = []
+        terms, energy = [], []
+        true_prev = pos_out[pushforward - 1] if pushforward else pos_in[-1]
         for t in range(pushforward, pos_out.shape[0]):
+            prev = p
             p, v, n = self.transition(p, v, extra, batch, self.gravity)
             terms.append(self.position_error(p, pos_out[t], n))
-        pos_loss = torch.stack(terms).mean()
-        return {"total": pos_loss, "position": pos_loss}
+            if self.config.energy_weight:
+                energy.append(speed_error(batch, prev, p, true_prev, pos_out[t], self.config.dt))
+            true_prev = pos_out[t]
+        return _with_energy(self.config, torch.stack(terms).mean(), energy)
 
 
 def _check_pushforward(pushforward: int, predicted: int) -> int:
@@ -696,17 +719,21 @@ class ProbabilisticSimulator(Simulator):
             self._prior_step(mem, pos_in[t], vel_in[t], batch) for t in range(b, k)
         ]
         p, v = pos_in[-1], vel_in[-1]
-        pos_terms = []
+        pos_terms, energy = [], []
         if self.global_latent:
             # One latent per scene: the posterior after the whole window against the
             # prior after the given frames.
             z = self._latent_per_particle(self._draw(*q_seq[-1], True, generator), batch)
             kl = kl_diag_gaussians(*q_seq[-1], *p_seq[-1]).mean()
             for t in range(m):
+                prev = p
                 with torch.set_grad_enabled(t >= w and torch.is_grad_enabled()):
                     p, v, n = self.transition(p, v, z, batch, self.gravity)
                 if t >= w:
                     pos_terms.append(self.position_error(p, pos_out[t], n))
+                    if cfg.energy_weight:
+                        true_prev = pos_out[t - 1] if t else pos_in[-1]
+                        energy.append(speed_error(batch, prev, p, true_prev, pos_out[t], cfg.dt))
         else:
             kls = [kl_diag_gaussians(*q_seq[t], *p_seq[t - 1]) for t in range(b + 1, k)]
             for t in range(m):
@@ -714,17 +741,21 @@ class ProbabilisticSimulator(Simulator):
                 pm, ps = p_seq[-1]
                 kls.append(kl_diag_gaussians(qm, qs, pm, ps))
                 z = self._draw(qm, qs, True, generator)
+                prev = p
                 # The first w frames: the model's own drifted state, without gradients.
                 with torch.set_grad_enabled(t >= w and torch.is_grad_enabled()):
                     p, v, n = self.transition(p, v, z, batch, self.gravity)
                 if t >= w:
                     pos_terms.append(self.position_error(p, pos_out[t], n))
+                    if cfg.energy_weight:
+                        true_prev = pos_out[t - 1] if t else pos_in[-1]
+                        energy.append(speed_error(batch, prev, p, true_prev, pos_out[t], cfg.dt))
                 if t + 1 < m:
                     p_seq.append(self._prior_step(mem, p, v, batch))
             kl = torch.stack([x.mean() for x in kls]).mean()
-        pos_loss = torch.stack(pos_terms).mean()
+        terms = _with_energy(cfg, torch.stack(pos_terms).mean(), energy)
         kl_term = kl.clamp_min(cfg.kl_floor) if cfg.kl_floor > 0 else kl
-        return {"total": pos_loss + cfg.beta * kl_term, "position": pos_loss, "kl": kl}
+        return dict(terms, total=terms["total"] + cfg.beta * kl_term, kl=kl)
 
 
 class GlobalLatentSimulator(ProbabilisticSimulator):

@@ -141,6 +141,7 @@ def make_config(
     beta: float | None = None,
     kl_floor: float | None = None,
     burn_in: int | None = None,
+    energy_weight: float | None = None,
     **overrides,
 ) -> TrainConfig:
     """A run's config from a dataset and a preset; ``overrides`` change preset fields,
@@ -200,6 +201,7 @@ def make_config(
         **({} if beta is None else {"beta": beta}),
         **({} if kl_floor is None else {"kl_floor": kl_floor}),
         **({} if burn_in is None else {"burn_in": burn_in}),
+        **({} if energy_weight is None else {"energy_weight": energy_weight}),
     )
     if device is None:
         device = "cuda" if torch.cuda.is_available() else "cpu"
