@@ -402,3 +402,22 @@ def test_the_docs_and_liphys_models_agree():
     readme = (root / "README.md").read_text()
     missing = [n for n in shipped_models() if f"`{n}`" not in readme]
     assert not missing, f"the README does not name {missing}"
+
+
+def test_table2_row_carries_the_one_to_one_error_where_measured(tmp_path):
+    import json
+
+    method = {"source": "runs/x (step 10)", "samples": 1, "d1_mm": 1.2834, "d2_mm": 2.5491,
+              "dbar_mm": 57.861, "dbar_std_mm": 0.0, "escaped_pct": 0.012,
+              "per_scene": [{"escaped_pct": 0.0}, {"escaped_pct": 0.2257}]}  # fmt: skip
+    path = tmp_path / "table2.json"
+    path.write_text(json.dumps({"settings": {"scenes": 2}, "methods": [method]}))
+    row = pretrained.table2_row(path, "runs/x")
+    assert "one" not in row  # an evaluation from before the one-to-one column
+    assert (row["dbar"], row["worst_scene_escaped"]) == (57.86, 0.23)
+    path.write_text(
+        json.dumps({"settings": {"scenes": 2}, "methods": [dict(method, one_mm=233.01)]})
+    )
+    assert pretrained.table2_row(path, "runs/x")["one"] == 233.0
+    with pytest.raises(ConfigError):
+        pretrained.table2_row(path, "runs/y")

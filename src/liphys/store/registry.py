@@ -333,10 +333,12 @@ def annotate(name: str, **info) -> ShippedModel:
 
 def table2_row(table2_json, source: str) -> dict:
     """A shipped model's Table 2 row from an evaluation's ``table2.json``: the first
-    method whose source starts with ``source``."""
+    method whose source starts with ``source``, with its one-to-one error where the
+    evaluation measured it (older files have none)."""
     d = json.loads(Path(table2_json).read_text())
     for m in d["methods"]:
         if m["source"].startswith(source):
+            one = {"one": round(m["one_mm"], 1)} if "one_mm" in m else {}
             return {
                 "scenes": d["settings"]["scenes"],
                 "samples": m["samples"],
@@ -347,5 +349,6 @@ def table2_row(table2_json, source: str) -> dict:
                 "escaped": round(m["escaped_pct"], 2),
                 "worst_scene_escaped": round(max(s["escaped_pct"] for s in m["per_scene"]), 2),
                 "evaluation": str(table2_json),
+                **one,
             }
     raise ConfigError(f"{table2_json}: no method from {source!r}")
