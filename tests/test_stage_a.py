@@ -565,6 +565,24 @@ def test_free_flight_windows_fly_the_first_frame_on_its_parabola_away_from_the_w
         make_config(tiny_particles, "cconv", "tiny", free_flight=1.5)
 
 
+def _weighted_term_adds_to_the_total(batch, kind, field, key, w, **kw):
+    """With ``field`` at 0 the loss has no ``key`` term; at ``w`` its total is the same
+    loss plus ``w`` times that (positive) term, its position error unchanged. Returns the
+    weighted model."""
+    terms = {}
+    for weight in (0.0, w):
+        torch.manual_seed(0)
+        model = build_simulator(_config(kind, **kw, **{field: weight}))
+        with torch.no_grad():
+            terms[weight] = model.loss(batch, torch.Generator().manual_seed(1))
+    assert key not in terms[0.0]
+    e = terms[w][key]
+    assert float(e) > 0
+    torch.testing.assert_close(terms[w]["position"], terms[0.0]["position"])
+    torch.testing.assert_close(terms[w]["total"], terms[0.0]["total"] + w * e)
+    return model
+
+
 @pytest.mark.parametrize("kind", ["sysid", "probabilistic", "global_latent"])
 def test_the_energy_term_is_each_scenes_speed_error_and_adds_to_the_total(windows, kind):
     """``energy_weight``: the loss gains |s_pred - s_true| (s a scene's rms
@@ -573,17 +591,7 @@ def test_the_energy_term_is_each_scenes_speed_error_and_adds_to_the_total(window
     from liphys.models.simulator import speed_error
 
     batch = [windows[0], windows[3]]
-    terms = {}
-    for w in (0.0, 0.5):
-        torch.manual_seed(0)
-        model = build_simulator(_config(kind, energy_weight=w))
-        with torch.no_grad():
-            terms[w] = model.loss(batch, torch.Generator().manual_seed(1))
-    assert "energy" not in terms[0.0]
-    e = terms[0.5]["energy"]
-    assert float(e) > 0
-    torch.testing.assert_close(terms[0.5]["position"], terms[0.0]["position"])
-    torch.testing.assert_close(terms[0.5]["total"], terms[0.0]["total"] + 0.5 * e)
+    _weighted_term_adds_to_the_total(batch, kind, "energy_weight", "energy", 0.5)
     # the helper against a loop over the scenes
     sb = SceneBatch.from_samples(batch, 0.3)
     prev = torch.cat([s["pos_in"][-1] for s in batch])
@@ -597,6 +605,48 @@ def test_the_energy_term_is_each_scenes_speed_error_and_adds_to_the_total(window
     assert got == pytest.approx(want, rel=1e-4)
     with pytest.raises(ConfigError, match="energy_weight"):
         _config(kind, energy_weight=-1.0)
+
+
+@pytest.mark.parametrize("kind", ["probabilistic", "global_latent"])
+def test_latent_supervision_tells_dimension_0_the_true_viscosity(windows, kind):
+    """``latent_supervision``: the loss gains the squared log10-ν error of the drawn
+    latent's dimension 0 times the weight (Eq. 2's total unchanged at weight 0), the
+    helper is the log error to first order, and a few steps on it move the latent
+    towards the truth's ν."""
+    from liphys.models.cconv_net import SceneBatch
+    from liphys.models.simulator import to_unit
+
+    batch = [windows[0], windows[3]]
+    model = _weighted_term_adds_to_the_total(
+        batch, kind, "latent_supervision", "latent_viscosity", 2.0, transition="sph_viscosity"
+    )
+    # the helper: a latent reading 1 % thicker than the truth is log10(1.01) off
+    sb = SceneBatch.from_samples(batch, 0.3)
+    nu = sb.viscosity.double()
+    z = torch.zeros(len(nu), 8, dtype=torch.float64)
+    z[:, 0] = to_unit(1.01 * nu, model.config.viscosity_range)
+    got = float(model.latent_viscosity_error(z, sb))
+    assert got == pytest.approx(math.log10(1.01) ** 2, rel=0.02)
+    # a few Adam steps on the weighted loss lower the term
+    torch.manual_seed(0)
+    model = build_simulator(_config(kind, transition="sph_viscosity", latent_supervision=10.0))
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    first = None
+    for _ in range(12):
+        out = model.loss(batch, torch.Generator().manual_seed(1))
+        first = float(out["latent_viscosity"].detach()) if first is None else first
+        opt.zero_grad()
+        out["total"].backward()
+        opt.step()
+    with torch.no_grad():
+        last = float(model.loss(batch, torch.Generator().manual_seed(1))["latent_viscosity"])
+    assert last < 0.5 * first
+    with pytest.raises(ConfigError, match="latent-supervision"):
+        _config(kind, latent_supervision=1.0)  # the CConv transition reads no ν
+    with pytest.raises(ConfigError, match="latent-supervision"):
+        _config("sysid", transition="sph_viscosity", latent_supervision=1.0)
+    with pytest.raises(ConfigError, match="latent_supervision"):
+        _config(kind, transition="sph_viscosity", latent_supervision=-1.0)
 
 
 def test_no_position_grad_keeps_the_positions_path_but_not_the_geometry(windows):

@@ -84,7 +84,7 @@ PRESET_FIELDS = [
     "pushforward", "pushforward_draw", "scene_draw", "compare_schedule",
 ]  # fmt: skip
 """The ``SimulatorPreset`` fields ``train simulator`` takes as flags."""
-MODEL_FIELDS = ["beta", "kl_floor", "burn_in", "energy_weight"]
+MODEL_FIELDS = ["beta", "kl_floor", "burn_in", "energy_weight", "latent_supervision"]
 """...and the ``SimulatorConfig`` fields."""
 
 
@@ -115,7 +115,7 @@ def _parser_ts(tsub) -> None:
     metavars = {"window": ("GIVEN", "PREDICTED"), "max_start": "F", "freeze_transition": "N",
                 "relax_iterations": "N", "free_flight": "P",
                 "pushforward": "W", "compare_schedule": "M",
-                "burn_in": "B", "energy_weight": "W"}  # fmt: skip
+                "burn_in": "B", "energy_weight": "W", "latent_supervision": "W"}  # fmt: skip
     add_fields(ts, SimulatorPreset, PRESET_FIELDS, presets=SIMULATOR_PRESETS,
                choices=choices, metavars=metavars)  # fmt: skip
     add_fields(ts, SimulatorConfig, MODEL_FIELDS, default=SimulatorConfig(), metavars=metavars)

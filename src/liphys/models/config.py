@@ -84,6 +84,14 @@ class SimulatorConfig:
     of the step's finite-difference velocity. A model that loses energy in a splash then
     pays for it as a whole, even where each particle's own path cannot be predicted and
     the position error alone rewards an average that moves less (0: Eq. 2 alone)."""
+    latent_supervision: float = 0.0
+    """Training, a latent model whose transition reads viscosity from latent dimension 0
+    (``sph_viscosity``): weight of a term that tells that dimension the scene's true ν.
+    The term is the squared error of the drawn latent's dimension 0 in log10 ν,
+    linearised at the true ν, over every particle and compared frame. Without it the
+    latent is free to read thicker than the ν it applies and the network learns to thin
+    the fluid back; with it the latent applies the truth's ν, as a Sys-ID model's input
+    does (0: Eq. 2 alone, the paper's unsupervised latent)."""
     neighbor_scale: float = 40.0
     """c of w_i = exp(-n_i / c): about the mean neighbour count at 4.5 radii."""
     viscosity_range: tuple[float, float] = (0.01, 0.4)
@@ -169,6 +177,20 @@ class SimulatorConfig:
             raise ConfigError(f"burn_in must be a count of frames >= 0, got {self.burn_in!r}")
         if not self.energy_weight >= 0:
             raise ConfigError(f"energy_weight must be 0 or more, got {self.energy_weight!r}")
+        if not self.latent_supervision >= 0:
+            raise ConfigError(
+                f"latent_supervision must be 0 or more, got {self.latent_supervision!r}"
+            )
+        if self.latent_supervision and (
+            self.kind not in ("probabilistic", "global_latent")
+            or self.transition != "sph_viscosity"
+        ):
+            raise ConfigError(
+                "--latent-supervision tells latent dimension 0 the scene's viscosity; it "
+                "needs a latent model (--model probabilistic or global_latent) whose "
+                f"transition reads ν from it (--transition sph_viscosity), got --model "
+                f"{self.kind} --transition {self.transition}"
+            )
         if not (isinstance(self.relax_iterations, int) and self.relax_iterations >= 0):
             raise ConfigError(
                 f"relax_iterations must be a count >= 0, got {self.relax_iterations!r}"

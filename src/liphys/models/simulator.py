@@ -719,12 +719,14 @@ class ProbabilisticSimulator(Simulator):
             self._prior_step(mem, pos_in[t], vel_in[t], batch) for t in range(b, k)
         ]
         p, v = pos_in[-1], vel_in[-1]
-        pos_terms, energy = [], []
+        pos_terms, energy, told = [], [], []
         if self.global_latent:
             # One latent per scene: the posterior after the whole window against the
             # prior after the given frames.
             z = self._latent_per_particle(self._draw(*q_seq[-1], True, generator), batch)
             kl = kl_diag_gaussians(*q_seq[-1], *p_seq[-1]).mean()
+            if cfg.latent_supervision:
+                told.append(self.latent_viscosity_error(z, batch))
             for t in range(m):
                 prev = p
                 with torch.set_grad_enabled(t >= w and torch.is_grad_enabled()):
@@ -750,12 +752,29 @@ class ProbabilisticSimulator(Simulator):
                     if cfg.energy_weight:
                         true_prev = pos_out[t - 1] if t else pos_in[-1]
                         energy.append(speed_error(batch, prev, p, true_prev, pos_out[t], cfg.dt))
+                    if cfg.latent_supervision:
+                        told.append(self.latent_viscosity_error(z, batch))
                 if t + 1 < m:
                     p_seq.append(self._prior_step(mem, p, v, batch))
             kl = torch.stack([x.mean() for x in kls]).mean()
         terms = _with_energy(cfg, torch.stack(pos_terms).mean(), energy)
         kl_term = kl.clamp_min(cfg.kl_floor) if cfg.kl_floor > 0 else kl
-        return dict(terms, total=terms["total"] + cfg.beta * kl_term, kl=kl)
+        total = terms["total"] + cfg.beta * kl_term
+        if told:
+            terms["latent_viscosity"] = torch.stack(told).mean()
+            total = total + cfg.latent_supervision * terms["latent_viscosity"]
+        return dict(terms, total=total, kl=kl)
+
+    def latent_viscosity_error(self, z: torch.Tensor, batch: SceneBatch) -> torch.Tensor:
+        """Mean over particles of the squared error of latent dimension 0 (``z [N, D]``,
+        per particle) in log10 ν against each particle's true ν, linearised at the truth:
+        (z_0 - u(ν)) · (dν/du) / (ν ln 10), so that one unit is a factor of 10 at any ν
+        and the term has no clamp to stop its gradient."""
+        rng = self.config.viscosity_range
+        nu = batch.viscosity.to(z.dtype)
+        target = to_unit(nu, rng)
+        per_unit = (rng[1] - rng[0]) / 2 / math.log(10.0)
+        return (((z[:, 0] - target) * per_unit / nu) ** 2).mean()
 
 
 class GlobalLatentSimulator(ProbabilisticSimulator):

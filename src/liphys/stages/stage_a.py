@@ -142,6 +142,7 @@ def make_config(
     kl_floor: float | None = None,
     burn_in: int | None = None,
     energy_weight: float | None = None,
+    latent_supervision: float | None = None,
     **overrides,
 ) -> TrainConfig:
     """A run's config from a dataset and a preset; ``overrides`` change preset fields,
@@ -202,6 +203,7 @@ def make_config(
         **({} if kl_floor is None else {"kl_floor": kl_floor}),
         **({} if burn_in is None else {"burn_in": burn_in}),
         **({} if energy_weight is None else {"energy_weight": energy_weight}),
+        **({} if latent_supervision is None else {"latent_supervision": latent_supervision}),
     )
     if device is None:
         device = "cuda" if torch.cuda.is_available() else "cpu"
