@@ -318,6 +318,33 @@ def test_probe_runs_the_posterior_of_a_latent_model(probe_data, tiny_particles):
     with pytest.raises(ConfigError, match="at least 3 test fluids"):
         viscosity_probe(model, tiny_particles, frames=5, progress=False)
     assert viscosity_probe(model, probe_data, frames=80, progress=False)["frames"] == 25
+    assert "dimension_0" not in res  # the CConv transition applies no ν from the latent
+
+
+def test_probe_reads_dimension_0_as_the_viscosity_it_applies(probe_data):
+    """A model whose transition applies latent dimension 0 as ν: the probe also reports
+    that dimension decoded as the transition decodes it, against the truth."""
+    from dataclasses import replace
+
+    from liphys.eval.probe import dimension_0_reading, viscosity_probe
+    from liphys.models import build_simulator
+    from liphys.models.simulator import to_unit
+
+    model = build_simulator(replace(_tiny_latent_model().config, transition="sph_viscosity"))
+    res = viscosity_probe(model, probe_data, frames=5, progress=False)
+    d0 = res["dimension_0"]
+    assert 0 <= d0["within_1.3x"] <= 1 and d0["median_abs_dlog10"] >= 0
+    lo, hi = d0["read_range"]
+    assert 0.01 <= lo <= hi <= 0.4  # decoded onto the viscosity range
+    # a latent that reads each fluid's ν 1.2x too thick: in order, all within 1.3x
+    nu = np.array([0.02, 0.05, 0.1, 0.3])
+    z0 = to_unit(1.2 * nu, model.config.viscosity_range)
+    got = dimension_0_reading(model, z0, nu)
+    assert got["spearman"] == pytest.approx(1.0) and got["within_1.3x"] == 1.0
+    assert got["median_abs_dlog10"] == pytest.approx(np.log10(1.2), rel=1e-6)
+    # one that reads them all alike: no order, and far off at the ends
+    flat = dimension_0_reading(model, np.full(4, to_unit(0.08, (0.01, 0.4))), nu)
+    assert flat["within_1.3x"] < 0.5 and np.isnan(flat["spearman"])
 
 
 def test_probe_reads_each_fluid_of_a_two_fluid_scene(tmp_path, probe_data):

@@ -54,6 +54,14 @@ def _probe(args) -> int:
         f"on {_fluids(res, 'test')} (fit on {_fluids(res, 'train')}, "
         f"{res['frames']} frames each)"
     )
+    if "dimension_0" in res:
+        d0 = res["dimension_0"]
+        print(
+            f"  latent dimension 0 read as the ν it applies, no probe: Spearman "
+            f"{d0['spearman']:.3f}, median |Δlog10 ν| {d0['median_abs_dlog10']:.3f}, "
+            f"{100 * d0['within_1.3x']:.0f} % within 1.3x, readings "
+            f"{d0['read_range'][0]:.4f}-{d0['read_range'][1]:.4f}"
+        )
     if args.controls:
         res["controls"] = []
         for seed in range(args.seed, args.seed + args.controls):

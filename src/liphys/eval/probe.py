@@ -137,4 +137,29 @@ def viscosity_probe(
     out["frames"] = min(frames, split_frames(split_path(data, "test")))
     out["chain"] = chain
     out["latent_spread"] = float(xte.std(0).mean())
+    if getattr(model, "reads_viscosity", False):
+        out["dimension_0"] = dimension_0_reading(model, xte[:, 0], yte)
     return out
+
+
+def dimension_0_reading(model, z0, nu) -> dict:
+    """What latent dimension 0 reads as ν with no probe fitted, for a model whose
+    transition applies it as ν (``sph_viscosity``): each fluid's mean ``z0`` decoded as
+    the transition decodes it, against the true ``nu``: Spearman, the median
+    |Δlog10 ν| and the share within a factor 1.3."""
+    from liphys.models.simulator import _Transition
+
+    read = _Transition.viscosity(
+        model.transition, torch.as_tensor(z0, dtype=torch.float64)[:, None]
+    )
+    read = read.numpy()
+    err = np.abs(np.log10(read) - np.log10(np.asarray(nu, float)))
+    # a reading alike for every fluid has no order (NaN, as Spearman's is undefined)
+    ranked = len(nu) > 2 and np.ptp(read) > 0
+    rho = spearmanr(read, nu).statistic if ranked else float("nan")
+    return {
+        "spearman": float(rho),
+        "median_abs_dlog10": float(np.median(err)),
+        "within_1.3x": float((err <= np.log10(1.3)).mean()),
+        "read_range": [float(read.min()), float(read.max())],
+    }
