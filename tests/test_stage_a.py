@@ -620,13 +620,22 @@ def test_latent_supervision_tells_dimension_0_the_true_viscosity(windows, kind):
     model = _weighted_term_adds_to_the_total(
         batch, kind, "latent_supervision", "latent_viscosity", 2.0, transition="sph_viscosity"
     )
-    # the helper: a latent reading 1 % thicker than the truth is log10(1.01) off
+    # the helper: a latent reading twice the truth's ν is log10(2) off, past the range's
+    # top as well; one that cannot tell the fluids is drawn to their geometric mean
     sb = SceneBatch.from_samples(batch, 0.3)
+    sb.viscosity = torch.tensor([0.03, 0.3]).repeat_interleave(torch.tensor(sb.counts))
     nu = sb.viscosity.double()
     z = torch.zeros(len(nu), 8, dtype=torch.float64)
-    z[:, 0] = to_unit(1.01 * nu, model.config.viscosity_range)
+    z[:, 0] = to_unit(2 * nu, model.config.viscosity_range)
     got = float(model.latent_viscosity_error(z, sb))
-    assert got == pytest.approx(math.log10(1.01) ** 2, rel=0.02)
+    assert got == pytest.approx(math.log10(2) ** 2, rel=1e-6)
+    costs = {}
+    for c in (0.03, 0.06, 0.095, 0.15, 0.3):
+        z[:, 0] = to_unit(c, model.config.viscosity_range)
+        costs[c] = float(model.latent_viscosity_error(z, sb))
+    w = torch.tensor(sb.counts, dtype=torch.float64)
+    geo = float(10 ** ((w * torch.log10(torch.tensor([0.03, 0.3]))).sum() / w.sum()))
+    assert min(costs, key=costs.get) == min(costs, key=lambda c: abs(math.log10(c / geo)))
     # a few Adam steps on the weighted loss lower the term
     torch.manual_seed(0)
     model = build_simulator(_config(kind, transition="sph_viscosity", latent_supervision=10.0))

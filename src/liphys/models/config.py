@@ -87,11 +87,11 @@ class SimulatorConfig:
     latent_supervision: float = 0.0
     """Training, a latent model whose transition reads viscosity from latent dimension 0
     (``sph_viscosity``): weight of a term that tells that dimension the scene's true ν.
-    The term is the squared error of the drawn latent's dimension 0 in log10 ν,
-    linearised at the true ν, over every particle and compared frame. Without it the
-    latent is free to read thicker than the ν it applies and the network learns to thin
-    the fluid back; with it the latent applies the truth's ν, as a Sys-ID model's input
-    does (0: Eq. 2 alone, the paper's unsupervised latent)."""
+    The term is the squared error in log10 ν of the drawn latent's dimension 0, decoded
+    as the transition decodes it, over every particle and compared frame. Without it the
+    latent need not read the ν it applies, and the network learns to give the fluid its
+    viscosity some other way; with it the latent applies the truth's ν, as a Sys-ID
+    model's input does (0: Eq. 2 alone, the paper's unsupervised latent)."""
     neighbor_scale: float = 40.0
     """c of w_i = exp(-n_i / c): about the mean neighbour count at 4.5 radii."""
     viscosity_range: tuple[float, float] = (0.01, 0.4)

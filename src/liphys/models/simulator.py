@@ -766,15 +766,16 @@ class ProbabilisticSimulator(Simulator):
         return dict(terms, total=total, kl=kl)
 
     def latent_viscosity_error(self, z: torch.Tensor, batch: SceneBatch) -> torch.Tensor:
-        """Mean over particles of the squared error of latent dimension 0 (``z [N, D]``,
-        per particle) in log10 ν against each particle's true ν, linearised at the truth:
-        (z_0 - u(ν)) · (dν/du) / (ν ln 10), so that one unit is a factor of 10 at any ν
-        and the term has no clamp to stop its gradient."""
-        rng = self.config.viscosity_range
+        """Mean over particles of (log10 ν(z_0) - log10 ν)², ``z [N, D]`` per particle,
+        where ν(z_0) is dimension 0 decoded as the transition decodes it but with no
+        clamp at the range's ends: a smooth floor at ν 0.002 keeps a gradient everywhere.
+        In log space a latent that cannot tell the fluid is drawn to the scenes' geometric
+        mean, and a factor 2 costs the same at any ν."""
         nu = batch.viscosity.to(z.dtype)
-        target = to_unit(nu, rng)
-        per_unit = (rng[1] - rng[0]) / 2 / math.log(10.0)
-        return (((z[:, 0] - target) * per_unit / nu) ** 2).mean()
+        linear = from_unit(z[:, 0], self.config.viscosity_range)
+        floor = 0.002
+        read = floor * torch.nn.functional.softplus(linear / floor)
+        return ((torch.log10(read) - torch.log10(nu)) ** 2).mean()
 
 
 class GlobalLatentSimulator(ProbabilisticSimulator):
