@@ -629,6 +629,12 @@ def test_latent_supervision_tells_dimension_0_the_true_viscosity(windows, kind):
     z[:, 0] = to_unit(2 * nu, model.config.viscosity_range)
     got = float(model.latent_viscosity_error(z, sb))
     assert got == pytest.approx(math.log10(2) ** 2, rel=1e-6)
+    z[:, 0] = -40.0  # far below the range's floor: finite, and pulled back up
+    z.requires_grad_(True)
+    far = model.latent_viscosity_error(z, sb)
+    far.backward()
+    assert math.isfinite(float(far.detach())) and bool((z.grad[:, 0] < 0).all())
+    z = z.detach()
     costs = {}
     for c in (0.03, 0.06, 0.095, 0.15, 0.3):
         z[:, 0] = to_unit(c, model.config.viscosity_range)

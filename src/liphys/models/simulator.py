@@ -774,8 +774,12 @@ class ProbabilisticSimulator(Simulator):
         nu = batch.viscosity.to(z.dtype)
         linear = from_unit(z[:, 0], self.config.viscosity_range)
         floor = 0.002
-        read = floor * torch.nn.functional.softplus(linear / floor)
-        return ((torch.log10(read) - torch.log10(nu)) ** 2).mean()
+        x = linear / floor
+        # log(floor · softplus(x)); far below the floor softplus(x) is e^x, whose log is x
+        # (so a latent far down the thin side keeps its gradient and no log of 0 is taken)
+        log_sp = torch.log(torch.nn.functional.softplus(x.clamp_min(-15.0)))
+        log_read = math.log(floor) + torch.where(x > -15.0, log_sp, x)
+        return ((log_read / math.log(10.0) - torch.log10(nu)) ** 2).mean()
 
 
 class GlobalLatentSimulator(ProbabilisticSimulator):
