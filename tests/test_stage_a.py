@@ -656,6 +656,24 @@ def test_latent_supervision_tells_dimension_0_the_true_viscosity(windows, kind):
     with torch.no_grad():
         last = float(model.loss(batch, torch.Generator().manual_seed(1))["latent_viscosity"])
     assert last < 0.5 * first
+    # given: the transition reads the true ν in dimension 0, the supervision term the draw
+    torch.manual_seed(0)
+    given = build_simulator(
+        _config(
+            kind, transition="sph_viscosity", latent_supervision=1.0, latent_viscosity_given=True
+        )
+    )
+    seen, forward = [], given.transition.forward
+    given.transition.forward = lambda *a, **k: seen.append(a[2].detach()) or forward(*a, **k)
+    with torch.no_grad():
+        out = given.loss(batch, torch.Generator().manual_seed(1))
+    want = to_unit(sb_nu := SceneBatch.from_samples(batch, 0.3).viscosity, (0.01, 0.4))
+    assert len(seen) == 2 and all(torch.allclose(x[:, 0], want.to(x.dtype)) for x in seen)
+    # the other dimensions as drawn: anew each step, or once a window for a global latent
+    assert torch.allclose(seen[0][:, 1], seen[1][:, 1]) == (kind == "global_latent")
+    assert float(out["latent_viscosity"]) > 0 and len(sb_nu) == len(seen[0])
+    with pytest.raises(ConfigError, match="--latent-supervision W"):
+        _config(kind, transition="sph_viscosity", latent_viscosity_given=True)
     with pytest.raises(ConfigError, match="latent-supervision"):
         _config(kind, latent_supervision=1.0)  # the CConv transition reads no ν
     with pytest.raises(ConfigError, match="latent-supervision"):

@@ -84,7 +84,9 @@ PRESET_FIELDS = [
     "pushforward", "pushforward_draw", "scene_draw", "compare_schedule",
 ]  # fmt: skip
 """The ``SimulatorPreset`` fields ``train simulator`` takes as flags."""
-MODEL_FIELDS = ["beta", "kl_floor", "burn_in", "energy_weight", "latent_supervision"]
+MODEL_FIELDS = [
+    "beta", "kl_floor", "burn_in", "energy_weight", "latent_supervision", "latent_viscosity_given",
+]  # fmt: skip
 """...and the ``SimulatorConfig`` fields."""
 
 

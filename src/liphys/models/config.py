@@ -92,6 +92,12 @@ class SimulatorConfig:
     latent need not read the ν it applies, and the network learns to give the fluid its
     viscosity some other way; with it the latent applies the truth's ν, as a Sys-ID
     model's input does (0: Eq. 2 alone, the paper's unsupervised latent)."""
+    latent_viscosity_given: bool = False
+    """Training, with ``latent_supervision``: the transition reads latent dimension 0 as
+    the scene's true ν (a Sys-ID model's input) instead of the posterior's draw, so it
+    learns to respond to that dimension as viscosity from the first iteration; the chains
+    learn to read it through the supervision term, and a rollout reads it from the prior
+    as before (False: the posterior's draw, Eq. 2)."""
     neighbor_scale: float = 40.0
     """c of w_i = exp(-n_i / c): about the mean neighbour count at 4.5 radii."""
     viscosity_range: tuple[float, float] = (0.01, 0.4)
@@ -190,6 +196,12 @@ class SimulatorConfig:
                 "needs a latent model (--model probabilistic or global_latent) whose "
                 f"transition reads ν from it (--transition sph_viscosity), got --model "
                 f"{self.kind} --transition {self.transition}"
+            )
+        if self.latent_viscosity_given and not self.latent_supervision:
+            raise ConfigError(
+                "--latent-viscosity-given trains the transition on the true ν in latent "
+                "dimension 0, and the chains then learn that dimension only from the "
+                "supervision term: give --latent-supervision W (W > 0) with it"
             )
         if not (isinstance(self.relax_iterations, int) and self.relax_iterations >= 0):
             raise ConfigError(

@@ -727,6 +727,7 @@ class ProbabilisticSimulator(Simulator):
             kl = kl_diag_gaussians(*q_seq[-1], *p_seq[-1]).mean()
             if cfg.latent_supervision:
                 told.append(self.latent_viscosity_error(z, batch))
+            z = self._given_viscosity(z, batch)
             for t in range(m):
                 prev = p
                 with torch.set_grad_enabled(t >= w and torch.is_grad_enabled()):
@@ -746,7 +747,9 @@ class ProbabilisticSimulator(Simulator):
                 prev = p
                 # The first w frames: the model's own drifted state, without gradients.
                 with torch.set_grad_enabled(t >= w and torch.is_grad_enabled()):
-                    p, v, n = self.transition(p, v, z, batch, self.gravity)
+                    p, v, n = self.transition(
+                        p, v, self._given_viscosity(z, batch), batch, self.gravity
+                    )
                 if t >= w:
                     pos_terms.append(self.position_error(p, pos_out[t], n))
                     if cfg.energy_weight:
@@ -764,6 +767,14 @@ class ProbabilisticSimulator(Simulator):
             terms["latent_viscosity"] = torch.stack(told).mean()
             total = total + cfg.latent_supervision * terms["latent_viscosity"]
         return dict(terms, total=total, kl=kl)
+
+    def _given_viscosity(self, z: torch.Tensor, batch: SceneBatch) -> torch.Tensor:
+        """``z [N, D]`` per particle with dimension 0 the true ν on the Sys-ID scale where
+        ``latent_viscosity_given`` (training only), else ``z``."""
+        if not self.config.latent_viscosity_given:
+            return z
+        told = to_unit(batch.viscosity.to(z.dtype), self.config.viscosity_range)
+        return torch.cat([told[:, None], z[:, 1:]], 1)
 
     def latent_viscosity_error(self, z: torch.Tensor, batch: SceneBatch) -> torch.Tensor:
         """Mean over particles of (log10 ν(z_0) - log10 ν)², ``z [N, D]`` per particle,

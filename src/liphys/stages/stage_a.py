@@ -143,6 +143,7 @@ def make_config(
     burn_in: int | None = None,
     energy_weight: float | None = None,
     latent_supervision: float | None = None,
+    latent_viscosity_given: bool | None = None,
     **overrides,
 ) -> TrainConfig:
     """A run's config from a dataset and a preset; ``overrides`` change preset fields,
@@ -204,6 +205,11 @@ def make_config(
         **({} if burn_in is None else {"burn_in": burn_in}),
         **({} if energy_weight is None else {"energy_weight": energy_weight}),
         **({} if latent_supervision is None else {"latent_supervision": latent_supervision}),
+        **(
+            {}
+            if latent_viscosity_given is None
+            else {"latent_viscosity_given": latent_viscosity_given}
+        ),
     )
     if device is None:
         device = "cuda" if torch.cuda.is_available() else "cpu"
