@@ -611,8 +611,8 @@ def test_the_energy_term_is_each_scenes_speed_error_and_adds_to_the_total(window
 def test_latent_supervision_tells_dimension_0_the_true_viscosity(windows, kind):
     """``latent_supervision``: the loss gains the squared log10-ν error of the drawn
     latent's dimension 0 times the weight (Eq. 2's total unchanged at weight 0), the
-    helper is the log error to first order, and a few steps on it move the latent
-    towards the truth's ν."""
+    helper is that log error, and a few steps on it move the latent towards the truth's
+    ν; with ``latent_viscosity_given`` the transition reads the truth in dimension 0."""
     from liphys.models.cconv_net import SceneBatch
     from liphys.models.simulator import to_unit
 
@@ -667,11 +667,12 @@ def test_latent_supervision_tells_dimension_0_the_true_viscosity(windows, kind):
     given.transition.forward = lambda *a, **k: seen.append(a[2].detach()) or forward(*a, **k)
     with torch.no_grad():
         out = given.loss(batch, torch.Generator().manual_seed(1))
-    want = to_unit(sb_nu := SceneBatch.from_samples(batch, 0.3).viscosity, (0.01, 0.4))
+    true_nu = SceneBatch.from_samples(batch, 0.3).viscosity
+    want = to_unit(true_nu, (0.01, 0.4))
     assert len(seen) == 2 and all(torch.allclose(x[:, 0], want.to(x.dtype)) for x in seen)
     # the other dimensions as drawn: anew each step, or once a window for a global latent
     assert torch.allclose(seen[0][:, 1], seen[1][:, 1]) == (kind == "global_latent")
-    assert float(out["latent_viscosity"]) > 0 and len(sb_nu) == len(seen[0])
+    assert float(out["latent_viscosity"]) > 0 and len(true_nu) == len(seen[0])
     with pytest.raises(ConfigError, match="--latent-supervision W"):
         _config(kind, transition="sph_viscosity", latent_viscosity_given=True)
     with pytest.raises(ConfigError, match="latent-supervision"):

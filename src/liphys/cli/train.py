@@ -16,7 +16,9 @@ def _train(args) -> int:
     else:
         if args.data is None or args.out is None:
             raise ConfigError("give --data DATASET... and --out RUN (or --resume RUN)")
-        fields = field_values(args, PRESET_FIELDS + MODEL_FIELDS)
+        from liphys.models.config import LOSS_FIELDS
+
+        fields = field_values(args, PRESET_FIELDS + list(LOSS_FIELDS))
         if fields["window"] is not None:
             fields["window"] = tuple(fields["window"])
         if fields["init"] == "none":
@@ -84,14 +86,16 @@ PRESET_FIELDS = [
     "pushforward", "pushforward_draw", "scene_draw", "compare_schedule",
 ]  # fmt: skip
 """The ``SimulatorPreset`` fields ``train simulator`` takes as flags."""
-MODEL_FIELDS = [
-    "beta", "kl_floor", "burn_in", "energy_weight", "latent_supervision", "latent_viscosity_given",
-]  # fmt: skip
-"""...and the ``SimulatorConfig`` fields."""
 
 
 def _parser_ts(tsub) -> None:
-    from liphys.models.config import INTEGRATORS, TRANSITIONS, VELOCITY_INPUTS, SimulatorConfig
+    from liphys.models.config import (
+        INTEGRATORS,
+        LOSS_FIELDS,
+        TRANSITIONS,
+        VELOCITY_INPUTS,
+        SimulatorConfig,
+    )
     from liphys.presets import SIMULATOR_PRESETS, SimulatorPreset
     from liphys.stages.configs import PUSHFORWARD_DRAWS, SCENE_DRAWS
 
@@ -120,7 +124,7 @@ def _parser_ts(tsub) -> None:
                 "burn_in": "B", "energy_weight": "W", "latent_supervision": "W"}  # fmt: skip
     add_fields(ts, SimulatorPreset, PRESET_FIELDS, presets=SIMULATOR_PRESETS,
                choices=choices, metavars=metavars)  # fmt: skip
-    add_fields(ts, SimulatorConfig, MODEL_FIELDS, default=SimulatorConfig(), metavars=metavars)
+    add_fields(ts, SimulatorConfig, list(LOSS_FIELDS), default=SimulatorConfig(), metavars=metavars)
     ts.add_argument("--seed", type=int, default=0)
     ts.add_argument("--device", default=None, help="cpu or cuda (default: cuda when present)")
     ts.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -147,11 +147,7 @@ def dimension_0_reading(model, z0, nu) -> dict:
     transition applies it as ν (``sph_viscosity``): each fluid's mean ``z0`` decoded as
     the transition decodes it, against the true ``nu``: Spearman, the median
     |Δlog10 ν| and the share within a factor 1.3."""
-    from liphys.models.simulator import _Transition
-
-    read = _Transition.viscosity(
-        model.transition, torch.as_tensor(z0, dtype=torch.float64)[:, None]
-    )
+    read = model.transition.viscosity(torch.as_tensor(z0, dtype=torch.float64)[:, None])
     read = read.numpy()
     err = np.abs(np.log10(read) - np.log10(np.asarray(nu, float)))
     # a reading alike for every fluid has no order (NaN, as Spearman's is undefined)

@@ -39,6 +39,13 @@ VELOCITY_INPUTS = ("absolute", "relative")
 """What the transition network is told of the velocities (``SimulatorConfig.velocity_input``)."""
 
 
+LOSS_FIELDS = (
+    "beta", "kl_floor", "burn_in", "energy_weight", "latent_supervision", "latent_viscosity_given",
+)  # fmt: skip
+"""The ``SimulatorConfig`` fields that set the training loss, which ``train simulator``
+takes as flags and ``stages.make_config`` by name."""
+
+
 @dataclass(frozen=True)
 class SimulatorConfig:
     """Everything that fixes a simulator's architecture; saved in every checkpoint."""

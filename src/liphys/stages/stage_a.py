@@ -34,7 +34,7 @@ from liphys.data.files import split_path, write_bytes_atomic, write_json_atomic
 from liphys.errors import ConfigError, DatasetError, LiphysError
 from liphys.models import Simulator, SimulatorConfig, build_simulator
 from liphys.models.cconv_net import remap_fluid_inputs, to_antisymmetric
-from liphys.models.config import GRAPH_NETWORKS
+from liphys.models.config import GRAPH_NETWORKS, LOSS_FIELDS
 from liphys.models.simulator import input_columns, raw_for_std
 from liphys.presets import SimulatorPreset, get_simulator_preset
 from liphys.progress import tqdm
@@ -138,17 +138,14 @@ def make_config(
     window: tuple[int, int] | None = None,
     seed: int = 0,
     device: str | None = None,
-    beta: float | None = None,
-    kl_floor: float | None = None,
-    burn_in: int | None = None,
-    energy_weight: float | None = None,
-    latent_supervision: float | None = None,
-    latent_viscosity_given: bool | None = None,
     **overrides,
 ) -> TrainConfig:
     """A run's config from a dataset and a preset; ``overrides`` change preset fields,
-    ``beta`` the weight of the KL term (the paper: 0.1); ``window`` (given, predicted)
+    and those named in ``LOSS_FIELDS`` (``beta``, the weight of the KL term, and the
+    other loss settings) the model's, where not None; ``window`` (given, predicted)
     defaults to the preset's."""
+    model_fields = {k: v for k in LOSS_FIELDS if (v := overrides.pop(k, None)) is not None}
+    burn_in = model_fields.get("burn_in")
     sizes = get_simulator_preset(preset, **overrides)
     window = tuple(sizes.window if window is None else window)
     if window[0] < 1 or window[1] < 1:
@@ -200,16 +197,7 @@ def make_config(
         relax_iterations=sizes.relax_iterations,
         antisymmetric=sizes.antisymmetric,
         velocity_input=sizes.velocity_input,
-        **({} if beta is None else {"beta": beta}),
-        **({} if kl_floor is None else {"kl_floor": kl_floor}),
-        **({} if burn_in is None else {"burn_in": burn_in}),
-        **({} if energy_weight is None else {"energy_weight": energy_weight}),
-        **({} if latent_supervision is None else {"latent_supervision": latent_supervision}),
-        **(
-            {}
-            if latent_viscosity_given is None
-            else {"latent_viscosity_given": latent_viscosity_given}
-        ),
+        **model_fields,
     )
     if device is None:
         device = "cuda" if torch.cuda.is_available() else "cpu"
