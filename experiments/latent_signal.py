@@ -17,7 +17,7 @@ clearly the loss says so. Three measurements on the ``small`` dataset:
 ``--starts A B`` draws the windows of 1 and 2 from those whose first frame is in [A, B)
 (3 draws from every window, as training does). Usage::
 
-    python experiments/latent_signal.py --model small-probabilistic --sysid small-sysid
+    python experiments/latent_signal.py --model small-probabilistic-paper --sysid small-sysid-paper
 """
 
 from __future__ import annotations
@@ -124,8 +124,10 @@ def gradient(data, init, batches=10, kind="probabilistic", checkpoint=None) -> d
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--data", default="data/small/particles")
-    ap.add_argument("--model", default="small-probabilistic", help="latent model (architecture)")
-    ap.add_argument("--sysid", default="small-sysid")
+    ap.add_argument(
+        "--model", default="small-probabilistic-paper", help="latent model (architecture)"
+    )
+    ap.add_argument("--sysid", default="small-sysid-paper")
     ap.add_argument("--starts", type=int, nargs=2, default=(0, 194), metavar=("A", "B"))
     ap.add_argument("--untrained", action="store_true", help="features of fresh weights")
     ap.add_argument("--out", default=None)

@@ -28,7 +28,7 @@ from liphys.stages import load_simulator
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--data", default="data/small/particles")
-    ap.add_argument("--model", default="small-probabilistic", help="architecture to copy")
+    ap.add_argument("--model", default="small-probabilistic-paper", help="architecture to copy")
     ap.add_argument("--frames", type=int, default=7)
     ap.add_argument("--max-start", type=int, default=0, help="windows start before this frame")
     ap.add_argument("--iterations", type=int, default=400)

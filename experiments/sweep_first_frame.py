@@ -24,7 +24,7 @@ def main() -> None:
     ap.add_argument("videos", nargs="+")
     ap.add_argument("--renderer", required=True, help="pretrained renderer (run or name)")
     ap.add_argument("--out", required=True)
-    ap.add_argument("--simulator", default="small-sysid")
+    ap.add_argument("--simulator", default="small-sysid-paper")
     ap.add_argument("--preset", default="small")
     ap.add_argument(
         "--viscosity", type=float, nargs="+", default=[0.02, 0.04, 0.065, 0.08, 0.12, 0.2, 0.3]

@@ -2,7 +2,7 @@
 every particle is given its true viscosity and density, against the same model given one
 fixed (viscosity, density) for every particle of every scene.
 
-    .venv/bin/python experiments/sysid_response.py small-sysid --data data/small/particles
+    .venv/bin/python experiments/sysid_response.py small-sysid-paper --data data/small/particles
 
 If the fixed rows that span the training range are far worse than the true one, the
 model reads the properties strongly; if the row at the dataset's mean viscosity is

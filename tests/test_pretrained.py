@@ -3,6 +3,7 @@ Open3D, the registry's checks (names, radii, checksums) and every shipped name s
 
 from __future__ import annotations
 
+import json
 import shutil
 
 import numpy as np
@@ -248,6 +249,34 @@ def test_a_shipped_run_loads_by_name_and_matches_the_run(tmp_path, tiny_particle
     again = pretrained.annotate("tiny-cconv", probe={"r2": 0.5})
     assert again.sha256 == entry.sha256 and again.info["probe"] == {"r2": 0.5}
     load_simulator("tiny-cconv")
+    # An alias is the same file and figures under another name; its figures are the
+    # target's, so annotating it writes to the target, and an alias of an alias is refused.
+    al = pretrained.alias("tiny-best", "tiny-cconv", "the best tiny model")
+    assert (al.file, al.sha256, al.description) == (entry.file, entry.sha256, "the best tiny model")
+    assert al.info["alias_of"] == "tiny-cconv" and al.info["probe"] == {"r2": 0.5}
+    c, meta = load_simulator("tiny-best")
+    assert meta["shipped"] == "tiny-best"
+    pairs = zip(a.state_dict().values(), c.state_dict().values(), strict=True)
+    assert all(torch.equal(x, y) for x, y in pairs)
+    pretrained.annotate("tiny-best", probe={"r2": 0.25})
+    assert pretrained.get_shipped("tiny-cconv").info["probe"] == {"r2": 0.25}
+    assert "probe" not in json.loads((pkg / "models.json").read_text())["tiny-best"]
+    with pytest.raises(ConfigError, match="itself an alias"):
+        pretrained.alias("tiny-best2", "tiny-best", "no")
+    assert "| `tiny-best` (= `tiny-cconv`) | cconv |" in pretrained.models_markdown()
+
+
+def test_the_short_names_are_the_best_models_and_the_papers_recipes_stay():
+    """Issue 24: `small-sysid` and `small-probabilistic` stand for the best Sys-ID and
+    latent models; the paper's recipes keep their files under `-paper` names."""
+    for short, kind in (("small-sysid", "sysid"), ("small-probabilistic", "probabilistic")):
+        e = pretrained.get_shipped(short)
+        target = pretrained.get_shipped(e.info["alias_of"])
+        assert (e.file, e.sha256, e.kind) == (target.file, target.sha256, kind)
+        assert e.info["response"] == target.info["response"]
+        paper = pretrained.get_shipped(f"{short}-paper")
+        assert paper.file == f"{short}-paper.pt" and paper.kind == kind
+        assert "alias_of" not in paper.info
 
 
 def test_probe_recovers_a_linear_signal_and_rejects_noise():
@@ -408,7 +437,7 @@ def test_models_lists_each_probe_against_its_controls(capsys):
 
     assert main(["models"]) == 0
     out = capsys.readouterr().out
-    block = out[out.index("small-probabilistic:") :]
+    block = out[out.index("small-probabilistic-paper:") :]
     assert "viscosity probe: R^2 0.383" in block and "on the prior chain: R^2 0.199" in block
     assert "untrained controls (5 seeds): R^2 0.381 to 0.517" in block
 

@@ -1057,7 +1057,7 @@ def test_a_failed_init_leaves_nothing_a_corrected_command_is_refused_for(
     run = tmp_path / "run"
     argv = ["train", "simulator", "--data", str(tiny_particles), "--out", str(run)]
     argv += ["--model", "sysid", "--preset", "tiny", "--iterations", "2", "--quiet"]
-    assert main([*argv, "--init", "small-sysid"]) == 2  # a 0.05 m model on 0.08 m data
+    assert main([*argv, "--init", "small-sysid-paper"]) == 2  # a 0.05 m model on 0.08 m data
     assert "particle radius" in capsys.readouterr().err
     assert not (run / "config.json").exists()
     # a folder some earlier liphys left with a config and no checkpoint is no obstacle

@@ -23,6 +23,8 @@ def _models(args) -> int:
         i = e.info
         print(f"{name}: {e.kind}, particle radius {e.particle_radius:g} m ({e.file})")
         print(f"    {e.description}")
+        if i.get("alias_of"):
+            print(f"    the same file and figures as {i['alias_of']}:")
         if "source" in i:
             print(f"    source: {i['source']}")
         if "command" in i:

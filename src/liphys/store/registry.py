@@ -63,13 +63,30 @@ def _registry_file() -> Path:
 
 
 def _registry() -> dict[str, ShippedModel]:
-    text = _registry_file().read_text()
+    raw = json.loads(_registry_file().read_text())
     out = {}
-    for name, d in json.loads(text).items():
+    for name, d in raw.items():
         d = dict(d)
+        target = d.get("alias_of")
+        if target is not None:
+            # a name that stands for another entry's file and figures (issue 24: the best
+            # Sys-ID and probabilistic models under the short names), with its own words
+            if target not in raw or "alias_of" in raw[target]:
+                raise DatasetError(
+                    f"models.json: {name} is an alias of {target!r}, which is not a model "
+                    "entry of its own; reinstall liphys"
+                )
+            words = d.get("description", "")
+            d = {**raw[target], "alias_of": target, "description": words}
         known = {k: d.pop(k) for k in ("file", "sha256", "format", "kind", "particle_radius")}
         out[name] = ShippedModel(name, description=d.pop("description", ""), info=d, **known)
     return out
+
+
+def alias_target(name: str) -> str:
+    """The entry whose file and figures ``name`` stands for (``name`` itself unless it
+    is an alias)."""
+    return get_shipped(name).info.get("alias_of", name)
 
 
 def shipped_models() -> dict[str, ShippedModel]:
@@ -100,7 +117,7 @@ def models_markdown() -> str:
         )
         t2 = i.get("table2")
         t2s = "-" if not t2 else (
-            f"{f(t2['d1'])} / {f(t2['dbar'])}, {f(t2.get('worst_scene_escaped'))} %"
+            f"{f(t2.get('d1'))} / {f(t2.get('dbar'))}, {f(t2.get('worst_scene_escaped'))} %"
         )  # fmt: skip
         rs = i.get("response")
         rss = "-" if not rs else (
@@ -114,8 +131,9 @@ def models_markdown() -> str:
                 f"{f(rs.get('spearman_mean'))}"
             )
         psnr = f(i.get("psnr"), 1, " dB")
+        shown = f"`{name}`" + (f" (= `{i['alias_of']}`)" if i.get("alias_of") else "")
         lines.append(
-            f"| `{name}` | {e.kind} | {e.particle_radius:g} | {trained} | {t2s} | {rss} | "
+            f"| {shown} | {e.kind} | {e.particle_radius:g} | {trained} | {t2s} | {rss} | "
             f"{ident} | {psnr} |"
         )
     return "\n".join(lines) + "\n"
@@ -325,10 +343,19 @@ def ship_renderer(run, name: str, command: str, **info) -> ShippedModel:
 
 
 def annotate(name: str, **info) -> ShippedModel:
-    """Add measured figures (``table2``, ``probe``) to a shipped model's entry; the
-    file and its checksum stay as they are."""
-    get_shipped(name)
-    return _register(name, info, update=True)
+    """Add measured figures (``table2``, ``probe``) to a shipped model's entry (an
+    alias's go to the entry it stands for); the file and its checksum stay as they are."""
+    target = alias_target(name)
+    _register(target, info, update=True)
+    return get_shipped(name)
+
+
+def alias(name: str, target: str, description: str) -> ShippedModel:
+    """Register ``name`` as another name for shipped model ``target``: the same file and
+    figures, its own description. A maintainer's tool."""
+    if get_shipped(target).info.get("alias_of"):
+        raise ConfigError(f"{target} is itself an alias; name the model it stands for")
+    return _register(name, {"alias_of": target, "description": description})
 
 
 def table2_row(table2_json, source: str) -> dict:
