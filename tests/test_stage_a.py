@@ -683,6 +683,62 @@ def test_latent_supervision_tells_dimension_0_the_true_viscosity(windows, kind):
         _config(kind, transition="sph_viscosity", latent_supervision=-1.0)
 
 
+@pytest.mark.parametrize("kind", ["probabilistic", "global_latent"])
+def test_latent_supervision_prior_asks_the_prior_chain_for_the_viscosity(
+    windows, kind, tiny_particles, tmp_path
+):
+    """``latent_supervision_prior``: the same log10-ν error on the prior's means adds to
+    the total (Eq. 2's terms unchanged), a few steps on it alone lower it, it may stand
+    in for the posterior's term beside ``latent_viscosity_given``, and a run's log.csv
+    gains a column for each such term."""
+    batch = [windows[0], windows[3]]
+    kw = {"transition": "sph_viscosity"}
+    _weighted_term_adds_to_the_total(
+        batch, kind, "latent_supervision_prior", "latent_viscosity_prior", 3.0, **kw
+    )
+    torch.manual_seed(0)
+    model = build_simulator(_config(kind, latent_supervision_prior=10.0, **kw))
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    first = None
+    for _ in range(12):
+        out = model.loss(batch, torch.Generator().manual_seed(1))
+        assert "latent_viscosity" not in out
+        first = float(out["latent_viscosity_prior"].detach()) if first is None else first
+        opt.zero_grad()
+        out["total"].backward()
+        opt.step()
+    with torch.no_grad():
+        last = float(model.loss(batch, torch.Generator().manual_seed(1))["latent_viscosity_prior"])
+    assert last < 0.5 * first
+    _config(kind, latent_supervision_prior=1.0, latent_viscosity_given=True, **kw)
+    with pytest.raises(ConfigError, match="latent_supervision_prior"):
+        _config(kind, latent_supervision_prior=-1.0, **kw)
+    with pytest.raises(ConfigError, match="latent-supervision"):
+        _config(kind, latent_supervision_prior=1.0)  # the CConv transition reads no ν
+    if kind == "probabilistic":
+        from liphys.stages import make_config, train_simulator
+
+        run = tmp_path / "run"
+        cfg = make_config(
+            tiny_particles, kind, "tiny", iterations=2, transition="sph_viscosity",
+            latent_supervision=1.0, latent_supervision_prior=0.5,
+        )  # fmt: skip
+        train_simulator(run, cfg, False)
+        head, *rows = (run / "log.csv").read_text().splitlines()
+        assert head.endswith(",latent_viscosity,latent_viscosity_prior") and len(rows) == 2
+        assert all(float(r.split(",")[-1]) > 0 for r in rows)
+        # a log begun before these columns keeps its header when the run goes on
+        from liphys.stages.stage_a import LOG_FIELDS, resume
+
+        n = len(LOG_FIELDS)
+        plain = [",".join(LOG_FIELDS)] + [",".join(r.split(",")[:n]) for r in rows]
+        (run / "log.csv").write_text("\n".join(plain) + "\n")
+        resume(run, iterations=3, progress=False)
+        head, *rows = (run / "log.csv").read_text().splitlines()
+        assert head == ",".join(LOG_FIELDS) and len(rows) == 3
+        assert all(len(r.split(",")) == n for r in rows)
+
+
 def test_no_position_grad_keeps_the_positions_path_but_not_the_geometry(windows):
     batch = [windows[0], windows[3]]
     grads = {}

@@ -121,7 +121,8 @@ def _parser_ts(tsub) -> None:
     metavars = {"window": ("GIVEN", "PREDICTED"), "max_start": "F", "freeze_transition": "N",
                 "relax_iterations": "N", "free_flight": "P",
                 "pushforward": "W", "compare_schedule": "M",
-                "burn_in": "B", "energy_weight": "W", "latent_supervision": "W"}  # fmt: skip
+                "burn_in": "B", "energy_weight": "W", "latent_supervision": "W",
+                "latent_supervision_prior": "W"}  # fmt: skip
     add_fields(ts, SimulatorPreset, PRESET_FIELDS, presets=SIMULATOR_PRESETS,
                choices=choices, metavars=metavars)  # fmt: skip
     add_fields(ts, SimulatorConfig, list(LOSS_FIELDS), default=SimulatorConfig(), metavars=metavars)

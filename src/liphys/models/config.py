@@ -40,7 +40,8 @@ VELOCITY_INPUTS = ("absolute", "relative")
 
 
 LOSS_FIELDS = (
-    "beta", "kl_floor", "burn_in", "energy_weight", "latent_supervision", "latent_viscosity_given",
+    "beta", "kl_floor", "burn_in", "energy_weight", "latent_supervision",
+    "latent_supervision_prior", "latent_viscosity_given",
 )  # fmt: skip
 """The ``SimulatorConfig`` fields that set the training loss, which ``train simulator``
 takes as flags and ``stages.make_config`` by name."""
@@ -99,6 +100,13 @@ class SimulatorConfig:
     latent need not read the ν it applies, and the network learns to give the fluid its
     viscosity some other way; with it the latent applies the truth's ν, as a Sys-ID
     model's input does (0: Eq. 2 alone, the paper's unsupervised latent)."""
+    latent_supervision_prior: float = 0.0
+    """Training, as ``latent_supervision``: weight of the same term on the prior's means
+    at each compared frame (after the given frames and the model's own predictions, as a
+    rollout reads them), where ``latent_supervision`` is on the posterior's draw. With
+    free bits (``kl_floor``) the KL term stops pulling the prior onto the posterior once
+    it is under the floor, so the posterior may read the fluid while the prior, which a
+    rollout uses, does not; this term asks the prior itself (0: none)."""
     latent_viscosity_given: bool = False
     """Training, with ``latent_supervision``: the transition reads latent dimension 0 as
     the scene's true ν (a Sys-ID model's input) instead of the posterior's draw, so it
@@ -194,7 +202,11 @@ class SimulatorConfig:
             raise ConfigError(
                 f"latent_supervision must be 0 or more, got {self.latent_supervision!r}"
             )
-        if self.latent_supervision and (
+        if not self.latent_supervision_prior >= 0:
+            raise ConfigError(
+                f"latent_supervision_prior must be 0 or more, got {self.latent_supervision_prior!r}"
+            )
+        if (self.latent_supervision or self.latent_supervision_prior) and (
             self.kind not in ("probabilistic", "global_latent")
             or self.transition != "sph_viscosity"
         ):
@@ -204,11 +216,14 @@ class SimulatorConfig:
                 f"transition reads ν from it (--transition sph_viscosity), got --model "
                 f"{self.kind} --transition {self.transition}"
             )
-        if self.latent_viscosity_given and not self.latent_supervision:
+        if self.latent_viscosity_given and not (
+            self.latent_supervision or self.latent_supervision_prior
+        ):
             raise ConfigError(
                 "--latent-viscosity-given trains the transition on the true ν in latent "
                 "dimension 0, and the chains then learn that dimension only from the "
-                "supervision term: give --latent-supervision W (W > 0) with it"
+                "supervision term: give --latent-supervision W (W > 0) with it (or "
+                "--latent-supervision-prior W)"
             )
         if not (isinstance(self.relax_iterations, int) and self.relax_iterations >= 0):
             raise ConfigError(

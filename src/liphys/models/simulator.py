@@ -719,7 +719,7 @@ class ProbabilisticSimulator(Simulator):
             self._prior_step(mem, pos_in[t], vel_in[t], batch) for t in range(b, k)
         ]
         p, v = pos_in[-1], vel_in[-1]
-        pos_terms, energy, told = [], [], []
+        pos_terms, energy, told, told_prior = [], [], [], []
         if self.global_latent:
             # One latent per scene: the posterior after the whole window against the
             # prior after the given frames.
@@ -727,6 +727,9 @@ class ProbabilisticSimulator(Simulator):
             kl = kl_diag_gaussians(*q_seq[-1], *p_seq[-1]).mean()
             if cfg.latent_supervision:
                 told.append(self.latent_viscosity_error(z, batch))
+            if cfg.latent_supervision_prior:
+                prior_mu = self._latent_per_particle(p_seq[-1][0], batch)
+                told_prior.append(self.latent_viscosity_error(prior_mu, batch))
             z = self._given_viscosity(z, batch)
             for t in range(m):
                 prev = p
@@ -757,6 +760,8 @@ class ProbabilisticSimulator(Simulator):
                         energy.append(speed_error(batch, prev, p, true_prev, pos_out[t], cfg.dt))
                     if cfg.latent_supervision:
                         told.append(self.latent_viscosity_error(z, batch))
+                    if cfg.latent_supervision_prior:
+                        told_prior.append(self.latent_viscosity_error(pm, batch))
                 if t + 1 < m:
                     p_seq.append(self._prior_step(mem, p, v, batch))
             kl = torch.stack([x.mean() for x in kls]).mean()
@@ -766,6 +771,9 @@ class ProbabilisticSimulator(Simulator):
         if told:
             terms["latent_viscosity"] = torch.stack(told).mean()
             total = total + cfg.latent_supervision * terms["latent_viscosity"]
+        if told_prior:
+            terms["latent_viscosity_prior"] = torch.stack(told_prior).mean()
+            total = total + cfg.latent_supervision_prior * terms["latent_viscosity_prior"]
         return dict(terms, total=total, kl=kl)
 
     def _given_viscosity(self, z: torch.Tensor, batch: SceneBatch) -> torch.Tensor:

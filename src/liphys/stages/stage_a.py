@@ -433,6 +433,17 @@ class StageATrainer:
             **values,
         }
 
+    def log_fields(self) -> tuple[str, ...]:
+        """``log.csv``'s columns: ``LOG_FIELDS`` and the loss terms this run's config adds
+        (the speed term, the latent-supervision terms), each as the loss returns it."""
+        m = self.config.model
+        extra = {
+            "energy": getattr(m, "energy_weight", 0),
+            "latent_viscosity": getattr(m, "latent_supervision", 0),
+            "latent_viscosity_prior": getattr(m, "latent_supervision_prior", 0),
+        }
+        return LOG_FIELDS + tuple(k for k, w in extra.items() if w)
+
     def compared_now(self) -> int:
         """The predicted frames compared at this step: the window's, or the part of
         ``compare_schedule`` the step falls in (parts are shares of the run's
@@ -480,10 +491,14 @@ class StageATrainer:
         sizes = self.config.sizes
         end = sizes.iterations if until is None else min(until, sizes.iterations)
         log = self.run / "log.csv"
-        header = ",".join(LOG_FIELDS)
+        fields = self.log_fields()
+        first = _first_line(log) if log.exists() else None
+        if first == ",".join(LOG_FIELDS):
+            fields = LOG_FIELDS  # a log begun before its run's extra terms had columns
+        header = ",".join(fields)
         # A kill just after the log was created can leave it without its header line: a
         # log that does not start with the header has no rows worth keeping either.
-        new_log = not log.exists() or _first_line(log) != header
+        new_log = first != header
         if new_log and self.rank == 0:
             log.write_text("")
         bar = tqdm(
@@ -496,7 +511,7 @@ class StageATrainer:
         )
         saved = time.monotonic()
         with open(log if self.rank == 0 else os.devnull, "a", newline="") as fh:
-            writer = csv.DictWriter(fh, fieldnames=LOG_FIELDS, extrasaction="ignore")
+            writer = csv.DictWriter(fh, fieldnames=fields, extrasaction="ignore")
             if new_log and self.rank == 0:
                 writer.writeheader()
                 fh.flush()
