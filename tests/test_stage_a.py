@@ -607,6 +607,24 @@ def test_the_energy_term_is_each_scenes_speed_error_and_adds_to_the_total(window
         _config(kind, energy_weight=-1.0)
 
 
+def _adam_on_the_term(batch, config, key, steps=12):
+    """A model of ``config`` trained ``steps`` Adam steps on its loss: the ``key`` term
+    before and after, and the last loss."""
+    torch.manual_seed(0)
+    model = build_simulator(config)
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    first = None
+    for _ in range(steps):
+        out = model.loss(batch, torch.Generator().manual_seed(1))
+        first = float(out[key].detach()) if first is None else first
+        opt.zero_grad()
+        out["total"].backward()
+        opt.step()
+    with torch.no_grad():
+        last = float(model.loss(batch, torch.Generator().manual_seed(1))[key])
+    return first, last, out
+
+
 @pytest.mark.parametrize("kind", ["probabilistic", "global_latent"])
 def test_latent_supervision_tells_dimension_0_the_true_viscosity(windows, kind):
     """``latent_supervision``: the loss gains the squared log10-ν error of the drawn
@@ -643,18 +661,10 @@ def test_latent_supervision_tells_dimension_0_the_true_viscosity(windows, kind):
     geo = float(10 ** ((w * torch.log10(torch.tensor([0.03, 0.3]))).sum() / w.sum()))
     assert min(costs, key=costs.get) == min(costs, key=lambda c: abs(math.log10(c / geo)))
     # a few Adam steps on the weighted loss lower the term
-    torch.manual_seed(0)
-    model = build_simulator(_config(kind, transition="sph_viscosity", latent_supervision=10.0))
-    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
-    first = None
-    for _ in range(12):
-        out = model.loss(batch, torch.Generator().manual_seed(1))
-        first = float(out["latent_viscosity"].detach()) if first is None else first
-        opt.zero_grad()
-        out["total"].backward()
-        opt.step()
-    with torch.no_grad():
-        last = float(model.loss(batch, torch.Generator().manual_seed(1))["latent_viscosity"])
+    first, last, _ = _adam_on_the_term(
+        batch, _config(kind, transition="sph_viscosity", latent_supervision=10.0),
+        "latent_viscosity",
+    )  # fmt: skip
     assert last < 0.5 * first
     # given: the transition reads the true ν in dimension 0, the supervision term the draw
     torch.manual_seed(0)
@@ -696,20 +706,9 @@ def test_latent_supervision_prior_asks_the_prior_chain_for_the_viscosity(
     _weighted_term_adds_to_the_total(
         batch, kind, "latent_supervision_prior", "latent_viscosity_prior", 3.0, **kw
     )
-    torch.manual_seed(0)
-    model = build_simulator(_config(kind, latent_supervision_prior=10.0, **kw))
-    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
-    first = None
-    for _ in range(12):
-        out = model.loss(batch, torch.Generator().manual_seed(1))
-        assert "latent_viscosity" not in out
-        first = float(out["latent_viscosity_prior"].detach()) if first is None else first
-        opt.zero_grad()
-        out["total"].backward()
-        opt.step()
-    with torch.no_grad():
-        last = float(model.loss(batch, torch.Generator().manual_seed(1))["latent_viscosity_prior"])
-    assert last < 0.5 * first
+    cfg = _config(kind, latent_supervision_prior=10.0, **kw)
+    first, last, out = _adam_on_the_term(batch, cfg, "latent_viscosity_prior")
+    assert last < 0.5 * first and "latent_viscosity" not in out
     _config(kind, latent_supervision_prior=1.0, latent_viscosity_given=True, **kw)
     with pytest.raises(ConfigError, match="latent_supervision_prior"):
         _config(kind, latent_supervision_prior=-1.0, **kw)
