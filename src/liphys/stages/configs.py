@@ -257,7 +257,12 @@ backpropagation through the issue-24 models' 50 steps (SPH viscosity, relaxation
 12.8 s an iteration at the demo's 30 frames beside another job, this 1.6-2.2 s at 50."""
 
 # The paper's rate (1e-4) moves a per-particle latent by about 1e-4 an iteration, which
-# needs its 100k iterations; the smaller presets take larger steps.
+# needs its 100k iterations; the smaller presets take larger steps. Stage C at `small`
+# and `demo` takes 1e-2 (until 2026-12-25 1e-3): at 1e-3 its 60 iterations left the prior
+# learner short of Stage B's posterior (KL 1892 -> 231 nats a particle), so a fluid whose
+# posterior read ν 0.388 ran at 0.16 in a new scene (129 mm off against 47 mm with the
+# reading pinned); at 1e-2 the KL ends at 2.5 and the adapted prior applies 0.52 (58 mm).
+# Its whole budget, 60 x 1e-2, stays under the paper's 50k x 1e-4.
 LEARN_PRESETS = {
     "tiny": LearnPreset(
         _b(
@@ -292,12 +297,12 @@ LEARN_PRESETS = {
     ),
     "small": LearnPreset(
         _b(iterations=100, lr=2e-2, rays_per_frame=32, checkpoint_every=10, **_FEW_FRAMES),
-        _c(iterations=60, lr=1e-3, rays_per_frame=32, checkpoint_every=10),
+        _c(iterations=60, lr=1e-2, rays_per_frame=32, checkpoint_every=10),
         frames=50,
     ),
     "demo": LearnPreset(  # make demo: the small models on a 30-frame, 8-view video
         _b(iterations=60, lr=2e-2, rays_per_frame=32, checkpoint_every=10, **_FEW_FRAMES),
-        _c(iterations=25, lr=1e-3, rays_per_frame=32, checkpoint_every=10),
+        _c(iterations=25, lr=1e-2, rays_per_frame=32, checkpoint_every=10),
         frames=30,
     ),
     "paper": LearnPreset(
