@@ -135,7 +135,22 @@ def test_identification_recovers_the_viscosity_a_model_was_run_at(response_set):
         identify_viscosity(_sim("cconv"), seqs)
 
 
-def test_learn_from_particles(response_set, tmp_path):
+def test_learn_from_particles(response_set, tmp_path, monkeypatch):
+    # a preset's Stage C for particle observations is the one learn PARTICLES takes
+    from dataclasses import replace
+
+    from liphys.stages import configs
+
+    tiny = configs.LEARN_PRESETS["tiny"]
+    monkeypatch.setitem(
+        configs.LEARN_PRESETS,
+        "tiny",
+        replace(tiny, stage_c_particles=replace(tiny.stage_c, lr=0.03)),
+    )
+    assert (
+        configs.LEARN_PRESETS["small"].stage_c_particles.lr
+        == 10 * configs.LEARN_PRESETS["small"].stage_c.lr
+    )
     write_adapted(tmp_path / "sysid.pt", _sim("sysid"), "untrained", {})
     write_adapted(tmp_path / "prob.pt", _sim("probabilistic"), "untrained", {})
     data = str(response_set / "nu0.2.h5")
@@ -164,6 +179,7 @@ def test_learn_from_particles(response_set, tmp_path):
     assert main([*argv, *common]) == 0
     fluid = json.loads((out / "fluid.json").read_text())
     assert {"particle_before", "particle_after"} <= set(fluid["stage_b"])
+    assert json.loads((out / "request.json").read_text())["stage_c"]["lr"] == 0.03
     log = (out / "stage_b" / "log.csv").read_text().splitlines()
     assert log[0].split(",")[1] == "particle"
     err = [float(row.split(",")[1]) for row in log[1:]]

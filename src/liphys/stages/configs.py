@@ -197,7 +197,8 @@ class StageCConfig:
     iterations: int = 100
     """Stage C's Adam iterations (the paper: 50k)."""
     lr: float = 1e-4
-    """Stage C's initial rate, cosine-annealed to 0 (the paper: 1e-4)."""
+    """Stage C's initial rate, cosine-annealed to 0 (the paper: 1e-4). From particles
+    (``learn PARTICLES``) the small and demo presets take 1e-2 (``stage_c_particles``)."""
     rays_per_frame: int = 512
     """Pixel rays per observed frame and iteration of the photometric loss."""
     eval_rays_per_frame: int = 2048
@@ -244,6 +245,9 @@ class LearnPreset:
     """The NeuroFluid baseline (all of T_θ through the renderer)."""
     sysid: StageBConfig = _b(iterations=100, lr=0.05, rays_per_frame=32)
     """The Sys-ID baseline (log ν and log ρ through the renderer)."""
+    stage_c_particles: StageCConfig | None = None
+    """Stage C when the fluid is learned from particles (``learn PARTICLES``; None: as
+    from a video, ``stage_c``)."""
 
 
 _TINY_EVAL_RAYS = 256
@@ -257,12 +261,16 @@ backpropagation through the issue-24 models' 50 steps (SPH viscosity, relaxation
 12.8 s an iteration at the demo's 30 frames beside another job, this 1.6-2.2 s at 50."""
 
 # The paper's rate (1e-4) moves a per-particle latent by about 1e-4 an iteration, which
-# needs its 100k iterations; the smaller presets take larger steps. Stage C at `small`
-# and `demo` takes 1e-2 (until 2026-12-25 1e-3): at 1e-3 its 60 iterations left the prior
-# learner short of Stage B's posterior (KL 1892 -> 231 nats a particle), so a fluid whose
-# posterior read ν 0.388 ran at 0.16 in a new scene (129 mm off against 47 mm with the
-# reading pinned); at 1e-2 the KL ends at 2.5 and the adapted prior applies 0.52 (58 mm).
-# Its whole budget, 60 x 1e-2, stays under the paper's 50k x 1e-4.
+# needs its 100k iterations; the smaller presets take larger steps. From particles Stage C
+# at `small` and `demo` takes 1e-2 (1e-3 from a video): at 1e-3 its 60 iterations left the
+# prior learner short of Stage B's posterior (KL 1892 -> 231 nats a particle), so a fluid
+# whose posterior read ν 0.388 ran at 0.16 in a new scene (129 mm off against 47 mm with
+# the reading pinned); at 1e-2 the KL ends at 2.5 and the adapted prior applies 0.52 (58
+# mm), within 1.8 mm of the pinned reading for the thinner fluids. From a video, whose
+# Stage B reads thick fluids about 1.5 x too thick, carrying the reading made the transfer
+# worse (the five Cuboid videos' own-ν errors 125 -> 143 mm on average, the two-fluid
+# video's unseen scenes 54.3 -> 70.5 mm d-bar), so a video's Stage C keeps 1e-3. The whole
+# budget, 60 x 1e-2, stays under the paper's 50k x 1e-4.
 LEARN_PRESETS = {
     "tiny": LearnPreset(
         _b(
@@ -297,13 +305,15 @@ LEARN_PRESETS = {
     ),
     "small": LearnPreset(
         _b(iterations=100, lr=2e-2, rays_per_frame=32, checkpoint_every=10, **_FEW_FRAMES),
-        _c(iterations=60, lr=1e-2, rays_per_frame=32, checkpoint_every=10),
+        _c(iterations=60, lr=1e-3, rays_per_frame=32, checkpoint_every=10),
         frames=50,
+        stage_c_particles=_c(iterations=60, lr=1e-2, rays_per_frame=32, checkpoint_every=10),
     ),
     "demo": LearnPreset(  # make demo: the small models on a 30-frame, 8-view video
         _b(iterations=60, lr=2e-2, rays_per_frame=32, checkpoint_every=10, **_FEW_FRAMES),
-        _c(iterations=25, lr=1e-2, rays_per_frame=32, checkpoint_every=10),
+        _c(iterations=25, lr=1e-3, rays_per_frame=32, checkpoint_every=10),
         frames=30,
+        stage_c_particles=_c(iterations=25, lr=1e-2, rays_per_frame=32, checkpoint_every=10),
     ),
     "paper": LearnPreset(
         _b(iterations=100_000, lr=1e-4, rays_per_frame=1024, checkpoint_every=1000),

@@ -687,7 +687,7 @@ def learn_particles(
     b_cfg = replace(lp.stage_b, seed=seed)
     if gradients is not None:
         b_cfg = replace(b_cfg, gradients=gradients)
-    c_cfg = replace(lp.stage_c, seed=seed)
+    c_cfg = replace(lp.stage_c_particles or lp.stage_c, seed=seed)
     b_cfg, c_cfg = overridden(b_cfg, stage_b), overridden(c_cfg, stage_c)
     sim, sim_meta = load_simulator(simulator)
     sim = _method_simulator(sim, method)
