@@ -26,6 +26,7 @@ from pathlib import Path
 import torch
 
 from liphys.eval.response import load_response_set
+from liphys.generate.recipes import RESPONSE_VISCOSITIES, response_split
 from liphys.models.simulator import batched_rollout
 from liphys.stages import load_simulator
 from liphys.stages.identify import per_frame_one_to_one, rollout_item
@@ -73,6 +74,8 @@ def main() -> None:
     b = (names.index(req["scene"]) + 1) % len(names)
     seq = sets[split][b]
     item = rollout_item(seq)
+    splits = [response_split(nu) for nu in RESPONSE_VISCOSITIES]  # the transfer row's columns
+    others = [rollout_item(sets[sp][b]) for sp in splits]
     sim, _ = load_simulator(req["simulator"])
     sim = headroom(sim, b_cfg)
     read = float(sim.transition.viscosity(torch.as_tensor(target[0])).mean())
@@ -85,7 +88,7 @@ def main() -> None:
         fields = {}
         for kv in filter(None, spec.split(",")):
             k, v = kv.split("=")
-            fields[k] = int(v) if k in ("iterations",) else float(v)
+            fields[k] = int(v) if k == "iterations" else float(v)
         cfg = replace(base, **fields)
         model = headroom(load_simulator(req["simulator"])[0], b_cfg)
         with tempfile.TemporaryDirectory() as tmp:
@@ -93,14 +96,12 @@ def main() -> None:
             metrics = fit.fit(False)
         model.eval()
         nu, pred = _applied(model, item)
-        others = [sets[sp][b] for sp in sets if sp.startswith("nu")]
         with torch.no_grad():
-            preds = batched_rollout(model, [rollout_item(q) for q in others], 2,
-                                    int(seq["pos"].shape[0]) - 2, False)  # fmt: skip
+            preds = batched_rollout(model, others, 2, int(seq["pos"].shape[0]) - 2, False)
         row = {"stage_c": fields or "the preset's", "kl_after": metrics.get("kl_after"),
                "applied_nu": nu, "error_mm": _error_mm(pred, seq),
                "transfer_row_mm": [_error_mm(p, q) for p, q in zip(preds, others, strict=True)],
-               "transfer_columns": [sp for sp in sets if sp.startswith("nu")]}  # fmt: skip
+               "transfer_columns": splits}  # fmt: skip
         rows.append(row)
         print(f"  Stage C {fields or 'as the preset'}: KL {row['kl_after']:.1f}, the adapted "
               f"prior applies ν {nu:.3f}, {row['error_mm']:.1f} mm", flush=True)  # fmt: skip

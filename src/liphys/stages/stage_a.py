@@ -438,9 +438,9 @@ class StageATrainer:
         (the speed term, the latent-supervision terms), each as the loss returns it."""
         m = self.config.model
         extra = {
-            "energy": getattr(m, "energy_weight", 0),
-            "latent_viscosity": getattr(m, "latent_supervision", 0),
-            "latent_viscosity_prior": getattr(m, "latent_supervision_prior", 0),
+            "energy": m.energy_weight,
+            "latent_viscosity": m.latent_supervision,
+            "latent_viscosity_prior": m.latent_supervision_prior,
         }
         return LOG_FIELDS + tuple(k for k, w in extra.items() if w)
 
