@@ -263,6 +263,12 @@ def test_a_shipped_run_loads_by_name_and_matches_the_run(tmp_path, tiny_particle
     assert "probe" not in json.loads((pkg / "models.json").read_text())["tiny-best"]
     with pytest.raises(ConfigError, match="itself an alias"):
         pretrained.alias("tiny-best2", "tiny-best", "no")
+    # An alias never replaces a model with its own file; re-pointing an alias is allowed.
+    with pytest.raises(ConfigError, match="its own file"):
+        pretrained.alias("small-cconv", "tiny-cconv", "no")
+    with pytest.raises(ConfigError, match="of itself"):
+        pretrained.alias("tiny-cconv", "tiny-cconv", "no")
+    assert pretrained.alias("tiny-best", "tiny-cconv", "again").description == "again"
     assert "| `tiny-best` (= `tiny-cconv`) | cconv |" in pretrained.models_markdown()
 
 

@@ -97,6 +97,31 @@ def test_the_implicit_step_solves_backward_euler_and_conserves_momentum():
     assert float(sv.acceleration(pos, rigid, nu, 0.05, ij).abs().max()) < 1e-9
 
 
+def test_sub_steps_approach_the_exact_viscous_decay():
+    """K backward-Euler steps of dt / K damp as (I + dt L / K)^-K, closer to the exact
+    exp(-dt L) with every K (one step of dt damps a thick fluid's modes too little); the
+    transition takes them with ``viscosity_substeps``, for no other transition."""
+    pos, vel, nu = _cluster(n=40)
+    nu = torch.full_like(nu, 0.4)
+    ij = sv.pairs(pos, 0.05)
+    x, c = sv.coefficients(pos, nu, 0.05, ij)
+    basis = torch.eye(3 * len(pos), dtype=pos.dtype).reshape(-1, len(pos), 3)
+    lap = torch.stack([sv.laplacian(b, x, c, ij).reshape(-1) for b in basis], 1)
+    exact = (torch.linalg.matrix_exp(-0.02 * lap) @ vel.reshape(-1)).reshape(vel.shape)
+    errors = []
+    for k in (1, 2, 4, 16):
+        v = vel
+        for _ in range(k):
+            v = sv.implicit_step(pos, v, nu, 0.05, 0.02 / k, ij, iterations=200, tol=1e-12)
+        errors.append(float((v - exact).norm()))
+        assert float((v**2).sum()) >= float((exact**2).sum()) - 1e-9  # never over-damps
+    assert errors == sorted(errors, reverse=True) and errors[-1] < 0.25 * errors[0], errors
+    with pytest.raises(ConfigError, match="viscosity-substeps"):
+        _config("sysid", viscosity_substeps=4)
+    with pytest.raises(ConfigError, match="count >= 1"):
+        _config("sysid", transition="sph_viscosity", viscosity_substeps=0)
+
+
 def _unrolled_step(pos, vel, nu, ij, iterations=200):
     """The backward-Euler step by conjugate gradients with autograd through every
     iteration: the reference for the implicit gradient."""
@@ -160,6 +185,14 @@ def test_the_sph_viscosity_transition(sequences):
         v = (traj[1] - traj[0]) / 0.02
         spread[nu] = float((v - v.mean(0)).norm(dim=1).mean())
     assert spread[0.4] < 0.85 * spread[0.01], spread
+    # four sub-steps damp the thick block's stirring more than one step of dt
+    sub = build_simulator(
+        _config("sysid", transition="sph_viscosity", integrator="ballistic", viscosity_substeps=4)
+    )
+    sub.load_state_dict(model.state_dict())
+    (traj,) = sub.rollout([item], 1, 1, sample=False)
+    v = (traj[1] - traj[0]) / 0.02
+    assert float((v - v.mean(0)).norm(dim=1).mean()) < 0.97 * spread[0.4]  # 1.16 vs 1.23
     prob = build_simulator(
         _config("probabilistic", transition="sph_viscosity", integrator="ballistic")
     )

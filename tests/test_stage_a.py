@@ -1021,6 +1021,26 @@ def test_max_start_keeps_the_early_windows(tmp_path, tiny_particles):
         make_config(tiny_particles, "cconv", "tiny", max_start=-1)
 
 
+def test_a_late_share_draws_that_share_of_windows_from_anywhere(tmp_path, tiny_particles):
+    from liphys.stages.stage_a import StageATrainer, late_share_weights
+
+    every = ParticleWindows(str(tiny_particles / "train.h5"), k=2, m=2)
+    late = torch.tensor([s >= 3 for _, _, s in every.items])
+    w = late_share_weights(every, 3, 0.25)
+    assert float(w.sum()) == pytest.approx(1.0)
+    assert float(w[late].sum()) == pytest.approx(0.25 * float(late.double().mean()))
+    base = torch.rand(len(every), dtype=torch.float64)  # a scene draw's weights carry through
+    wb = late_share_weights(every, 3, 1.0, base)
+    torch.testing.assert_close(wb, base / base.sum())
+    cfg = make_config(tiny_particles, "cconv", "tiny", max_start=2, late_share=0.5, batch_size=64)
+    starts = [s["start"] for s in StageATrainer(tmp_path / "l", cfg).draw()]
+    assert min(starts) < 2 and max(starts) >= 2  # early windows and late ones
+    with pytest.raises(ConfigError, match="without --max-start"):
+        make_config(tiny_particles, "cconv", "tiny", late_share=0.5)
+    with pytest.raises(ConfigError, match="from 0 to 1"):
+        make_config(tiny_particles, "cconv", "tiny", max_start=2, late_share=1.5)
+
+
 def test_a_log_viscosity_draw_weights_scenes_by_their_inverse_viscosity(tiny_particles):
     """``scene_draw log_viscosity`` draws a window with weight mean(1/nu) over its scene's
     particles: thin fluids are drawn in that proportion more often, from the batch stream

@@ -183,6 +183,9 @@ class SimulatorPreset:
     relax_iterations: int = 0
     """Density-relaxation iterations after the network's correction
     (``SimulatorConfig.relax_iterations``; 0: none)."""
+    viscosity_substeps: int = 1
+    """Backward-Euler steps of dt / K a frame for the ``sph_viscosity`` transition's
+    viscosity term (``SimulatorConfig.viscosity_substeps``; 1: one step of dt)."""
     integrator: str = "dlf"
     """The transition's step before the correction (``SimulatorConfig.integrator``):
     ``dlf`` (DeepLagrangianFluids', a free body falls half of g dt^2 a step short) or
@@ -202,6 +205,11 @@ class SimulatorPreset:
     """Training windows start before this frame (0: anywhere). The first frames of a
     scene are where the fluid falls, splashes and spreads, so where its viscosity shows;
     later it mostly lies still, whatever its viscosity."""
+    late_share: float = 0.0
+    """With ``max_start``: the share of training windows drawn from anywhere in the scene
+    instead (the same draw, ``scene_draw``, over every window), so the model also learns
+    the settled fluid that Table 2's one-step error is mostly measured on (0: every
+    window starts before ``max_start``)."""
     latent_lr: float = 0.0
     """Adam's initial rate for the latent chains (encoder, prior and posterior), halved
     on the same schedule as ``lr`` (0: ``lr`` for every weight)."""
@@ -279,6 +287,13 @@ def get_simulator_preset(name: str, **overrides) -> SimulatorPreset:
         )
     if p.max_start < 0:
         raise ConfigError(f"--max-start must be >= 0 (0: windows anywhere), got {p.max_start}")
+    if not 0.0 <= p.late_share <= 1.0:
+        raise ConfigError(f"--late-share {p.late_share:g}: give the share of windows, from 0 to 1")
+    if p.late_share and not p.max_start:
+        raise ConfigError(
+            "--late-share draws a share of the windows past --max-start; without --max-start "
+            "every window is drawn from anywhere already (give --max-start F, or drop it)"
+        )
     if p.latent_lr < 0:
         raise ConfigError(f"--latent-lr must be positive (or 0: --lr), got {p.latent_lr}")
     if p.freeze_transition < 0:

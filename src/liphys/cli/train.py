@@ -82,7 +82,8 @@ PRESET_FIELDS = [
     "rotate",
     "position_grad",
     "integrator", "transition", "conserve_momentum", "antisymmetric", "relax_iterations",
-    "velocity_input", "latent_std", "max_start", "latent_lr", "freeze_transition",
+    "viscosity_substeps", "velocity_input", "latent_std", "max_start", "late_share",
+    "latent_lr", "freeze_transition",
     "pushforward", "pushforward_draw", "scene_draw", "compare_schedule",
 ]  # fmt: skip
 """The ``SimulatorPreset`` fields ``train simulator`` takes as flags."""
@@ -118,8 +119,9 @@ def _parser_ts(tsub) -> None:
     choices = {"integrator": INTEGRATORS, "transition": TRANSITIONS,
                "velocity_input": VELOCITY_INPUTS,
                "pushforward_draw": PUSHFORWARD_DRAWS, "scene_draw": SCENE_DRAWS}  # fmt: skip
-    metavars = {"window": ("GIVEN", "PREDICTED"), "max_start": "F", "freeze_transition": "N",
-                "relax_iterations": "N", "free_flight": "P",
+    metavars = {"window": ("GIVEN", "PREDICTED"), "max_start": "F", "late_share": "P",
+                "freeze_transition": "N",
+                "relax_iterations": "N", "viscosity_substeps": "K", "free_flight": "P",
                 "pushforward": "W", "compare_schedule": "M",
                 "burn_in": "B", "energy_weight": "W", "latent_supervision": "W",
                 "latent_supervision_prior": "W"}  # fmt: skip

@@ -160,6 +160,13 @@ class SimulatorConfig:
     convolution (``models.cconv_net.AntisymmetricConv``, Prantl et al. 2022) instead of a
     CConv plus a dense layer: what particle j adds to i's correction is minus what i adds
     to j's, so a body no wall reaches keeps its momentum by construction."""
+    viscosity_substeps: int = 1
+    """``sph_viscosity``: backward-Euler steps of dt / K a frame for the viscosity term
+    (K = 1: one step of dt). One step of dt damps a velocity mode of rate λ by 1 / (1 + λ
+    dt), where the solver's many small steps damp it by about exp(-λ dt): for the bulk
+    modes of a thick fluid (λ dt of a few at ν 0.4) one step damps several times less than
+    the truth, and the network has to make up the rest. K steps damp by (1 + λ dt / K)^-K,
+    closer to exp(-λ dt) (issue 24's response ratio)."""
     relax_iterations: int = 0
     """Density-relaxation iterations after the network's correction (``models.relax``,
     after Neural SPH): particles a learned step packed closer than the data's rest
@@ -224,6 +231,16 @@ class SimulatorConfig:
                 "dimension 0, and the chains then learn that dimension only from the "
                 "supervision term: give --latent-supervision W (W > 0) with it (or "
                 "--latent-supervision-prior W)"
+            )
+        if not (isinstance(self.viscosity_substeps, int) and self.viscosity_substeps >= 1):
+            raise ConfigError(
+                f"viscosity_substeps must be a count >= 1, got {self.viscosity_substeps!r}"
+            )
+        if self.viscosity_substeps > 1 and self.transition != "sph_viscosity":
+            raise ConfigError(
+                f"--viscosity-substeps {self.viscosity_substeps} sub-steps the viscosity term "
+                "of --transition sph_viscosity; this model's transition is "
+                f"{self.transition!r}, which has none (give --transition sph_viscosity)"
             )
         if not (isinstance(self.relax_iterations, int) and self.relax_iterations >= 0):
             raise ConfigError(

@@ -337,7 +337,9 @@ class _Transition(nn.Module):
 
             r = self.config.particle_radius
             ij = sv.pairs(pos, r, batch.offset)
-            vel1 = sv.implicit_step(pos, vel1, self.viscosity(extra), r, dt, ij)
+            nu, k = self.viscosity(extra), self.config.viscosity_substeps
+            for _ in range(k):
+                vel1 = sv.implicit_step(pos, vel1, nu, r, dt / k, ij)
         pos1 = pos + dt * (vel + vel1) / 2
         if state is not None:
             nbh = state.search(pos1, self.config.radius)

@@ -195,6 +195,7 @@ def make_config(
         transition=sizes.transition,
         conserve_momentum=sizes.conserve_momentum,
         relax_iterations=sizes.relax_iterations,
+        viscosity_substeps=sizes.viscosity_substeps,
         antisymmetric=sizes.antisymmetric,
         velocity_input=sizes.velocity_input,
         **model_fields,
@@ -232,11 +233,15 @@ class StageATrainer:
             config.data,
             k=config.window_in,
             m=config.window_out + config.sizes.pushforward,
-            max_start=config.sizes.max_start,
+            max_start=0 if config.sizes.late_share else config.sizes.max_start,
         )
         self._weights = None
         if config.sizes.scene_draw == "log_viscosity":
             self._weights = self.data.log_viscosity_weights()
+        if config.sizes.late_share:
+            self._weights = late_share_weights(
+                self.data, config.sizes.max_start, config.sizes.late_share, self._weights
+            )
         r = _dataset_radius(self.data)
         if not config.model.fits_radius(r):
             raise DatasetError(
@@ -543,6 +548,18 @@ FLIGHT_HIGH = torch.tensor([2.0, 3.0, 2.0])
 """m/s: the range of a free-flight window's velocity (``SimulatorPreset.free_flight``):
 the training scenes' horizontal velocities, and a body thrown up at up to 3 m/s or
 already falling at 2 m/s."""
+
+
+def late_share_weights(data, max_start: int, share: float, base=None) -> torch.Tensor:
+    """Drawing weights over ``data``'s windows (``ParticleWindows`` built without a
+    ``max_start``): a share ``1 - share`` of the draws among the windows that start before
+    ``max_start`` and ``share`` among all of them, each part weighted by ``base`` (the
+    scene draw's weights; None: uniform)."""
+    base = torch.ones(len(data), dtype=torch.float64) if base is None else base.double()
+    early = torch.tensor([s < max_start for _, _, s in data.items], dtype=torch.float64)
+    if not float((base * early).sum()) > 0:
+        raise DatasetError(f"no training window starts before --max-start {max_start}")
+    return (1.0 - share) * base * early / (base * early).sum() + share * base / base.sum()
 
 
 def free_flight_window(s: dict, first: torch.Tensor, velocity: torch.Tensor, gravity) -> dict:

@@ -355,6 +355,14 @@ def alias(name: str, target: str, description: str) -> ShippedModel:
     figures, its own description. A maintainer's tool."""
     if get_shipped(target).info.get("alias_of"):
         raise ConfigError(f"{target} is itself an alias; name the model it stands for")
+    if name == target:
+        raise ConfigError(f"{name} cannot be an alias of itself")
+    current = json.loads(_registry_file().read_text()).get(name)
+    if current is not None and "alias_of" not in current:
+        raise ConfigError(
+            f"{name} is a shipped model with its own file ({current.get('file')}); an alias "
+            "would hide it: rename that model first, or pick another name for the alias"
+        )
     return _register(name, {"alias_of": target, "description": description})
 
 
