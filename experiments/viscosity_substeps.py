@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import json
-from dataclasses import replace
 from pathlib import Path
 
 import torch
@@ -33,9 +32,7 @@ def main() -> None:
     torch.set_num_threads(1)
     out = {}
     for k in args.substeps:
-        model, _ = load_simulator(args.model)
-        model.config = replace(model.config, viscosity_substeps=k)
-        model.transition.config = model.config
+        model = load_simulator(args.model)[0].with_config(viscosity_substeps=k)
         name = f"{args.model} K={k}"
         rep = evaluate_response([(name, model.eval())], args.data, progress=False)
         s = out[k] = summarise(rep)["models"][name]

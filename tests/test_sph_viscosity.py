@@ -110,9 +110,7 @@ def test_sub_steps_approach_the_exact_viscous_decay():
     exact = (torch.linalg.matrix_exp(-0.02 * lap) @ vel.reshape(-1)).reshape(vel.shape)
     errors = []
     for k in (1, 2, 4, 16):
-        v = vel
-        for _ in range(k):
-            v = sv.implicit_step(pos, v, nu, 0.05, 0.02 / k, ij, iterations=200, tol=1e-12)
+        v = sv.implicit_step(pos, vel, nu, 0.05, 0.02, ij, iterations=200, tol=1e-12, substeps=k)
         errors.append(float((v - exact).norm()))
         assert float((v**2).sum()) >= float((exact**2).sum()) - 1e-9  # never over-damps
     assert errors == sorted(errors, reverse=True) and errors[-1] < 0.25 * errors[0], errors

@@ -108,13 +108,18 @@ class Simulator(nn.Module, abc.ABC):
     def device(self) -> torch.device:
         return self.gravity.device
 
-    def with_viscosity_max(self, nu: float | None) -> Simulator:
-        """The same model, its transition applying ν up to ``nu``
-        (``SimulatorConfig.viscosity_max``); in place, returned for chaining."""
-        self.config = replace(self.config, viscosity_max=nu)
+    def with_config(self, **fields) -> Simulator:
+        """The same model with ``fields`` of its ``SimulatorConfig`` replaced, its
+        transition reading the new config too; in place, returned for chaining."""
+        self.config = replace(self.config, **fields)
         if hasattr(self, "transition"):
             self.transition.config = self.config
         return self
+
+    def with_viscosity_max(self, nu: float | None) -> Simulator:
+        """The same model, its transition applying ν up to ``nu``
+        (``SimulatorConfig.viscosity_max``); in place, returned for chaining."""
+        return self.with_config(viscosity_max=nu)
 
     @property
     def probabilistic(self) -> bool:
@@ -337,9 +342,10 @@ class _Transition(nn.Module):
 
             r = self.config.particle_radius
             ij = sv.pairs(pos, r, batch.offset)
-            nu, k = self.viscosity(extra), self.config.viscosity_substeps
-            for _ in range(k):
-                vel1 = sv.implicit_step(pos, vel1, nu, r, dt / k, ij)
+            vel1 = sv.implicit_step(
+                pos, vel1, self.viscosity(extra), r, dt, ij,
+                substeps=self.config.viscosity_substeps,
+            )  # fmt: skip
         pos1 = pos + dt * (vel + vel1) / 2
         if state is not None:
             nbh = state.search(pos1, self.config.radius)

@@ -204,16 +204,21 @@ class _BackwardEuler(torch.autograd.Function):
 
 def implicit_step(
     positions, velocities, viscosity, particle_radius: float, dt: float, ij=None,
-    iterations: int = 24, tol: float = 1e-6,
+    iterations: int = 24, tol: float = 1e-6, substeps: int = 1,
 ) -> torch.Tensor:  # fmt: skip
     """The velocities after a backward-Euler viscosity step of ``dt``:
     (I + dt L) v' = v, by at most ``iterations`` conjugate-gradient steps (stopping once
     the residual falls under ``tol`` of the right-hand side's norm), multiplying by L as
-    sparse matrices (``BlockOperator``) or, on CPU, in one fused kernel (``solve``).
+    sparse matrices (``BlockOperator``) or, on CPU, in one fused kernel (``solve``);
+    ``substeps`` K: K such steps of dt / K on the same positions, so one L serves them all.
     Differentiable in the positions, velocities and viscosities, implicitly
     (``_BackwardEuler``: exact for the converged solve)."""
     ij = pairs(positions, particle_radius) if ij is None else ij
     if ij[0].numel() == 0:
         return velocities
     x, c = coefficients(positions, viscosity, particle_radius, ij)
-    return _BackwardEuler.apply(velocities, x, c, ij[0], ij[1], dt, iterations, tol)
+    for _ in range(substeps):
+        velocities = _BackwardEuler.apply(
+            velocities, x, c, ij[0], ij[1], dt / substeps, iterations, tol
+        )
+    return velocities
