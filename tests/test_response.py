@@ -135,6 +135,51 @@ def test_identification_recovers_the_viscosity_a_model_was_run_at(response_set):
         identify_viscosity(_sim("cconv"), seqs)
 
 
+def test_multiple_shooting_predicts_each_frame_once_from_the_truth(response_set):
+    """``identify_viscosity(horizon=H)``: each frame after the given one predicted by one
+    piece of at most H steps from the truth's frames before it; with H the scene's length
+    it is the one rollout; it still finds the viscosity a model made the scenes at."""
+    from liphys.stages.identify import (
+        _shooting_errors,
+        per_frame_one_to_one,
+        rollout_item,
+        shooting_pieces,
+    )  # fmt: skip
+
+    model = _sim("sysid")
+    s = dict(ParticleSequences(response_set / "nu0.1.h5")[0])
+    frames = int(s["pos"].shape[0])
+    items = [rollout_item(s)]
+    with torch.no_grad():
+        (whole,) = model.rollout(items, 1, frames - 1, sample=False)
+        one = per_frame_one_to_one(whole[1:], s["pos"][1:]).mean()
+        assert _shooting_errors(model, items, 1, frames)[0] == pytest.approx(one, rel=1e-5)
+        pieces = shooting_pieces(frames, 1, 7)
+        predicted = []
+        for a, g in pieces:
+            piece = dict(items[0], pos=s["pos"][a:], vel=s["vel"][a:])
+            (traj,) = model.rollout([piece], g, 7, sample=False)
+            end = min(a + g + 7, frames)
+            predicted += list(per_frame_one_to_one(traj[g : end - a], s["pos"][a + g : end]))
+        assert len(predicted) == frames - 1  # every frame after the given one, once
+        got = _shooting_errors(model, items, 1, 7)[0]
+        assert got == pytest.approx(float(np.mean(predicted)), rel=1e-5)
+        assert got < one  # pieces from the truth drift less than the whole rollout
+    seqs = []
+    for nu in (0.03, 0.2):
+        t = dict(s, viscosity=torch.full_like(s["viscosity"], nu))
+        t["density"] = torch.full_like(s["density"], 1000.0)
+        (traj,) = model.rollout([t], 1, frames - 1, sample=False)
+        seqs.append(dict(t, pos=traj))
+    fitted = identify_viscosity(model, seqs, n_given=1, horizon=7)
+    assert abs(np.log10(fitted[0] / 0.03)) < 0.03 and abs(np.log10(fitted[1] / 0.2)) < 0.03
+    assert identify_viscosity(model, seqs, n_given=1, horizon=0) == identify_viscosity(
+        model, seqs, n_given=1
+    )  # 0: one rollout
+    with pytest.raises(ConfigError, match="horizon"):
+        identify_viscosity(model, seqs, n_given=1, horizon=-1)
+
+
 def test_learn_from_particles(response_set, tmp_path, monkeypatch):
     # a preset's Stage C for particle observations is the one learn PARTICLES takes
     from dataclasses import replace
@@ -162,6 +207,13 @@ def test_learn_from_particles(response_set, tmp_path, monkeypatch):
     assert fluid["observed"] == "particles" and 0.01 <= fluid["properties"]["viscosity"] <= 0.4
     model, _ = load_simulator(out)
     assert model.config.fixed_properties[0] == pytest.approx(fluid["properties"]["viscosity"])
+    out = tmp_path / "fluid_shooting"  # multiple shooting: another fit, said in the request
+    argv = ["learn", data, "--simulator", str(tmp_path / "sysid.pt"), "--out", str(out)]
+    assert main([*argv, "--method", "sysid", "--sysid-horizon", "5", *common]) == 0
+    shot = json.loads((out / "fluid.json").read_text())
+    assert fluid["request"]["horizon"] == 10  # the default: pieces of 10 frames
+    assert shot["request"]["horizon"] == 5 and 0.01 <= shot["properties"]["viscosity"] <= 0.4
+    assert shot["properties"]["viscosity"] != fluid["properties"]["viscosity"]
 
     out = tmp_path / "fluid_pacnerf"  # PAC-NeRF's MPM at the Sys-ID model's sizes
     argv = ["learn", data, "--simulator", str(tmp_path / "sysid.pt"), "--out", str(out)]
@@ -221,6 +273,19 @@ def test_learn_from_particles_refuses_bad_input(response_set, tmp_path, capsys):
                 "x",
             ],
             "--renderer is for learning from a video",
+        ),  # fmt: skip
+        (
+            [
+                "--simulator",
+                str(tmp_path / "sysid.pt"),
+                "--scene-name",
+                "start_00",
+                "--method",
+                "ours",
+                "--sysid-horizon",
+                "5",
+            ],
+            "--sysid-horizon is for the viscosity fits",
         ),  # fmt: skip
     ]
     for extra, message in cases:

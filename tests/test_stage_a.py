@@ -1267,3 +1267,49 @@ def test_a_run_saved_before_a_new_field_resumes_at_its_default(tmp_path, tiny_pa
     (run / "config.json").write_text(json.dumps(info))
     assert main(argv) == 0  # the same command: the same run, done
     assert main([*argv, "--pushforward-draw", "uniform"]) == 2  # not what that run ran with
+
+
+def test_one_step_sources_are_evenly_spaced_true_frames():
+    from liphys.models.simulator import one_step_sources
+
+    assert one_step_sources(2, 10, 1) == [1]
+    assert one_step_sources(2, 10, 4) == [1, 4, 7, 10]  # the last given, ..., the last with a next
+    assert one_step_sources(2, 2, 4) == [1, 2]  # no repeats when the window is short
+    assert one_step_sources(2, 1, 3) == [1]
+
+
+@pytest.mark.parametrize("kind", ["sysid", "cconv"])
+def test_the_one_step_term_is_single_steps_from_the_truth(windows, kind):
+    """``one_step_weight``: the loss gains Eq. 2's position error of one step from each
+    source frame of the truth, the same as stepping each scene from each frame on its
+    own; a few Adam steps on it lower it; refused for a latent model."""
+    from liphys.models.cconv_net import SceneBatch
+    from liphys.models.simulator import one_step_sources
+
+    batch = [windows[0], windows[3], windows[5]]
+    model = _weighted_term_adds_to_the_total(
+        batch, kind, "one_step_weight", "one_step", 0.7, one_step_frames=3,
+        integrator="ballistic",
+    )  # fmt: skip
+    with torch.no_grad():
+        got = float(model.loss(batch)["one_step"])
+        total, count = 0.0, 0
+        for t in one_step_sources(2, 2, 3):
+            for s in batch:
+                pos = torch.cat([s["pos_in"], s["pos_out"]])
+                vel = model.given_velocities(pos, torch.cat([s["vel_in"], s["vel_out"]]))
+                sb = SceneBatch.from_samples([s], model.config.radius, crop=[pos[[t, t + 1]]])
+                p1, _, n = model.transition(
+                    pos[t], vel[t], model.physical_inputs(sb), sb, model.gravity
+                )
+                total += float(model.position_error(p1, pos[t + 1], n)) * len(p1)
+                count += len(p1)
+    assert got == pytest.approx(total / count, rel=1e-5)
+    first, last, _ = _adam_on_the_term(
+        batch, _config(kind, one_step_weight=1.0, integrator="ballistic"), "one_step"
+    )
+    assert last < first
+    with pytest.raises(ConfigError, match="deterministic"):
+        _config("probabilistic", one_step_weight=1.0)
+    with pytest.raises(ConfigError, match="one_step_frames"):
+        _config(kind, one_step_frames=0)

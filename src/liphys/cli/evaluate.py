@@ -81,6 +81,7 @@ def _evaluate_response(args) -> int:
     report = evaluate_response(
         models, args.data, args.n_given, identify=not args.no_identify, progress=not args.quiet,
         identify_by=tuple(args.identify_by or ["particles"]), identify_starts=args.identify_starts,
+        identify_horizon=args.identify_horizon,
     )  # fmt: skip
     md = response_markdown(report)
     for name, model in models if args.learn else ():
@@ -177,8 +178,11 @@ def _parser_eR(esub) -> None:
         "Gaussian-splat silhouettes of the true particles, perfect masks from 5 cameras "
         "(repeatable)",
     )
-    add_params(eR, ER, {"identify_starts": "identify on the first N starts only (default: all)"},
-               metavars={"identify_starts": "N"})  # fmt: skip
+    add_params(eR, ER, {"identify_starts": "identify on the first N starts only (default: all)",
+                        "identify_horizon": "identify by particles in pieces of H frames, each "
+                        "from the truth's frames before it (multiple shooting, as learn "
+                        "PARTICLES --method sysid); 0: one rollout from the first frame"},
+               metavars={"identify_starts": "N", "identify_horizon": "H"})  # fmt: skip
     eR.add_argument(
         "--learn",
         type=int,

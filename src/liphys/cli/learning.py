@@ -18,14 +18,8 @@ def _estimate_initial(args) -> int:
 
     video = VideoFolder(args.video)
     out = args.out or initial_out(args.video)
-    est = estimate_initial(
-        video,
-        visual_preset(args),
-        frame=args.frame,
-        sampling=args.sampling,
-        seed=args.seed,
-        progress=not args.quiet,
-    )
+    est = estimate_initial(video, visual_preset(args), frame=args.frame, sampling=args.sampling,
+                           seed=args.seed, progress=not args.quiet)  # fmt: skip
     truth = args.truth
     if truth is None and truth_path(args.video).is_file():
         truth = truth_path(args.video)
@@ -64,9 +58,8 @@ def _learn_particles(args) -> int:
                 f"{flag} is for learning from a video; {args.video} is a particle file, whose "
                 "first frame, container and walls are its own"
             )
-    fluid = learn_particles(
-        args.video, args.simulator, args.out, scene=args.scene_name, **_common(args)
-    )
+    fluid = learn_particles(args.video, args.simulator, args.out, scene=args.scene_name,
+                            horizon=args.sysid_horizon, **_common(args))  # fmt: skip
     if args.method in PROPERTY_FITS:
         p = fluid["properties"]
         what = f"fitted viscosity {p['viscosity']:.4f} (density held at {p['density']:.0f})"
@@ -94,6 +87,9 @@ def _learn(args) -> int:
         args.renderer = reused_renderer(args.reuse)  # the one its warm-up started from
     if args.scene_name is not None:
         raise ConfigError("--scene-name picks a scene of a particle file; a video has one")
+    if args.sysid_horizon is not None:
+        raise ConfigError(f"--sysid-horizon fits a particle file in pieces of its true "
+                          f"frames; {args.video} is a video")  # fmt: skip
     fluid = learn(
         args.video,
         args.simulator,
@@ -284,6 +280,10 @@ def _method_args(le) -> None:
         "identify videos right, see docs/RESULTS.md) or gradient (Adam on log nu, log rho "
         "through the rollout)",
     )  # fmt: skip
+    le.add_argument("--sysid-horizon", type=int, default=None, metavar="H", help="--method sysid "
+                    "or pacnerf from a particle file: fit nu in pieces of H frames, each rolled "
+                    "out from the true frames before it (multiple shooting; default 10); 0: "
+                    "one rollout from the first frame")  # fmt: skip
     le.add_argument(
         "--bodies", type=int, default=None,
         help="fluid bodies in the video (Section 5.3; default: scene.json's \"bodies\", else "

@@ -124,7 +124,8 @@ def _parser_ts(tsub) -> None:
                 "relax_iterations": "N", "viscosity_substeps": "K", "free_flight": "P",
                 "pushforward": "W", "compare_schedule": "M",
                 "burn_in": "B", "energy_weight": "W", "latent_supervision": "W",
-                "latent_supervision_prior": "W"}  # fmt: skip
+                "latent_supervision_prior": "W", "one_step_weight": "W",
+                "one_step_frames": "N"}  # fmt: skip
     add_fields(ts, SimulatorPreset, PRESET_FIELDS, presets=SIMULATOR_PRESETS,
                choices=choices, metavars=metavars)  # fmt: skip
     add_fields(ts, SimulatorConfig, list(LOSS_FIELDS), default=SimulatorConfig(), metavars=metavars)

@@ -115,11 +115,14 @@ def free_fall_errors(pred: torch.Tensor, true: torch.Tensor, frame: int) -> tupl
 def evaluate_response(
     models, data: Path, n_given: int = 2, identify: bool = False, progress: bool = True,
     identify_by: tuple[str, ...] = ("particles",), identify_starts: int | None = None,
+    identify_horizon: int = 10,
 ) -> dict:  # fmt: skip
     """The yardstick for ``models`` (``(name, Simulator)`` pairs) on a response set;
     ``identify`` adds each Sys-ID model's ``identification_report``, by each of
     ``identify_by`` (``particles``, ``silhouette``), on the first ``identify_starts``
-    starts (default all)."""
+    starts (default all); ``identify_horizon`` H fits by particles in pieces of H frames
+    from the truth (``identify_viscosity``'s multiple shooting, as ``learn PARTICLES
+    --method sysid`` does by default; 0: one rollout from the first frame)."""
     sets = load_response_set(data)
     splits = [response_split(nu) for nu in RESPONSE_VISCOSITIES]
     starts = [s["scene"] for s in sets[splits[0]]]
@@ -224,8 +227,9 @@ def evaluate_response(
             for by in identify_by:
                 key = "identification" if by == "particles" else f"identification_{by}"
                 report["models"][name][key] = identification_report(
-                    model, sets, progress=progress, by=by, starts=identify_starts
-                )
+                    model, sets, progress=progress, by=by, starts=identify_starts,
+                    horizon=identify_horizon if by == "particles" else None,
+                )  # fmt: skip
     report["summary"] = summarise(report)
     return report
 
@@ -346,6 +350,8 @@ def response_markdown(report: dict) -> str:
             for key in sorted(k for k in m if k.startswith("identification")):
                 idn = m[key]
                 by = "" if key == "identification" else f" (by {idn['by']})"
+                if idn.get("horizon"):
+                    by += f" (pieces of {idn['horizon']} frames)"
                 lines.append(
                     f"| {name}{by} | {100 * idn['within_1.3x']:.0f} % | "
                     f"{idn['spearman_min']:.2f} / {idn['spearman_mean']:.2f} |"
@@ -439,7 +445,7 @@ def silhouette_error(
 
 def identification_report(
     model, sets: dict, n_given: int = 1, progress: bool = True, by: str = "particles",
-    starts: int | None = None,
+    starts: int | None = None, horizon: int | None = None,
 ) -> dict:  # fmt: skip
     """``identify_viscosity`` on every (start, ν) of a response set (``load_response_set``),
     from each scene's first frame as ``liphys learn PARTICLES --method sysid`` fits it: the
@@ -453,13 +459,14 @@ def identification_report(
         raise ConfigError(f"identification by {by!r}: choose particles or silhouette")
     error = silhouette_error(seqs, n_given) if by == "silhouette" else None
     with tqdm(total=len(seqs) * 20, desc="identify", unit="rollout", disable=not progress) as b:
-        fit = identify_viscosity(model, seqs, n_given, progress=b, error=error)
+        fit = identify_viscosity(model, seqs, n_given, progress=b, error=error, horizon=horizon)
     fitted = np.array(fit).reshape(len(splits), n).T  # [starts, levels]
     true = np.array(RESPONSE_VISCOSITIES)
     within = np.abs(np.log10(fitted) - np.log10(true)[None]) <= math.log10(1.3)
     sp = [spearman(row, true) for row in fitted]
     return {
         "by": by,
+        "horizon": horizon or 0,
         "fitted": fitted.tolist(),
         "within_1.3x": float(within.mean()),
         "spearman": sp,

@@ -41,7 +41,7 @@ VELOCITY_INPUTS = ("absolute", "relative")
 
 LOSS_FIELDS = (
     "beta", "kl_floor", "burn_in", "energy_weight", "latent_supervision",
-    "latent_supervision_prior", "latent_viscosity_given",
+    "latent_supervision_prior", "latent_viscosity_given", "one_step_weight", "one_step_frames",
 )  # fmt: skip
 """The ``SimulatorConfig`` fields that set the training loss, which ``train simulator``
 takes as flags and ``stages.make_config`` by name."""
@@ -92,6 +92,18 @@ class SimulatorConfig:
     of the step's finite-difference velocity. A model that loses energy in a splash then
     pays for it as a whole, even where each particle's own path cannot be predicted and
     the position error alone rewards an average that moves less (0: Eq. 2 alone)."""
+    one_step_weight: float = 0.0
+    """Training, a deterministic model (``cconv``, ``sysid``, Table 2's network
+    baselines): weight of a term on single steps from the truth, beside the window's
+    rollout loss. The window's true frames at ``one_step_frames`` evenly spaced places
+    (the last given frame first) are each stepped once, all in one batched call, and the
+    step compared with the next true frame by Eq. 2's position error. A model trained on
+    its own drifted states (``pushforward``) and on long windows learns to pull a drifted
+    fluid back, which costs its step from a true state (Table 2's d_t+1); this term asks
+    for that step directly (0: the rollout loss alone)."""
+    one_step_frames: int = 4
+    """Training, with ``one_step_weight``: how many of the window's true frames are each
+    stepped once for that term (at most the window's given and loaded frames less one)."""
     latent_supervision: float = 0.0
     """Training, a latent model whose transition reads viscosity from latent dimension 0
     (``sph_viscosity``): weight of a term that tells that dimension the scene's true ν.
@@ -205,6 +217,17 @@ class SimulatorConfig:
             raise ConfigError(f"burn_in must be a count of frames >= 0, got {self.burn_in!r}")
         if not self.energy_weight >= 0:
             raise ConfigError(f"energy_weight must be 0 or more, got {self.energy_weight!r}")
+        if not self.one_step_weight >= 0:
+            raise ConfigError(f"one_step_weight must be 0 or more, got {self.one_step_weight!r}")
+        if not (isinstance(self.one_step_frames, int) and self.one_step_frames >= 1):
+            raise ConfigError(
+                f"one_step_frames must be a count of frames >= 1, got {self.one_step_frames!r}"
+            )
+        if self.one_step_weight and self.kind in ("probabilistic", "global_latent", "mpm"):
+            raise ConfigError(
+                f"one_step_weight applies to the deterministic models (cconv, sysid, dpinet, "
+                f"tie, dmcf), not to {self.kind!r}; leave --one-step-weight at 0"
+            )
         if not self.latent_supervision >= 0:
             raise ConfigError(
                 f"latent_supervision must be 0 or more, got {self.latent_supervision!r}"

@@ -434,7 +434,43 @@ class CConvSimulator(Simulator):
             if self.config.energy_weight:
                 energy.append(speed_error(batch, prev, p, true_prev, pos_out[t], self.config.dt))
             true_prev = pos_out[t]
-        return _with_energy(self.config, torch.stack(terms).mean(), energy)
+        out = _with_energy(self.config, torch.stack(terms).mean(), energy)
+        if self.config.one_step_weight:
+            out["one_step"] = self.one_step_error(samples, pos_in, vel_in, pos_out)
+            out["total"] = out["total"] + self.config.one_step_weight * out["one_step"]
+        return out
+
+    def one_step_error(self, samples, pos_in, vel_in, pos_out) -> torch.Tensor:
+        """``SimulatorConfig.one_step_weight``'s term: Eq. 2's position error of single
+        steps from ``one_step_frames`` of the window's true frames (``pos_in`` then
+        ``pos_out``, the velocities by the integrator's definition), taken in one call
+        on a batch that holds the window's scenes once for each source frame."""
+        cfg = self.config
+        k, m = pos_in.shape[0], pos_out.shape[0]
+        pos_all = torch.cat([pos_in, pos_out])
+        vel_all = torch.cat([vel_in, self._window_velocities_out(samples, pos_in, vel_in, pos_out)])
+        sources = one_step_sources(k, m, cfg.one_step_frames)
+        crop = [
+            torch.cat([s["pos_in"], s["pos_out"]])[[t, t + 1]] for t in sources for s in samples
+        ]
+        batch = SceneBatch.from_samples(samples * len(sources), cfg.radius, self.device, crop=crop)
+        idx = torch.tensor(sources, device=pos_all.device)
+        p = pos_all[idx].reshape(-1, 3)
+        v = vel_all[idx].reshape(-1, 3)
+        target = pos_all[idx + 1].reshape(-1, 3)
+        p1, _, n = self.transition(p, v, self.physical_inputs(batch), batch, self.gravity)
+        return self.position_error(p1, target, n)
+
+
+def one_step_sources(given: int, predicted: int, frames: int) -> list[int]:
+    """The window's frames (indices into the given then the predicted frames) that
+    ``one_step_weight``'s term steps from: ``frames`` of them evenly spaced from the last
+    given frame to the last frame that has a next one, without repeats."""
+    first, last = given - 1, given + predicted - 2
+    if frames == 1 or last == first:
+        return [first]
+    step = (last - first) / (frames - 1)
+    return sorted({first + round(i * step) for i in range(frames)})
 
 
 def _check_pushforward(pushforward: int, predicted: int) -> int:

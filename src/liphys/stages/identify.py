@@ -12,6 +12,13 @@ import torch
 from liphys.errors import ConfigError
 from liphys.models.simulator import batched_rollout
 
+SHOOTING_HORIZON = 10
+"""The pieces, in frames, that ``learn PARTICLES --method sysid`` and ``evaluate
+response``'s identification fit by (multiple shooting; 0: one rollout). On the response
+set's 72 scenes, ``small-sysid`` identifies 94 % within a factor 1.3 in pieces of 10
+frames, 71 % by one rollout and 58 % (on 24 scenes) in pieces of 5, where the
+viscosity has too few frames to show (docs/studies/response.md)."""
+
 
 def per_frame_one_to_one(a: torch.Tensor, b: torch.Tensor) -> np.ndarray:
     """Mean distance between corresponding particles of ``a, b [T, N, 3]``, per frame, m."""
@@ -33,6 +40,7 @@ def identify_viscosity(
     progress=None,
     density: float | None = None,
     error=None,
+    horizon: int | None = None,
 ) -> list[float]:
     """The viscosity a Sys-ID ``model`` is given that makes its rollout of each scene of
     ``seqs`` (``ParticleSequences`` items) closest, one-to-one over every frame after the
@@ -43,7 +51,11 @@ def identify_viscosity(
     particle is given ``density`` (default: the geometric middle of the model's range,
     which does not change a single fluid's motion). ``error(pred, i)``: the error of a
     rollout ``pred [T, N, 3]`` of scene ``i`` to minimise instead (default: the
-    one-to-one distance over the frames after the given ones)."""
+    one-to-one distance over the frames after the given ones). ``horizon``: multiple
+    shooting, the frames after the given ones predicted in pieces of ``horizon`` frames,
+    each piece from the truth's two frames before it (the first from the given ones), so
+    that the error measures how each stretch of motion is reproduced rather than how
+    far a splash's divergence has carried the whole rollout (None or 0: one rollout)."""
     from liphys.models.config import VISCOSITY_READERS
 
     if model.config.kind not in VISCOSITY_READERS:
@@ -51,6 +63,12 @@ def identify_viscosity(
             f"identifying a viscosity needs a Sys-ID model (one that reads it), not a "
             f"{model.config.kind!r} one"
         )
+    if horizon is not None:
+        if not (isinstance(horizon, int) and horizon >= 0):
+            raise ConfigError(f"horizon {horizon!r}: give a count of frames (0: one rollout)")
+        horizon = horizon or None
+        if horizon is not None and error is not None:
+            raise ConfigError("a horizon needs the one-to-one error; leave error at its default")
     lo, hi = (math.log(x) for x in model.config.viscosity_range)
     if density is None:
         density = math.sqrt(model.config.density_range[0] * model.config.density_range[1])
@@ -66,11 +84,16 @@ def identify_viscosity(
                 it["density"] = torch.full_like(s["density"], float(density))
                 items.append(it)
         steps = int(items[0]["pos"].shape[0]) - n_given
-        preds = batched_rollout(model, items, n_given, steps, sample=False, progress=progress)
+        if horizon is not None:
+            errs_all = _shooting_errors(model, items, n_given, horizon, progress)
+        else:
+            preds = batched_rollout(model, items, n_given, steps, sample=False, progress=progress)
         best = []
         k = 0
         for i, (s, cs) in enumerate(zip(seqs, cands, strict=True)):
-            if error is None:
+            if horizon is not None:
+                errs = errs_all[k : k + len(cs)]
+            elif error is None:
                 errs = np.array(
                     [per_frame_one_to_one(preds[k + j][n_given:], s["pos"][n_given:]).mean()
                      for j in range(len(cs))]
@@ -80,6 +103,47 @@ def identify_viscosity(
             k += len(cs)
             best.append(_best_point(cs, errs, parabola=round_ == 1))
     return [math.exp(x) for x in best]
+
+
+def shooting_pieces(frames: int, n_given: int, horizon: int) -> list[tuple[int, int]]:
+    """Multiple shooting's pieces of a scene of ``frames`` frames: ``(first, given)``,
+    the piece's first frame and how many frames from there it is given. The first piece
+    is the scene's own ``n_given``; each later one starts ``horizon`` frames on, given
+    the truth's two frames there (a velocity by the integrator's definition)."""
+    pieces = [(0, n_given)]
+    t0 = n_given - 1 + horizon  # the last given frame of the next piece
+    while t0 < frames - 1:
+        pieces.append((t0 - 1, 2))
+        t0 += horizon
+    return pieces
+
+
+def _shooting_errors(model, items, n_given: int, horizon: int, progress=None) -> np.ndarray:
+    """``identify_viscosity``'s error of each item under multiple shooting: the
+    one-to-one distance over every frame after the given ones, each frame predicted by
+    the piece it falls in, at most ``horizon`` steps from the truth."""
+    frames = int(items[0]["pos"].shape[0])
+    if any(int(it["pos"].shape[0]) != frames for it in items):
+        raise ConfigError("multiple shooting needs scenes of one length; cut them to the shortest")
+    pieces = shooting_pieces(frames, n_given, horizon)
+    sums = np.zeros(len(items))
+    for given in sorted({g for _, g in pieces}):
+        starts = [a for a, g in pieces if g == given]
+        chunk = []
+        for it in items:
+            for a in starts:
+                chunk.append(dict(it, pos=it["pos"][a : a + given], vel=it["vel"][a : a + given]))
+        preds = batched_rollout(model, chunk, given, horizon, sample=False)
+        k = 0
+        for i, it in enumerate(items):
+            for a in starts:
+                end = min(a + given + horizon, frames)  # this piece's frames end here
+                pred = preds[k][given : end - a]
+                sums[i] += per_frame_one_to_one(pred, it["pos"][a + given : end]).sum()
+                k += 1
+    if progress is not None:
+        progress.update(len(items))
+    return sums / (frames - n_given)
 
 
 def _around(x: float, width: float, n: int, lo: float, hi: float) -> np.ndarray:

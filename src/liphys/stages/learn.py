@@ -668,6 +668,7 @@ def learn_particles(
     method: str = "ours",
     stage_b: dict | None = None,
     stage_c: dict | None = None,
+    horizon: int | None = None,
 ) -> dict:
     """``liphys learn PARTICLES.h5``: learn a fluid from one scene's particles instead of
     a video. Its first frame (positions and velocities) starts every rollout; frames
@@ -676,7 +677,9 @@ def learn_particles(
     place of the photometric one; ``no_stage_b`` and ``neurofluid`` as for a video;
     ``sysid``: the viscosity a frozen Sys-ID model needs to reproduce the particles
     (``stages.identify.identify_viscosity``, a bracketing search over its training
-    range). Resumable like ``learn``; returns ``fluid.json``'s content."""
+    range, by multiple shooting: pieces of ``horizon`` frames each from the true frames
+    before it, default ``identify.SHOOTING_HORIZON``; 0: one rollout from the first
+    frame). Resumable like ``learn``; returns ``fluid.json``'s content."""
     from liphys.stages.stage_a import load_simulator
     from liphys.stages.stage_b import ParticleObservation, check_latent_search, check_simulator
 
@@ -689,6 +692,11 @@ def learn_particles(
         b_cfg = replace(b_cfg, gradients=gradients)
     c_cfg = replace(lp.stage_c_particles or lp.stage_c, seed=seed)
     b_cfg, c_cfg = overridden(b_cfg, stage_b), overridden(c_cfg, stage_c)
+    if horizon is not None and method not in PROPERTY_FITS:
+        raise ConfigError(
+            f"--sysid-horizon is for the viscosity fits ({', '.join(PROPERTY_FITS)}), "
+            f"not --method {method}"
+        )
     sim, sim_meta = load_simulator(simulator)
     sim = _method_simulator(sim, method)
     check_simulator(sim, None, _CHECK[method])
@@ -706,6 +714,11 @@ def learn_particles(
         "stage_b": asdict(b_cfg),
         "stage_c": asdict(c_cfg),
     }
+    if method in PROPERTY_FITS:
+        from liphys.stages.identify import SHOOTING_HORIZON
+
+        horizon = SHOOTING_HORIZON if horizon is None else horizon
+        request["horizon"] = horizon
     _claim(out, request)
     done = out / "fluid.json"
     if done.is_file():
@@ -732,7 +745,7 @@ def learn_particles(
         result = {method: fit.fit(progress)}
         learned = fit.sim
     else:
-        learned, result = _identify(sim, obs, method)
+        learned, result = _identify(sim, obs, method, horizon)
     write_adapted(out / "simulator.pt", learned, simulator, sim_meta)
     fluid = {
         "format": FLUID_FORMAT,
@@ -748,14 +761,14 @@ def learn_particles(
     return fluid
 
 
-def _identify(sim, obs, method: str = "sysid") -> tuple:
+def _identify(sim, obs, method: str = "sysid", horizon: int | None = None) -> tuple:
     """``--method sysid`` (or ``pacnerf``) from particles: the fitted viscosity, at the
-    middle density."""
+    middle density (``horizon``: by multiple shooting)."""
     import math
 
     from liphys.stages.identify import identify_viscosity
 
-    (nu,) = identify_viscosity(sim, [obs.sequence()], n_given=1)
+    (nu,) = identify_viscosity(sim, [obs.sequence()], n_given=1, horizon=horizon)
     rho = math.sqrt(sim.config.density_range[0] * sim.config.density_range[1])
     learned = type(sim)(replace(sim.config, fixed_properties=(nu, rho)))
     learned.load_state_dict(sim.state_dict())

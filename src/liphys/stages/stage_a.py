@@ -446,6 +446,7 @@ class StageATrainer:
             "energy": m.energy_weight,
             "latent_viscosity": m.latent_supervision,
             "latent_viscosity_prior": m.latent_supervision_prior,
+            "one_step": m.one_step_weight,
         }
         return LOG_FIELDS + tuple(k for k, w in extra.items() if w)
 

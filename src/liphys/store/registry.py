@@ -130,6 +130,11 @@ def models_markdown() -> str:
                 f"{100 * rs['within_1.3x']:.0f} %, {f(rs.get('spearman_min'))} / "
                 f"{f(rs.get('spearman_mean'))}"
             )
+            if rs.get("identify_horizon"):  # multiple shooting (identify.SHOOTING_HORIZON)
+                ident += f" (pieces of {rs['identify_horizon']}; one rollout: " + (
+                    f"{100 * rs['one_rollout_within_1.3x']:.0f} %)"
+                    if rs.get("one_rollout_within_1.3x") is not None else "-)"
+                )  # fmt: skip
         psnr = f(i.get("psnr"), 1, " dB")
         shown = f"`{name}`" + (f" (= `{i['alias_of']}`)" if i.get("alias_of") else "")
         lines.append(
