@@ -180,7 +180,7 @@ def test_multiple_shooting_predicts_each_frame_once_from_the_truth(response_set)
         identify_viscosity(model, seqs, n_given=1, horizon=-1)
 
 
-def test_learn_from_particles(response_set, tmp_path, monkeypatch):
+def test_learn_from_particles(response_set, tmp_path, monkeypatch, capsys):
     # a preset's Stage C for particle observations is the one learn PARTICLES takes
     from dataclasses import replace
 
@@ -214,11 +214,24 @@ def test_learn_from_particles(response_set, tmp_path, monkeypatch):
     assert fluid["request"]["horizon"] == 10  # the default: pieces of 10 frames
     assert shot["request"]["horizon"] == 5 and 0.01 <= shot["properties"]["viscosity"] <= 0.4
     assert shot["properties"]["viscosity"] != fluid["properties"]["viscosity"]
+    # a folder from before multiple shooting (no horizon in its request: one rollout)
+    req = tmp_path / "fluid_sysid" / "request.json"
+    saved = json.loads(req.read_text())
+    req.write_text(json.dumps({k: v for k, v in saved.items() if k != "horizon"}))
+    argv = ["learn", data, "--simulator", str(tmp_path / "sysid.pt"), "--out", str(req.parent)]
+    assert main([*argv, "--method", "sysid", *common]) == 2  # the new default is another fit
+    assert "--sysid-horizon 0" in capsys.readouterr().err
+    assert main([*argv, "--method", "sysid", "--sysid-horizon", "0", *common]) == 0  # resumes
+    bad = tmp_path / "fluid_bad"  # refused before anything is written
+    argv = ["learn", data, "--simulator", str(tmp_path / "sysid.pt"), "--out", str(bad)]
+    assert main([*argv, "--method", "sysid", "--sysid-horizon", "-1", *common]) == 2
+    assert "give a count of frames" in capsys.readouterr().err and not bad.exists()
 
     out = tmp_path / "fluid_pacnerf"  # PAC-NeRF's MPM at the Sys-ID model's sizes
     argv = ["learn", data, "--simulator", str(tmp_path / "sysid.pt"), "--out", str(out)]
     assert main([*argv, "--method", "pacnerf", "--frames", "4", *common]) == 0
     fluid = json.loads((out / "fluid.json").read_text())
+    assert fluid["request"]["horizon"] == 0  # the MPM's fit stays one rollout
     assert 0.005 <= fluid["pacnerf"]["viscosity"] <= 0.8
     assert fluid["pacnerf"]["viscosity"] != pytest.approx((0.005 * 0.8) ** 0.5)  # it searched
     model, _ = load_simulator(out)

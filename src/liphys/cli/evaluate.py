@@ -181,7 +181,8 @@ def _parser_eR(esub) -> None:
     add_params(eR, ER, {"identify_starts": "identify on the first N starts only (default: all)",
                         "identify_horizon": "identify by particles in pieces of H frames, each "
                         "from the truth's frames before it (multiple shooting, as learn "
-                        "PARTICLES --method sysid); 0: one rollout from the first frame"},
+                        "PARTICLES --method sysid; silhouettes stay one rollout); 0: one "
+                        "rollout from the first frame"},
                metavars={"identify_starts": "N", "identify_horizon": "H"})  # fmt: skip
     eR.add_argument(
         "--learn",

@@ -282,8 +282,8 @@ def _method_args(le) -> None:
     )  # fmt: skip
     le.add_argument("--sysid-horizon", type=int, default=None, metavar="H", help="--method sysid "
                     "or pacnerf from a particle file: fit nu in pieces of H frames, each rolled "
-                    "out from the true frames before it (multiple shooting; default 10); 0: "
-                    "one rollout from the first frame")  # fmt: skip
+                    "out from the true frames before it (multiple shooting; default 10 for sysid"
+                    ", 0 for pacnerf); 0: one rollout from the first frame")  # fmt: skip
     le.add_argument(
         "--bodies", type=int, default=None,
         help="fluid bodies in the video (Section 5.3; default: scene.json's \"bodies\", else "

@@ -39,7 +39,12 @@ from liphys.data import ParticleSequences
 from liphys.errors import ConfigError, DatasetError
 from liphys.generate.recipes import RESPONSE_VISCOSITIES, response_split, shifted_split
 from liphys.models.simulator import batched_rollout
-from liphys.stages.identify import identify_viscosity, per_frame_one_to_one, rollout_item
+from liphys.stages.identify import (
+    SHOOTING_HORIZON,
+    identify_viscosity,
+    per_frame_one_to_one,
+    rollout_item,
+)
 
 FREE_FALL_FRAME = 17
 """The frame at which the free-flight errors are read (the issue's), when still free."""
@@ -123,6 +128,9 @@ def evaluate_response(
     starts (default all); ``identify_horizon`` H fits by particles in pieces of H frames
     from the truth (``identify_viscosity``'s multiple shooting, as ``learn PARTICLES
     --method sysid`` does by default; 0: one rollout from the first frame)."""
+    from liphys.stages.identify import check_horizon
+
+    identify_horizon = check_horizon(identify_horizon)  # before any rollout
     sets = load_response_set(data)
     splits = [response_split(nu) for nu in RESPONSE_VISCOSITIES]
     starts = [s["scene"] for s in sets[splits[0]]]
@@ -445,13 +453,15 @@ def silhouette_error(
 
 def identification_report(
     model, sets: dict, n_given: int = 1, progress: bool = True, by: str = "particles",
-    starts: int | None = None, horizon: int | None = None,
+    starts: int | None = None, horizon: int | None = SHOOTING_HORIZON,
 ) -> dict:  # fmt: skip
     """``identify_viscosity`` on every (start, ν) of a response set (``load_response_set``),
     from each scene's first frame as ``liphys learn PARTICLES --method sysid`` fits it: the
     fitted values, the share within a factor 1.3 of the truth and the Spearman rank
-    correlation per start. ``by``: ``particles`` (the one-to-one error) or ``silhouette``
-    (``silhouette_error``: perfect masks); ``starts``: the first that many starts only."""
+    correlation per start. ``by``: ``particles`` (the one-to-one error, in pieces of
+    ``horizon`` frames from the truth; 0 or None: one rollout) or ``silhouette``
+    (``silhouette_error``: perfect masks, one rollout); ``starts``: the first that many
+    starts only."""
     splits = [response_split(nu) for nu in RESPONSE_VISCOSITIES]
     n = len(sets[splits[0]]) if starts is None else min(starts, len(sets[splits[0]]))
     seqs = [s for sp in splits for s in sets[sp][:n]]
@@ -459,14 +469,15 @@ def identification_report(
         raise ConfigError(f"identification by {by!r}: choose particles or silhouette")
     error = silhouette_error(seqs, n_given) if by == "silhouette" else None
     with tqdm(total=len(seqs) * 20, desc="identify", unit="rollout", disable=not progress) as b:
-        fit = identify_viscosity(model, seqs, n_given, progress=b, error=error, horizon=horizon)
+        h = horizon if by == "particles" else None
+        fit = identify_viscosity(model, seqs, n_given, progress=b, error=error, horizon=h)
     fitted = np.array(fit).reshape(len(splits), n).T  # [starts, levels]
     true = np.array(RESPONSE_VISCOSITIES)
     within = np.abs(np.log10(fitted) - np.log10(true)[None]) <= math.log10(1.3)
     sp = [spearman(row, true) for row in fitted]
     return {
         "by": by,
-        "horizon": horizon or 0,
+        "horizon": (horizon or 0) if by == "particles" else 0,
         "fitted": fitted.tolist(),
         "within_1.3x": float(within.mean()),
         "spearman": sp,

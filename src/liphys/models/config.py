@@ -102,8 +102,11 @@ class SimulatorConfig:
     fluid back, which costs its step from a true state (Table 2's d_t+1); this term asks
     for that step directly (0: the rollout loss alone)."""
     one_step_frames: int = 4
-    """Training, with ``one_step_weight``: how many of the window's true frames are each
-    stepped once for that term (at most the window's given and loaded frames less one)."""
+    """Training, with ``one_step_weight``: how many of the window's frames are each stepped
+    once for that term (the last given frame and the loaded predicted frames but the last,
+    evenly spaced, without repeats: at most as many as the predicted frames loaded). With
+    input noise the last given frame is noisy, and the first predicted frame's velocity
+    carries that noise, as the rollout's second step does; the targets are the truth."""
     latent_supervision: float = 0.0
     """Training, a latent model whose transition reads viscosity from latent dimension 0
     (``sph_viscosity``): weight of a term that tells that dimension the scene's true ν.
@@ -223,7 +226,9 @@ class SimulatorConfig:
             raise ConfigError(
                 f"one_step_frames must be a count of frames >= 1, got {self.one_step_frames!r}"
             )
-        if self.one_step_weight and self.kind in ("probabilistic", "global_latent", "mpm"):
+        if self.one_step_weight and self.kind in (
+            "probabilistic", "global_latent", "mpm", "constant_velocity",
+        ):  # fmt: skip
             raise ConfigError(
                 f"one_step_weight applies to the deterministic models (cconv, sysid, dpinet, "
                 f"tie, dmcf), not to {self.kind!r}; leave --one-step-weight at 0"

@@ -15,9 +15,24 @@ from liphys.models.simulator import batched_rollout
 SHOOTING_HORIZON = 10
 """The pieces, in frames, that ``learn PARTICLES --method sysid`` and ``evaluate
 response``'s identification fit by (multiple shooting; 0: one rollout). On the response
-set's 72 scenes, ``small-sysid`` identifies 94 % within a factor 1.3 in pieces of 10
-frames, 71 % by one rollout and 58 % (on 24 scenes) in pieces of 5, where the
-viscosity has too few frames to show (docs/studies/response.md)."""
+set's 72 scenes, ``small-sysid-late`` identifies 94 % within a factor 1.3 in pieces of
+10 frames and 71 % by one rollout; on 24 of them 58 % in pieces of 5 (the viscosity has
+too few frames to show), 96 % in pieces of 15 and 79 % in pieces of 20
+(docs/studies/response.md)."""
+
+
+def check_horizon(horizon) -> int:
+    """A multiple-shooting horizon as an int >= 0 (0: one rollout), or a ``ConfigError``
+    that says what to give, before any work is done."""
+    import operator
+
+    try:
+        h = operator.index(horizon)
+    except TypeError:
+        h = -1
+    if h < 0:
+        raise ConfigError(f"horizon {horizon!r}: give a count of frames (0: one rollout)")
+    return h
 
 
 def per_frame_one_to_one(a: torch.Tensor, b: torch.Tensor) -> np.ndarray:
@@ -64,9 +79,7 @@ def identify_viscosity(
             f"{model.config.kind!r} one"
         )
     if horizon is not None:
-        if not (isinstance(horizon, int) and horizon >= 0):
-            raise ConfigError(f"horizon {horizon!r}: give a count of frames (0: one rollout)")
-        horizon = horizon or None
+        horizon = check_horizon(horizon) or None
         if horizon is not None and error is not None:
             raise ConfigError("a horizon needs the one-to-one error; leave error at its default")
     lo, hi = (math.log(x) for x in model.config.viscosity_range)
@@ -123,6 +136,8 @@ def _shooting_errors(model, items, n_given: int, horizon: int, progress=None) ->
     one-to-one distance over every frame after the given ones, each frame predicted by
     the piece it falls in, at most ``horizon`` steps from the truth."""
     frames = int(items[0]["pos"].shape[0])
+    if frames <= n_given:
+        raise ConfigError(f"scenes of {frames} frames leave none after the {n_given} given")
     if any(int(it["pos"].shape[0]) != frames for it in items):
         raise ConfigError("multiple shooting needs scenes of one length; cut them to the shortest")
     pieces = shooting_pieces(frames, n_given, horizon)

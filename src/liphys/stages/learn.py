@@ -76,10 +76,12 @@ OLD_DEFAULTS = (
     ("stage_b.frames_per_step", "--b-frames-per-step 0", "sampling"),
     ("stage_b.refresh_every", "--b-refresh-every 1", "sampling"),
     ("stage_b.viscosity_headroom", "--b-viscosity-headroom 1", "stage_b.viscosity_headroom"),
+    ("horizon", "--sysid-horizon 0", "horizon"),
 )
-"""The request keys whose defaults changed (on 2026-12-22, and the headroom on
-2026-12-24), the flags that ask for the old ones, and the key whose absence from a
-folder's request marks it as made before the change (its refusal names those flags)."""
+"""The request keys whose defaults changed (on 2026-12-22, the headroom on 2026-12-24,
+the Sys-ID fit's multiple shooting on 2026-12-25), the flags that ask for the old ones,
+and the key whose absence from a folder's request marks it as made before the change
+(its refusal names those flags)."""
 
 
 def _holds(saved: dict, dotted: str) -> bool:
@@ -95,7 +97,9 @@ def _claim(out: Path, request: dict) -> None:
     path = out / "request.json"
     if path.is_file():
         saved = json.loads(path.read_text())
-        new = {"stage_b": field_defaults(StageBConfig), "stage_c": field_defaults(StageCConfig)}
+        # a folder from before multiple shooting has no horizon: its fit was one rollout
+        new = {"stage_b": field_defaults(StageBConfig), "stage_c": field_defaults(StageCConfig),
+               "horizon": 0}  # fmt: skip
         diff = config_differences(saved, request, defaults=new)
         if diff:
             hint = ""
@@ -678,8 +682,9 @@ def learn_particles(
     ``sysid``: the viscosity a frozen Sys-ID model needs to reproduce the particles
     (``stages.identify.identify_viscosity``, a bracketing search over its training
     range, by multiple shooting: pieces of ``horizon`` frames each from the true frames
-    before it, default ``identify.SHOOTING_HORIZON``; 0: one rollout from the first
-    frame). Resumable like ``learn``; returns ``fluid.json``'s content."""
+    before it, default ``identify.SHOOTING_HORIZON`` for ``sysid`` and 0, one rollout
+    from the first frame, for ``pacnerf``). Resumable like ``learn``; returns
+    ``fluid.json``'s content."""
     from liphys.stages.stage_a import load_simulator
     from liphys.stages.stage_b import ParticleObservation, check_latent_search, check_simulator
 
@@ -697,6 +702,13 @@ def learn_particles(
             f"--sysid-horizon is for the viscosity fits ({', '.join(PROPERTY_FITS)}), "
             f"not --method {method}"
         )
+    if method in PROPERTY_FITS:
+        from liphys.stages.identify import SHOOTING_HORIZON, check_horizon
+
+        # PAC-NeRF's MPM restarts its affine and deformation state at every piece, so its
+        # fit stays one rollout unless asked (its figures were measured so)
+        horizon = check_horizon((SHOOTING_HORIZON if method == "sysid" else 0)
+                                if horizon is None else horizon)  # fmt: skip
     sim, sim_meta = load_simulator(simulator)
     sim = _method_simulator(sim, method)
     check_simulator(sim, None, _CHECK[method])
@@ -715,9 +727,6 @@ def learn_particles(
         "stage_c": asdict(c_cfg),
     }
     if method in PROPERTY_FITS:
-        from liphys.stages.identify import SHOOTING_HORIZON
-
-        horizon = SHOOTING_HORIZON if horizon is None else horizon
         request["horizon"] = horizon
     _claim(out, request)
     done = out / "fluid.json"
