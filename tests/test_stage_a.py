@@ -1278,8 +1278,8 @@ def test_one_step_sources_are_evenly_spaced_true_frames():
     assert one_step_sources(2, 1, 3) == [1]
 
 
-@pytest.mark.parametrize("kind", ["sysid", "cconv"])
-def test_the_one_step_term_is_single_steps_from_the_truth(windows, kind):
+@pytest.mark.parametrize(("kind", "integrator"), [("sysid", "ballistic"), ("cconv", "dlf")])
+def test_the_one_step_term_is_single_steps_from_the_truth(windows, kind, integrator):
     """``one_step_weight``: the loss gains Eq. 2's position error of one step from each
     source frame of the truth, the same as stepping each scene from each frame on its
     own; a few Adam steps on it lower it; refused for a latent model."""
@@ -1289,7 +1289,7 @@ def test_the_one_step_term_is_single_steps_from_the_truth(windows, kind):
     batch = [windows[0], windows[3], windows[5]]
     model = _weighted_term_adds_to_the_total(
         batch, kind, "one_step_weight", "one_step", 0.7, one_step_frames=3,
-        integrator="ballistic",
+        integrator=integrator,
     )  # fmt: skip
     with torch.no_grad():
         got = float(model.loss(batch)["one_step"])
@@ -1306,7 +1306,7 @@ def test_the_one_step_term_is_single_steps_from_the_truth(windows, kind):
                 count += len(p1)
     assert got == pytest.approx(total / count, rel=1e-5)
     first, last, _ = _adam_on_the_term(
-        batch, _config(kind, one_step_weight=1.0, integrator="ballistic"), "one_step"
+        batch, _config(kind, one_step_weight=1.0, integrator=integrator), "one_step"
     )
     assert last < first
     with pytest.raises(ConfigError, match="deterministic"):
