@@ -41,6 +41,7 @@ from liphys.generate.recipes import RESPONSE_VISCOSITIES, response_split, shifte
 from liphys.models.simulator import batched_rollout
 from liphys.stages.identify import (
     SHOOTING_HORIZON,
+    check_horizon,
     identify_viscosity,
     per_frame_one_to_one,
     rollout_item,
@@ -128,8 +129,6 @@ def evaluate_response(
     starts (default all); ``identify_horizon`` H fits by particles in pieces of H frames
     from the truth (``identify_viscosity``'s multiple shooting, as ``learn PARTICLES
     --method sysid`` does by default; 0: one rollout from the first frame)."""
-    from liphys.stages.identify import check_horizon
-
     identify_horizon = check_horizon(identify_horizon)  # before any rollout
     sets = load_response_set(data)
     splits = [response_split(nu) for nu in RESPONSE_VISCOSITIES]
@@ -236,7 +235,7 @@ def evaluate_response(
                 key = "identification" if by == "particles" else f"identification_{by}"
                 report["models"][name][key] = identification_report(
                     model, sets, progress=progress, by=by, starts=identify_starts,
-                    horizon=identify_horizon if by == "particles" else None,
+                    horizon=identify_horizon,  # silhouettes stay one rollout there
                 )  # fmt: skip
     report["summary"] = summarise(report)
     return report

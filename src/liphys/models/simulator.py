@@ -450,9 +450,8 @@ class CConvSimulator(Simulator):
         pos_all = torch.cat([pos_in, pos_out])
         vel_all = torch.cat([vel_in, self._window_velocities_out(samples, pos_in, vel_in, pos_out)])
         sources = one_step_sources(k, m, cfg.one_step_frames)
-        crop = [
-            torch.cat([s["pos_in"], s["pos_out"]])[[t, t + 1]] for t in sources for s in samples
-        ]
+        frames = [torch.cat([s["pos_in"], s["pos_out"]]) for s in samples]  # each scene once
+        crop = [f[[t, t + 1]] for t in sources for f in frames]
         batch = SceneBatch.from_samples(samples * len(sources), cfg.radius, self.device, crop=crop)
         idx = torch.tensor(sources, device=pos_all.device)
         p = pos_all[idx].reshape(-1, 3)

@@ -96,10 +96,10 @@ def identify_viscosity(
                 it["viscosity"] = torch.full_like(s["viscosity"], math.exp(float(c)))
                 it["density"] = torch.full_like(s["density"], float(density))
                 items.append(it)
-        steps = int(items[0]["pos"].shape[0]) - n_given
         if horizon is not None:
             errs_all = _shooting_errors(model, items, n_given, horizon, progress)
         else:
+            steps = int(items[0]["pos"].shape[0]) - n_given
             preds = batched_rollout(model, items, n_given, steps, sample=False, progress=progress)
         best = []
         k = 0
